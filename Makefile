@@ -1,0 +1,36 @@
+# Set-up and the two README commands. Everything is installed in ONE pip command: a later
+# pip install of OpenCV or OpenEXR would silently upgrade numpy to 2.x and break `import bpy`.
+PYTHON ?= python3.11
+VENV   ?= .venv
+BIN     = $(VENV)/bin
+STAMP   = $(VENV)/.colibridoc-installed
+OUT    ?= out/demo
+
+.PHONY: install demo test lint clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install -e ".[all]"
+	$(BIN)/python -c "import bpy, numpy; assert numpy.__version__ < '2', numpy.__version__"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+## The main job on embedded defaults: a small rendered dataset, its contact sheet and a check.
+demo: $(STAMP)
+	$(BIN)/colibri-gen render --out $(OUT)/dataset --resume
+	$(BIN)/colibri-gen preview $(OUT)/dataset --out $(OUT)/preview.png
+	$(BIN)/colibri-gen verify $(OUT)/dataset
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+## The test suite (what CI runs): lint, then pytest. pytest exits 5 when it collects no test,
+## which fails this target like any other failure.
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .ruff_cache

@@ -1,0 +1,1 @@
+"""Procedural Blender asset builders (run inside bpy)."""

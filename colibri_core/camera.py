@@ -1,0 +1,259 @@
+"""Pinhole camera with OpenCV's 5-coefficient distortion, OpenCV FileStorage I/O, and the
+intrinsics <-> Blender camera conversion.
+
+Pixel convention (CONVENTIONS.md): the centre of the top-left pixel is (0, 0); a centred
+principal point is ``((W - 1) / 2, (H - 1) / 2)``. Projection and unprojection call OpenCV
+(``cv2.projectPoints`` / ``cv2.undistortPoints``), the reference implementation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+class CalibrationFileError(ValueError):
+    """A camera calibration file is missing, unreadable or inconsistent."""
+
+
+@dataclass(frozen=True)
+class BlenderCameraParams:
+    """What a Blender camera + render settings need to reproduce K exactly.
+
+    ``sensor_fit`` is always ``HORIZONTAL``; shifts are in units of the sensor width, as
+    Blender defines them for that fit.
+    """
+
+    lens_mm: float
+    sensor_width_mm: float
+    shift_x: float
+    shift_y: float
+    pixel_aspect_x: float
+    pixel_aspect_y: float
+    resolution_x: int
+    resolution_y: int
+    sensor_fit: str = "HORIZONTAL"
+
+
+@dataclass
+class CameraModel:
+    """Intrinsics ``K`` (3x3), distortion ``(k1, k2, p1, p2, k3)`` and image size in pixels."""
+
+    K: np.ndarray
+    width: int
+    height: int
+    dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
+
+    def __post_init__(self) -> None:
+        self.K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
+        self.dist = np.asarray(self.dist, dtype=np.float64).reshape(-1)
+        if self.dist.size == 4:
+            self.dist = np.append(self.dist, 0.0)
+        if self.dist.size != 5:
+            raise CalibrationFileError(
+                f"distortion must have 5 coefficients (k1 k2 p1 p2 k3), got {self.dist.size}")
+        if self.width <= 0 or self.height <= 0:
+            raise CalibrationFileError(f"image size must be positive, got {self.width}x{self.height}")
+        if self.K[0, 0] <= 0 or self.K[1, 1] <= 0 or abs(self.K[2, 2] - 1) > 1e-9:
+            raise CalibrationFileError("camera_matrix must have fx, fy > 0 and K[2,2] = 1")
+        self.width, self.height = int(self.width), int(self.height)
+
+    # -- accessors
+    @property
+    def fx(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.K[1, 2])
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height)."""
+        return self.width, self.height
+
+    @property
+    def has_distortion(self) -> bool:
+        return bool(np.any(self.dist != 0))
+
+    # -- projection
+    def project(self, points_cam: np.ndarray, distort: bool = True) -> np.ndarray:
+        """Project camera-frame points (N, 3) in mm to pixels (N, 2). Points need z > 0."""
+        import cv2
+
+        p = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        dist = self.dist if distort else np.zeros(5)
+        uv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), self.K, dist)
+        return uv.reshape(-1, 2)
+
+    def project_T(self, T_cam_x: np.ndarray, points_x: np.ndarray, distort: bool = True):
+        """Project points given in frame x through ``T_cam_x``: ``s [u v 1] = K (R p + t)``."""
+        from colibri_core.transforms import apply_T
+
+        return self.project(apply_T(T_cam_x, np.asarray(points_x, float).reshape(-1, 3)), distort)
+
+    def normalized(self, pixels: np.ndarray) -> np.ndarray:
+        """Undistorted normalised image coordinates (N, 2) of pixels (N, 2)."""
+        import cv2
+
+        uv = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+        if not self.has_distortion:
+            return cv2.undistortPoints(uv, self.K, self.dist).reshape(-1, 2)
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+        return cv2.undistortPointsIter(uv, self.K, self.dist, None, None, criteria).reshape(-1, 2)
+
+    def unproject(self, pixels: np.ndarray, depth_z: np.ndarray | float | None = None):
+        """Pixels (N, 2) -> unit rays (N, 3) in the camera frame, or points at ``depth_z``
+        (distance along the optical axis, mm, as the Z pass gives it) when given."""
+        xy = self.normalized(pixels)
+        rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+        if depth_z is None:
+            return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        return rays * np.asarray(depth_z, dtype=float).reshape(-1, 1)
+
+    def in_image(self, pixels: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """True for pixels inside the image (pixel centres from 0 to W-1, H-1), minus a margin."""
+        uv = np.asarray(pixels, dtype=float).reshape(-1, 2)
+        return (
+            (uv[:, 0] >= -0.5 + margin) & (uv[:, 0] <= self.width - 0.5 - margin)
+            & (uv[:, 1] >= -0.5 + margin) & (uv[:, 1] <= self.height - 0.5 - margin)
+        )
+
+    def scaled(self, width: int, height: int) -> CameraModel:
+        """The same camera resampled to another resolution (pixel-centre convention kept)."""
+        sx, sy = width / self.width, height / self.height
+        K = self.K.copy()
+        K[0, 0] *= sx
+        K[1, 1] *= sy
+        K[0, 1] *= sx
+        K[0, 2] = (self.cx + 0.5) * sx - 0.5
+        K[1, 2] = (self.cy + 0.5) * sy - 0.5
+        return CameraModel(K, width, height, self.dist.copy())
+
+    # -- Blender
+    def to_blender(self) -> BlenderCameraParams:
+        """Exact Blender camera for this K (distortion is not representable; render without it)."""
+        if abs(self.K[0, 1]) > 1e-12:
+            raise CalibrationFileError("Blender cannot render a skewed camera (K[0,1] != 0)")
+        return blender_params_from_K(self.K, self.width, self.height)
+
+    @classmethod
+    def from_blender(cls, params: BlenderCameraParams) -> CameraModel:
+        return cls(K_from_blender_params(params), params.resolution_x, params.resolution_y)
+
+    # -- files
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> CameraModel:
+        """Load OpenCV ``FileStorage`` YAML with camera_matrix, distortion_coefficients,
+        image_width, image_height."""
+        import cv2
+
+        path = Path(path)
+        if not path.is_file():
+            raise CalibrationFileError(f"{path}: camera file not found")
+        try:
+            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        except cv2.error as exc:
+            raise CalibrationFileError(f"{path}: not an OpenCV FileStorage YAML file ({exc.msg.strip()})") from exc
+        if not fs.isOpened():
+            raise CalibrationFileError(f"{path}: not an OpenCV FileStorage YAML file")
+        try:
+            K = _read_mat(fs, "camera_matrix", path)
+            dist_node = fs.getNode("distortion_coefficients")
+            dist = np.zeros(5) if dist_node.empty() else dist_node.mat()
+            if dist is None:
+                raise CalibrationFileError(f"{path}: 'distortion_coefficients' is not a matrix")
+            w, h = fs.getNode("image_width"), fs.getNode("image_height")
+            if w.empty() or h.empty():
+                raise CalibrationFileError(f"{path}: 'image_width' and 'image_height' are required")
+            width, height = int(w.real()), int(h.real())
+        finally:
+            fs.release()
+        if K.shape != (3, 3):
+            raise CalibrationFileError(f"{path}: 'camera_matrix' must be 3x3, got {K.shape}")
+        dist = np.asarray(dist, float).reshape(-1)
+        if dist.size not in (4, 5):
+            raise CalibrationFileError(
+                f"{path}: 'distortion_coefficients' must have 5 values (k1 k2 p1 p2 k3), got {dist.size}")
+        try:
+            return cls(K, width, height, dist)
+        except CalibrationFileError as exc:
+            raise CalibrationFileError(f"{path}: {exc}") from exc
+
+    def to_yaml(self, path: str | Path, extra: dict | None = None) -> None:
+        """Write OpenCV ``FileStorage`` YAML (atomically); ``extra`` adds scalar fields (e.g. rms)."""
+        import cv2
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.yaml")
+        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
+        fs.write("image_width", self.width)
+        fs.write("image_height", self.height)
+        fs.write("camera_matrix", self.K)
+        fs.write("distortion_coefficients", self.dist.reshape(1, 5))
+        for key, value in (extra or {}).items():
+            fs.write(key, value)
+        fs.release()
+        tmp.replace(path)
+
+    def to_dict(self) -> dict:
+        return {"K": self.K.tolist(), "dist": self.dist.tolist(),
+                "width": self.width, "height": self.height}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> CameraModel:
+        return cls(np.array(d["K"]), int(d["width"]), int(d["height"]), np.array(d["dist"]))
+
+
+def _read_mat(fs, key: str, path: Path) -> np.ndarray:
+    node = fs.getNode(key)
+    if node.empty():
+        raise CalibrationFileError(f"{path}: '{key}' is required")
+    m = node.mat()
+    if m is None:
+        raise CalibrationFileError(f"{path}: '{key}' is not an opencv-matrix")
+    return np.asarray(m, dtype=np.float64)
+
+
+def blender_params_from_K(K: np.ndarray, width: int, height: int,
+                          sensor_width_mm: float = 36.0) -> BlenderCameraParams:
+    """Intrinsics + size -> Blender lens, sensor, shift and pixel aspect (HORIZONTAL fit).
+
+    Derivation (Blender image coords have their origin at the bottom-left corner, so with no
+    shift the principal point is at ``(W - 1) / 2``, ``(H - 1) / 2`` in pixel-centre coords):
+    ``fx = lens / sensor_width * W``; ``fy = fx * aspect_x / aspect_y``;
+    ``cx = (W - 1) / 2 - shift_x * W``; ``cy = (H - 1) / 2 + shift_y * W * fy / fx``.
+    """
+    K = np.asarray(K, dtype=float)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if fx >= fy:
+        ax, ay = 1.0, fx / fy
+    else:
+        ax, ay = fy / fx, 1.0
+    lens = fx * sensor_width_mm / width
+    shift_x = -(cx - (width - 1) / 2.0) / width
+    shift_y = (cy - (height - 1) / 2.0) * (fx / fy) / width
+    return BlenderCameraParams(lens, sensor_width_mm, shift_x, shift_y, ax, ay, int(width), int(height))
+
+
+def K_from_blender_params(p: BlenderCameraParams) -> np.ndarray:
+    """Inverse of :func:`blender_params_from_K`."""
+    if p.sensor_fit != "HORIZONTAL":
+        raise ValueError("only HORIZONTAL sensor fit is supported")
+    W, H = p.resolution_x, p.resolution_y
+    fx = p.lens_mm / p.sensor_width_mm * W
+    fy = fx * p.pixel_aspect_x / p.pixel_aspect_y
+    cx = (W - 1) / 2.0 - p.shift_x * W
+    cy = (H - 1) / 2.0 + p.shift_y * W * fy / fx
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])

@@ -1,0 +1,359 @@
+"""The dataset layout of CONVENTIONS.md: ``dataset.json``, ``labels.jsonl``, ``images/``,
+``heatmaps/``, ``depth/``, ``masks/``. The generator writes it, training reads it, COCO and
+marker importers convert into it.
+
+Files are written atomically (temp file + rename); a label line is appended only after all of
+its frame's files exist, with a single ``write`` on an ``O_APPEND`` descriptor and an fsync, so
+a killed writer leaves at worst one torn last line, which readers skip and :func:`repair_labels`
+truncates.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from colibri_core.camera import CameraModel
+
+FORMAT_NAME = "colibridoc-dataset"
+FORMAT_VERSION = 1
+SUBDIRS = {"image": "images", "heatmap": "heatmaps", "depth": "depth", "mask": "masks"}
+EXTS = {"image": ".png", "heatmap": ".exr", "depth": ".exr", "mask": ".png"}
+
+
+class DatasetError(ValueError):
+    """A dataset folder is missing, malformed, or holds another dataset."""
+
+
+@dataclass
+class FrameLabel:
+    """One line of ``labels.jsonl``. Pose fields are None for frames without pose labels
+    (e.g. hand-labelled TEP-only real frames)."""
+
+    frame_id: int
+    files: dict[str, str]
+    tep_px: list[float] | None
+    tep_visible: bool
+    R_cam_trocar: list[list[float]] | None = None
+    t_cam_trocar_mm: list[float] | None = None
+    axis_cam: list[float] | None = None
+    seed: int | None = None
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), separators=(",", ":"), allow_nan=False)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "<label>") -> FrameLabel:
+        try:
+            lab = cls(
+                frame_id=int(d["frame_id"]),
+                files={str(k): str(v) for k, v in d["files"].items()},
+                tep_px=None if d.get("tep_px") is None else [float(x) for x in d["tep_px"]],
+                tep_visible=bool(d["tep_visible"]),
+                R_cam_trocar=d.get("R_cam_trocar"),
+                t_cam_trocar_mm=d.get("t_cam_trocar_mm"),
+                axis_cam=d.get("axis_cam"),
+                seed=d.get("seed"),
+                params=d.get("params") or {},
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DatasetError(f"{source}: malformed label ({exc!r})") from None
+        if lab.tep_px is not None and len(lab.tep_px) != 2:
+            raise DatasetError(f"{source}: tep_px must be [u, v]")
+        if lab.R_cam_trocar is not None and np.asarray(lab.R_cam_trocar).shape != (3, 3):
+            raise DatasetError(f"{source}: R_cam_trocar must be 3x3 (row-major nested lists)")
+        return lab
+
+    @property
+    def R(self) -> np.ndarray | None:
+        return None if self.R_cam_trocar is None else np.asarray(self.R_cam_trocar, dtype=float)
+
+    @property
+    def axis(self) -> np.ndarray | None:
+        return None if self.axis_cam is None else np.asarray(self.axis_cam, dtype=float)
+
+
+def frame_stem(frame_id: int) -> str:
+    return f"{frame_id:06d}"
+
+
+def frame_relpath(kind: str, frame_id: int) -> str:
+    return f"{SUBDIRS[kind]}/{frame_stem(frame_id)}{EXTS[kind]}"
+
+
+# ----------------------------------------------------------------------------- atomic file I/O
+
+
+def _tmp_for(path: Path) -> Path:
+    return path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_for(path)
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode())
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """RGB (H, W, 3) uint8 or single channel (H, W) uint8 -> PNG, atomically."""
+    import cv2
+
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        raise ValueError(f"{path}: PNG images must be uint8, got {img.dtype}")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise OSError(f"{path}: PNG encoding failed")
+    atomic_write_bytes(Path(path), buf.tobytes())
+
+
+def read_png(path: Path, rgb: bool = True) -> np.ndarray:
+    import cv2
+
+    flag = cv2.IMREAD_COLOR if rgb else cv2.IMREAD_GRAYSCALE
+    img = cv2.imread(str(path), flag)
+    if img is None:
+        raise DatasetError(f"{path}: missing or not a readable image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if rgb else img
+
+
+def write_exr(path: Path, array: np.ndarray, channel: str = "Y") -> None:
+    """float32 (H, W) -> single-channel OpenEXR (ZIP compressed), atomically."""
+    import OpenEXR
+
+    a = np.ascontiguousarray(np.asarray(array, dtype=np.float32))
+    if a.ndim != 2:
+        raise ValueError(f"{path}: EXR writer expects a 2-D array, got shape {a.shape}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_for(path)
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    OpenEXR.File(header, {channel: a}).write(str(tmp))
+    os.replace(tmp, path)
+
+
+def read_exr(path: Path) -> np.ndarray:
+    """First channel of an OpenEXR file as float32 (H, W)."""
+    import OpenEXR
+
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: missing EXR file")
+    try:
+        with OpenEXR.File(str(path)) as f:
+            channels = f.channels()
+            if not channels:
+                raise DatasetError(f"{path}: EXR file has no channels")
+            ch = channels.get("Y") or next(iter(channels.values()))
+            return np.asarray(ch.pixels, dtype=np.float32)
+    except DatasetError:
+        raise
+    except Exception as exc:  # OpenEXR raises plain RuntimeError/Exception on corrupt files
+        raise DatasetError(f"{path}: not a readable EXR file ({exc})") from None
+
+
+def append_label(labels_path: Path, label: FrameLabel) -> None:
+    """Append one label line atomically (single write with O_APPEND, then fsync)."""
+    line = (label.to_json() + "\n").encode()
+    fd = os.open(str(labels_path), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, line)
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+# ----------------------------------------------------------------------------- reading labels
+
+
+def iter_label_lines(labels_path: Path) -> Iterator[tuple[int, dict | None, str]]:
+    """(line number, parsed dict or None if the line is torn/garbage, raw text)."""
+    if not labels_path.is_file():
+        return
+    with labels_path.open("r", encoding="utf-8", errors="replace") as fh:
+        for i, raw in enumerate(fh, start=1):
+            text = raw.rstrip("\n")
+            if not text.strip():
+                continue
+            try:
+                obj = json.loads(text)
+                yield i, obj if isinstance(obj, dict) else None, text
+            except json.JSONDecodeError:
+                yield i, None, text
+
+
+def repair_labels(labels_path: Path) -> int:
+    """Truncate a torn last line (a writer killed mid-append). Returns bytes removed."""
+    if not labels_path.is_file():
+        return 0
+    data = labels_path.read_bytes()
+    if not data or data.endswith(b"\n"):
+        return 0
+    cut = data.rfind(b"\n") + 1
+    with open(labels_path, "r+b") as fh:
+        fh.truncate(cut)
+    return len(data) - cut
+
+
+def read_labels(root: Path, strict: bool = False) -> list[FrameLabel]:
+    """All labels of a dataset, in file order, last entry winning for a repeated frame id.
+
+    A torn or malformed line is skipped (``strict=True`` raises instead)."""
+    path = Path(root) / "labels.jsonl"
+    by_id: dict[int, FrameLabel] = {}
+    for lineno, obj, _ in iter_label_lines(path):
+        src = f"{path}:{lineno}"
+        if obj is None:
+            if strict:
+                raise DatasetError(f"{src}: not a JSON object")
+            continue
+        try:
+            lab = FrameLabel.from_dict(obj, src)
+        except DatasetError:
+            if strict:
+                raise
+            continue
+        by_id[lab.frame_id] = lab
+    return sorted(by_id.values(), key=lambda lab: lab.frame_id)
+
+
+def load_meta(root: Path) -> dict:
+    path = Path(root) / "dataset.json"
+    if not path.is_file():
+        raise DatasetError(f"{root}: not a ColibriDoc dataset (no dataset.json)")
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+        raise DatasetError(f"{path}: 'format' is not '{FORMAT_NAME}'")
+    if int(meta.get("format_version", -1)) > FORMAT_VERSION:
+        raise DatasetError(f"{path}: format_version {meta.get('format_version')} is newer than "
+                           f"this reader ({FORMAT_VERSION})")
+    if "camera" not in meta:
+        raise DatasetError(f"{path}: 'camera' (intrinsics and size) is required")
+    return meta
+
+
+class Dataset:
+    """A dataset folder opened for reading."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DatasetError(f"{self.root}: dataset folder not found")
+        self.meta = load_meta(self.root)
+        self.camera = CameraModel.from_dict(self.meta["camera"])
+        self.labels = read_labels(self.root)
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def path(self, label: FrameLabel, kind: str) -> Path:
+        if kind not in label.files:
+            raise DatasetError(f"{self.root}: frame {label.frame_id} has no '{kind}' file")
+        return self.root / label.files[kind]
+
+    def image(self, label: FrameLabel) -> np.ndarray:
+        return read_png(self.path(label, "image"))
+
+    def heatmap(self, label: FrameLabel) -> np.ndarray:
+        return read_exr(self.path(label, "heatmap"))
+
+    def depth(self, label: FrameLabel) -> np.ndarray:
+        return read_exr(self.path(label, "depth"))
+
+    def mask(self, label: FrameLabel) -> np.ndarray:
+        return read_png(self.path(label, "mask"), rgb=False)
+
+
+def open_datasets(roots: Iterable[str | Path]) -> list[Dataset]:
+    """Open several dataset folders (to be mixed); raises on the first bad one."""
+    out = [Dataset(r) for r in roots]
+    if not out:
+        raise DatasetError("no dataset folder given")
+    return out
+
+
+# ----------------------------------------------------------------------------- writing
+
+
+class DatasetWriter:
+    """Creates or resumes a dataset folder and writes frames into it.
+
+    ``identity`` is the part of the metadata that must match for a resume (e.g. the resolved
+    config and the master seed); a folder holding a different dataset is refused, and nothing
+    in it is touched.
+    """
+
+    def __init__(self, root: str | Path, meta: dict, identity_keys: tuple[str, ...] = (),
+                 resume: bool = False) -> None:
+        self.root = Path(root)
+        self.labels_path = self.root / "labels.jsonl"
+        meta = {"format": FORMAT_NAME, "format_version": FORMAT_VERSION, **meta}
+        meta.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+        existing = self.root / "dataset.json"
+        if self.root.exists() and not self.root.is_dir():
+            raise DatasetError(f"{self.root}: output path exists and is not a folder")
+        if existing.is_file():
+            old = load_meta(self.root)
+            for key in identity_keys:
+                if json.dumps(old.get(key), sort_keys=True) != json.dumps(meta.get(key), sort_keys=True):
+                    raise DatasetError(
+                        f"{self.root}: holds another dataset ('{key}' differs); "
+                        "choose an empty folder or the same config and seed")
+            if not resume:
+                raise DatasetError(f"{self.root}: already holds a dataset; pass --resume to "
+                                   "continue it or choose an empty folder")
+            meta["created"] = old.get("created", meta["created"])
+        elif self.root.is_dir() and any(p for p in self.root.iterdir() if not p.name.startswith(".")):
+            raise DatasetError(f"{self.root}: folder is not empty and holds no dataset; "
+                               "refusing to write into it")
+        self.root.mkdir(parents=True, exist_ok=True)
+        repair_labels(self.labels_path)
+        self.meta = meta
+        atomic_write_json(existing, meta)
+
+    def done_ids(self) -> set[int]:
+        """Frame ids whose label line exists (and so whose files were complete)."""
+        return {lab.frame_id for lab in read_labels(self.root)}
+
+    def write_frame(self, label: FrameLabel, image: np.ndarray | None = None,
+                    heatmap: np.ndarray | None = None, depth: np.ndarray | None = None,
+                    mask: np.ndarray | None = None) -> FrameLabel:
+        """Write whatever arrays are given, then append the label (files filled in)."""
+        files = dict(label.files)
+        for kind, arr in (("image", image), ("heatmap", heatmap), ("depth", depth), ("mask", mask)):
+            if arr is None:
+                continue
+            rel = frame_relpath(kind, label.frame_id)
+            if kind in ("image", "mask"):
+                write_png(self.root / rel, arr)
+            else:
+                write_exr(self.root / rel, arr)
+            files[kind] = rel
+        label.files = files
+        append_label(self.labels_path, label)
+        return label
+
+    def update_meta(self, **kwargs: Any) -> None:
+        self.meta.update(kwargs)
+        atomic_write_json(self.root / "dataset.json", self.meta)

@@ -1,0 +1,177 @@
+"""Rotations: the paper's 6D representation, angles, Markley averaging, robust axis means.
+
+The 6D functions work on numpy arrays and on torch tensors alike (batched over leading
+dimensions), so training and runtime share one implementation. Nothing here imports torch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# ----------------------------------------------------------------------------- backend helpers
+
+
+def _is_torch(x) -> bool:
+    return type(x).__module__.startswith("torch")
+
+
+def _cross(a, b):
+    """Cross product over the last axis; numpy or torch."""
+    i1, i2 = [1, 2, 0], [2, 0, 1]
+    return a[..., i1] * b[..., i2] - a[..., i2] * b[..., i1]
+
+
+def _normalize(v, eps: float = 1e-12):
+    n = (v * v).sum(-1)[..., None] ** 0.5
+    if _is_torch(v):
+        return v / n.clamp_min(eps)
+    return v / np.maximum(n, eps)
+
+
+def _stack_columns(cols):
+    if _is_torch(cols[0]):
+        import torch
+
+        return torch.stack(cols, dim=-1)
+    return np.stack(cols, axis=-1)
+
+
+# ----------------------------------------------------------------------------- 6D representation
+
+
+def rot6d_from_matrix(R):
+    """``[R_Z | R_Y]``: the third then the second column of R, shape (..., 6)."""
+    if _is_torch(R):
+        import torch
+
+        return torch.cat([R[..., :, 2], R[..., :, 1]], dim=-1)
+    R = np.asarray(R, dtype=float)
+    return np.concatenate([R[..., :, 2], R[..., :, 1]], axis=-1)
+
+
+def matrix_from_rot6d(r6):
+    """Gram-Schmidt of ``[a1 | a2]`` (paper's permuted order): z = N(a1); x = N(a2 x z); y = z x x.
+
+    Returns (..., 3, 3) proper rotations with columns x, y, z.
+    """
+    if not _is_torch(r6):
+        r6 = np.asarray(r6, dtype=float)
+    a1, a2 = r6[..., 0:3], r6[..., 3:6]
+    z = _normalize(a1)
+    x = _normalize(_cross(a2, z))
+    y = _cross(z, x)
+    return _stack_columns([x, y, z])
+
+
+def axis_from_rot6d(r6):
+    """The trocar axis (R_Z) of a 6D vector: the normalised first three values."""
+    return _normalize(r6[..., 0:3] if _is_torch(r6) else np.asarray(r6, float)[..., 0:3])
+
+
+# ----------------------------------------------------------------------------- angles
+
+
+def angle_between_axes(a, b) -> np.ndarray:
+    """Angle (rad) between direction vectors, shape (...,). Not normalised inputs are fine."""
+    a = _normalize(np.asarray(a, dtype=float))
+    b = _normalize(np.asarray(b, dtype=float))
+    # atan2 form is accurate for tiny and near-pi angles alike
+    c = np.linalg.norm(np.cross(a, b), axis=-1)
+    d = np.sum(a * b, axis=-1)
+    return np.arctan2(c, d)
+
+
+def rotation_angle(R_a, R_b) -> np.ndarray:
+    """Geodesic angle (rad) between rotation matrices."""
+    R = np.swapaxes(np.asarray(R_a, float), -1, -2) @ np.asarray(R_b, float)
+    tr = np.trace(R, axis1=-2, axis2=-1)
+    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+
+
+def rotation_from_axis(axis, roll: float = 0.0) -> np.ndarray:
+    """The canonical rotation whose Z column is ``axis`` (minimal rotation from +Z, then roll).
+
+    Used to compare or average rotations of a rotationally symmetric object: the roll about
+    the axis is unobservable, so it is fixed to a canonical value.
+    """
+    from scipy.spatial.transform import Rotation
+
+    z = np.asarray(axis, dtype=float)
+    z = z / np.linalg.norm(z)
+    ez = np.array([0.0, 0.0, 1.0])
+    v = np.cross(ez, z)
+    s, c = np.linalg.norm(v), float(np.dot(ez, z))
+    if s < 1e-12:
+        R0 = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    else:
+        R0 = Rotation.from_rotvec(v / s * np.arctan2(s, c)).as_matrix()
+    return R0 @ Rotation.from_rotvec([0.0, 0.0, roll]).as_matrix()
+
+
+# ----------------------------------------------------------------------------- averaging
+
+
+def markley_mean(rotations: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Average rotation by Markley et al. (2007): the principal eigenvector of sum w q q^T.
+
+    ``rotations``: (N, 3, 3). Returns a 3x3 rotation. Sign-invariant in q by construction.
+    """
+    from scipy.spatial.transform import Rotation
+
+    Rs = np.asarray(rotations, dtype=float).reshape(-1, 3, 3)
+    if len(Rs) == 0:
+        raise ValueError("markley_mean needs at least one rotation")
+    q = Rotation.from_matrix(Rs).as_quat()  # (N, 4) scalar-last
+    w = np.ones(len(q)) if weights is None else np.asarray(weights, dtype=float).reshape(-1)
+    if w.shape[0] != q.shape[0] or np.any(w < 0) or w.sum() <= 0:
+        raise ValueError("weights must be non-negative, one per rotation, not all zero")
+    M = (q * w[:, None]).T @ q
+    eigvals, eigvecs = np.linalg.eigh(M)
+    return Rotation.from_quat(eigvecs[:, np.argmax(eigvals)]).as_matrix()
+
+
+def markley_mean_axis(axes: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Markley average of a symmetric object's axes: each axis becomes its canonical
+    (roll-free) rotation first, so an arbitrary, unsupervised roll cannot bias the mean.
+    Returns the mean axis (unit 3-vector)."""
+    axes = np.asarray(axes, dtype=float).reshape(-1, 3)
+    Rs = np.stack([rotation_from_axis(a) for a in axes])
+    return markley_mean(Rs, weights)[:, 2]
+
+
+def robust_axis_mean(
+    axes: np.ndarray,
+    max_angle: float = np.deg2rad(10.0),
+    mad_factor: float = 3.0,
+    iterations: int = 3,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean direction of unit axes with outlier rejection.
+
+    Starts from the axis that minimises the summed angle to all others (a medoid, robust to
+    up to half outliers), then iterates: keep the axes within
+    ``min(max_angle, median + mad_factor * 1.4826 * MAD)`` of the current mean, re-average.
+    Returns ``(mean_axis, inlier_mask)``.
+    """
+    A = _normalize(np.asarray(axes, dtype=float).reshape(-1, 3))
+    if len(A) == 0:
+        raise ValueError("robust_axis_mean needs at least one axis")
+    if not np.all(np.isfinite(A)):
+        raise ValueError("robust_axis_mean: axes contain NaN or inf")
+    pairwise = np.arccos(np.clip(A @ A.T, -1.0, 1.0))
+    mean = A[np.argmin(pairwise.sum(axis=1))]
+    inliers = np.ones(len(A), dtype=bool)
+    for _ in range(iterations):
+        ang = angle_between_axes(A, mean[None, :])
+        med = np.median(ang)
+        mad = np.median(np.abs(ang - med))
+        thresh = min(max_angle, med + mad_factor * 1.4826 * mad + 1e-9)
+        new_inliers = ang <= max(thresh, 1e-9)
+        if not new_inliers.any():
+            new_inliers = ang <= ang.min()
+        s = A[new_inliers].sum(axis=0)
+        mean = s / np.linalg.norm(s)
+        if np.array_equal(new_inliers, inliers):
+            inliers = new_inliers
+            break
+        inliers = new_inliers
+    return mean, inliers

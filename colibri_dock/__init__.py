@@ -1,0 +1,1 @@
+"""ColibriDoc docking runtime. Imports neither bpy nor torch at module import time."""

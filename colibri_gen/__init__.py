@@ -1,0 +1,1 @@
+"""ColibriDoc synthetic data generator (Blender). bpy is imported only inside render code."""

@@ -1,0 +1,1 @@
+"""ColibriDoc training: TEP detector and trocar-axis regressor."""
