@@ -163,8 +163,9 @@ class CameraModel:
             raise CalibrationFileError(f"{path}: camera file not found")
         try:
             fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-        except cv2.error as exc:
-            raise CalibrationFileError(f"{path}: not an OpenCV FileStorage YAML file ({exc.msg.strip()})") from exc
+        except (cv2.error, SystemError) as exc:  # OpenCV's parser raises either on garbage
+            reason = getattr(exc, "msg", "") or "parse error"
+            raise CalibrationFileError(f"{path}: not an OpenCV FileStorage YAML file ({reason.strip()})") from None
         if not fs.isOpened():
             raise CalibrationFileError(f"{path}: not an OpenCV FileStorage YAML file")
         try:

@@ -82,10 +82,12 @@ def angle_between_axes(a, b) -> np.ndarray:
 
 
 def rotation_angle(R_a, R_b) -> np.ndarray:
-    """Geodesic angle (rad) between rotation matrices."""
+    """Geodesic angle (rad) between rotation matrices (accurate for tiny angles too)."""
+    from scipy.spatial.transform import Rotation
+
     R = np.swapaxes(np.asarray(R_a, float), -1, -2) @ np.asarray(R_b, float)
-    tr = np.trace(R, axis1=-2, axis2=-1)
-    return np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+    shape = R.shape[:-2]
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).magnitude().reshape(shape)
 
 
 def rotation_from_axis(axis, roll: float = 0.0) -> np.ndarray:

@@ -125,7 +125,10 @@ def load_transform_yaml(path: str | Path, name: str = "T_tool_cam") -> np.ndarra
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: transform file not found")
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError):  # OpenCV's parser raises either on garbage
+        raise ValueError(f"{path}: not an OpenCV FileStorage YAML file") from None
     if not fs.isOpened():
         raise ValueError(f"{path}: not an OpenCV FileStorage YAML file")
     node = fs.getNode(name)

@@ -1,0 +1,127 @@
+"""Dataset layout: atomic frames, torn-line recovery, resume identity, readers, heatmap."""
+
+import json
+
+import numpy as np
+import pytest
+
+from colibri_core.camera import CameraModel
+from colibri_core.dataset import (
+    Dataset,
+    DatasetError,
+    DatasetWriter,
+    FrameLabel,
+    read_exr,
+    read_labels,
+    write_exr,
+)
+from colibri_core.heatmap import gaussian_heatmap
+
+CAM = CameraModel(np.array([[100.0, 0, 15.5], [0, 100.0, 11.5], [0, 0, 1]]), 32, 24)
+
+
+def _meta(seed=1):
+    return {"camera": CAM.to_dict(), "master_seed": seed, "config": {"a": 1}}
+
+
+def _label(i):
+    return FrameLabel(frame_id=i, files={}, tep_px=[10.25, 7.5], tep_visible=True,
+                      R_cam_trocar=np.eye(3).tolist(), t_cam_trocar_mm=[0, 0, 40.0],
+                      axis_cam=[0, 0, 1.0], seed=i, params={"eye": True})
+
+
+def _write(w, i):
+    img = np.full((24, 32, 3), i, np.uint8)
+    hm = gaussian_heatmap(32, 24, [10.25, 7.5])
+    return w.write_frame(_label(i), image=img, heatmap=hm, depth=np.full((24, 32), 40.0, np.float32),
+                         mask=np.zeros((24, 32), np.uint8))
+
+
+def test_write_read_round_trip(tmp_path):
+    root = tmp_path / "ds"
+    w = DatasetWriter(root, _meta(), identity_keys=("config", "master_seed"))
+    for i in range(3):
+        _write(w, i)
+    ds = Dataset(root)
+    assert len(ds) == 3 and ds.camera.size == (32, 24)
+    lab = ds.labels[2]
+    assert lab.files["image"] == "images/000002.png"
+    assert ds.image(lab)[0, 0].tolist() == [2, 2, 2]
+    np.testing.assert_array_equal(ds.heatmap(lab), gaussian_heatmap(32, 24, [10.25, 7.5]))
+    assert ds.depth(lab).dtype == np.float32 and ds.mask(lab).shape == (24, 32)
+    np.testing.assert_array_equal(lab.R, np.eye(3))
+    assert not list(root.rglob("*.tmp*"))  # no temp files left behind
+
+
+def test_torn_last_line_is_skipped_and_repaired_on_resume(tmp_path):
+    root = tmp_path / "ds"
+    w = DatasetWriter(root, _meta(), identity_keys=("config", "master_seed"))
+    _write(w, 0)
+    with open(root / "labels.jsonl", "a") as fh:
+        fh.write('{"frame_id": 1, "files": {"ima')  # writer killed mid-line
+    assert [lab.frame_id for lab in read_labels(root)] == [0]
+    with pytest.raises(DatasetError):
+        read_labels(root, strict=True)
+    w2 = DatasetWriter(root, _meta(), identity_keys=("config", "master_seed"), resume=True)
+    assert w2.done_ids() == {0}
+    _write(w2, 1)
+    lines = (root / "labels.jsonl").read_text().splitlines()
+    assert [json.loads(x)["frame_id"] for x in lines] == [0, 1]
+
+
+def test_refuses_other_dataset_and_non_empty_folder(tmp_path):
+    root = tmp_path / "ds"
+    w = DatasetWriter(root, _meta(seed=1), identity_keys=("config", "master_seed"))
+    _write(w, 0)
+    before = (root / "labels.jsonl").read_bytes()
+    with pytest.raises(DatasetError, match="holds another dataset \\('master_seed' differs\\)"):
+        DatasetWriter(root, _meta(seed=2), identity_keys=("config", "master_seed"), resume=True)
+    with pytest.raises(DatasetError, match="pass --resume"):
+        DatasetWriter(root, _meta(seed=1), identity_keys=("config", "master_seed"))
+    assert (root / "labels.jsonl").read_bytes() == before
+    other = tmp_path / "photos"
+    other.mkdir()
+    (other / "holiday.jpg").write_bytes(b"x")
+    with pytest.raises(DatasetError, match="not empty"):
+        DatasetWriter(other, _meta())
+    assert (other / "holiday.jpg").read_bytes() == b"x"
+
+
+def test_reader_errors(tmp_path):
+    with pytest.raises(DatasetError, match="dataset folder not found"):
+        Dataset(tmp_path / "missing")
+    (tmp_path / "x").mkdir()
+    with pytest.raises(DatasetError, match="no dataset.json"):
+        Dataset(tmp_path / "x")
+    (tmp_path / "x" / "dataset.json").write_text("{broken")
+    with pytest.raises(DatasetError, match="not valid JSON"):
+        Dataset(tmp_path / "x")
+    with pytest.raises(DatasetError, match="malformed label"):
+        FrameLabel.from_dict({"frame_id": 1}, "src")
+    (tmp_path / "bad.exr").write_bytes(b"not exr")
+    with pytest.raises(DatasetError, match="not a readable EXR"):
+        read_exr(tmp_path / "bad.exr")
+
+
+def test_exr_is_float32_exact(tmp_path):
+    a = np.random.default_rng(0).random((9, 13)).astype(np.float32)
+    write_exr(tmp_path / "a.exr", a)
+    b = read_exr(tmp_path / "a.exr")
+    assert b.dtype == np.float32
+    np.testing.assert_array_equal(a, b)
+
+
+def test_heatmap_centred_on_subpixel_tep_and_truncated():
+    hm = gaussian_heatmap(64, 48, [20.0, 30.0], sigma=1.0, radius=15.0)
+    assert hm.dtype == np.float32 and hm[30, 20] == 1.0 and np.unravel_index(hm.argmax(), hm.shape) == (30, 20)
+    assert hm[30, 21] == pytest.approx(np.exp(-0.5), rel=1e-6)
+    hm2 = gaussian_heatmap(64, 48, [20.3, 30.6], sigma=2.0, radius=15.0)
+    vv, uu = np.mgrid[:48, :64]
+    w = hm2 / hm2.sum()
+    assert (uu * w).sum() == pytest.approx(20.3, abs=1e-3) and (vv * w).sum() == pytest.approx(30.6, abs=1e-3)
+    big = gaussian_heatmap(64, 48, [32.0, 24.0], sigma=10.0, radius=5.0)
+    assert big[24, 32 + 6] == 0.0 and big[24, 32 + 5] > 0
+    assert not gaussian_heatmap(64, 48, None).any()
+    assert not gaussian_heatmap(64, 48, [-100.0, 5.0]).any()
+    with pytest.raises(ValueError):
+        gaussian_heatmap(8, 8, [1, 1], sigma=0)
