@@ -11,3 +11,7 @@ app.add_typer(eval_app, name="eval")
 
 cli_tep.register(app, eval_app)
 cli_pose.register(app, eval_app)
+
+
+if __name__ == "__main__":  # `torchrun ... -m colibri_train.cli tep ...`
+    app()
