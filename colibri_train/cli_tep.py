@@ -1,7 +1,322 @@
-"""Commands of colibri-train (placeholder; filled by its issue)."""
+"""``colibri-train tep | import-coco | extract-frames | export | eval tep``.
+
+Heavy imports (torch, smp, onnx) happen inside the commands, so ``colibri-train --help`` is fast.
+Every expected failure ends with one ``error: ...`` line on stderr and a non-zero exit code.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
 
 import typer
 
 
+def _fail(msg: str, code: int = 2) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code)
+
+
+def _expected_errors() -> tuple[type[BaseException], ...]:
+    from colibri_core.camera import CalibrationFileError
+    from colibri_core.config import ConfigError
+    from colibri_core.dataset import DatasetError
+    from colibri_train.checkpoint import CheckpointError
+
+    errs: list[type[BaseException]] = [ConfigError, DatasetError, CheckpointError, CalibrationFileError,
+                                       FileNotFoundError, ValueError]
+    try:
+        from colibri_train.engine import TrainError
+        from colibri_train.runtime_tep import DetectorError
+
+        errs += [TrainError, DetectorError]
+    except ImportError:
+        pass
+    return tuple(errs)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
+
+
+def _parse_size(text: str | None, flag: str) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        _fail(f"{flag} {text!r}: expected WxH, e.g. 320x320")
+    if w < 8 or h < 8:
+        _fail(f"{flag} {text!r}: both sides must be >= 8 px")
+    return [w, h]
+
+
+def _parse_sets(items: list[str]) -> dict:
+    import yaml
+
+    out: dict = {}
+    for item in items:
+        if "=" not in item:
+            _fail(f"--set {item!r}: expected KEY=VALUE, e.g. augment.p_blur=0.5")
+        key, raw = item.split("=", 1)
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            value = raw
+        node = out
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return out
+
+
+def _deep(d: dict, path: tuple[str, ...], value) -> None:
+    node = d
+    for p in path[:-1]:
+        node = node.setdefault(p, {})
+    node[path[-1]] = value
+
+
 def register(app: typer.Typer, eval_app: typer.Typer) -> None:
     """Add this module's commands to the colibri-train app."""
+
+    @app.command("tep")
+    def tep_cmd(
+        data: list[Path] = typer.Option(None, "--data", help="Training dataset folder (repeat to mix several)."),
+        val: list[Path] = typer.Option(None, "--val", help="Validation dataset folder(s); default: a split "
+                                       "of --data by frame id."),
+        out: Path = typer.Option(..., "--out", help="Run folder (config.yaml, metrics.jsonl, last.pt, best.pt)."),
+        config: Path = typer.Option(None, "--config", help="Config YAML (default configs/train/tep.yaml)."),
+        init: Path = typer.Option(None, "--init", help="Fine-tune: start from this checkpoint's weights."),
+        epochs: int = typer.Option(None, "--epochs", min=1),
+        steps: int = typer.Option(None, "--steps", min=1, help="Total optimizer steps (wins over --epochs)."),
+        batch: int = typer.Option(None, "--batch", min=1),
+        lr: float = typer.Option(None, "--lr"),
+        input_size: str = typer.Option(None, "--input-size", help="Train on WxH crops (e.g. 320x320); "
+                                       "default whole frames."),
+        device: str = typer.Option("cpu", "--device", help="cpu | cuda | cuda:N"),
+        resume: bool = typer.Option(False, "--resume", help="Continue RUN from last.pt (same config)."),
+        loss: str = typer.Option(None, "--loss", help="bce (paper) | focal (CenterNet)."),
+        sigma: float = typer.Option(None, "--sigma", help="Gaussian sigma of the target heatmap [px] (paper 1)."),
+        encoder: str = typer.Option(None, "--encoder", help="smp encoder (default resnet34)."),
+        encoder_weights: Path = typer.Option(None, "--encoder-weights", help="Local encoder state dict."),
+        workers: int = typer.Option(None, "--workers", min=0),
+        seed: int = typer.Option(None, "--seed"),
+        val_every: int = typer.Option(None, "--val-every", min=1),
+        ckpt_every: int = typer.Option(None, "--ckpt-every", min=1),
+        amp: bool = typer.Option(None, "--amp/--no-amp", help="Mixed precision."),
+        no_augment: bool = typer.Option(False, "--no-augment", help="Disable augmentation (crops still taken)."),
+        sets: list[str] = typer.Option(None, "--set", help="Any config key, e.g. --set augment.p_blur=0.5"),
+        progress: bool = typer.Option(True, "--progress/--no-progress"),
+        stop_after: int = typer.Option(None, "--stop-after", hidden=True, help="Testing: stop at this step."),
+    ) -> None:
+        """Train (or fine-tune with --init) the TEP heatmap detector."""
+        import yaml
+
+        errs = _expected_errors()
+        try:
+            import torch
+
+            from colibri_core.config import config_from_dict, default_config_path, load_config, read_yaml
+            from colibri_train.engine import TrainInterrupted, TrainOptions, train
+            from colibri_train.tep_task import TepConfig, TepTask, resolve_paths
+
+            cfg_file = out / "config.yaml"
+            if resume and cfg_file.is_file():
+                saved = read_yaml(cfg_file) or {}
+                task_cfg = dict(saved.get("task_config") or {})
+                task_cfg.pop("image_size", None)
+                tr = dict(saved.get("train") or {})
+                train_sec = {k: tr[k] for k in ("steps", "epochs", "batch", "lr", "lr_schedule", "warmup_steps",
+                                                "grad_clip", "val_every", "ckpt_every", "log_every", "workers",
+                                                "seed", "amp") if k in tr}
+                task_cfg["train"] = train_sec
+                if steps is not None:
+                    task_cfg["train"]["steps"] = steps
+                if epochs is not None:
+                    task_cfg["train"].update({"epochs": epochs, "steps": steps})
+                if workers is not None:
+                    task_cfg["train"]["workers"] = workers
+                cfg = config_from_dict(task_cfg, TepConfig, source=str(cfg_file))
+                ignored = [n for n, v in (("--data", data), ("--val", val), ("--config", config), ("--loss", loss),
+                                          ("--sigma", sigma), ("--encoder", encoder), ("--input-size", input_size),
+                                          ("--set", sets)) if v]
+                if ignored:
+                    typer.echo(f"note: --resume uses {cfg_file}; ignoring {', '.join(ignored)}", err=True)
+            else:
+                ov: dict = _parse_sets(sets or [])
+                if data:
+                    _deep(ov, ("data", "train"), [str(p) for p in data])
+                if val:
+                    _deep(ov, ("data", "val"), [str(p) for p in val])
+                if input_size:
+                    _deep(ov, ("data", "input_size"), _parse_size(input_size, "--input-size"))
+                for path, v in ((("loss",), loss), (("target", "sigma"), sigma), (("model", "encoder"), encoder),
+                                (("model", "encoder_weights"), encoder_weights and str(encoder_weights)),
+                                (("train", "steps"), steps), (("train", "epochs"), epochs),
+                                (("train", "batch"), batch), (("train", "lr"), lr), (("train", "workers"), workers),
+                                (("train", "seed"), seed), (("train", "val_every"), val_every),
+                                (("train", "ckpt_every"), ckpt_every), (("train", "amp"), amp)):
+                    if v is not None:
+                        _deep(ov, path, v)
+                if no_augment:
+                    _deep(ov, ("augment", "enabled"), False)
+                cfg = load_config(config or default_config_path("train/tep.yaml"), TepConfig, ov)
+                if not cfg.data.train:
+                    _fail("no training data: pass --data DIR (or data.train in the config)")
+            cfg = resolve_paths(cfg)
+            if device == "cpu":
+                torch.set_num_threads(max(1, torch.get_num_threads()))
+            t = cfg.train
+            task = TepTask(cfg)
+            opts = TrainOptions(out=out, steps=t.steps, epochs=t.epochs, batch=t.batch, lr=t.lr, device=device,
+                                resume=resume, init=init, workers=t.workers, seed=t.seed, val_every=t.val_every,
+                                ckpt_every=t.ckpt_every, log_every=t.log_every, amp=t.amp, lr_schedule=t.lr_schedule,
+                                warmup_steps=t.warmup_steps, grad_clip=t.grad_clip,
+                                progress=progress and sys.stderr.isatty(), stop_after=stop_after)
+            n_tr, n_val = len(task.train_records), len(task.val_records)
+            typer.echo(f"tep: {n_tr} training / {n_val} validation frames, model {cfg.model.encoder} U-Net, "
+                       f"loss {cfg.loss}, sigma {cfg.target.sigma} px, run {out}", err=True)
+            result = train(task, opts)
+        except TrainInterrupted as exc:
+            _fail(str(exc), 130)
+        except errs as exc:
+            _fail(_one_line(exc))
+        except yaml.YAMLError as exc:
+            _fail(f"config: {_one_line(exc)}")
+        typer.echo(json.dumps({k: v for k, v in result.items() if not isinstance(v, dict)}, indent=1))
+
+    @app.command("import-coco")
+    def import_coco_cmd(
+        annotations: Path = typer.Argument(..., help="COCO keypoints JSON (CVAT / Label Studio export)."),
+        images_dir: Path = typer.Argument(..., help="Folder with the images named in the JSON."),
+        out: Path = typer.Argument(..., help="Output dataset folder."),
+        offset: float = typer.Option(0.5, "--offset", help="Subtracted from COCO x, y: 0.5 for pixel-corner "
+                                     "tools (CVAT, Label Studio), 0 for integer pixel indices."),
+        category: str = typer.Option(None, "--category", help="Keypoint category name (if several)."),
+        keypoint: str = typer.Option(None, "--keypoint", help="Keypoint name (if the category has several)."),
+        v0: str = typer.Option("skip", "--v0", help="Points with v=0: skip (not labelled) | negative (no trocar)."),
+        unannotated: str = typer.Option("skip", "--unannotated", help="Images without annotation: skip | negative."),
+        camera: Path = typer.Option(None, "--camera", help="Camera calibration (FileStorage YAML) of the frames."),
+        heatmaps: bool = typer.Option(True, "--heatmaps/--no-heatmaps", help="Also write heatmaps/*.exr."),
+        resume: bool = typer.Option(False, "--resume", help="Continue an interrupted import into OUT."),
+    ) -> None:
+        """Convert hand-labelled COCO keypoints (one TEP per image) into the dataset layout."""
+        from colibri_train.coco import import_coco
+
+        try:
+            summary = import_coco(annotations, images_dir, out, offset=offset, category=category, keypoint=keypoint,
+                                  v0=v0, unannotated=unannotated, camera=camera, heatmaps=heatmaps, resume=resume)
+        except _expected_errors() as exc:
+            _fail(_one_line(exc))
+        if summary["camera_nominal"]:
+            typer.echo("note: no --camera given; dataset.json holds nominal intrinsics", err=True)
+        typer.echo(json.dumps(summary))
+
+    @app.command("extract-frames")
+    def extract_frames_cmd(
+        video: Path = typer.Argument(..., help="Rig video (anything cv2.VideoCapture reads)."),
+        out: Path = typer.Argument(..., help="Output folder (images/, frames.jsonl, coco_template.json)."),
+        every: int = typer.Option(10, "--every", min=1, help="Keep every N-th frame."),
+        start: int = typer.Option(0, "--start", min=0, help="First frame index."),
+        max_frames: int = typer.Option(None, "--max-frames", min=1),
+    ) -> None:
+        """Pull every N-th frame of a video as PNGs for labelling."""
+        from colibri_train.frames import extract_frames
+
+        try:
+            summary = extract_frames(video, out, every=every, start=start, max_frames=max_frames)
+        except _expected_errors() as exc:
+            _fail(_one_line(exc))
+        typer.echo(json.dumps(summary))
+
+    @app.command("export")
+    def export_cmd(
+        tep: Path = typer.Option(None, "--tep", help="TEP detector checkpoint."),
+        pose: Path = typer.Option(None, "--pose", help="Axis regressor checkpoint."),
+        out: Path = typer.Option(..., "--out", help="Export folder (tep.onnx, models.json, ...)."),
+        opset: int = typer.Option(17, "--opset"),
+        coarse_to_fine: bool = typer.Option(False, "--coarse-to-fine/--naive", help="Runtime default mode."),
+        crop: str = typer.Option("256x256", "--crop", help="Coarse-to-fine full-resolution window WxH."),
+    ) -> None:
+        """Export ONNX models and models.json for the docking runtime."""
+        if tep is None and pose is None:
+            _fail("nothing to export: pass --tep CKPT and/or --pose CKPT")
+        errs = _expected_errors()
+        sections = {}
+        try:
+            from colibri_train.export import export_tep, write_models_json
+
+            if tep is not None:
+                crop_wh = _parse_size(crop, "--crop")
+                sections["tep"] = export_tep(tep, out, opset=opset, coarse_to_fine=coarse_to_fine,
+                                             crop_size=(crop_wh[0], crop_wh[1]))
+            if pose is not None:
+                try:
+                    from colibri_train.pose_export import export_pose
+                except ImportError:
+                    _fail("pose export is not available (colibri_train.pose_export missing)")
+                sections["pose"] = export_pose(pose, out)
+            path = write_models_json(out, sections)
+        except errs as exc:
+            _fail(_one_line(exc))
+        except RuntimeError as exc:
+            _fail(_one_line(exc))
+        typer.echo(f"wrote {path} ({', '.join(sections)})")
+
+    @eval_app.command("tep")
+    def eval_tep_cmd(
+        ckpt: Path = typer.Option(..., "--ckpt", help="TEP checkpoint."),
+        data: list[Path] = typer.Option(..., "--data", help="Labelled dataset folder(s)."),
+        json_out: Path = typer.Option(None, "--json", help="Write all metrics and per-frame results here."),
+        plots: Path = typer.Option(None, "--plots", help="Folder for the Fig. 5 / Fig. 6 style plots."),
+        decoders: str = typer.Option("subpixel,paper", "--decoders", help="Comma list: subpixel, centroid, paper."),
+        device: str = typer.Option("cpu", "--device"),
+        coarse_to_fine: bool = typer.Option(False, "--coarse-to-fine", help="Evaluate the coarse-to-fine mode."),
+        temporal: bool = typer.Option(False, "--temporal", help="Also the paper's 7-frame filter (sequences)."),
+        max_frames: int = typer.Option(None, "--max-frames", min=1),
+    ) -> None:
+        """Pixel error (median / mean / std, % of the image), PCK@2/5/10 px, failure rate, per decoder."""
+        errs = _expected_errors()
+        try:
+            from colibri_core.dataset import atomic_write_json
+            from colibri_train.tep_eval import evaluate_tep, offsets_and_errors
+
+            names = [d.strip() for d in decoders.split(",") if d.strip()]
+            res = evaluate_tep(ckpt, data, names, device=device, coarse_to_fine=coarse_to_fine, temporal=temporal,
+                               max_frames=max_frames, progress=sys.stderr.isatty())
+            if json_out is not None:
+                atomic_write_json(json_out, res)
+            if plots is not None:
+                from colibri_train.plots import plot_error_hist, plot_offsets_2d
+
+                for d in names:
+                    offs, err = offsets_and_errors(res, d)
+                    plot_offsets_2d(offs, plots / f"tep_offsets_{d}.png", title=f"TEP offset ({d})")
+                    plot_error_hist(err, plots / f"tep_error_hist_{d}.png", title=f"TEP error ({d})")
+        except errs as exc:
+            _fail(_one_line(exc))
+        _print_table(res)
+
+
+def _print_table(res: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    def f(v, fmt="{:.2f}"):
+        return "-" if v is None else fmt.format(v)
+
+    w, h = res["image_size"]
+    table = Table(title=f"TEP detector on {', '.join(res['data'])} ({w}x{h})")
+    for col in ("decoder", "n", "found", "median px", "mean px", "std px", "median %", "mean %", "PCK@2", "PCK@5",
+                "PCK@10", "fail", "FP"):
+        table.add_column(col, justify="right")
+    for name, m in res["decoders"].items():
+        table.add_row(name, str(m["n_labelled"]), str(m["n_found"]), f(m["median_px"]), f(m["mean_px"]),
+                      f(m["std_px"]), f(m["median_pct"], "{:.3f}"), f(m["mean_pct"], "{:.3f}"),
+                      f(m["pck_2px"], "{:.1%}"), f(m["pck_5px"], "{:.1%}"), f(m["pck_10px"], "{:.1%}"),
+                      f(m["failure_rate"], "{:.1%}"), f(m["false_positive_rate"], "{:.1%}"))
+    Console(width=None if sys.stdout.isatty() else 160).print(table)

@@ -1,0 +1,186 @@
+"""``DockConfig``: the docking runtime's settings (``configs/dock/default.yaml``).
+
+Units: mm, s, rad in the file (``_deg`` appears only in CLI flags and reports). Every section
+is a :class:`colibri_core.config.StrictModel`, so a typo in a key is a one-line error.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from colibri_core.config import StrictModel, default_config_path, load_config
+
+try:  # the safety layer's own schema (issue 6); typed here so a docking config validates it
+    from colibri_dock.safety import SafetyConfig
+except ImportError:  # pragma: no cover - only while the safety layer is not yet in the checkout
+    class SafetyConfig(StrictModel):  # type: ignore[no-redef]
+        model_config = {"extra": "allow"}
+
+DEG = np.pi / 180.0
+
+
+class FilesConfig(StrictModel):
+    """Calibration and geometry files; ``null`` = the bundled defaults in ``configs/``."""
+
+    camera: str | None = None
+    hand_eye: str | None = None
+    robot: str | None = None
+    trocar: str | None = None
+
+
+class ControlConfig(StrictModel):
+    rate_hz: float = Field(30.0, gt=1, le=1000)     # control cycle = camera frame rate
+    velocity_ttl_s: float = Field(0.07, gt=0, le=0.1)  # > the cycle; step cap / TTL caps speed
+    tracking_gain: float = Field(8.0, gt=0)           # 1/s, joint-space P gain near targets
+    brake_fraction: float = Field(0.8, gt=0, le=1)    # of max deceleration used for braking
+
+
+class NoisyPerceptionConfig(StrictModel):
+    """Oracle + error model. Defaults follow a good detector (set them from
+    ``colibri-train eval`` results: ``tep_sigma_px`` = robust std of the TEP error, etc.)."""
+
+    tep_sigma_px: float = Field(1.0, ge=0)
+    outlier_prob: float = Field(0.02, ge=0, le=1)
+    outlier_sigma_px: float = Field(60.0, ge=0)
+    axis_sigma_rad: float = Field(2.0 * DEG, ge=0)
+    axis_outlier_prob: float = Field(0.02, ge=0, le=1)
+    axis_outlier_rad: float = Field(25.0 * DEG, ge=0)
+    hub_sigma_px: float = Field(1.0, ge=0)           # noise on the hub ellipse's major axis
+    latency_s: float = Field(0.05, ge=0, le=1)
+    latency_jitter_s: float = Field(0.01, ge=0, le=1)
+    dropout_prob: float = Field(0.03, ge=0, le=1)     # single-frame misses
+    occlusion_rate_hz: float = Field(0.05, ge=0)      # starts of longer occlusions
+    occlusion_duration_s: tuple[float, float] = (0.2, 1.0)
+
+
+class LearnedPerceptionConfig(StrictModel):
+    models_dir: str | None = None
+    backend: Literal["auto", "onnx", "torch"] = "auto"
+    filter_frames: int = Field(7, ge=1, le=31)
+    axis_average: Literal["markley", "robust"] = "robust"
+    min_confidence: float = Field(0.3, ge=0, le=1)
+    measure_hub: bool = True                         # fit the hub ellipse in the image for depth
+
+
+class PerceptionConfig(StrictModel):
+    kind: Literal["oracle", "noisy", "learned"] = "noisy"
+    noisy: NoisyPerceptionConfig = NoisyPerceptionConfig()
+    learned: LearnedPerceptionConfig = LearnedPerceptionConfig()
+    stale_after_s: float = Field(0.2, gt=0)           # an estimate older than this is not used
+
+
+class DepthConfig(StrictModel):
+    """How the TEP's 3D position is estimated from the camera.
+
+    ``ray``: the paper's ray following; the point is triangulated from the bundle of camera
+    rays through the TEP collected while the robot moves (known kinematics + hand-eye).
+    ``hub``: monocular, from the apparent size of the hub (its projected ellipse).
+    ``fused``: both, weighted by their uncertainty.
+    """
+
+    mode: Literal["ray", "hub", "fused"] = "fused"
+    window_s: float = Field(3.0, gt=0)                # forget older rays (trocar motion)
+    hub_rel_sigma: float = Field(0.02, gt=0)          # relative std of one hub depth
+    min_baseline_rad: float = Field(2.0 * DEG, ge=0)  # ray bundle conditioning for `ray`
+    ray_sigma_px: float = Field(1.5, gt=0)            # lateral std of one ray
+    max_along_std_mm: float = Field(0.08, gt=0)       # depth std needed before the approach
+
+
+class StageTimeouts(StrictModel):
+    acquire_s: float = Field(5.0, gt=0)
+    align_axis_s: float = Field(8.0, gt=0)
+    align_xy_s: float = Field(8.0, gt=0)
+    approach_s: float = Field(30.0, gt=0)
+    insert_s: float = Field(10.0, gt=0)
+
+
+class PlannerConfig(StrictModel):
+    """The staged planner (paper, Trajectory Planning) with ViSP's adaptive gain."""
+
+    acquire_frames: int = Field(5, ge=1)
+    min_confidence: float = Field(0.3, ge=0, le=1)
+    axis_window: int = Field(30, ge=1)                # frames averaged (base frame) for the trocar axis
+    axis_tol_rad: float = Field(3.0 * DEG, gt=0)      # align-axis convergence (approach refines)
+    xy_tol_mm: float = Field(0.3, gt=0)               # align-XY convergence (tip to ray; approach refines)
+    approach_tol_mm: float = Field(0.05, gt=0)        # remaining distance that ends the approach
+    approach_lateral_tol_mm: float = Field(0.05, gt=0)
+    approach_axis_tol_rad: float = Field(1.5 * DEG, gt=0)
+    settle_cycles: int = Field(2, ge=1)               # cycles a convergence test must hold
+    gain_zero: float = Field(10.0, gt=0)               # lambda(0)        [1/s]
+    gain_inf: float = Field(6.0, gt=0)                # lambda(infinity) [1/s]
+    gain_slope: float = Field(60.0, gt=0)             # lambda'(0)       [1/(s mm)]
+    v_max_mm_s: float = Field(4.5, gt=0)              # tip speed cap (<= 0.9 x safety max_tip_speed)
+    w_max_rad_s: float = Field(0.35, gt=0)            # tilt speed cap
+    use_depth_speed: bool = True                      # fast while far, slow near (depth known)
+    v_blind_mm_s: float = Field(1.0, gt=0)            # approach speed when no depth is trusted
+    near_mm: float = Field(0.3, gt=0)                 # 'near' (beyond the depth margin): v_near cap
+    v_near_mm_s: float = Field(2.0, gt=0)
+    insertion_depth_mm: float = Field(2.0, gt=0)      # past the TEP along the tool axis
+    v_insert_mm_s: float = Field(2.0, gt=0)
+    resume_frames: int = Field(4, ge=1)               # good frames to resume after a loss
+    abort_lost_s: float = Field(3.0, gt=0)            # lost this long -> abort
+    timeouts: StageTimeouts = StageTimeouts()
+    combine_alignment: bool = False                   # align axis and XY in one stage
+    probe_mm: float = Field(2.0, ge=0)                # sideways probe for parallax (ray mode)
+    gain_rot: float = Field(5.0, gt=0)                # 1/s on the axis angle
+    gain_lateral: float = Field(6.0, gt=0)            # 1/s on the tip-to-ray offset while approaching
+    depth_margin_sigma: float = Field(2.0, ge=0)      # approach stops this many depth stds short
+
+
+class SuccessConfig(StrictModel):
+    axis_tol_rad: float = Field(5.0 * DEG, gt=0)      # tool axis vs trocar axis at entry
+    lumen_margin_mm: float = Field(0.0, ge=0)         # subtracted from the lumen radius
+
+
+class RangeConfig(StrictModel):
+    lo: float
+    hi: float
+
+    @model_validator(mode="after")
+    def _ordered(self) -> RangeConfig:
+        if self.hi < self.lo:
+            raise ValueError("hi must be >= lo")
+        return self
+
+
+class SimConfig(StrictModel):
+    """Randomized closed-loop trials."""
+
+    start_distance_mm: tuple[float, float] = (5.0, 15.0)
+    start_axis_error_rad: float = Field(20.0 * DEG, ge=0)
+    start_lateral_max_mm: float = Field(4.0, ge=0)    # tip offset off the trocar axis
+    trocar_tilt_rad: float = Field(15.0 * DEG, ge=0)  # trocar axis vs robot -Z
+    trocar_axis_tilt_rad: float = Field(10.0 * DEG, ge=0)  # trocar vs scleral normal
+    tep_base_xy_mm: float = Field(3.0, ge=0)          # TEP placement in the robot's workspace
+    tep_base_z_mm: tuple[float, float] = (8.0, 14.0)
+    hand_eye_translation_sigma_mm: float = Field(0.03, ge=0)
+    hand_eye_rotation_sigma_rad: float = Field(0.05 * DEG, ge=0)
+    trocar_motion_amplitude_mm: float = Field(0.1, ge=0)
+    trocar_motion_period_s: tuple[float, float] = (4.0, 10.0)
+    time_limit_s: float = Field(60.0, gt=0)
+    image_margin_px: float = Field(40.0, ge=0)        # TEP inside the image at the start
+    min_start_clearance_mm: float = Field(1.0, ge=0)  # tip outside globe + trocar at the start
+
+
+class DockConfig(StrictModel):
+    files: FilesConfig = FilesConfig()
+    control: ControlConfig = ControlConfig()
+    perception: PerceptionConfig = PerceptionConfig()
+    depth: DepthConfig = DepthConfig()
+    planner: PlannerConfig = PlannerConfig()
+    success: SuccessConfig = SuccessConfig()
+    sim: SimConfig = SimConfig()
+    safety: SafetyConfig = Field(default_factory=SafetyConfig)
+
+
+def default_dock_config_path() -> Path:
+    return default_config_path("dock/default.yaml")
+
+
+def load_dock_config(path: str | Path | None = None, overrides: dict | None = None) -> DockConfig:
+    """Load a docking config (default: ``configs/dock/default.yaml``); one-line ``ConfigError``."""
+    return load_config(path or default_dock_config_path(), DockConfig, overrides)

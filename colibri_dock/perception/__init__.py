@@ -1,0 +1,27 @@
+"""Perception: from a camera frame (or the simulator's truth) to a trocar estimate.
+
+``base.Estimate`` is what the planner consumes; ``oracle`` (simulator truth), ``noisy``
+(oracle + error model) and ``learned`` (the exported networks with the 7-frame filters).
+"""
+
+from colibri_dock.perception.base import Estimate, FrameTruth, Perception
+
+__all__ = ["Estimate", "FrameTruth", "Perception", "make_perception"]
+
+
+def make_perception(kind: str, camera, trocar, config, models_dir=None, seed: int = 0) -> Perception:
+    """Build a perception of ``kind`` ``oracle`` | ``noisy`` | ``learned`` (``render`` in the
+    simulation is ``learned`` fed by a render camera)."""
+    if kind == "oracle":
+        from colibri_dock.perception.oracle import OraclePerception
+
+        return OraclePerception(camera, trocar)
+    if kind == "noisy":
+        from colibri_dock.perception.noisy import NoisyPerception
+
+        return NoisyPerception(camera, trocar, config.noisy, seed=seed)
+    if kind in ("learned", "render"):
+        from colibri_dock.perception.learned import LearnedPerception
+
+        return LearnedPerception.from_config(camera, trocar, config.learned, models_dir=models_dir)
+    raise ValueError(f"unknown perception {kind!r} (oracle, noisy, learned)")

@@ -1,0 +1,95 @@
+"""Noisy perception: the oracle plus an error model of a real detector.
+
+Per frame: Gaussian TEP noise (``tep_sigma_px``) with occasional outliers, axis noise (a
+random rotation of ``axis_sigma_rad`` per component) with occasional axis outliers, noise on
+the hub ellipse size, single-frame dropouts, longer occlusions (Poisson starts, uniform
+durations) and a latency with jitter: an estimate of the frame captured at ``t`` becomes
+available at ``t + latency``. Set the parameters from measured detector errors
+(``colibri-train eval``): ``tep_sigma_px`` from the robust std of the pixel error,
+``outlier_prob`` from the failure rate (> 20 px), ``axis_sigma_rad`` from the median angle error
+(median of a 2D Rayleigh ~ 1.18 sigma).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from colibri_core.camera import CameraModel
+from colibri_core.schemas import TrocarGeometry
+from colibri_dock.perception.base import Estimate, FrameTruth, Perception
+from colibri_dock.perception.oracle import OraclePerception
+
+
+def perturb_axis(axis: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """Rotate a unit axis by a small random rotation perpendicular to it (``sigma`` rad per
+    tangent component)."""
+    a = np.asarray(axis, float)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    t1 = np.cross(a, helper)
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(a, t1)
+    d = rng.normal(0.0, sigma, 2)
+    v = a + np.tan(d[0]) * t1 + np.tan(d[1]) * t2
+    return v / np.linalg.norm(v)
+
+
+class NoisyPerception(Perception):
+    name = "noisy"
+
+    def __init__(self, camera: CameraModel, trocar: TrocarGeometry, config, seed: int = 0) -> None:
+        self.camera = camera
+        self.config = config
+        self.oracle = OraclePerception(camera, trocar)
+        self.seed = seed
+        self.reset()
+
+    def reset(self) -> None:
+        self.rng = np.random.default_rng(self.seed)
+        self._queue: deque[tuple[float, Estimate]] = deque()
+        self._occluded_until = -np.inf
+        self._last_t: float | None = None
+        self._last_ready = -np.inf
+
+    def _corrupt(self, est: Estimate) -> Estimate:
+        c, rng = self.config, self.rng
+        if not est.found:
+            return est
+        if rng.random() < c.dropout_prob:
+            return Estimate.missing(est.timestamp, est.frame_index, reason="dropout")
+        if est.timestamp < self._occluded_until:
+            return Estimate.missing(est.timestamp, est.frame_index, reason="occlusion")
+        tep = est.tep_px + rng.normal(0.0, c.tep_sigma_px, 2)
+        outlier = rng.random() < c.outlier_prob
+        if outlier:
+            tep = tep + rng.normal(0.0, c.outlier_sigma_px, 2)
+        axis = perturb_axis(est.axis_cam, c.axis_sigma_rad, rng)
+        if rng.random() < c.axis_outlier_prob:
+            axis = perturb_axis(axis, c.axis_outlier_rad, rng)
+        hub = None if est.hub_major_px is None else max(1.0, est.hub_major_px + rng.normal(0.0, c.hub_sigma_px))
+        if not self.camera.in_image(tep[None])[0]:
+            return Estimate.missing(est.timestamp, est.frame_index, reason="out_of_image")
+        conf = float(np.clip(rng.normal(0.9, 0.05), 0.0, 1.0)) if not outlier else float(rng.uniform(0.3, 0.9))
+        return Estimate(found=True, timestamp=est.timestamp, tep_px=tep, axis_cam=axis, confidence=conf,
+                        hub_major_px=hub, frame_index=est.frame_index, extra={"outlier": bool(outlier)})
+
+    def process(self, frame=None, truth: FrameTruth | None = None, now: float | None = None) -> Estimate | None:
+        c, rng = self.config, self.rng
+        if truth is not None:
+            t = truth.timestamp
+            if self._last_t is not None and c.occlusion_rate_hz > 0:
+                dt = max(0.0, t - self._last_t)
+                if t >= self._occluded_until and rng.random() < 1.0 - np.exp(-c.occlusion_rate_hz * dt):
+                    self._occluded_until = t + rng.uniform(*c.occlusion_duration_s)
+            self._last_t = t
+            est = self._corrupt(self.oracle.truth_estimate(truth))
+            ready = t + max(0.0, c.latency_s + rng.normal(0.0, c.latency_jitter_s))
+            ready = max(ready, self._last_ready)  # results come out in order
+            self._last_ready = ready
+            self._queue.append((ready, est))
+        now = self._last_t if now is None else now
+        out = None
+        while self._queue and self._queue[0][0] <= now + 1e-9:
+            out = self._queue.popleft()[1]
+        return out

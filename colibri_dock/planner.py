@@ -1,0 +1,477 @@
+"""The staged docking planner (the paper's Trajectory Planning, hummingbird-inspired).
+
+Stages: ``acquire`` (enough good frames) -> ``align_axis`` (rotate about the tip until tool +Z
+is anti-parallel to the estimated trocar axis) -> ``align_xy`` (translate in the tool's XY
+plane until the tip lies on the camera->TEP ray) -> ``approach`` (move along that ray with
+ViSP's adaptive gain, speed capped, correcting the tip's offset from the ray and the axis every
+frame, so the tip's projection stays on the TEP's projection and small trocar motion is
+followed) -> ``insert`` (a pure tool-Z move to the configured depth) -> ``done``.
+
+Each perception estimate is placed in the robot base frame with the joint position *at the
+frame's capture time* (latency compensation) and the calibrated hand-eye ``T_tool_cam``; the
+TEP's 3D position comes from :class:`~colibri_dock.depth.TepPointEstimator` (ray
+triangulation and/or the monocular hub depth). The planner is pure computation: ``step``
+returns a :class:`Command` for the caller to send through the safety layer; it never touches
+the robot itself, so the same planner runs in the simulation and on the rig.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from colibri_core.camera import CameraModel
+from colibri_core.kinematics import Kinematics
+from colibri_core.rotations import angle_between_axes, robust_axis_mean
+from colibri_core.schemas import TrocarGeometry
+from colibri_core.transforms import make_T
+from colibri_dock.config import DockConfig
+from colibri_dock.depth import TepPointEstimator, hub_depth
+from colibri_dock.perception.base import Estimate
+
+
+class Stage(StrEnum):
+    ACQUIRE = "acquire"
+    ALIGN_AXIS = "align_axis"
+    ALIGN_XY = "align_xy"
+    APPROACH = "approach"
+    INSERT = "insert"
+    DONE = "done"
+    ABORTED = "aborted"
+
+
+MOTION_STAGES = (Stage.ALIGN_AXIS, Stage.ALIGN_XY, Stage.APPROACH)
+
+
+@dataclass
+class Command:
+    """What to send: ``velocity`` (joint qdot with a TTL, stamped with the perception time it
+    is based on), ``move`` (absolute joint target at ``v_max``), ``stop`` (commanded stop), or
+    ``hold`` (send nothing new)."""
+
+    kind: str
+    qdot: np.ndarray | None = None
+    q_target: np.ndarray | None = None
+    v_max: float | None = None
+    perception_time: float | None = None
+    ttl_s: float | None = None
+    reference: dict | None = None   # insertion reference for the safety layer (entry_point, direction)
+
+    def to_json(self) -> dict:
+        out: dict = {"kind": self.kind}
+        if self.qdot is not None:
+            out["qdot"] = [float(x) for x in self.qdot]
+        if self.q_target is not None:
+            out["q_target"] = [float(x) for x in self.q_target]
+        if self.v_max is not None:
+            out["v_max"] = float(self.v_max)
+        if self.perception_time is not None:
+            out["perception_time"] = float(self.perception_time)
+        if self.reference is not None:
+            out["reference"] = {k: [float(x) for x in v] for k, v in self.reference.items()}
+        return out
+
+
+@dataclass
+class PlanStep:
+    command: Command
+    stage: Stage
+    paused: bool
+    finished: bool
+    reason: str = ""
+    telemetry: dict = field(default_factory=dict)
+
+
+def adaptive_gain(x: float | np.ndarray, gain_zero: float, gain_inf: float, gain_slope: float):
+    """ViSP's adaptive gain ``lambda(x) = (l0 - linf) exp(-l0' x / (l0 - linf)) + linf``:
+    ``gain_zero`` at x = 0, ``gain_inf`` far away, slope ``-gain_slope`` at 0."""
+    d = gain_zero - gain_inf
+    if abs(d) < 1e-12:
+        return gain_inf + 0.0 * np.asarray(x)
+    return d * np.exp(-gain_slope * np.asarray(x) / d) + gain_inf
+
+
+def _rotate_towards(d: np.ndarray, d_target: np.ndarray, angle: float) -> np.ndarray:
+    """Rotate unit ``d`` towards ``d_target`` by ``angle`` (rad) in their common plane."""
+    k = np.cross(d, d_target)
+    s = np.linalg.norm(k)
+    if s < 1e-12 or angle <= 0:
+        return d
+    k /= s
+    return d * np.cos(angle) + np.cross(k, d) * np.sin(angle) + k * (k @ d) * (1 - np.cos(angle))
+
+
+class StagedPlanner:
+    """``step(now, q, estimate) -> PlanStep`` once per control cycle.
+
+    ``T_tool_cam`` is the *calibrated* hand-eye transform (the simulation's truth may differ).
+    ``speed_limits`` (joint velocity, acceleration caps; default: the kinematics' limits x 0.9)
+    keep the commands inside what the safety layer accepts.
+    """
+
+    def __init__(self, config: DockConfig, kinematics: Kinematics, camera: CameraModel,
+                 T_tool_cam: np.ndarray, trocar: TrocarGeometry,
+                 v_limit: np.ndarray | None = None, a_limit: np.ndarray | None = None,
+                 rest_dt_s: float = 0.02, tip_speed_max: float | None = None) -> None:
+        self.cfg = config
+        self.pc = config.planner
+        self.kin = kinematics
+        self.camera = camera
+        self.T_tool_cam = np.asarray(T_tool_cam, float)
+        self.trocar = trocar
+        self.dt = 1.0 / config.control.rate_hz
+        self.v_limit = np.asarray(v_limit if v_limit is not None else kinematics.v_max * 0.9, float)
+        self.a_limit = np.asarray(a_limit if a_limit is not None else kinematics.a_max * 0.9, float)
+        self.rest_dt_s = float(rest_dt_s)  # the safety layer counts a start from rest over this time
+        self.v_tip_max = min(self.pc.v_max_mm_s, tip_speed_max) if tip_speed_max else self.pc.v_max_mm_s
+        self.ttl_s = config.control.velocity_ttl_s
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        f = self.camera.fx
+        self.points = TepPointEstimator(mode=self.cfg.depth.mode, window_s=self.cfg.depth.window_s,
+                                        ray_sigma_rad=self.cfg.depth.ray_sigma_px / f,
+                                        hub_rel_sigma=self.cfg.depth.hub_rel_sigma)
+        self.stage = Stage.ACQUIRE
+        self.paused = False
+        self.reason = ""
+        self._q_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=256)
+        self._axes: deque[tuple[float, np.ndarray]] = deque(maxlen=max(1, self.pc.axis_window))
+        self._axis_cache: np.ndarray | None = None
+        self._good_streak = 0
+        self._last_good_t: float | None = None
+        self._last_perception_t: float | None = None
+        self._lost_since: float | None = None
+        self._stage_time = 0.0
+        self._last_now: float | None = None
+        self._dt_real = 0.0
+        self._last_vel_t: float | None = None
+        self._settle = 0
+        self._qdot_prev = np.zeros(5)
+        self._hold_tip: np.ndarray | None = None
+        self._probe: np.ndarray | None = None
+        self._insert_target: np.ndarray | None = None
+        self._insert_sent = False
+        self._stop_sent = False
+        self.pauses = 0
+        self.stage_times: dict[str, float] = {}
+        self.rejected_frames = 0
+        self.t_start: float | None = None
+
+    # ------------------------------------------------------------------ geometry
+    def q_at(self, t: float) -> np.ndarray:
+        """Joint position at time ``t`` from the recorded history (linear interpolation)."""
+        h = self._q_hist
+        if not h:
+            raise RuntimeError("no joint history yet")
+        if t <= h[0][0]:
+            return h[0][1]
+        if t >= h[-1][0]:
+            return h[-1][1]
+        for (t0, q0), (t1, q1) in zip(reversed(list(h)[:-1]), reversed(list(h)[1:]), strict=True):
+            if t0 <= t <= t1:
+                w = (t - t0) / max(t1 - t0, 1e-12)
+                return q0 + w * (q1 - q0)
+        return h[-1][1]
+
+    def T_base_cam(self, q: np.ndarray) -> np.ndarray:
+        return self.kin.forward(q) @ self.T_tool_cam
+
+    @property
+    def axis_base(self) -> np.ndarray | None:
+        """The trocar axis (+Z, out of the eye) in the base frame: robust mean of the window."""
+        if not self._axes:
+            return None
+        if self._axis_cache is None:
+            A = np.stack([a for _, a in self._axes])
+            m = A.mean(axis=0)
+            self._axis_cache = robust_axis_mean(A)[0] if len(A) >= 3 else m / np.linalg.norm(m)
+        return self._axis_cache
+
+    @property
+    def tep_base(self) -> np.ndarray | None:
+        e = self.points.estimate
+        return None if e is None else e.point
+
+    # ------------------------------------------------------------------ perception intake
+    def _ingest(self, est: Estimate | None, now: float) -> None:
+        if est is None:
+            return
+        self._last_perception_t = est.timestamp
+        good = (est.found and est.tep_px is not None and est.axis_cam is not None
+                and est.confidence >= self.pc.min_confidence
+                and now - est.timestamp <= self.cfg.perception.stale_after_s)
+        if good:
+            q_f = self.q_at(est.timestamp)
+            T = self.T_base_cam(q_f)
+            R, c = T[:3, :3], T[:3, 3]
+            ray = R @ self.camera.unproject(np.asarray(est.tep_px, float)[None])[0]
+            axis = R @ (np.asarray(est.axis_cam, float) / np.linalg.norm(est.axis_cam))
+            mean_axis = self.axis_base
+            if mean_axis is not None and len(self._axes) >= 3 and angle_between_axes(axis, mean_axis) > np.deg2rad(12):
+                axis = None  # an axis outlier: keep the TEP, drop the axis
+            dist = None
+            if est.hub_major_px is not None and self.cfg.depth.mode != "ray":
+                axis_cam_for_hub = R.T @ (mean_axis if mean_axis is not None else axis if axis is not None else ray)
+                dist = hub_depth(self.camera, est.tep_px, axis_cam_for_hub, est.hub_major_px,
+                                 self.trocar.hub_diameter_mm, iterations=1)
+            ok = self.points.add(est.timestamp, c, ray, dist)
+            if ok and axis is not None:
+                self._axes.append((est.timestamp, axis))
+                self._axis_cache = None
+            good = ok and self.axis_base is not None
+            if not ok:
+                self.rejected_frames += 1
+        if good:
+            self._good_streak += 1
+            self._last_good_t = est.timestamp
+        else:
+            self._good_streak = 0
+
+    # ------------------------------------------------------------------ motion
+    def _servo(self, q: np.ndarray, v_lin: np.ndarray, d_target: np.ndarray | None, w_cap: float) -> np.ndarray:
+        """Joint velocity for a tip velocity ``v_lin`` (mm/s, base) and a rotation of the tool
+        axis towards ``d_target`` about the tip, within joint velocity / acceleration caps."""
+        dt = self.dt
+        now = self._last_now
+        if self._last_vel_t is None or now > self._last_vel_t + self.ttl_s:
+            self._qdot_prev = np.zeros(5)  # the previous command has expired: starting from rest
+            dt_acc = self.rest_dt_s
+        else:
+            dt_acc = max(self.rest_dt_s, min(dt, now - self._last_vel_t))
+        T = self.kin.forward(q)
+        p, d = T[:3, 3], T[:3, 2]
+        d_next = d
+        if d_target is not None:
+            ang = float(angle_between_axes(d, d_target))
+            w = min(w_cap, self.pc.gain_rot * ang)
+            d_next = _rotate_towards(d, d_target, min(w * dt, ang))
+        p_next = p + np.asarray(v_lin, float) * dt
+        T_next = make_T(np.eye(3), p_next)
+        T_next[:3, 2] = d_next
+        qdot = (self.kin.inverse(T_next) - q) / dt
+        # joint velocity cap (uniform scaling keeps the Cartesian direction)
+        r = np.max(np.abs(qdot) / self.v_limit)
+        if r > 1.0:
+            qdot = qdot / r
+        # acceleration cap relative to the previous command
+        dq = qdot - self._qdot_prev
+        r = np.max(np.abs(dq) / (self.a_limit * dt_acc))
+        if r > 1.0:
+            qdot = self._qdot_prev + dq / r
+        return qdot
+
+    def _speed(self, x: float, v_cap: float) -> float:
+        pc = self.pc
+        return float(min(v_cap, adaptive_gain(x, pc.gain_zero, pc.gain_inf, pc.gain_slope) * x))
+
+    def _velocity(self, qdot: np.ndarray) -> Command:
+        self._qdot_prev = qdot
+        self._last_vel_t = self._last_now
+        self._stop_sent = False
+        return Command("velocity", qdot=qdot, perception_time=self._last_good_t)
+
+    def _stop(self) -> Command:
+        self._qdot_prev = np.zeros(5)
+        self._last_vel_t = None
+        if self._stop_sent:
+            return Command("hold")
+        self._stop_sent = True
+        return Command("stop")
+
+    def _enter(self, stage: Stage, now: float) -> None:
+        if self.stage not in self.stage_times:
+            self.stage_times[self.stage.value] = self._stage_time
+        self.stage = stage
+        self._stage_time = 0.0
+        self._settle = 0
+        self._probe = None
+
+    def abort(self, reason: str) -> None:
+        """Abort (e.g. on a safety violation seen by the caller); the next step commands a stop."""
+        if self.stage not in (Stage.DONE, Stage.ABORTED):
+            self.stage_times[self.stage.value] = self._stage_time
+            self.stage = Stage.ABORTED
+            self.reason = reason
+            self._stop_sent = False
+
+    def _converged(self, ok: bool) -> bool:
+        self._settle = self._settle + 1 if ok else 0
+        return self._settle >= self.pc.settle_cycles
+
+    # ------------------------------------------------------------------ the cycle
+    def step(self, now: float, q: np.ndarray, estimate: Estimate | None = None) -> PlanStep:
+        q = np.asarray(q, float).reshape(5)
+        pc = self.pc
+        if self.t_start is None:
+            self.t_start = now
+        dt_real = 0.0 if self._last_now is None else max(0.0, now - self._last_now)
+        self._last_now = now
+        self._dt_real = dt_real
+        self._q_hist.append((now, q.copy()))
+        self._ingest(estimate, now)
+        tel: dict = {}
+
+        if self.stage in (Stage.DONE, Stage.ABORTED):
+            return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+
+        # ---- trocar lost / pause / resume / abort (not during insertion: the tool hides the trocar)
+        if self.stage != Stage.INSERT:
+            fresh = self._last_good_t is not None and now - self._last_good_t <= self.cfg.perception.stale_after_s
+            if not fresh:
+                self._good_streak = 0  # resuming needs resume_frames new good frames
+            if self.stage != Stage.ACQUIRE:
+                if not self.paused and not fresh:
+                    self.paused = True
+                    self.pauses += 1
+                    self._lost_since = now if self._lost_since is None else self._lost_since
+                elif self.paused and fresh and self._good_streak >= pc.resume_frames:
+                    self.paused = False
+                    self._lost_since = None
+                if self.paused:
+                    lost_from = self._lost_since if self._lost_since is not None else now
+                    if now - lost_from > pc.abort_lost_s:
+                        self.abort(f"trocar lost for more than {pc.abort_lost_s:.1f} s in {self.stage.value}")
+                        return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+                    return PlanStep(self._stop(), self.stage, True, False, "trocar lost", tel)
+        if not self.paused:
+            self._stage_time += dt_real
+
+        timeout = getattr(pc.timeouts, {"acquire": "acquire_s", "align_axis": "align_axis_s",
+                                        "align_xy": "align_xy_s", "approach": "approach_s",
+                                        "insert": "insert_s"}[self.stage.value])
+        if self._stage_time > timeout:
+            self.abort(f"{self.stage.value} timed out after {timeout:.1f} s")
+            return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+
+        T = self.kin.forward(q)
+        p, d = T[:3, 3], T[:3, 2]
+        axis = self.axis_base
+        tep_est = self.points.estimate
+        d_target = -axis if axis is not None else None
+        if d_target is not None:
+            tel["axis_err_rad"] = float(angle_between_axes(d, d_target))
+        if tep_est is not None:
+            tel["tep_base"] = [float(x) for x in tep_est.point]
+            tel["depth_std_mm"] = float(tep_est.along_std_mm)
+
+        if self.stage == Stage.ACQUIRE:
+            if self._good_streak >= pc.acquire_frames and axis is not None and tep_est is not None:
+                self._hold_tip = p.copy()
+                self._enter(Stage.ALIGN_AXIS, now)
+            else:
+                return PlanStep(self._stop(), self.stage, False, False, "acquiring", tel)
+
+        if self.stage == Stage.ALIGN_AXIS:
+            hold = self._hold_tip if self._hold_tip is not None else p
+            e = hold - p
+            v = e * pc.gain_lateral
+            if pc.combine_alignment:
+                v = v + self._xy_offset(q, tep_est.point) * pc.gain_lateral
+            qdot = self._servo(q, self._cap(v, self.v_tip_max), d_target, pc.w_max_rad_s)
+            if self._converged(tel["axis_err_rad"] < pc.axis_tol_rad):
+                self._enter(Stage.APPROACH if pc.combine_alignment and self._xy_ok(q, tep_est) else Stage.ALIGN_XY,
+                            now)
+            return PlanStep(self._velocity(qdot), self.stage, False, False, "", tel)
+
+        if self.stage == Stage.ALIGN_XY:
+            offset = self._xy_offset(q, tep_est.point)
+            lateral = float(np.linalg.norm(offset))
+            tel["lateral_mm"] = lateral
+            need_parallax = (self.cfg.depth.mode == "ray" and tep_est.along_std_mm > self.cfg.depth.max_along_std_mm)
+            if need_parallax and pc.probe_mm > 0 and lateral < 3 * pc.xy_tol_mm and self._probe is None:
+                side = np.cross(d, self.T_base_cam(q)[:3, 2])
+                side = side / (np.linalg.norm(side) + 1e-12)
+                self._probe = p + side * pc.probe_mm
+            if self._probe is not None:
+                e = self._probe - p - d * ((self._probe - p) @ d)
+                if np.linalg.norm(e) < 0.1:
+                    self._probe = None
+                v = self._velocity_to(e)
+            else:
+                v = self._velocity_to(offset)
+            qdot = self._servo(q, v, d_target, pc.w_max_rad_s)
+            ok = lateral < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad and not need_parallax
+            if self._converged(ok):
+                self._enter(Stage.APPROACH, now)
+            return PlanStep(self._velocity(qdot), self.stage, False, False, "", tel)
+
+        if self.stage == Stage.APPROACH:
+            tep = tep_est.point
+            c = self.T_base_cam(q)[:3, 3]
+            w = p - c
+            w_hat = w / np.linalg.norm(w)
+            x = float((tep - p) @ w_hat)  # remaining distance along the camera->tip ray
+            offset = self._xy_offset(q, tep)
+            lateral = float(np.linalg.norm(offset))
+            margin = pc.depth_margin_sigma * tep_est.along_std_mm
+            tel.update(remaining_mm=x, lateral_mm=lateral)
+            v_cap = self.v_tip_max if pc.use_depth_speed else pc.v_blind_mm_s
+            if x - margin < pc.near_mm:  # near (within the depth uncertainty): slow
+                v_cap = min(v_cap, pc.v_near_mm_s)
+            v_along = self._speed(x, v_cap) if x > 0 else -self._speed(-x, pc.v_near_mm_s)
+            v = w_hat * v_along + self._cap(offset * pc.gain_lateral, self.v_tip_max)
+            qdot = self._servo(q, self._cap(v, self.v_tip_max), d_target, pc.w_max_rad_s)
+            ok = (abs(x) < pc.approach_tol_mm and lateral < pc.approach_lateral_tol_mm
+                  and tel["axis_err_rad"] < pc.approach_axis_tol_rad)
+            if self._converged(ok):
+                self._enter(Stage.INSERT, now)
+                # pure tool-Z: only the prismatic joint moves; it reaches x + depth beyond here
+                dz = max(0.0, x) + pc.insertion_depth_mm
+                self._insert_target = q + np.array([0.0, 0.0, dz, 0.0, 0.0])
+                self._insert_sent = False
+                self._qdot_prev = np.zeros(5)
+                return PlanStep(self._stop(), self.stage, False, False, "", tel)
+            return PlanStep(self._velocity(qdot), self.stage, False, False, "", tel)
+
+        if self.stage == Stage.INSERT:
+            tgt = self._insert_target
+            tel["insert_remaining_mm"] = float(tgt[2] - q[2])
+            if not self._insert_sent:
+                self._insert_sent = True
+                self._stop_sent = False
+                T_now = self.kin.forward(q)
+                entry = self.tep_base if self.tep_base is not None else T_now[:3, 3]
+                move = Command("move", q_target=tgt, v_max=pc.v_insert_mm_s,
+                               reference={"entry_point": entry, "direction": T_now[:3, 2]})
+                return PlanStep(move, self.stage, False, False, "", tel)
+            if abs(tgt[2] - q[2]) < max(0.01, 2 * self.kin.resolution[2]):
+                self._enter(Stage.DONE, now)
+                self.reason = "inserted"
+                return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+            return PlanStep(Command("hold"), self.stage, False, False, "", tel)
+
+        raise AssertionError(f"unhandled stage {self.stage}")
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _cap(v: np.ndarray, v_max: float) -> np.ndarray:
+        n = float(np.linalg.norm(v))
+        return v if n <= v_max or n == 0 else v * (v_max / n)
+
+    def _velocity_to(self, e: np.ndarray) -> np.ndarray:
+        """Tip velocity towards an offset ``e`` with the adaptive gain, capped."""
+        n = float(np.linalg.norm(e))
+        if n < 1e-9:
+            return np.zeros(3)
+        return e / n * self._speed(n, self.v_tip_max)
+
+    def _xy_offset(self, q: np.ndarray, tep: np.ndarray) -> np.ndarray:
+        """Translation in the tool's XY plane that puts the tip on the camera->TEP line.
+
+        Under a pure translation the camera->tip vector ``w`` is fixed, so the tip ``p'`` is
+        on the line iff ``tep - p'`` is parallel to ``w``: ``p' = tep - s w`` with ``s`` chosen
+        so that ``p' - p`` is perpendicular to the tool axis."""
+        T = self.kin.forward(q)
+        p, d = T[:3, 3], T[:3, 2]
+        c = self.T_base_cam(q)[:3, 3]
+        w = p - c
+        s = float((tep - p) @ d) / float(w @ d)
+        return tep - s * w - p
+
+    def _xy_ok(self, q: np.ndarray, tep_est) -> bool:
+        return float(np.linalg.norm(self._xy_offset(q, tep_est.point))) < self.pc.xy_tol_mm

@@ -1,0 +1,57 @@
+"""Summary statistics of simulated docking trials."""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import numpy as np
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """95 % Wilson score interval of a binomial proportion (``z`` for other levels)."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _stats(values: list[float]) -> dict:
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], float)
+    if v.size == 0:
+        return {"n": 0, "median": None, "p95": None, "mean": None, "max": None}
+    return {"n": int(v.size), "median": float(np.median(v)), "p95": float(np.percentile(v, 95)),
+            "mean": float(v.mean()), "max": float(v.max())}
+
+
+def summarize(results: list) -> dict:
+    """Success rate (+ Wilson 95 %), time to dock, ratio to time-optimal, final errors,
+    pauses, safety violations, outcomes."""
+    n = len(results)
+    ok = [r for r in results if r.success]
+    lo, hi = wilson_interval(len(ok), n)
+    violations = Counter(v for r in results for v in r.violations)
+    return {
+        "trials": n,
+        "successes": len(ok),
+        "success_rate": len(ok) / n if n else 0.0,
+        "success_ci95": [lo, hi],
+        "time_to_dock_s": _stats([r.t_dock_s for r in ok]),
+        "time_total_s": _stats([r.t_total_s for r in ok]),
+        "time_optimal_s": _stats([r.t_min_s for r in ok]),
+        "ratio_to_optimal": _stats([r.ratio for r in ok]),
+        "lateral_error_mm": _stats([r.lateral_mm for r in results if r.lateral_mm is not None]),
+        "axis_error_deg": _stats([math.degrees(r.axis_err_rad) for r in results if r.axis_err_rad is not None]),
+        "tep_error_mm": _stats([r.tep_err_mm for r in results if r.tep_err_mm is not None]),
+        "pauses": int(sum(r.pauses for r in results)),
+        "trials_with_pauses": int(sum(1 for r in results if r.pauses)),
+        "safety_violations": int(sum(violations.values())),
+        "violations_by_check": dict(violations),
+        "outcomes": dict(Counter(r.outcome for r in results)),
+        "ended_stopped": int(sum(1 for r in results if r.stopped)),
+        "failures": [{"index": r.index, "outcome": r.outcome, "reason": r.reason, "lateral_mm": r.lateral_mm}
+                     for r in results if not r.success][:50],
+    }

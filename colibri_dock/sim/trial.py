@@ -1,0 +1,373 @@
+"""One closed-loop docking trial: world + robot (in-process or over a serial pty) + safety
+layer + perception + planner, stepped at the control rate.
+
+With the in-process robot and a :class:`~colibri_dock.clock.SimClock`, a trial runs much
+faster than real time; with ``robot="serial"`` it runs in real time through the serial driver
+against a ``sim-robot`` process on a pty.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from colibri_core.camera import CameraModel
+from colibri_core.kinematics import Kinematics
+from colibri_core.rotations import angle_between_axes
+from colibri_core.schemas import RobotConfig, TrocarEyeConfig
+from colibri_core.transforms import invert_T
+from colibri_dock.config import DockConfig
+from colibri_dock.perception.base import FrameTruth, Perception
+from colibri_dock.planner import Command, Stage, StagedPlanner
+from colibri_dock.robot.base import RobotError
+from colibri_dock.sim.faults import DockFaults
+from colibri_dock.sim.world import TrialSpec
+
+
+@dataclass
+class TrialResult:
+    index: int
+    success: bool
+    outcome: str                      # docked | missed | aborted | violation | robot_fault | timeout
+    reason: str = ""
+    t_dock_s: float | None = None     # start -> tip crosses the entry plane
+    t_total_s: float = 0.0            # start -> planner finished (insertion done / abort)
+    t_min_s: float = 0.0              # time-optimal start -> docked pose under the robot limits
+    lateral_mm: float | None = None   # tip offset from the TEP where it crossed the entry plane
+    axis_err_rad: float | None = None  # tool axis vs trocar axis at the crossing
+    pauses: int = 0
+    violations: list[str] = field(default_factory=list)
+    stopped: bool = True              # ended at rest after a commanded stop
+    stage: str = ""
+    stage_times: dict = field(default_factory=dict)
+    cycles: int = 0
+    depth_err_mm: float | None = None  # final TEP estimate vs truth (along-ray error incl.)
+    tep_err_mm: float | None = None
+    rejected_frames: int = 0
+    safety_events: dict = field(default_factory=dict)
+    spec: dict = field(default_factory=dict)
+
+    @property
+    def ratio(self) -> float | None:
+        return None if self.t_dock_s is None or self.t_min_s <= 0 else self.t_dock_s / self.t_min_s
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["ratio"] = self.ratio
+        return d
+
+
+class _RobotSession:
+    """Owns the robot (+ its clock) of one trial."""
+
+    def __init__(self, kind: str, robot_cfg: RobotConfig, faults: DockFaults, serial_url: str | None = None):
+        from colibri_dock.clock import SimClock, WallClock
+
+        self.kind = kind
+        self.handle = None
+        if kind == "inproc":
+            from colibri_dock.robot.sim_robot import SimRobot
+
+            self.clock = SimClock()
+            self.robot = SimRobot(config=robot_cfg, clock=self.clock, faults=faults.robot_faults())
+        elif kind == "serial":
+            from colibri_dock.robot.serial_robot import SerialRobot
+
+            self.clock = WallClock()
+            if serial_url is None:
+                from colibri_dock.robot.sim_server import start_sim_robot
+
+                # the simulated robot as its own process (``colibri-dock sim-robot --pty``)
+                self.handle = start_sim_robot(transport="pty", config=robot_cfg, faults=faults.robot_faults(),
+                                              in_thread=False)
+                serial_url = self.handle.url
+            self.robot = SerialRobot(serial_url, config=robot_cfg, clock=self.clock)
+        else:
+            raise ValueError(f"unknown robot {kind!r} (inproc, serial)")
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.robot.close()
+        if self.handle is not None:
+            with contextlib.suppress(Exception):
+                self.handle.stop()
+
+
+def make_safety(robot, config: DockConfig, clock):
+    from colibri_dock.safety import SafetyLayer
+
+    return SafetyLayer(robot, config.safety, clock)
+
+
+class TrialRunner:
+    """Runs trials for one setting (perception kind, robot kind, faults)."""
+
+    def __init__(self, config: DockConfig, camera: CameraModel, geometry: TrocarEyeConfig,
+                 robot_cfg: RobotConfig, perception: str = "noisy", robot: str = "inproc",
+                 faults: DockFaults | None = None, models_dir: str | None = None,
+                 log_dir: str | Path | None = None, render_options: dict | None = None,
+                 serial_url: str | None = None) -> None:
+        self.cfg = config
+        self.camera = camera
+        self.geometry = geometry
+        self.robot_cfg = robot_cfg
+        self.kin = Kinematics(robot_cfg)
+        self.perception_kind = perception
+        self.robot_kind = robot
+        self.faults = faults or DockFaults()
+        self.models_dir = models_dir
+        self.log_dir = Path(log_dir) if log_dir else None
+        self.render_options = render_options or {}
+        self.serial_url = serial_url
+        self._learned: Perception | None = None
+        self._render_camera = None
+
+    # ------------------------------------------------------------------ parts
+    def _perception(self, spec: TrialSpec) -> Perception:
+        from colibri_dock.perception import make_perception
+
+        if self.perception_kind in ("render", "learned"):
+            if self._learned is None:
+                self._learned = make_perception("learned", self.camera, self.geometry.trocar, self.cfg.perception,
+                                                models_dir=self.models_dir)
+            self._learned.reset()
+            return self._learned
+        return make_perception(self.perception_kind, self.camera, self.geometry.trocar, self.cfg.perception,
+                               seed=int(spec.seed) * 100003 + spec.index)
+
+    def _renderer(self):
+        if self._render_camera is None:
+            from colibri_dock.cameras.render_camera import RenderCamera
+
+            self._render_camera = RenderCamera(self.camera, **self.render_options)
+        return self._render_camera
+
+    # ------------------------------------------------------------------ one trial
+    def run(self, spec: TrialSpec) -> TrialResult:  # noqa: C901 - the loop reads best in one piece
+        cfg = self.cfg
+        dt = 1.0 / cfg.control.rate_hz
+        faults = self.faults
+        faults.reset()
+        session = _RobotSession(self.robot_kind, self.robot_cfg, faults, self.serial_url)
+        robot, clock = session.robot, session.clock
+        logger = None
+        result = TrialResult(index=spec.index, success=False, outcome="aborted", spec=spec.to_json(),
+                             t_min_s=self.kin.min_time(spec.q_start, spec.q_docked))
+        try:
+            robot.connect()
+            robot.enable(True)
+            robot.home()
+            robot.move_to(spec.q_start)
+            robot.wait_idle(timeout_s=30.0)
+            safety = make_safety(robot, cfg, clock)
+            from colibri_dock.runtime import CommandExecutor, safety_violation_type
+
+            Violation = safety_violation_type()
+            executor = CommandExecutor(safety, cfg.control.velocity_ttl_s)
+            perception = self._perception(spec)
+            planner = StagedPlanner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar,
+                                    **planner_limits(safety, self.kin, cfg.control.velocity_ttl_s))
+            if faults.deep_insertion:
+                planner.pc.insertion_depth_mm = faults.deep_insertion_mm
+            if self.log_dir is not None:
+                from colibri_core.config import dump_config
+                from colibri_dock.logging_jsonl import JsonlLogger
+
+                logger = JsonlLogger(self.log_dir / f"trial_{spec.index:04d}.jsonl")
+                logger.header("sim", dump_config(cfg), trial=spec.to_json(), perception=self.perception_kind,
+                              robot=self.robot_kind, faults=faults.names,
+                              calibration={"T_tool_cam": spec.T_tool_cam_calib,
+                                           "T_tool_cam_true": spec.T_tool_cam_true})
+            t0 = clock.now()
+            prev_tip_tr = None
+            finished_at = None
+            last_stage = planner.stage
+            frame_index = 0
+            next_t = t0
+            while True:
+                now = clock.now()
+                t = now - t0
+                st = robot.state()
+                q = np.asarray(st.q, float)
+                T_bt = spec.T_base_trocar(t)
+                T_base_tool = self.kin.forward(q)
+                tip = T_base_tool[:3, 3]
+                # -- success: the tip crosses the entry plane (trocar z = 0) from outside
+                tip_tr = (invert_T(T_bt) @ np.append(tip, 1.0))[:3]
+                if prev_tip_tr is not None and result.t_dock_s is None and prev_tip_tr[2] > 0 >= tip_tr[2]:
+                    w = prev_tip_tr[2] / (prev_tip_tr[2] - tip_tr[2])
+                    cross = prev_tip_tr + w * (tip_tr - prev_tip_tr)
+                    result.t_dock_s = float(t - dt * (1 - w))
+                    result.lateral_mm = float(np.linalg.norm(cross[:2]))
+                    result.axis_err_rad = float(angle_between_axes(T_base_tool[:3, 2], -T_bt[:3, 2]))
+                prev_tip_tr = tip_tr
+                robot_fault = bool(st.fault or st.estop or st.watchdog)
+                # -- the camera frame and perception
+                est = None
+                if faults.perception_active(t):
+                    T_base_cam = T_base_tool @ spec.T_tool_cam_true
+                    T_cam_trocar = invert_T(T_base_cam) @ T_bt
+                    truth = FrameTruth(now, T_cam_trocar, frame_index=frame_index)
+                    if self.perception_kind == "render":
+                        frame = self._renderer().render_frame(T_cam_trocar, spec, t, T_cam_tool=invert_T(
+                            spec.T_tool_cam_true), timestamp=now, index=frame_index)
+                        est = perception.process(frame=frame, now=clock.now())
+                    else:
+                        est = perception.process(truth=truth, now=now)
+                    frame_index += 1
+                est = faults.corrupt_estimate(est, t, now)
+                step = planner.step(now, q, est)
+                cmd = faults.corrupt_command(step.command, t, q)
+                try:
+                    if robot_fault and cmd.kind in ("hold", "stop") and planner.stage not in (Stage.DONE,
+                                                                                             Stage.ABORTED):
+                        # no motion command would reach the safety layer's robot check: same check here
+                        raise Violation("robot_fault", f"robot reports a fault: {st.fault_reason or 'e-stop'}")
+                    executor.execute(cmd)
+                except Violation as exc:
+                    check = str(getattr(exc, "check", "safety"))
+                    if check not in [e.check for e in safety.violations]:
+                        result.violations.append(check)
+                    planner.abort(f"safety violation: {check}: {exc}")
+                    if logger:
+                        logger.event(t, "violation", str(exc), check=check)
+                    with contextlib.suppress(Exception):
+                        executor.execute(Command("stop"))
+                except RobotError as exc:  # outside the safety layer (it turns its own into violations)
+                    result.violations.append(f"robot:{exc.code}")
+                    planner.abort(f"robot error: {exc}")
+                    with contextlib.suppress(Exception):
+                        executor.execute(Command("stop"))
+                if logger:
+                    logger.write(_cycle_record(t, now, frame_index, est, planner, step, cmd, q, st, tip, T_bt, tip_tr))
+                    if planner.stage != last_stage:
+                        logger.event(t, "stage", f"{last_stage.value} -> {planner.stage.value}")
+                last_stage = planner.stage
+                result.cycles += 1
+                if planner.stage in (Stage.DONE, Stage.ABORTED):
+                    if finished_at is None:
+                        finished_at = t
+                        result.t_total_s = float(t)
+                    # let the commanded stop take effect, then end
+                    if (not st.moving and t - finished_at > 2 * dt) or t - finished_at > 2.0:
+                        result.stopped = not st.moving
+                        break
+                if t > cfg.sim.time_limit_s:
+                    planner.abort("time limit")
+                    result.outcome = "timeout"
+                    with contextlib.suppress(Exception):
+                        executor.execute(Command("stop"))
+                    finished_at = finished_at or t
+                next_t += dt
+                delay = next_t - clock.now()
+                if delay > 0:
+                    clock.sleep(delay)
+            result.violations = [e.check for e in safety.violations] + result.violations
+            result.safety_events = safety.counts()
+            result.stage = planner.stage.value
+            result.reason = planner.reason
+            result.pauses = planner.pauses
+            result.stage_times = {k: float(v) for k, v in planner.stage_times.items()}
+            result.rejected_frames = planner.rejected_frames
+            est_pt = planner.tep_base
+            if est_pt is not None:
+                true_tep = spec.T_base_trocar(clock.now() - t0)[:3, 3]
+                result.tep_err_mm = float(np.linalg.norm(est_pt - true_tep))
+            result.success = bool(
+                result.lateral_mm is not None
+                and result.lateral_mm <= 0.5 * self.geometry.trocar.lumen_diameter_mm - cfg.success.lumen_margin_mm
+                and result.axis_err_rad <= cfg.success.axis_tol_rad
+                and not result.violations)
+            if result.success:
+                result.outcome = "docked"
+            elif result.violations:
+                result.outcome = "violation"
+            elif result.lateral_mm is not None:
+                result.outcome = "missed"
+            elif result.outcome != "timeout":
+                result.outcome = "aborted"
+            if logger:
+                logger.end(clock.now() - t0, result.outcome, result.reason, result=result.to_json())
+        except RobotError as exc:
+            result.outcome = "robot_fault"
+            result.reason = str(exc)
+            result.violations.append(f"robot:{exc.code}")
+            with contextlib.suppress(Exception):
+                robot.stop()
+        finally:
+            if logger:
+                logger.close()
+            session.close()
+        return result
+
+    def close(self) -> None:
+        if self._learned is not None:
+            self._learned.close()
+        if self._render_camera is not None:
+            self._render_camera.close()
+
+
+def planner_limits(safety, kin: Kinematics, ttl_s: float) -> dict:
+    """Joint velocity / acceleration caps inside what the safety layer accepts: its speed caps,
+    its per-command step cap over the TTL (x 0.9) and its acceleration caps (x 0.8)."""
+    v = np.minimum(kin.v_max, safety.v_cap)
+    v = np.minimum(v, safety.step_cap / ttl_s) * 0.9
+    a = np.minimum(kin.a_max, safety.a_cap) * 0.8
+    return {"v_limit": v, "a_limit": a, "rest_dt_s": float(safety.config.accel_min_dt_s),
+            "tip_speed_max": 0.9 * float(safety.config.max_tip_speed_mm_s)}
+
+
+def _cycle_record(t, now, frame_index, est, planner, step, cmd, q, st, tip, T_bt, tip_tr) -> dict:
+    return {
+        "type": "cycle", "t": float(t), "frame": frame_index, "frame_time": None if est is None else est.timestamp,
+        "estimate": None if est is None else est.to_json(), "stage": planner.stage.value, "paused": planner.paused,
+        "command": cmd.to_json(), "q": [float(x) for x in q], "tip_base": [float(x) for x in tip],
+        "robot": {"enabled": st.enabled, "moving": st.moving, "fault": st.fault, "estop": st.estop,
+                  "fault_reason": st.fault_reason},
+        "plan": step.telemetry,
+        "truth": {"tep_base": [float(x) for x in T_bt[:3, 3]], "axis_base": [float(x) for x in T_bt[:3, 2]],
+                  "tip_trocar": [float(x) for x in tip_tr]},
+    }
+
+
+def load_sim_setup(config: DockConfig):
+    """Camera, trocar/eye geometry, robot config and nominal hand-eye from the config's files."""
+    from colibri_core.config import default_config_path
+    from colibri_core.schemas import load_robot_config, load_trocar_config
+    from colibri_core.transforms import load_transform_yaml
+
+    f = config.files
+    camera = CameraModel.from_yaml(f.camera or default_config_path("camera.yaml"))
+    geometry = load_trocar_config(f.trocar)
+    robot_cfg = load_robot_config(f.robot)
+    T_tool_cam = load_transform_yaml(f.hand_eye or default_config_path("hand_eye.yaml"))
+    return camera, geometry, robot_cfg, T_tool_cam
+
+
+def run_simulation(config: DockConfig, trials: int, seed: int, perception: str = "noisy", robot: str = "inproc",
+                   faults: str | None = None, models_dir: str | None = None, log_dir: str | Path | None = None,
+                   render_options: dict | None = None, progress=None, first_index: int = 0) -> list[TrialResult]:
+    """Run ``trials`` randomized trials (indices ``first_index ..``) and return their results.
+    ``progress(i, result)`` is called after each trial."""
+    from colibri_dock.sim.world import sample_trial
+
+    camera, geometry, robot_cfg, T_tool_cam = load_sim_setup(config)
+    kin = Kinematics(robot_cfg)
+    runner = TrialRunner(config, camera, geometry, robot_cfg, perception=perception, robot=robot,
+                         faults=DockFaults.parse(faults), models_dir=models_dir, log_dir=log_dir,
+                         render_options=render_options)
+    results = []
+    try:
+        for i in range(first_index, first_index + trials):
+            spec = sample_trial(config.sim, kin, camera, geometry, T_tool_cam, seed=seed, index=i)
+            res = runner.run(spec)
+            res.spec["lumen_radius_mm"] = 0.5 * geometry.trocar.lumen_diameter_mm
+            results.append(res)
+            if progress is not None:
+                progress(i, res)
+    finally:
+        runner.close()
+    return results

@@ -1,0 +1,311 @@
+"""The dataset run: the parent process owns ``labels.jsonl``; Blender runs in worker processes
+that are replaced every ``workers.restart_every`` frames; a crashed worker's frame is retried,
+then listed as failed; no other frame is lost. Labels are appended in frame order (a small
+reorder buffer), so two runs with the same seed and config write identical ``labels.jsonl``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from multiprocessing.connection import wait
+from pathlib import Path
+
+from colibri_core.dataset import DatasetWriter, FrameLabel
+from colibri_gen import __version__
+from colibri_gen.config import GenConfig, identity_config
+from colibri_gen.sampling import GenContext
+
+IDENTITY_KEYS = ("generator", "config", "seed", "camera", "backgrounds")
+
+
+class RenderError(RuntimeError):
+    """A run could not start (bad config, backgrounds, output folder)."""
+
+
+@dataclass
+class RunSummary:
+    requested: int
+    skipped: int
+    written: int = 0
+    failed: dict[int, str] = field(default_factory=dict)
+    crashes: list[str] = field(default_factory=list)
+    interrupted: bool = False
+    seconds: float = 0.0
+
+
+def parse_shard(spec: str | None) -> tuple[int, int] | None:
+    if spec is None:
+        return None
+    try:
+        i, n = (int(x) for x in spec.split("/"))
+    except ValueError:
+        raise RenderError(f"--shard: expected I/N (e.g. 0/4), got {spec!r}") from None
+    if not (n >= 1 and 0 <= i < n):
+        raise RenderError(f"--shard: expected 0 <= I < N, got {spec!r}")
+    return i, n
+
+
+def parse_frames(spec: str | None, count: int) -> list[int] | None:
+    """``"3,5-7"`` -> [3, 5, 6, 7] (ids must be < count)."""
+    if spec is None:
+        return None
+    ids: set[int] = set()
+    try:
+        for part in spec.split(","):
+            part = part.strip()
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-"))
+                ids.update(range(a, b + 1))
+            elif part:
+                ids.add(int(part))
+    except ValueError:
+        raise RenderError(f"--frames: expected ids like '3,5-7', got {spec!r}") from None
+    bad = [i for i in ids if not 0 <= i < count]
+    if bad:
+        raise RenderError(f"--frames: id {min(bad)} is outside 0..{count - 1} (--count {count})")
+    return sorted(ids)
+
+
+def select_frames(count: int, shard: tuple[int, int] | None, frames: list[int] | None) -> list[int]:
+    ids = frames if frames is not None else list(range(count))
+    if shard is not None:
+        ids = [i for i in ids if i % shard[1] == shard[0]]
+    return ids
+
+
+def dataset_meta(cfg: GenConfig, ctx: GenContext, backgrounds: dict) -> dict:
+    geo = ctx.geometry
+    return {
+        "generator": "colibri-gen",
+        "generator_version": __version__,
+        "config": identity_config(cfg),
+        "seed": cfg.seed,
+        "camera": ctx.camera.to_dict(),
+        "T_tool_cam": ctx.T_tool_cam.tolist(),
+        "trocar_model": {
+            "name": geo.trocar.name if cfg.models.trocar is None else cfg.models.trocar.path,
+            "geometry": geo.model_dump(mode="json"),
+            "frame": "origin at the TEP (centre of the entry opening), +Z out of the eye; symmetric about Z",
+            "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
+        },
+        "backgrounds": backgrounds,
+        "frame_count": cfg.count,
+        "units": {"length": "mm", "angle": "rad", "depth": "mm along the optical axis, 0 = no surface"},
+    }
+
+
+class _Slot:
+    def __init__(self, ctx, cfg_dict: dict, root: str, index: int) -> None:
+        from colibri_gen.worker import worker_main
+
+        parent, child = ctx.Pipe()
+        self.conn = parent
+        self.proc = ctx.Process(target=worker_main, args=(child, cfg_dict, root), daemon=True,
+                                name=f"colibri-gen-worker-{index}")
+        self.proc.start()
+        child.close()
+        self.frame: int | None = None
+        self.rendered = 0
+        self.ready = False
+        self.pid = self.proc.pid
+
+    def stop(self, timeout: float = 10.0) -> None:
+        try:
+            if self.proc.is_alive():
+                self.conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        self.proc.join(timeout)
+        if self.proc.is_alive():
+            self.proc.kill()
+            self.proc.join(2)
+        self.conn.close()
+
+    def kill(self) -> None:
+        if self.proc.is_alive():
+            self.proc.kill()
+        self.proc.join(2)
+        self.conn.close()
+
+
+def run_render(cfg: GenConfig, out: str | Path, frame_ids: list[int], resume: bool = False,
+               progress: bool = True, on_event=None) -> RunSummary:
+    """Render ``frame_ids`` of ``cfg`` into ``out``. Raises :class:`RenderError` /
+    ``DatasetError`` / ``ConfigError`` / ``BackgroundError`` before anything is written."""
+    from colibri_gen.backgrounds import BackgroundPool
+
+    pool = BackgroundPool(cfg.background.folder)
+    gctx = GenContext.from_config(cfg, n_photos=len(pool))
+    meta = dataset_meta(cfg, gctx, pool.describe())
+    old_ids: list[int] = []
+    if resume and (Path(out) / "dataset.json").is_file():
+        from colibri_core.dataset import load_meta
+
+        old_ids = list((load_meta(Path(out)).get("run") or {}).get("frame_ids") or [])
+    meta["run"] = {"frame_ids": sorted(set(old_ids) | set(frame_ids)), "workers": cfg.workers.count,
+                   "restart_every": cfg.workers.restart_every}
+    writer = DatasetWriter(out, meta, identity_keys=IDENTITY_KEYS, resume=resume)
+    done = writer.done_ids()
+    todo = [i for i in frame_ids if i not in done]
+    summary = RunSummary(requested=len(frame_ids), skipped=len(frame_ids) - len(todo))
+    t0 = time.perf_counter()
+    if todo:
+        if cfg.workers.count == 0:
+            _run_inline(cfg, writer, todo, summary, progress)
+        else:
+            _run_workers(cfg, writer, todo, summary, progress, on_event)
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def _progress(total: int, enabled: bool):
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    return Progress(TextColumn("[bold]rendering"), BarColumn(), MofNCompleteColumn(), TextColumn("elapsed"),
+                    TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), disable=not enabled,
+                    transient=False)
+
+
+def _run_inline(cfg, writer: DatasetWriter, todo, summary: RunSummary, progress: bool) -> None:
+    from colibri_gen.worker import FrameRenderer
+
+    fr = FrameRenderer(cfg, writer.root)
+    try:
+        with _progress(len(todo), progress) as bar:
+            task = bar.add_task("render", total=len(todo))
+            for fid in todo:
+                writer.write_frame(FrameLabel.from_dict(fr.render(fid)))
+                summary.written += 1
+                bar.advance(task)
+    except KeyboardInterrupt:
+        summary.interrupted = True
+    finally:
+        fr.close()
+
+
+def _run_workers(cfg: GenConfig, writer: DatasetWriter, todo: list[int], summary: RunSummary,
+                 progress: bool, on_event) -> None:
+    ctx = mp.get_context("spawn")
+    cfg_dict = cfg.model_dump(mode="json")
+    root = str(writer.root)
+    n_workers = min(cfg.workers.count, len(todo))
+    pending: deque[int] = deque(todo)
+    order = list(todo)
+    finished: dict[int, dict | None] = {}  # frame -> label dict (None = failed)
+    next_out = 0
+    retries: dict[int, int] = {}
+    slots: list[_Slot | None] = []
+    spawned = 0
+
+    def emit(kind: str, **kw) -> None:
+        if on_event is not None:
+            on_event(kind, **kw)
+
+    def spawn() -> _Slot:
+        nonlocal spawned
+        s = _Slot(ctx, cfg_dict, root, spawned)
+        spawned += 1
+        emit("spawn", pid=s.pid)
+        return s
+
+    def flush() -> None:
+        nonlocal next_out
+        while next_out < len(order) and order[next_out] in finished:
+            lab = finished.pop(order[next_out])
+            if lab is not None:
+                writer.write_frame(FrameLabel.from_dict(lab))
+                summary.written += 1
+            next_out += 1
+
+    def lost(slot: _Slot, why: str) -> None:
+        fid = slot.frame
+        slot.frame = None
+        if fid is None:
+            return
+        retries[fid] = retries.get(fid, 0) + 1
+        if retries[fid] > cfg.workers.max_retries:
+            summary.failed[fid] = why
+            finished[fid] = None
+        else:
+            pending.appendleft(fid)
+
+    def busy() -> bool:
+        return any(s is not None and s.frame is not None for s in slots)
+
+    try:
+        slots = [spawn() for _ in range(n_workers)]
+        with _progress(len(todo), progress) as bar:
+            task = bar.add_task("render", total=len(todo))
+            while pending or busy():
+                for i, s in enumerate(slots):
+                    if (s is None or s.frame is None) and pending:
+                        if s is None or s.rendered >= cfg.workers.restart_every or not s.proc.is_alive():
+                            if s is not None:
+                                s.stop()
+                            slots[i] = s = spawn()
+                        s.frame = pending.popleft()
+                        with contextlib.suppress(BrokenPipeError, OSError):  # a death is noticed below
+                            s.conn.send(s.frame)
+                if not busy():
+                    break
+                live = [s for s in slots if s is not None]
+                conns = {s.conn: s for s in live}
+                sentinels = {s.proc.sentinel: s for s in live}
+                for obj in wait(list(conns) + list(sentinels), timeout=5.0):
+                    s = conns.get(obj) or sentinels.get(obj)
+                    if s not in slots:
+                        continue  # replaced earlier in this round
+                    if obj in conns:
+                        try:
+                            msg = s.conn.recv()
+                        except (EOFError, OSError):
+                            continue  # the sentinel reports the death
+                        if msg[0] == "ready":
+                            s.ready = True
+                        elif msg[0] == "done":
+                            _, fid, lab, _secs = msg
+                            finished[fid] = lab
+                            s.frame = None
+                            s.rendered += 1
+                            bar.advance(task)
+                            flush()
+                        elif msg[0] == "error":
+                            summary.crashes.append(f"frame {msg[1]}: {msg[2]}")
+                            emit("error", frame=msg[1], message=msg[2])
+                            lost(s, msg[2])
+                            flush()
+                        elif msg[0] == "fatal":
+                            raise RenderError(f"worker could not start: {msg[1]}")
+                    elif not s.proc.is_alive():
+                        code = s.proc.exitcode
+                        why = f"worker pid {s.pid} died (exit code {code}) while rendering frame {s.frame}"
+                        if s.frame is not None:
+                            summary.crashes.append(why)
+                            emit("crash", pid=s.pid, frame=s.frame, exitcode=code)
+                        lost(s, why)
+                        flush()
+                        s.conn.close()
+                        slots[slots.index(s)] = None
+            flush()
+    except KeyboardInterrupt:
+        summary.interrupted = True
+        for s in slots:
+            if s is not None:
+                s.kill()
+        slots = []
+        flush()
+    finally:
+        for s in slots:
+            if s is not None:
+                s.stop()

@@ -1,0 +1,271 @@
+"""Dataset tools without Blender: contact-sheet preview, verification, BOP export, merge."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from colibri_core.dataset import (
+    Dataset,
+    DatasetError,
+    FrameLabel,
+    append_label,
+    atomic_write_json,
+    iter_label_lines,
+    load_meta,
+    read_exr,
+    read_labels,
+    read_png,
+    write_png,
+)
+
+# ----------------------------------------------------------------------------- preview
+
+
+def draw_label(img: np.ndarray, label: FrameLabel, camera, axis_len_mm: float = 3.0) -> np.ndarray:
+    """The TEP cross (green visible / red not) and the projected trocar axis (yellow)."""
+    import cv2
+
+    out = np.ascontiguousarray(img.copy())
+    shift = 4
+    scale = 1 << shift
+
+    def pt(p):
+        return int(round(p[0] * scale)), int(round(p[1] * scale))
+
+    if label.R_cam_trocar is not None and label.t_cam_trocar_mm is not None:
+        T = np.eye(4)
+        T[:3, :3] = np.asarray(label.R_cam_trocar)
+        T[:3, 3] = label.t_cam_trocar_mm
+        s = np.linspace(0.0, axis_len_mm, 12)
+        pts_trocar = np.stack([np.zeros_like(s), np.zeros_like(s), s], axis=1)
+        if np.all((T[:3, :3] @ pts_trocar.T).T[:, 2] + T[2, 3] > 1.0):
+            uv = camera.project_T(T, pts_trocar)
+            cv2.polylines(out, [np.array([pt(p) for p in uv], np.int32)], False, (255, 220, 0), 1, cv2.LINE_AA, shift)
+    if label.tep_px is not None:
+        c = (0, 255, 0) if label.tep_visible else (255, 40, 40)
+        u, v = label.tep_px
+        r = 6
+        cv2.line(out, pt((u - r, v)), pt((u + r, v)), c, 1, cv2.LINE_AA, shift)
+        cv2.line(out, pt((u, v - r)), pt((u, v + r)), c, 1, cv2.LINE_AA, shift)
+    return out
+
+
+def contact_sheet(root: str | Path, out: str | Path, count: int = 16, cols: int = 4, tile_width: int = 320) -> int:
+    """Write a PNG grid of the first ``count`` frames with their labels drawn; returns frames shown."""
+    import cv2
+
+    ds = Dataset(root)
+    labels = ds.labels[:count]
+    if not labels:
+        raise DatasetError(f"{root}: the dataset has no frame")
+    tiles = []
+    for lab in labels:
+        img = draw_label(ds.image(lab), lab, ds.camera)
+        h = int(round(img.shape[0] * tile_width / img.shape[1]))
+        tile = cv2.resize(img, (tile_width, h), interpolation=cv2.INTER_AREA)
+        txt = f"{lab.frame_id:06d} {'vis' if lab.tep_visible else 'NOT vis'}"
+        cv2.putText(tile, txt, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(tile)
+    rows = []
+    for i in range(0, len(tiles), cols):
+        row = tiles[i:i + cols]
+        row += [np.zeros_like(tiles[0])] * (cols - len(row))
+        rows.append(np.hstack(row))
+    write_png(Path(out), np.vstack(rows))
+    return len(tiles)
+
+
+# ----------------------------------------------------------------------------- verify
+
+
+def expected_frame_ids(meta: dict) -> list[int] | None:
+    run = meta.get("run") or {}
+    ids = run.get("frame_ids")
+    return None if ids is None else [int(i) for i in ids]
+
+
+def verify_dataset(root: str | Path, tol_px: float = 1e-3) -> dict[int | str, list[str]]:
+    """Problems per frame id (or ``'labels'``/``'dataset'``); empty when the dataset is sound."""
+    root = Path(root)
+    problems: dict[int | str, list[str]] = {}
+
+    def bad(key, msg):
+        problems.setdefault(key, []).append(msg)
+
+    meta = load_meta(root)
+    ds = Dataset(root)
+    cam = ds.camera
+    cfg = meta.get("config") or {}
+    outputs = cfg.get("outputs") or {}
+    sigma = float(outputs.get("heatmap_sigma_px", 1.0))
+    for lineno, obj, _ in iter_label_lines(root / "labels.jsonl"):
+        if obj is None:
+            bad("labels", f"labels.jsonl line {lineno}: not a JSON object")
+        else:
+            try:
+                FrameLabel.from_dict(obj, f"line {lineno}")
+            except DatasetError as exc:
+                bad("labels", str(exc))
+    seen: dict[int, int] = {}
+    for _, obj, _ in iter_label_lines(root / "labels.jsonl"):
+        if isinstance(obj, dict) and "frame_id" in obj:
+            with_id = int(obj["frame_id"]) if isinstance(obj["frame_id"], int | float) else -1
+            seen[with_id] = seen.get(with_id, 0) + 1
+    for fid, n in seen.items():
+        if n > 1:
+            bad(fid, f"label appears {n} times")
+    expected = expected_frame_ids(meta)
+    if expected is not None:
+        missing = sorted(set(expected) - set(seen))
+        for fid in missing:
+            bad(fid, "frame missing (no label)")
+    for lab in ds.labels:
+        fid = lab.frame_id
+        for kind, rel in lab.files.items():
+            p = root / rel
+            try:
+                arr = read_png(p, rgb=(kind == "image")) if p.suffix == ".png" else read_exr(p)
+            except DatasetError as exc:
+                bad(fid, f"{kind}: {exc}")
+                continue
+            if arr.shape[:2] != (cam.height, cam.width):
+                bad(fid, f"{kind}: size {arr.shape[1]}x{arr.shape[0]} != camera {cam.width}x{cam.height}")
+                continue
+            if kind == "heatmap":
+                _check_heatmap(arr, lab, sigma, lambda m, f=fid: bad(f, m))
+            if kind == "depth" and (not np.all(np.isfinite(arr)) or arr.min() < 0):
+                bad(fid, "depth: values must be finite and >= 0")
+        if "image" not in lab.files:
+            bad(fid, "no image file in the label")
+        if lab.R_cam_trocar is None or lab.t_cam_trocar_mm is None or lab.axis_cam is None or lab.tep_px is None:
+            bad(fid, "pose fields missing")
+            continue
+        R = np.asarray(lab.R_cam_trocar, float)
+        if not (np.allclose(R.T @ R, np.eye(3), atol=1e-6) and abs(np.linalg.det(R) - 1) < 1e-6):
+            bad(fid, "R_cam_trocar is not a rotation (orthonormal, det +1)")
+        if not np.allclose(np.asarray(lab.axis_cam), R[:, 2], atol=1e-6):
+            bad(fid, "axis_cam != R_cam_trocar[:, 2]")
+        t = np.asarray(lab.t_cam_trocar_mm, float)
+        if t[2] <= 0:
+            bad(fid, "t_cam_trocar_mm is behind the camera")
+            continue
+        uv = cam.project(t)[0]
+        err = float(np.hypot(*(uv - np.asarray(lab.tep_px))))
+        if not err <= tol_px:
+            bad(fid, f"tep_px is {err:.4f} px from the projection of t_cam_trocar_mm")
+        if lab.tep_visible and not cam.in_image(np.asarray(lab.tep_px))[0]:
+            bad(fid, "tep_visible but tep_px is outside the image")
+    return problems
+
+
+def _check_heatmap(hm: np.ndarray, lab: FrameLabel, sigma: float, bad) -> None:
+    if not lab.tep_visible or lab.tep_px is None:
+        if hm.max() > 0:
+            bad("heatmap: non-zero although the TEP is not visible")
+        return
+    v, u = np.unravel_index(int(np.argmax(hm)), hm.shape)
+    tu, tv = lab.tep_px
+    if abs(u - tu) > 0.5 + 1e-6 or abs(v - tv) > 0.5 + 1e-6:
+        bad(f"heatmap: peak at ({u}, {v}), not at the TEP ({tu:.2f}, {tv:.2f})")
+        return
+    expected = np.exp(-((u - tu) ** 2 + (v - tv) ** 2) / (2 * sigma * sigma))
+    if abs(float(hm[v, u]) - expected) > 1e-3:
+        bad(f"heatmap: peak value {hm[v, u]:.4f} != {expected:.4f} for the sub-pixel TEP")
+
+
+# ----------------------------------------------------------------------------- BOP export
+
+
+def export_bop(root: str | Path, out: str | Path, split: str = "train_pbr", depth_scale: float = 0.01) -> int:
+    """BOP layout: ``models_info.json`` and ``<split>/000000/{scene_camera,scene_gt,scene_gt_info}.json``
+    with ``rgb/``, ``depth/`` (uint16 PNG, ``depth_scale`` mm per unit) and ``mask_visib/``.
+
+    BOP has no lens distortion; the intrinsics are written as they are (the images keep theirs).
+    """
+    import cv2
+
+    ds = Dataset(root)
+    meta = ds.meta
+    out = Path(out)
+    scene = out / split / "000000"
+    if scene.exists() and any(scene.iterdir()):
+        raise DatasetError(f"{scene}: BOP scene folder is not empty; choose another OUT")
+    for sub in ("rgb", "depth", "mask_visib"):
+        (scene / sub).mkdir(parents=True, exist_ok=True)
+    geo = (meta.get("trocar_model") or {}).get("geometry", {}).get("trocar", {})
+    r = float(geo.get("collar_diameter_mm", 2.6)) / 2
+    h_top = 0.0
+    h_bot = -(float(geo.get("hub_height_mm", 1.1)) + float(geo.get("collar_height_mm", 0.25))
+              + float(geo.get("cannula_length_mm", 3.6)))
+    diameter = float(np.hypot(2 * r, h_top - h_bot))
+    atomic_write_json(out / "models_info.json", {"1": {
+        "diameter": diameter, "min_x": -r, "min_y": -r, "min_z": h_bot, "size_x": 2 * r, "size_y": 2 * r,
+        "size_z": h_top - h_bot, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}})
+    K = ds.camera.K
+    scene_camera, scene_gt, scene_gt_info = {}, {}, {}
+    for lab in ds.labels:
+        key = str(lab.frame_id)
+        stem = f"{lab.frame_id:06d}"
+        scene_camera[key] = {"cam_K": K.reshape(-1).tolist(), "depth_scale": depth_scale}
+        scene_gt[key] = [{"cam_R_m2c": np.asarray(lab.R_cam_trocar).reshape(-1).tolist(),
+                          "cam_t_m2c": list(lab.t_cam_trocar_mm), "obj_id": 1}]
+        shutil.copyfile(ds.path(lab, "image"), scene / "rgb" / f"{stem}.png")
+        info = {"bbox_obj": [-1, -1, -1, -1], "bbox_visib": [-1, -1, -1, -1], "px_count_all": 0,
+                "px_count_valid": 0, "px_count_visib": 0, "visib_fract": 0.0}
+        if "depth" in lab.files:
+            d = ds.depth(lab)
+            d16 = np.clip(np.rint(d / depth_scale), 0, 65535).astype(np.uint16)
+            cv2.imwrite(str(scene / "depth" / f"{stem}.png"), d16)
+            info["px_count_valid"] = int((d > 0).sum())
+        if "mask" in lab.files:
+            m = ds.mask(lab)
+            shutil.copyfile(ds.path(lab, "mask"), scene / "mask_visib" / f"{stem}_000000.png")
+            ys, xs = np.nonzero(m)
+            n = int(len(xs))
+            if n:
+                bb = [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+                # the generator renders no occlusion-free pass: 'all' is the visible extent
+                info.update(bbox_obj=bb, bbox_visib=bb, px_count_all=n, px_count_visib=n, visib_fract=1.0)
+        scene_gt_info[key] = [info]
+    atomic_write_json(scene / "scene_camera.json", scene_camera)
+    atomic_write_json(scene / "scene_gt.json", scene_gt)
+    atomic_write_json(scene / "scene_gt_info.json", scene_gt_info)
+    return len(ds.labels)
+
+
+# ----------------------------------------------------------------------------- merge
+
+
+def merge_datasets(out: str | Path, sources: list[str | Path]) -> int:
+    """Merge shard folders of ONE dataset (same identity) into ``out`` (copies files, labels in id order)."""
+    from colibri_gen.pipeline import IDENTITY_KEYS
+
+    metas = [load_meta(Path(s)) for s in sources]
+    for s, m in zip(sources[1:], metas[1:], strict=True):
+        for k in IDENTITY_KEYS:
+            if json.dumps(m.get(k), sort_keys=True) != json.dumps(metas[0].get(k), sort_keys=True):
+                raise DatasetError(f"{s}: is not a shard of the same dataset as {sources[0]} ('{k}' differs)")
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise DatasetError(f"{out}: merge target must be a new or empty folder")
+    out.mkdir(parents=True, exist_ok=True)
+    labels: dict[int, tuple[Path, FrameLabel]] = {}
+    for s in sources:
+        for lab in read_labels(Path(s)):
+            labels.setdefault(lab.frame_id, (Path(s), lab))
+    for fid in sorted(labels):
+        src, lab = labels[fid]
+        for rel in lab.files.values():
+            (out / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src / rel, out / rel)
+        append_label(out / "labels.jsonl", lab)
+    meta = dict(metas[0])
+    ids = sorted({i for m in metas for i in (expected_frame_ids(m) or [])})
+    meta["run"] = {**(meta.get("run") or {}), "frame_ids": ids or sorted(labels),
+                   "merged_from": [str(s) for s in sources]}
+    atomic_write_json(out / "dataset.json", meta)
+    return len(labels)

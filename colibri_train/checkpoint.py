@@ -1,0 +1,121 @@
+"""Checkpoints shared by every training task (TEP detector, axis regressor).
+
+A checkpoint is a ``torch.save`` of plain containers and tensors only, so that
+``torch.load(path, weights_only=True)`` reads it (no pickled classes)::
+
+    {"format": "colibridoc-checkpoint", "format_version": 1, "task": "tep",
+     "model": state_dict, "optimizer": state_dict | None, "step": int, "epoch": int,
+     "config": {...resolved task config, JSON-able...}, "metrics": {...}, "rng": {...} | None,
+     "extra": {...}}
+
+Writes are atomic (temp file, fsync, rename): a run killed while saving keeps the previous file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+CHECKPOINT_FORMAT = "colibridoc-checkpoint"
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable, or belongs to another task / model."""
+
+
+def plain(obj: Any) -> Any:
+    """Config / metrics as JSON-able plain containers (Paths -> str, tuples -> lists, NaN -> None)."""
+    if isinstance(obj, dict):
+        return {str(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [plain(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, bool) or obj is None or isinstance(obj, int | str):
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if hasattr(obj, "item") and callable(obj.item):  # numpy / torch scalars
+        return plain(obj.item())
+    return json.loads(json.dumps(obj, default=str))
+
+
+def save_checkpoint(path: str | Path, *, task_name: str, model, optimizer=None, step: int, epoch: int,
+                    config: dict, metrics: dict, rng: dict | None = None, extra: dict | None = None) -> None:
+    """Atomically write a checkpoint (see module docstring). ``model`` may be a DDP wrapper."""
+    import torch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    net = model.module if hasattr(model, "module") else model
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "format_version": CHECKPOINT_VERSION,
+        "task": str(task_name),
+        "model": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+        "optimizer": None if optimizer is None else optimizer.state_dict(),
+        "step": int(step),
+        "epoch": int(epoch),
+        "config": plain(config),
+        "metrics": plain(metrics),
+        "rng": rng,
+        "extra": plain(extra or {}),
+    }
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        torch.save(state, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path, expected_task: str | None = None, map_location: str = "cpu") -> dict:
+    """Load a checkpoint with ``weights_only=True``; one-line :class:`CheckpointError` on a
+    missing/corrupt file, a file that is not a ColibriDoc checkpoint, or one of another task."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file not found")
+    try:
+        ckpt = torch.load(str(path), map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many types on truncated / foreign files
+        first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: not a readable checkpoint ({first})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a ColibriDoc checkpoint (no '{CHECKPOINT_FORMAT}' header)")
+    if int(ckpt.get("format_version", -1)) > CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format_version {ckpt.get('format_version')} is newer "
+                              f"than this reader ({CHECKPOINT_VERSION})")
+    if expected_task is not None and ckpt.get("task") != expected_task:
+        raise CheckpointError(f"{path}: is a '{ckpt.get('task')}' checkpoint, expected a '{expected_task}' one")
+    for key in ("model", "step", "config"):
+        if key not in ckpt:
+            raise CheckpointError(f"{path}: checkpoint lacks '{key}'")
+    return ckpt
+
+
+def load_model_weights(model, state_dict: dict, source: str | Path) -> None:
+    """``model.load_state_dict(strict=True)`` with a one-line :class:`CheckpointError` naming the
+    first missing / unexpected / mis-shaped tensor (a checkpoint of another model)."""
+    net = model.module if hasattr(model, "module") else model
+    own = net.state_dict()
+    missing = [k for k in own if k not in state_dict]
+    unexpected = [k for k in state_dict if k not in own]
+    shaped = [k for k in own if k in state_dict and tuple(own[k].shape) != tuple(state_dict[k].shape)]
+    if missing or unexpected or shaped:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing tensors (e.g. '{missing[0]}')")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected tensors (e.g. '{unexpected[0]}')")
+        if shaped:
+            k = shaped[0]
+            parts.append(f"{len(shaped)} tensors of another shape (e.g. '{k}': checkpoint "
+                         f"{tuple(state_dict[k].shape)}, model {tuple(own[k].shape)})")
+        raise CheckpointError(f"{source}: checkpoint is of another model: " + "; ".join(parts))
+    net.load_state_dict(state_dict, strict=True)

@@ -1,0 +1,88 @@
+"""The axis regressor of the paper's second stage: ResNet34 features -> FC head -> 6D rotation.
+
+The six outputs are the paper's permuted representation ``[R_Z | R_Y]``; the rotation is
+:func:`colibri_core.rotations.matrix_from_rot6d` (the one shared Gram-Schmidt).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from colibri_core.rotations import matrix_from_rot6d
+from colibri_train.crops import IMAGENET_MEAN, IMAGENET_STD
+
+
+class BackboneWeightsError(ValueError):
+    """A ``--backbone-weights`` file is missing or does not fit a ResNet34."""
+
+
+class AxisNet(nn.Module):
+    """ResNet34 (``weights=None``) + ``Linear(512, hidden) - ReLU - Dropout - Linear(hidden, 6)``.
+
+    ``forward`` takes (B, 3, N, N) RGB crops in [0, 1] (ImageNet mean / std are applied inside)
+    and returns the raw (B, 6) vector; use
+    :meth:`rotation` for matrices. The last layer starts at ``[0, 0, -1, 0, 1, 0]`` (the axis
+    towards the camera, the typical view of a trocar), which speeds up the first steps.
+    """
+
+    def __init__(self, hidden: int = 256, dropout: float = 0.0) -> None:
+        super().__init__()
+        from torchvision.models import resnet34
+
+        backbone = resnet34(weights=None)
+        backbone.fc = nn.Identity()
+        self.backbone = backbone
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.head = nn.Sequential(nn.Linear(512, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                  nn.Linear(hidden, 6))
+        last = self.head[-1]
+        nn.init.normal_(last.weight, std=1e-3)
+        with torch.no_grad():
+            last.bias.copy_(torch.tensor([0.0, 0.0, -1.0, 0.0, 1.0, 0.0]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.backbone((x - self.mean) / self.std))
+
+    @staticmethod
+    def rotation(raw6: torch.Tensor) -> torch.Tensor:
+        """(B, 6) -> (B, 3, 3) through the shared Gram-Schmidt."""
+        return matrix_from_rot6d(raw6)
+
+
+def load_backbone_weights(model: AxisNet, path: str | Path) -> None:
+    """Load a local torchvision ResNet34 state dict into the backbone (its ``fc.*`` is ignored;
+    a ``backbone.`` prefix, e.g. from an AxisNet checkpoint, is accepted)."""
+    path = Path(path)
+    if not path.is_file():
+        raise BackboneWeightsError(f"{path}: backbone weights file not found")
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # pickle / zip errors of all kinds
+        raise BackboneWeightsError(f"{path}: not a torch state dict ({type(exc).__name__})") from None
+    if isinstance(sd, dict) and "state_dict" in sd and isinstance(sd["state_dict"], dict):
+        sd = sd["state_dict"]
+    if isinstance(sd, dict) and "model" in sd and isinstance(sd["model"], dict):
+        sd = sd["model"]
+    if not isinstance(sd, dict):
+        raise BackboneWeightsError(f"{path}: not a state dict")
+    sd = {(k[len("backbone."):] if k.startswith("backbone.") else k): v for k, v in sd.items()}
+    sd = {k: v for k, v in sd.items() if not k.startswith("fc.")}
+    own = model.backbone.state_dict()
+    missing = [k for k in own if k not in sd]
+    bad = [k for k in own if k in sd and tuple(sd[k].shape) != tuple(own[k].shape)]
+    if missing or bad:
+        what = f"missing {missing[:3]}" if missing else f"shape mismatch at {bad[:3]}"
+        raise BackboneWeightsError(f"{path}: not a ResNet34 state dict ({what})")
+    model.backbone.load_state_dict({k: sd[k] for k in own}, strict=True)
+
+
+def build_pose_model(hidden: int = 256, dropout: float = 0.0, backbone_weights: str | Path | None = None) -> AxisNet:
+    """A fresh AxisNet, optionally with a local backbone state dict."""
+    model = AxisNet(hidden=hidden, dropout=dropout)
+    if backbone_weights:
+        load_backbone_weights(model, backbone_weights)
+    return model

@@ -1,0 +1,206 @@
+"""Inference API of the axis regressor for the docking runtime.
+
+``AxisRegressor.from_export(dir, backend="onnx")`` needs numpy, OpenCV and onnxruntime only
+(torch is imported by the torch backend and :meth:`AxisRegressor.from_checkpoint` alone).
+
+Per call: crop around the given TEP (the detector's at run time), resample to the network
+input, run the network on the crop **and its horizontal mirror** (one batch of two), rotate the
+first output back from the allocentric frame when the model was trained so. The mirrored pass
+only scores the estimate (its axis, un-mirrored by ``x -> -x`` in the network's output frame, is
+not averaged in: a model that has not seen mirrored crops would be pulled off by it).
+
+Confidence: ``exp(-d / 10 deg)`` where ``d`` is the angle between the two axes (the crop's and the
+mirrored crop's). A well-seen trocar gives the same axis both ways (confidence near 1); a crop
+without a trocar, a wrong TEP or an ambiguous view gives disagreeing axes (0.37 at 10 deg of
+disagreement, 0.22 at 15 deg). On the synthetic validation set the disagreement grows with the
+error (see docs/training_pose.md); it is a relative score, not a calibrated probability. With
+``flip_check=False`` one pass is run and ``confidence`` is 1.0 (not measured).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from colibri_core.camera import CameraModel
+from colibri_core.rotations import angle_between_axes, matrix_from_rot6d, rotation_from_axis
+from colibri_train.crops import crop_to_input, extract_crop, view_rotation
+
+CONFIDENCE_SCALE_RAD = np.deg2rad(10.0)
+POSE_JSON = "pose.json"
+
+
+class PoseModelError(ValueError):
+    """An export folder / checkpoint that cannot be loaded as an axis regressor."""
+
+
+@dataclass
+class AxisResult:
+    """``axis_cam``: unit trocar +Z in the camera frame. ``R_cam_trocar``: the canonical (roll-free,
+    :func:`colibri_core.rotations.rotation_from_axis`) rotation with that axis; the roll is not
+    observable. ``confidence`` in (0, 1], see the module docstring. ``flip_disagreement_rad``:
+    the angle behind the confidence (None without the flip check)."""
+
+    axis_cam: np.ndarray
+    R_cam_trocar: np.ndarray
+    confidence: float
+    flip_disagreement_rad: float | None = None
+    crop_size_px: float = 0.0
+    extras: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PoseSpec:
+    """What preprocessing and post-processing need (the export JSON's content)."""
+
+    input_size: int
+    crop_size_px: float
+    reference_width: int | None
+    allocentric: bool
+
+    def crop_size_for(self, image_width: int) -> float:
+        return self.crop_size_px * (image_width / self.reference_width if self.reference_width else 1.0)
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> PoseSpec:
+        crop = cfg.get("crop") or {}
+        return cls(int(crop.get("input_size", 128)), float(crop.get("size_px", 256.0)), crop.get("reference_width"),
+                   cfg.get("target", "plain") == "allocentric")
+
+    @classmethod
+    def from_json(cls, section: dict) -> PoseSpec:
+        crop = section["crop"]
+        return cls(int(crop["input_size"]), float(crop["size_px"]), crop.get("reference_width"),
+                   bool(section["allocentric"]))
+
+
+class AxisRegressor:
+    """``regressor(rgb, tep_px, camera) -> AxisResult``. Build with :meth:`from_checkpoint` or
+    :meth:`from_export`; ``infer`` maps a float32 (B, 3, N, N) batch in [0, 1] to (B, 6)."""
+
+    def __init__(self, infer: Callable[[np.ndarray], np.ndarray], spec: PoseSpec, flip_check: bool = True,
+                 backend: str = "") -> None:
+        self.infer = infer
+        self.spec = spec
+        self.flip_check = bool(flip_check)
+        self.backend = backend
+
+    # -- construction
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", flip_check: bool = True) -> AxisRegressor:
+        """From a ``colibri-train pose`` checkpoint (``best.pt`` / ``last.pt``); uses torch."""
+        import torch
+
+        from colibri_train.checkpoint import load_checkpoint, load_model_weights
+        from colibri_train.pose_model import AxisNet
+
+        ckpt = load_checkpoint(path, expected_task="pose")
+        cfg = ckpt["config"]
+        m = cfg.get("model") or {}
+        model = AxisNet(hidden=int(m.get("hidden", 256)), dropout=float(m.get("dropout", 0.0)))
+        load_model_weights(model, ckpt["model"], path)
+        model.eval().to(device)
+
+        def infer(x: np.ndarray) -> np.ndarray:
+            with torch.inference_mode():
+                return model(torch.from_numpy(x).to(device)).float().cpu().numpy()
+
+        reg = cls(infer, PoseSpec.from_config(cfg), flip_check, backend=f"torch:{device}")
+        reg.model = model
+        return reg
+
+    @classmethod
+    def from_export(cls, export_dir: str | Path, backend: str = "onnx", flip_check: bool = True,
+                    threads: int | None = None) -> AxisRegressor:
+        """From an export folder: ``models.json``'s ``pose`` section (the combined export) or
+        ``pose.json`` (:func:`colibri_train.pose_export.export_pose`), with ``pose.onnx``.
+        ``backend``: ``onnx`` (onnxruntime, no torch) or ``torch`` (the checkpoint the export
+        came from, re-loaded with torch)."""
+        d = Path(export_dir)
+        section = read_pose_section(d)
+        spec = PoseSpec.from_json(section)
+        if backend == "torch":
+            ckpt = section.get("checkpoint")
+            if not ckpt or not Path(ckpt).is_file():
+                raise PoseModelError(f"{d}: the torch backend needs the checkpoint the export names "
+                                     f"({ckpt!r}), which is not there; use backend='onnx'")
+            reg = cls.from_checkpoint(ckpt, flip_check=flip_check)
+            reg.spec = spec
+            return reg
+        if backend != "onnx":
+            raise PoseModelError(f"backend '{backend}': expected 'onnx' or 'torch'")
+        onnx_path = d / section.get("file", "pose.onnx")
+        if not onnx_path.is_file():
+            raise PoseModelError(f"{onnx_path}: ONNX model not found")
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = int(threads)
+        try:
+            sess = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise PoseModelError(f"{onnx_path}: not a loadable ONNX model ({str(exc).splitlines()[0][:120]})") from None
+        in_name = sess.get_inputs()[0].name
+        out_name = sess.get_outputs()[0].name
+
+        def infer(x: np.ndarray) -> np.ndarray:
+            return sess.run([out_name], {in_name: np.ascontiguousarray(x, dtype=np.float32)})[0]
+
+        return cls(infer, spec, flip_check, backend="onnx")
+
+    # -- inference
+    def prepare(self, rgb: np.ndarray, tep_px: np.ndarray, camera: CameraModel) -> tuple[np.ndarray, float]:
+        """The network input (1 or 2, 3, N, N) for a frame and a TEP, and the crop size used."""
+        rgb = np.asarray(rgb)
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"expected an RGB frame (H, W, 3), got shape {rgb.shape}")
+        if (rgb.shape[1], rgb.shape[0]) != (camera.width, camera.height):
+            raise ValueError(f"frame is {rgb.shape[1]}x{rgb.shape[0]} but the camera is {camera.width}x{camera.height}")
+        size = self.spec.crop_size_for(camera.width)
+        crop = extract_crop(rgb, np.asarray(tep_px, float).reshape(2), size, self.spec.input_size)
+        x = crop_to_input(crop)[None]
+        if self.flip_check:
+            x = np.concatenate([x, x[..., ::-1]], axis=0)
+        return np.ascontiguousarray(x), size
+
+    def postprocess(self, raw: np.ndarray, tep_px: np.ndarray, camera: CameraModel, crop_size: float) -> AxisResult:
+        raw = np.asarray(raw, dtype=np.float64).reshape(-1, 6)
+        a = matrix_from_rot6d(raw[0])[:, 2]
+        disagreement = None
+        if self.flip_check and len(raw) > 1:
+            b = matrix_from_rot6d(raw[1])[:, 2] * np.array([-1.0, 1.0, 1.0])
+            disagreement = float(angle_between_axes(a, b))
+        if self.spec.allocentric:
+            a = view_rotation(camera, np.asarray(tep_px, float).reshape(2)) @ a
+        a = a / np.linalg.norm(a)
+        conf = 1.0 if disagreement is None else float(np.exp(-disagreement / CONFIDENCE_SCALE_RAD))
+        return AxisResult(axis_cam=a, R_cam_trocar=rotation_from_axis(a), confidence=conf,
+                          flip_disagreement_rad=disagreement, crop_size_px=crop_size)
+
+    def __call__(self, rgb: np.ndarray, tep_px: np.ndarray, camera: CameraModel) -> AxisResult:
+        x, size = self.prepare(rgb, tep_px, camera)
+        return self.postprocess(self.infer(x), tep_px, camera, size)
+
+
+def read_pose_section(export_dir: str | Path) -> dict:
+    """The ``pose`` section of ``models.json`` or, failing that, ``pose.json``."""
+    d = Path(export_dir)
+    if not d.is_dir():
+        raise PoseModelError(f"{d}: export folder not found")
+    for name, key in (("models.json", "pose"), (POSE_JSON, None)):
+        p = d / name
+        if not p.is_file():
+            continue
+        try:
+            obj = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise PoseModelError(f"{p}: not valid JSON ({exc})") from None
+        section = obj.get(key) if key else obj
+        if isinstance(section, dict) and "crop" in section and "allocentric" in section:
+            return section
+    raise PoseModelError(f"{d}: no pose model described (models.json without a 'pose' section and no {POSE_JSON})")

@@ -1,0 +1,224 @@
+"""TEP detector for the docking runtime: RGB frame -> TEP pixel, confidence, heatmap.
+
+Usable without the training code: with the ONNX backend (``from_export``) it imports neither
+torch nor the training modules, only numpy, OpenCV, onnxruntime and :mod:`colibri_train.decode`.
+
+Pre-processing (identical for both backends, and what ``models.json`` describes): uint8 RGB ->
+float32 in [0, 1], NCHW, padded at the bottom / right by edge replication to a multiple of 32;
+the network normalises (ImageNet mean / std) and applies the sigmoid itself; the heatmap is
+cropped back to the frame.
+
+Coarse-to-fine: the frame shrunk by ``coarse_scale`` (area interpolation) gives a coarse TEP
+(the network is trained with samples at that scale); a ``crop_size`` window of the full-resolution
+frame around it gives the final TEP. The returned heatmap is then the full-resolution one inside
+the window and zero elsewhere.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from colibri_train.decode import DecoderSettings, decode
+
+STRIDE = 32
+EXPORT_JSON = "models.json"
+
+
+class DetectorError(ValueError):
+    """Bad input to the detector (wrong image size / type) or a bad model file (one line)."""
+
+
+@dataclass
+class TepResult:
+    """``tep_px`` [u, v] (pixel centres at integers) or None when not found."""
+
+    tep_px: np.ndarray | None
+    confidence: float
+    heatmap: np.ndarray | None
+    found: bool
+    coarse_tep_px: np.ndarray | None = None
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+def preprocess(rgb: np.ndarray, stride: int = STRIDE) -> np.ndarray:
+    """uint8 (H, W, 3) -> float32 (1, 3, H', W') in [0, 1], edge-padded to multiples of ``stride``."""
+    x = np.asarray(rgb, dtype=np.float32) * (1.0 / 255.0)
+    h, w = x.shape[:2]
+    pb, pr = (-h) % stride, (-w) % stride
+    if pb or pr:
+        x = np.pad(x, ((0, pb), (0, pr), (0, 0)), mode="edge")
+    return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+
+
+class _OnnxBackend:
+    name = "onnx"
+
+    def __init__(self, path: Path, providers: list[str] | None = None, threads: int | None = None) -> None:
+        import onnxruntime as ort
+
+        if not path.is_file():
+            raise DetectorError(f"{path}: ONNX model file not found")
+        opts = ort.SessionOptions()
+        if threads:
+            opts.intra_op_num_threads = int(threads)
+        try:
+            self.session = ort.InferenceSession(str(path), sess_options=opts,
+                                                providers=providers or ["CPUExecutionProvider"])
+        except Exception as exc:
+            raise DetectorError(f"{path}: not a loadable ONNX model ({str(exc).splitlines()[0][:120]})") from None
+        self.input_name = self.session.get_inputs()[0].name
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return self.session.run(None, {self.input_name: x})[0]
+
+
+class _TorchBackend:
+    name = "torch"
+
+    def __init__(self, model, device: str = "cpu") -> None:
+        import torch
+
+        self.torch = torch
+        self.device = device
+        self.model = model.to(device).eval()
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        torch = self.torch
+        with torch.inference_mode():
+            t = torch.from_numpy(x).to(self.device)
+            return torch.sigmoid(self.model.forward_padded(t)).float().cpu().numpy()
+
+
+class TepDetector:
+    """``detector(rgb) -> TepResult``; build with :meth:`from_checkpoint` or :meth:`from_export`."""
+
+    def __init__(self, backend, decoder: DecoderSettings | None = None, expected_size: tuple[int, int] | None = None,
+                 coarse_to_fine: bool = False, coarse_scale: float = 0.25, crop_size: tuple[int, int] = (256, 256),
+                 return_heatmap: bool = True) -> None:
+        if not 0 < coarse_scale <= 1:
+            raise DetectorError(f"coarse_scale must be in (0, 1], got {coarse_scale}")
+        self.backend = backend
+        self.decoder = decoder or DecoderSettings()
+        self.expected_size = None if expected_size is None else (int(expected_size[0]), int(expected_size[1]))
+        self.coarse_to_fine = bool(coarse_to_fine)
+        self.coarse_scale = float(coarse_scale)
+        self.crop_size = (int(crop_size[0]), int(crop_size[1]))
+        self.return_heatmap = return_heatmap
+
+    # -- construction
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", decoder: str | None = "subpixel",
+                        coarse_to_fine: bool = False, decoder_settings: DecoderSettings | None = None,
+                        **kwargs) -> TepDetector:
+        """From a training checkpoint (needs torch and the training code)."""
+        from colibri_train.checkpoint import load_checkpoint, load_model_weights
+        from colibri_train.tep_model import build_tep_model
+
+        ckpt = load_checkpoint(path, expected_task="tep")
+        cfg = ckpt["config"]
+        try:
+            model = build_tep_model(cfg)
+        except ValueError as exc:
+            raise DetectorError(f"{path}: {exc}") from None
+        load_model_weights(model, ckpt["model"], path)
+        settings = decoder_settings or DecoderSettings.from_dict(cfg.get("decoder"))
+        if decoder is not None:
+            settings = DecoderSettings.from_dict({**settings.to_dict(), "decoder": decoder})
+        size = cfg.get("image_size")
+        kwargs.setdefault("coarse_scale", _coarse_scale_from_cfg(cfg))
+        return cls(_TorchBackend(model, device), settings, tuple(size) if size else None, coarse_to_fine, **kwargs)
+
+    @classmethod
+    def from_export(cls, export_dir: str | Path, backend: str = "onnx", decoder: str | None = None,
+                    coarse_to_fine: bool | None = None, device: str = "cpu", providers: list[str] | None = None,
+                    threads: int | None = None, **kwargs) -> TepDetector:
+        """From ``colibri-train export`` output (``models.json`` + ``tep.onnx``). ``backend="torch"``
+        loads the source checkpoint named in the JSON instead (for comparison)."""
+        export_dir = Path(export_dir)
+        meta_path = export_dir / EXPORT_JSON
+        if not meta_path.is_file():
+            raise DetectorError(f"{meta_path}: export description not found (run colibri-train export)")
+        try:
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+            sec = meta["tep"]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            raise DetectorError(f"{meta_path}: no valid 'tep' section") from None
+        settings = DecoderSettings.from_dict(sec.get("decoder"))
+        if decoder is not None:
+            settings = DecoderSettings.from_dict({**settings.to_dict(), "decoder": decoder})
+        policy = sec.get("input_size_policy", {})
+        size = policy.get("expected_image_size")
+        c2f = sec.get("coarse_to_fine", {})
+        kwargs.setdefault("coarse_scale", float(c2f.get("coarse_scale", 0.25)))
+        kwargs.setdefault("crop_size", tuple(c2f.get("crop_size", (256, 256))))
+        use_c2f = bool(c2f.get("enabled", False)) if coarse_to_fine is None else coarse_to_fine
+        if backend == "onnx":
+            be = _OnnxBackend(export_dir / sec.get("file", "tep.onnx"), providers, threads)
+        elif backend == "torch":
+            det = cls.from_checkpoint(sec["source_checkpoint"], device=device, decoder=None,
+                                      decoder_settings=settings, coarse_to_fine=use_c2f, **kwargs)
+            return det
+        else:
+            raise DetectorError(f"backend '{backend}': expected 'onnx' or 'torch'")
+        return cls(be, settings, tuple(size) if size else None, use_c2f, **kwargs)
+
+    # -- inference
+    def _check(self, rgb: np.ndarray) -> np.ndarray:
+        img = np.asarray(rgb)
+        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+            raise DetectorError(f"expected an RGB uint8 image (H, W, 3), got {img.dtype} {img.shape}")
+        if self.expected_size is not None and (img.shape[1], img.shape[0]) != self.expected_size:
+            raise DetectorError(f"image is {img.shape[1]}x{img.shape[0]}, the detector was trained for "
+                                f"{self.expected_size[0]}x{self.expected_size[1]} frames (the camera size)")
+        return img
+
+    def heatmap(self, rgb: np.ndarray) -> np.ndarray:
+        """Full-resolution probability map (H, W) of one frame (no size check)."""
+        h, w = rgb.shape[:2]
+        return self.backend(preprocess(rgb))[0, 0, :h, :w]
+
+    def __call__(self, rgb: np.ndarray) -> TepResult:
+        import time
+
+        img = self._check(rgb)
+        h, w = img.shape[:2]
+        t0 = time.perf_counter()
+        if not self.coarse_to_fine:
+            hm = self.heatmap(img)
+            tep, conf = decode(hm, self.decoder)
+            return TepResult(tep, conf, hm if self.return_heatmap else None, tep is not None,
+                             timings_s={"total": time.perf_counter() - t0})
+        import cv2
+
+        ws, hs = max(1, round(w * self.coarse_scale)), max(1, round(h * self.coarse_scale))
+        small = cv2.resize(img, (ws, hs), interpolation=cv2.INTER_AREA)
+        hm_c = self.heatmap(small)
+        tep_c, conf_c = decode(hm_c, DecoderSettings.from_dict({**self.decoder.to_dict(), "decoder": "subpixel"}))
+        t1 = time.perf_counter()
+        if tep_c is None:
+            full = np.zeros((h, w), np.float32) if self.return_heatmap else None
+            return TepResult(None, conf_c, full, False, None, {"coarse": t1 - t0, "total": t1 - t0})
+        tep_c = (tep_c + 0.5) * np.array([w / ws, h / hs]) - 0.5
+        cw, ch = min(self.crop_size[0], w), min(self.crop_size[1], h)
+        x0 = int(np.clip(round(tep_c[0] - cw / 2), 0, w - cw))
+        y0 = int(np.clip(round(tep_c[1] - ch / 2), 0, h - ch))
+        hm_f = self.heatmap(img[y0:y0 + ch, x0:x0 + cw])
+        tep, conf = decode(hm_f, self.decoder)
+        if tep is not None:
+            tep = tep + np.array([x0, y0], dtype=np.float64)
+        full = None
+        if self.return_heatmap:
+            full = np.zeros((h, w), np.float32)
+            full[y0:y0 + ch, x0:x0 + cw] = hm_f
+        t2 = time.perf_counter()
+        return TepResult(tep, conf, full, tep is not None, tep_c, {"coarse": t1 - t0, "fine": t2 - t1,
+                                                                   "total": t2 - t0})
+
+
+def _coarse_scale_from_cfg(cfg: dict) -> float:
+    aug = cfg.get("augment") or {}
+    return float(aug.get("coarse_scale", 0.25))

@@ -1,0 +1,99 @@
+# ColibriDoc docking runtime (colibri-dock run | sim). Units: mm, s, rad (degrees only in
+# CLI flags / reports). Every key is optional; omitted keys take the defaults shown here.
+# Schema: colibri_dock/config.py (DockConfig); unknown keys are errors.
+
+files:                    # null = the bundled defaults in configs/
+  camera: null            # OpenCV FileStorage intrinsics (configs/camera.yaml)
+  hand_eye: null          # T_tool_cam (configs/hand_eye.yaml); `run --hand-eye` overrides
+  robot: null             # configs/robot.yaml
+  trocar: null            # configs/trocar_23g.yaml
+
+control:
+  rate_hz: 30.0           # control cycle = camera frame rate
+  velocity_ttl_s: 0.07    # TTL of every velocity command (> one cycle; the safety step cap / TTL caps speed)
+  tracking_gain: 8.0
+  brake_fraction: 0.8
+
+perception:
+  kind: noisy             # oracle | noisy | learned (run uses learned with --models, else this)
+  stale_after_s: 0.2      # an estimate older than this does not count as "seeing the trocar"
+  noisy:                  # oracle + error model; set from `colibri-train eval` numbers
+    tep_sigma_px: 1.0     # per-axis TEP noise
+    outlier_prob: 0.02    # fraction of TEP outliers ...
+    outlier_sigma_px: 60.0  # ... and their spread
+    axis_sigma_rad: 0.0349  # 2 deg per tangent component
+    axis_outlier_prob: 0.02
+    axis_outlier_rad: 0.436   # 25 deg
+    hub_sigma_px: 1.0     # noise of the hub ellipse's major axis (monocular depth)
+    latency_s: 0.05       # capture -> estimate available
+    latency_jitter_s: 0.01
+    dropout_prob: 0.03    # single-frame misses
+    occlusion_rate_hz: 0.05   # starts of longer occlusions (instrument, blood, ...)
+    occlusion_duration_s: [0.2, 1.0]
+  learned:
+    models_dir: null      # output of `colibri-train export` (run --models overrides)
+    backend: auto         # auto | onnx | torch
+    filter_frames: 7      # the paper's 7-frame TEP filter and axis average
+    axis_average: robust  # markley (the paper) | robust (outlier-rejecting axis mean)
+    min_confidence: 0.3
+    measure_hub: true     # fit the hub ellipse in the image (monocular depth)
+
+depth:
+  mode: fused             # ray (the paper: triangulated from the rays of the moving camera) | hub | fused
+  window_s: 3.0           # forget older rays (follows a slowly moving trocar)
+  hub_rel_sigma: 0.02     # assumed relative std of one hub depth
+  ray_sigma_px: 1.5       # assumed lateral std of one TEP ray
+  min_baseline_rad: 0.0349
+  max_along_std_mm: 0.08  # ray mode: depth std needed before the approach (else a sideways probe)
+
+planner:
+  acquire_frames: 5       # good frames before moving
+  min_confidence: 0.3
+  axis_window: 30         # axis estimates averaged in the base frame
+  axis_tol_rad: 0.0524    # 3 deg: align-axis done (the approach keeps refining)
+  xy_tol_mm: 0.3          # align-XY done: tip within this of the camera->TEP ray
+  approach_tol_mm: 0.05   # approach done: remaining distance to the TEP ...
+  approach_lateral_tol_mm: 0.05   # ... tip off the ray ...
+  approach_axis_tol_rad: 0.0262   # ... and axis error (1.5 deg)
+  settle_cycles: 2        # a convergence test must hold this many cycles
+  gain_zero: 10.0         # ViSP adaptive gain lambda(0) [1/s]
+  gain_inf: 6.0           # lambda(inf) [1/s]
+  gain_slope: 60.0        # lambda'(0) [1/(s mm)]
+  v_max_mm_s: 4.5         # tip speed cap (<= 0.9 x safety.max_tip_speed_mm_s)
+  w_max_rad_s: 0.35       # tilt speed cap
+  use_depth_speed: true   # true: full speed while far (depth known), false: v_blind_mm_s (the paper's steady approach)
+  v_blind_mm_s: 1.0
+  near_mm: 0.3            # within near_mm (+ depth margin) of the TEP: at most v_near_mm_s
+  v_near_mm_s: 2.0
+  depth_margin_sigma: 2.0
+  insertion_depth_mm: 2.0 # pure tool-Z move past the TEP
+  v_insert_mm_s: 2.0
+  resume_frames: 4        # good frames to resume after the trocar was lost
+  abort_lost_s: 3.0       # lost longer -> abort (commanded stop)
+  combine_alignment: false  # true: align axis and XY in one stage
+  probe_mm: 2.0           # ray mode: sideways probe for parallax
+  gain_rot: 5.0           # 1/s on the axis angle
+  gain_lateral: 6.0       # 1/s on the tip-to-ray offset during the approach
+  timeouts: {acquire_s: 5.0, align_axis_s: 8.0, align_xy_s: 8.0, approach_s: 30.0, insert_s: 10.0}
+
+success:                  # simulation: tip crosses the entry plane within the lumen radius ...
+  axis_tol_rad: 0.0873    # ... with the tool axis within 5 deg of the trocar axis
+  lumen_margin_mm: 0.0
+
+sim:                      # randomized trials
+  start_distance_mm: [5.0, 15.0]      # tip to TEP at the start
+  start_axis_error_rad: 0.349         # up to 20 deg between the tool axis and the docked one
+  start_lateral_max_mm: 4.0           # tip offset from the trocar axis at the start
+  trocar_tilt_rad: 0.262              # trocar axis vs the robot's -Z (15 deg)
+  trocar_axis_tilt_rad: 0.1745        # trocar axis vs the scleral normal (10 deg)
+  tep_base_xy_mm: 3.0
+  tep_base_z_mm: [8.0, 14.0]
+  hand_eye_translation_sigma_mm: 0.03 # true vs calibrated T_tool_cam, per axis
+  hand_eye_rotation_sigma_rad: 0.000873  # 0.05 deg per axis
+  trocar_motion_amplitude_mm: 0.1     # eye motion (sinusoidal, random direction)
+  trocar_motion_period_s: [4.0, 10.0]
+  time_limit_s: 60.0
+  image_margin_px: 40.0
+  min_start_clearance_mm: 1.0
+
+safety: {}                # colibri_dock.safety.SafetyConfig (issue 6); empty = its defaults

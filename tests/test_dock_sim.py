@@ -1,0 +1,138 @@
+"""Closed-loop docking simulation: oracle trials all dock, noisy + calibration error stays high,
+each injected fault fires its safety check and ends in a commanded stop, serial over a pty."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from colibri_dock.cli import app
+from colibri_dock.config import DockConfig
+from colibri_dock.sim.faults import DockFaults, FaultSpecError
+from colibri_dock.sim.metrics import summarize, wilson_interval
+from colibri_dock.sim.trial import TrialRunner, load_sim_setup, run_simulation
+from colibri_dock.sim.world import sample_trial
+
+
+def test_oracle_all_of_20_trials_dock():
+    res = run_simulation(DockConfig(), trials=20, seed=11, perception="oracle")
+    s = summarize(res)
+    assert s["successes"] == 20, s["failures"]
+    assert s["safety_violations"] == 0
+    assert s["lateral_error_mm"]["max"] < 0.325
+    assert all(r.stopped for r in res)
+    # the time-optimal reference is a lower bound
+    assert all(r.t_dock_s >= r.t_min_s for r in res)
+
+
+def test_noisy_perception_with_calibration_error_stays_high():
+    cfg = DockConfig()
+    cfg.sim.hand_eye_translation_sigma_mm = 0.05
+    cfg.sim.hand_eye_rotation_sigma_rad = np.deg2rad(0.1)
+    res = run_simulation(cfg, trials=16, seed=5, perception="noisy")
+    s = summarize(res)
+    assert s["success_rate"] >= 15 / 16, s["failures"]
+    assert s["safety_violations"] == 0
+    he = [r.spec["hand_eye_error_mm"] for r in res]
+    assert np.mean(he) > 0.02  # the planner really ran with a wrong hand-eye
+
+
+@pytest.mark.parametrize("spec,check", [
+    ("overspeed@1.5", "velocity"),
+    ("jump@1.5", "workspace"),
+    ("noncompliant_ttl@1.5", "ttl"),
+    ("deep:12", "insertion_depth"),
+    ("stall:z@2", "robot_fault"),
+    ("robot_fault@2", "robot_fault"),
+    ("link_loss@2", "robot_fault"),
+])
+def test_each_fault_fires_its_check_and_ends_stopped(spec, check):
+    res = run_simulation(DockConfig(), trials=1, seed=3, perception="oracle", faults=spec)[0]
+    assert check in res.violations, (res.violations, res.reason)
+    assert not res.success and res.outcome == "violation"
+    assert res.stage == "aborted"
+    if check != "robot_fault":  # a robot that lost its link/latched a fault reports nothing new
+        assert res.stopped
+
+
+def test_stale_perception_fault_is_stopped_by_the_safety_layer():
+    res = run_simulation(DockConfig(), trials=1, seed=3, perception="oracle", faults="stale@2")[0]
+    assert res.safety_events.get("stale:stale_perception", 0) > 0
+    assert res.stage == "aborted" and "lost" in res.reason and res.stopped and not res.success
+
+
+def test_fault_spec_errors_are_one_line():
+    with pytest.raises(FaultSpecError, match="unknown"):
+        DockFaults.parse("warp_drive@2")
+    with pytest.raises(FaultSpecError, match="axis"):
+        DockFaults.parse("stall")
+
+
+def test_trial_sampling_is_deterministic_and_in_range():
+    cfg = DockConfig()
+    camera, geometry, robot_cfg, T = load_sim_setup(cfg)
+    from colibri_core.kinematics import Kinematics
+
+    kin = Kinematics(robot_cfg)
+    a = sample_trial(cfg.sim, kin, camera, geometry, T, seed=4, index=7)
+    b = sample_trial(cfg.sim, kin, camera, geometry, T, seed=4, index=7)
+    assert np.array_equal(a.q_start, b.q_start) and np.array_equal(a.T_tool_cam_true, b.T_tool_cam_true)
+    for i in range(15):
+        s = sample_trial(cfg.sim, kin, camera, geometry, T, seed=4, index=i)
+        assert 5.0 <= s.start_distance_mm <= 15.0
+        assert s.start_axis_error_rad <= np.deg2rad(20) + 1e-9
+        assert kin.within_limits(s.q_start).all() and kin.within_limits(s.q_docked).all()
+
+
+def test_wilson_interval_known_values():
+    lo, hi = wilson_interval(198, 200)
+    assert lo == pytest.approx(0.9643, abs=1e-3) and hi == pytest.approx(0.9972, abs=1e-3)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
+
+
+def test_sim_cli_json_and_logs_then_replay(tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "sim.json"
+    logs = tmp_path / "logs"
+    r = runner.invoke(app, ["sim", "--trials", "2", "--seed", "1", "--perception", "oracle", "--json", str(out),
+                            "--log-dir", str(logs), "--plots", str(tmp_path / "plots")])
+    assert r.exit_code == 0, r.output
+    assert "success" in r.output and "Wilson" in r.output
+    data = json.loads(out.read_text())
+    assert data["summary"]["trials"] == 2 and len(data["trials"]) == 2
+    assert (tmp_path / "plots" / "sim_summary.png").stat().st_size > 1000
+    log = logs / "trial_0000.jsonl"
+    lines = [json.loads(x) for x in log.read_text().splitlines()]
+    assert lines[0]["type"] == "header" and lines[-1]["type"] == "end"
+    assert {"stage", "q", "command", "estimate", "robot"} <= set(lines[1])
+    r = runner.invoke(app, ["replay", str(log), "--plots", str(tmp_path / "replay")])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "replay" / "trajectory.png").is_file()
+
+
+def test_sim_cli_bad_input_is_one_line():
+    runner = CliRunner()
+    r = runner.invoke(app, ["sim", "--trials", "1", "--perception", "psychic"])
+    assert r.exit_code == 2 and "--perception" in r.output and "Traceback" not in r.output
+    r = runner.invoke(app, ["sim", "--trials", "1", "--faults", "nope"])
+    assert r.exit_code == 2 and "unknown" in r.output
+
+
+def test_sim_serial_over_pty():
+    """Two trials in real time through SerialRobot and a `colibri-dock sim-robot --pty` process."""
+    cfg = DockConfig()
+    cfg.sim.start_distance_mm = (5.0, 7.0)
+    res = run_simulation(cfg, trials=2, seed=2, perception="oracle", robot="serial")
+    assert [r.outcome for r in res] == ["docked", "docked"], [(r.outcome, r.reason) for r in res]
+    assert all(not r.violations for r in res)
+
+
+def test_runner_rejects_unknown_robot():
+    cfg = DockConfig()
+    camera, geometry, robot_cfg, T = load_sim_setup(cfg)
+    with pytest.raises(ValueError, match="unknown robot"):
+        from colibri_core.kinematics import Kinematics
+
+        TrialRunner(cfg, camera, geometry, robot_cfg, robot="warp").run(
+            sample_trial(cfg.sim, Kinematics(robot_cfg), camera, geometry, T, seed=0, index=0))

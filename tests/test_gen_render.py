@@ -1,0 +1,106 @@
+"""The real renderer (Cycles): the labelled TEP lies on the rendered entry opening, K is
+reproduced exactly by the Blender camera, depth is along the optical axis, distortion is
+applied to images and labels alike."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from colibri_core.camera import CameraModel
+from colibri_core.transforms import make_T
+from colibri_gen.config import load_gen_config
+from colibri_gen.sampling import GenContext, sample_frame_params
+
+pytestmark = pytest.mark.blender
+
+W, H = 320, 180
+
+
+def _entry_centroid(cov: np.ndarray, around: np.ndarray, radius: int = 12) -> tuple[np.ndarray, float]:
+    u0, v0 = np.rint(around).astype(int)
+    v_lo, v_hi = max(0, v0 - radius), min(cov.shape[0], v0 + radius + 1)
+    u_lo, u_hi = max(0, u0 - radius), min(cov.shape[1], u0 + radius + 1)
+    win = cov[v_lo:v_hi, u_lo:u_hi].astype(np.float64)
+    yy, xx = np.mgrid[v_lo:v_hi, u_lo:u_hi]
+    s = win.sum()
+    return np.array([(win * xx).sum() / s, (win * yy).sum() / s]), float(s)
+
+
+def _frames(cfg, camera, n, seed=11):
+    ctx = GenContext.from_config(cfg)
+    ctx = GenContext(camera, ctx.T_tool_cam, ctx.geometry)
+    out = []
+    i = 0
+    while len(out) < n:
+        f = sample_frame_params(cfg, seed, i, ctx)
+        i += 1
+        if not f.hard_case:
+            out.append(f)
+    return out
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return load_gen_config(overrides={"width": W, "height": H, "post": {"noise_fraction": 0, "blur_fraction": 0,
+                                                                       "jpeg_fraction": 0}})
+
+
+@pytest.mark.parametrize("K", [
+    # the rig camera scaled to 320x180, principal point moved off-centre
+    [[453.1, 0.0, 171.4], [0.0, 452.4, 83.2], [0.0, 0.0, 1.0]],
+    # fx != fy (pixel aspect), principal point far off-centre: K <-> Blender lens/shift/aspect exactness
+    [[430.0, 0.0, 141.0], [0.0, 455.0, 101.5], [0.0, 0.0, 1.0]],
+])
+def test_tep_label_on_rendered_entry_opening(cfg, K):
+    from colibri_gen.renderer import SceneRenderer
+
+    cam = CameraModel(np.array(K), W, H)  # zero distortion
+    r = SceneRenderer(cfg, camera=cam, samples=16)
+    try:
+        assert not r.warp.active and r.camera.size == (W, H)
+        errors = []
+        for f in _frames(cfg, cam, 3):
+            res = r.render(f.T_cam_eye, np.asarray(f.T_eye_trocar), None, f.eye_visible, f)
+            assert res.rgb.shape == (H, W, 3) and res.depth_mm.shape == (H, W) and res.mask.shape == (H, W)
+            assert res.tep_visible and res.tep_in_image
+            # zero distortion: the label is exactly CameraModel.project of the pose
+            p = (f.T_cam_eye @ np.asarray(f.T_eye_trocar))[:3, 3]
+            assert np.allclose(res.tep_px, cam.project(p)[0], atol=1e-9)
+            c, area = _entry_centroid(res.entry_coverage, res.tep_px)
+            assert area > 5.0  # the opening covers several pixels at this distance
+            errors.append(float(np.linalg.norm(c - res.tep_px)))
+            # depth pass: distance along the optical axis; at the TEP pixel it is the opening itself
+            assert res.rendered_depth_at_tep_mm == pytest.approx(res.tep_z_mm, abs=0.05)
+            assert res.mask[int(round(res.tep_px[1])), int(round(res.tep_px[0]))] == 255
+        assert max(errors) < 0.5, errors
+    finally:
+        r.close()
+
+
+def test_distortion_applied_to_image_and_label(cfg):
+    from colibri_gen.renderer import SceneRenderer
+
+    K = np.array([[453.1, 0.0, 161.2], [0.0, 452.4, 89.1], [0.0, 0.0, 1.0]])
+    cam = CameraModel(K, W, H, np.array([-0.35, 0.25, 0.002, -0.001, 0.0]))  # strong barrel
+    r = SceneRenderer(cfg, camera=cam, samples=16)
+    try:
+        assert r.warp.active
+        f = _frames(cfg, cam, 1, seed=5)[0]
+        # turn the camera so that the TEP lands near a corner, where the distortion is large
+        p = (f.T_cam_eye @ np.asarray(f.T_eye_trocar))[:3, 3]
+        target = np.linalg.solve(K, [285.0, 150.0, 1.0])
+        a, b = p / np.linalg.norm(p), target / np.linalg.norm(target)
+        R = Rotation.from_rotvec(np.cross(a, b) / np.linalg.norm(np.cross(a, b)) * np.arccos(a @ b)).as_matrix()
+        T_cam_eye = make_T(R) @ f.T_cam_eye
+        p = R @ p
+        res = r.render(T_cam_eye, np.asarray(f.T_eye_trocar), None, f.eye_visible, f)
+        dist_px, und_px = cam.project(p)[0], cam.project(p, distort=False)[0]
+        assert np.allclose(res.tep_px, dist_px)
+        assert np.linalg.norm(dist_px - und_px) > 3.0  # the distortion matters at this point
+        c, _ = _entry_centroid(res.entry_coverage, res.tep_px)
+        assert np.linalg.norm(c - dist_px) < 0.5
+        assert np.linalg.norm(c - und_px) > np.linalg.norm(c - dist_px)
+    finally:
+        r.close()

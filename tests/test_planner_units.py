@@ -1,0 +1,216 @@
+"""Planner units: the adaptive gain, each stage's convergence, pause/resume on loss, aborts.
+
+The robot here is an ideal integrator of the commanded joint velocities (no safety layer):
+the planner is pure computation, so its stages can be tested in isolation.
+"""
+
+import numpy as np
+import pytest
+
+from colibri_core.camera import CameraModel
+from colibri_core.config import default_config_path
+from colibri_core.kinematics import Kinematics
+from colibri_core.rotations import angle_between_axes
+from colibri_core.schemas import load_trocar_config
+from colibri_core.transforms import invert_T, load_transform_yaml, make_T
+from colibri_dock.config import DockConfig
+from colibri_dock.perception.base import FrameTruth
+from colibri_dock.perception.oracle import OraclePerception
+from colibri_dock.planner import Stage, StagedPlanner, adaptive_gain
+
+CAM = CameraModel.from_yaml(default_config_path("camera.yaml"))
+GEO = load_trocar_config()
+KIN = Kinematics()
+T_TOOL_CAM = load_transform_yaml(default_config_path("hand_eye.yaml"))
+
+
+def _world(axis_off_deg=10.0, dist=10.0):
+    """A trocar at (1, -1, 10) with axis ~ -Z; the tool 'dist' mm back, axis tilted."""
+    axis = np.array([0.1, -0.05, -1.0])
+    axis /= np.linalg.norm(axis)
+    T_bt = make_T(np.eye(3), [1.0, -1.0, 10.0])
+    from colibri_core.rotations import rotation_from_axis
+
+    T_bt[:3, :3] = rotation_from_axis(axis)
+    tip = T_bt[:3, 3] + axis * dist + np.array([0.8, 0.5, 0.0])
+    from scipy.spatial.transform import Rotation
+
+    d = Rotation.from_rotvec(np.array([1.0, 0.0, 0.0]) * np.deg2rad(axis_off_deg)).apply(-axis)
+    T = make_T(np.eye(3), tip)
+    T[:3, 2] = d
+    return T_bt, KIN.inverse(T)
+
+
+class Loop:
+    """Ideal robot + oracle perception + planner, stepped at the control rate."""
+
+    def __init__(self, cfg=None, axis_off_deg=10.0):
+        self.cfg = cfg or DockConfig()
+        self.T_bt, self.q = _world(axis_off_deg)
+        self.planner = StagedPlanner(self.cfg, KIN, CAM, T_TOOL_CAM, GEO.trocar)
+        self.oracle = OraclePerception(CAM, GEO.trocar)
+        self.dt = 1.0 / self.cfg.control.rate_hz
+        self.t = 0.0
+        self.move_target = None
+        self.transitions = [self.planner.stage]
+        self.hidden = False
+        self.frozen = False
+
+    def step(self):
+        T_cam = KIN.forward(self.q) @ T_TOOL_CAM
+        est = None
+        if not self.hidden:
+            est = self.oracle.process(truth=FrameTruth(self.t, invert_T(T_cam) @ self.T_bt))
+        st = self.planner.step(self.t, self.q, est)
+        cmd = st.command
+        if not self.frozen:
+            if cmd.kind == "velocity":
+                self.move_target = None
+                self.q = self.q + np.asarray(cmd.qdot) * self.dt
+            elif cmd.kind == "move":
+                self.move_target = np.asarray(cmd.q_target)
+            elif cmd.kind == "stop":
+                self.move_target = None
+            if self.move_target is not None:
+                dq = self.move_target - self.q
+                step = np.clip(dq, -KIN.v_max * self.dt, KIN.v_max * self.dt)
+                self.q = self.q + step
+        self.t += self.dt
+        if self.planner.stage != self.transitions[-1]:
+            self.transitions.append(self.planner.stage)
+        return st
+
+    def run_until(self, stage=None, max_s=30.0, predicate=None):
+        t_end = self.t + max_s
+        while self.t < t_end:
+            st = self.step()
+            if stage is not None and self.planner.stage == stage:
+                return st
+            if predicate is not None and predicate(st):
+                return st
+            if st.finished:
+                return st
+        return None
+
+    def tip_and_axis(self):
+        T = KIN.forward(self.q)
+        return T[:3, 3], T[:3, 2]
+
+
+def test_adaptive_gain_is_vispy():
+    l0, linf, slope = 8.0, 2.0, 30.0
+    assert adaptive_gain(0.0, l0, linf, slope) == pytest.approx(l0)
+    assert adaptive_gain(1e6, l0, linf, slope) == pytest.approx(linf)
+    h = 1e-6
+    deriv = (adaptive_gain(h, l0, linf, slope) - adaptive_gain(0.0, l0, linf, slope)) / h
+    assert deriv == pytest.approx(-slope, rel=1e-3)
+    xs = np.linspace(0, 5, 50)
+    assert np.all(np.diff(adaptive_gain(xs, l0, linf, slope)) < 0)  # monotone from l0 down to linf
+
+
+def test_stages_converge_in_order_and_dock():
+    loop = Loop()
+    pc = loop.cfg.planner
+    st = loop.run_until(Stage.ALIGN_XY)
+    assert st is not None
+    # align-axis done: tool +Z anti-parallel to the trocar axis within the tolerance
+    _, d = loop.tip_and_axis()
+    assert angle_between_axes(d, -loop.T_bt[:3, 2]) < pc.axis_tol_rad + 1e-3
+    loop.run_until(Stage.APPROACH)
+    # align-xy done: the tip on the camera->TEP ray
+    tip, d = loop.tip_and_axis()
+    c = (KIN.forward(loop.q) @ T_TOOL_CAM)[:3, 3]
+    ray = loop.T_bt[:3, 3] - c
+    ray /= np.linalg.norm(ray)
+    w = tip - c
+    assert np.linalg.norm(w - (w @ ray) * ray) < pc.xy_tol_mm + 0.02
+    loop.run_until(Stage.INSERT)
+    tip, d = loop.tip_and_axis()
+    assert np.linalg.norm(tip - loop.T_bt[:3, 3]) < 0.1  # at the TEP
+    assert angle_between_axes(d, -loop.T_bt[:3, 2]) < pc.approach_axis_tol_rad + 1e-3
+    q_before = loop.q.copy()
+    st = loop.run_until(Stage.DONE)
+    assert loop.planner.stage == Stage.DONE and st.finished
+    assert loop.transitions == [Stage.ACQUIRE, Stage.ALIGN_AXIS, Stage.ALIGN_XY, Stage.APPROACH, Stage.INSERT,
+                                Stage.DONE]
+    # insertion is a pure tool-Z move of the configured depth
+    dq = loop.q - q_before
+    assert np.allclose(dq[[0, 1, 3, 4]], 0.0, atol=1e-9)
+    assert dq[2] == pytest.approx(pc.insertion_depth_mm, abs=0.08)
+
+
+def test_approach_keeps_tip_projection_on_tep_projection():
+    loop = Loop()
+    loop.run_until(Stage.APPROACH)
+    worst = 0.0
+    while loop.planner.stage == Stage.APPROACH:
+        loop.step()
+        T_cam = KIN.forward(loop.q) @ T_TOOL_CAM
+        tep_px = CAM.project_T(invert_T(T_cam), loop.T_bt[:3, 3])[0]
+        tip_px = CAM.project_T(invert_T(T_cam), KIN.forward(loop.q)[:3, 3])[0]
+        worst = max(worst, float(np.linalg.norm(tep_px - tip_px)))
+    assert loop.planner.stage == Stage.INSERT
+    assert worst < 15.0  # px; starts under xy_tol (0.3 mm ~ 12 px at 45 mm) and only shrinks
+
+
+def test_pause_when_lost_and_resume_after_good_frames():
+    loop = Loop()
+    loop.run_until(Stage.APPROACH)
+    loop.hidden = True
+    for _ in range(int(0.5 / loop.dt)):
+        st = loop.step()
+    assert st.paused and loop.planner.paused
+    assert st.command.kind in ("stop", "hold")
+    q_paused = loop.q.copy()
+    loop.step()
+    assert np.allclose(loop.q, q_paused)  # no motion while paused
+    loop.hidden = False
+    n = 0
+    while loop.planner.paused:
+        loop.step()
+        n += 1
+    assert n >= loop.cfg.planner.resume_frames
+    assert loop.planner.pauses == 1
+    assert loop.run_until(Stage.DONE) is not None and loop.planner.stage == Stage.DONE
+
+
+def test_abort_after_lost_too_long_commands_stop():
+    loop = Loop()
+    loop.run_until(Stage.ALIGN_XY)
+    loop.hidden = True
+    st = loop.run_until(max_s=loop.cfg.planner.abort_lost_s + 1.0)
+    assert st.finished and loop.planner.stage == Stage.ABORTED
+    assert "lost" in loop.planner.reason
+    cmds = [loop.step().command.kind for _ in range(3)]
+    assert "velocity" not in cmds and "move" not in cmds
+
+
+def test_acquire_timeout_aborts():
+    loop = Loop()
+    loop.hidden = True
+    st = loop.run_until(max_s=loop.cfg.planner.timeouts.acquire_s + 1.0)
+    assert loop.planner.stage == Stage.ABORTED and "acquire timed out" in loop.planner.reason
+    assert st.command.kind in ("stop", "hold")
+
+
+def test_stage_timeout_when_robot_does_not_move():
+    loop = Loop(axis_off_deg=15.0)
+    loop.run_until(Stage.ALIGN_AXIS)
+    loop.frozen = True  # commands are ignored: alignment cannot converge
+    loop.run_until(max_s=loop.cfg.planner.timeouts.align_axis_s + 1.0)
+    assert loop.planner.stage == Stage.ABORTED and "align_axis timed out" in loop.planner.reason
+
+
+def test_commands_respect_velocity_and_acceleration_limits():
+    loop = Loop(axis_off_deg=20.0)
+    prev = np.zeros(5)
+    while loop.planner.stage not in (Stage.INSERT, Stage.DONE, Stage.ABORTED):
+        st = loop.step()
+        if st.command.kind == "velocity":
+            qd = np.asarray(st.command.qdot)
+            assert np.all(np.abs(qd) <= loop.planner.v_limit + 1e-9)
+            assert np.all(np.abs(qd - prev) <= loop.planner.a_limit * loop.dt + 1e-9)
+            prev = qd
+        else:
+            prev = np.zeros(5)
+    assert loop.planner.stage == Stage.INSERT

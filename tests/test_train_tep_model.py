@@ -1,0 +1,207 @@
+"""The TEP detector end to end on tiny frames: overfit through the CLI, decode, evaluate,
+export to ONNX (equal to torch, loadable without torch), the runtime detector and error lines."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from colibri_core.dataset import Dataset
+from colibri_train.cli import app
+from colibri_train.engine import read_metrics
+from colibri_train.runtime_tep import DetectorError, TepDetector, preprocess
+
+sys.path.insert(0, str(Path(__file__).parent))
+from train_fixtures import make_tep_dataset  # noqa: E402
+
+SMALL = ["--encoder", "resnet18", "--set", "model.decoder_channels=[64,32,16,16,16]"]
+
+
+def _cli(*args):
+    return CliRunner().invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """6 tiny frames (96x64, sub-pixel TEPs), overfit for 40 steps with the paper's loss and sigma."""
+    root = tmp_path_factory.mktemp("tep")
+    ds = make_tep_dataset(root / "ds", n=6, size=(96, 64), seed=1)
+    run = root / "run"
+    r = _cli("tep", "--data", ds, "--val", ds, "--out", run, "--steps", 40, "--batch", 6, "--lr", 3e-3,
+             "--no-augment", "--val-every", 20, "--set", "train.lr_schedule=constant", *SMALL)
+    assert r.exit_code == 0, r.output
+    return ds, run
+
+
+def test_overfit_loss_falls_and_tep_within_a_pixel(trained):
+    ds, run = trained
+    lines = read_metrics(run)
+    losses = [m["loss"] for m in lines if m["kind"] == "train"]
+    assert losses[-1] < 0.5 * losses[0]
+    det = TepDetector.from_checkpoint(run / "best.pt")
+    d = Dataset(ds)
+    errs = []
+    for lab in d.labels:
+        res = det(d.image(lab))
+        assert res.found and res.heatmap.shape == (64, 96) and 0.25 < res.confidence <= 1.0
+        errs.append(np.linalg.norm(res.tep_px - np.array(lab.tep_px)))
+    assert max(errs) < 2.0, errs
+    paper = TepDetector.from_checkpoint(run / "best.pt", decoder="paper")
+    p = paper(d.image(d.labels[0])).tep_px
+    assert np.allclose(p * 2, np.round(p * 2))                # the paper's decoder is half-pixel quantised
+
+
+def test_model_pads_any_size_and_crops_back(trained):
+    from colibri_train.tep_model import TepNet
+
+    net = TepNet("resnet18", decoder_channels=(16, 16, 16, 16, 16)).eval()
+    with torch.no_grad():
+        y = net(torch.rand(1, 3, 45, 70))
+    assert y.shape == (1, 1, 45, 70)
+    assert preprocess(np.zeros((45, 70, 3), np.uint8)).shape == (1, 3, 64, 96)
+
+
+def test_eval_cli_json_and_plots(trained, tmp_path):
+    ds, run = trained
+    r = _cli("eval", "tep", "--ckpt", run / "best.pt", "--data", ds, "--json", tmp_path / "e.json",
+             "--plots", tmp_path / "plots", "--decoders", "subpixel,centroid,paper", "--temporal")
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "e.json").read_text())
+    assert res["decoders"]["subpixel+temporal7"]["n_labelled"] == 6     # (these frames are no sequence)
+    for name in ("subpixel", "centroid", "paper"):
+        m = res["decoders"][name]
+        assert m["n_labelled"] == 6 and m["pck_5px"] == 1.0 and m["failure_rate"] == 0.0
+    assert res["decoders"]["subpixel"]["mean_px"] < 2.0
+    assert len(res["frames"]) == 6
+    for f in ("tep_offsets_subpixel.png", "tep_error_hist_paper.png"):
+        assert (tmp_path / "plots" / f).stat().st_size > 1000
+    assert "PCK@2" in r.output
+
+
+def test_onnx_export_matches_torch_and_runs_without_torch(trained, tmp_path):
+    ds, run = trained
+    out = tmp_path / "export"
+    r = _cli("export", "--tep", run / "best.pt", "--out", out)
+    assert r.exit_code == 0, r.output
+    meta = json.loads((out / "models.json").read_text())
+    sec = meta["tep"]
+    assert sec["input_size_policy"]["multiple"] == 32 and sec["input_size_policy"]["expected_image_size"] == [96, 64]
+    assert sec["normalization"]["inside_model"] and sec["decoder"]["decoder"] == "subpixel"
+    d = Dataset(ds)
+    img = d.image(d.labels[2])
+    onnx_det = TepDetector.from_export(out, backend="onnx")
+    torch_det = TepDetector.from_export(out, backend="torch")
+    a, b = onnx_det(img), torch_det(img)
+    assert np.abs(a.heatmap - b.heatmap).max() < 1e-4
+    assert np.linalg.norm(a.tep_px - b.tep_px) < 1e-3
+    # the runtime path needs neither torch nor the training code
+    np.save(tmp_path / "img.npy", img)
+    code = (f"import sys, numpy as np; from colibri_train.runtime_tep import TepDetector;"
+            f"d = TepDetector.from_export({str(out)!r}); r = d(np.load({str(tmp_path / 'img.npy')!r}));"
+            f"assert 'torch' not in sys.modules and 'colibri_train.engine' not in sys.modules;"
+            f"print(r.found, r.tep_px[0], r.tep_px[1])")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    found, u, v = done.stdout.split()
+    assert found == "True" and np.allclose([float(u), float(v)], a.tep_px, atol=1e-3)
+    # keeps other sections of models.json
+    meta["pose"] = {"file": "pose.onnx"}
+    (out / "models.json").write_text(json.dumps(meta))
+    assert _cli("export", "--tep", run / "best.pt", "--out", out).exit_code == 0
+    assert json.loads((out / "models.json").read_text())["pose"] == {"file": "pose.onnx"}
+
+
+def test_detector_rejects_wrong_image_size_and_type(trained):
+    _, run = trained
+    det = TepDetector.from_checkpoint(run / "last.pt")
+    with pytest.raises(DetectorError, match="image is 80x64, the detector was trained for 96x64"):
+        det(np.zeros((64, 80, 3), np.uint8))
+    with pytest.raises(DetectorError, match="RGB uint8"):
+        det(np.zeros((64, 96), np.float32))
+
+
+def test_cli_error_lines(trained, tmp_path):
+    ds, run = trained
+    # an existing run without --resume is refused, nothing overwritten
+    before = (run / "last.pt").stat().st_mtime_ns
+    r = _cli("tep", "--data", ds, "--out", run, "--steps", 1, *SMALL)
+    assert r.exit_code == 2 and "already holds a training run" in r.output
+    assert (run / "last.pt").stat().st_mtime_ns == before
+    # a dataset without labels
+    empty = make_tep_dataset(tmp_path / "empty", n=0, size=(96, 64))
+    r = _cli("tep", "--data", empty, "--out", tmp_path / "r2", "--steps", 1, *SMALL)
+    assert r.exit_code == 2 and "no frames with TEP labels" in r.output
+    # a checkpoint of another task / a corrupt one
+    from colibri_train.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "pose.pt", task_name="pose", model=torch.nn.Linear(1, 1), step=0, epoch=0,
+                    config={}, metrics={})
+    r = _cli("eval", "tep", "--ckpt", tmp_path / "pose.pt", "--data", ds)
+    assert r.exit_code == 2 and "is a 'pose' checkpoint, expected a 'tep' one" in r.output
+    (tmp_path / "junk.pt").write_bytes(b"nope")
+    r = _cli("export", "--tep", tmp_path / "junk.pt", "--out", tmp_path / "x")
+    assert r.exit_code == 2 and "not a readable checkpoint" in r.output
+    # --init from a checkpoint of another model (resnet34 default vs the resnet18 run)
+    r = _cli("tep", "--data", ds, "--out", tmp_path / "r3", "--steps", 1, "--init", run / "last.pt",
+             "--set", "model.decoder_channels=[16,16,16,16,16]", "--encoder", "resnet18")
+    assert r.exit_code == 2 and "checkpoint is of another model" in r.output
+    # images of the wrong size for their dataset
+    bad = make_tep_dataset(tmp_path / "bad", n=2, size=(96, 64))
+    from colibri_core.dataset import write_png
+
+    write_png(bad / "images" / "000000.png", np.zeros((60, 90, 3), np.uint8))
+    r = _cli("eval", "tep", "--ckpt", run / "last.pt", "--data", bad)
+    assert r.exit_code == 2 and "image is 90x60, expected 96x64" in r.output
+    for res in (r,):
+        assert res.output.strip().count("\n") == 0 or "Traceback" not in res.output
+
+
+class _FakeBackend:
+    """A stand-in network: a Gaussian at the brightest pixel of the (padded) input, so the
+    coarse-to-fine geometry can be checked exactly without training."""
+
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, x):
+        from colibri_core.heatmap import gaussian_heatmap
+
+        _, _, h, w = x.shape
+        self.calls.append((w, h))
+        g = x[0].mean(axis=0)
+        wts = np.clip(g - 0.5, 0, None)            # the bright disk, wherever it is (sub-pixel centroid)
+        if wts.sum() == 0:
+            return np.zeros((1, 1, h, w), np.float32)
+        vv, uu = np.mgrid[0:h, 0:w]
+        c = (np.sum(wts * uu) / wts.sum(), np.sum(wts * vv) / wts.sum())
+        return gaussian_heatmap(w, h, c, sigma=1.0, radius=15)[None, None]
+
+
+def test_coarse_to_fine_geometry_on_a_1280x720_frame():
+    import cv2
+
+    img = np.full((720, 1280, 3), 40, np.uint8)
+    tep = np.array([903.3, 211.6])
+    cv2.circle(img, (int(round(tep[0] * 16)), int(round(tep[1] * 16))), 3 * 16, (255, 255, 255), -1, cv2.LINE_AA, 4)
+    naive = TepDetector(_FakeBackend(), expected_size=(1280, 720))(img)
+    be = _FakeBackend()
+    c2f = TepDetector(be, expected_size=(1280, 720), coarse_to_fine=True, coarse_scale=0.25, crop_size=(256, 256))(img)
+    assert be.calls == [(320, 192), (256, 256)]               # coarse pass (180 padded to 192), then one crop
+    assert np.linalg.norm(c2f.coarse_tep_px - tep) < 4.0
+    assert np.linalg.norm(c2f.tep_px - naive.tep_px) < 0.05
+    assert np.linalg.norm(c2f.tep_px - tep) < 0.3
+    assert c2f.heatmap.shape == (720, 1280) and c2f.heatmap.max() > 0.5
+    # near the border the crop is clamped inside the frame
+    img2 = np.full((720, 1280, 3), 40, np.uint8)
+    cv2.circle(img2, (5 * 16, 700 * 16), 3 * 16, (255, 255, 255), -1, cv2.LINE_AA, 4)
+    r2 = TepDetector(_FakeBackend(), coarse_to_fine=True)(img2)
+    assert r2.found and np.linalg.norm(r2.tep_px - (5, 700)) < 0.5
+    # nothing in view: not found, no crop pass
+    be3 = _FakeBackend()
+    r3 = TepDetector(be3, coarse_to_fine=True)(img2 * 0)
+    assert not r3.found and r3.tep_px is None and len(be3.calls) == 1
