@@ -50,6 +50,10 @@ def measure(frames: int, restart_every: int, w: int, h: int, samples: int) -> di
         secs = time.perf_counter() - t0
         stop.set()
         th.join()
+    import statistics
+
+    med = statistics.median(r for _, _, r in samples_rss)
+    samples_rss = [x for x in samples_rss if x[2] >= 0.5 * med]  # drop workers still starting (no bpy yet)
     warm = [r for d, _, r in samples_rss if d >= min(10, frames // 10)]
     first = [r for d, _, r in samples_rss if min(10, frames // 10) <= d <= min(10, frames // 10) + 5] or warm[:5]
     last = [r for d, _, r in samples_rss if d >= frames - 5] or warm[-5:]

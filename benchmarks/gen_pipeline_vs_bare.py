@@ -2,8 +2,10 @@
 
 Pipeline = sample the frame + move objects / set materials + render to the pass EXR + read it
 + composite the background + distortion warp + post effects + write PNG/EXR files + heatmap.
-Bare = ``bpy.ops.render.render(write_still=True)`` to a PNG of the same scene state, same
-engine, samples and resolution. Both run interleaved in the same process. Goal: ratio <= 1.10.
+Bare = ``bpy.ops.render.render(write_still=True)`` of the same scene state, same engine,
+samples and resolution, once to the same pass EXR the pipeline reads ("bare EXR", the ratio's
+baseline) and once to a PNG ("bare PNG"). All run interleaved in the same process.
+Goal: ratio <= 1.10.
 
     .venv/bin/python benchmarks/gen_pipeline_vs_bare.py [--frames 10] [--sizes 640x360,1280x720] [--samples 4]
 """
@@ -23,7 +25,7 @@ def main() -> None:
     ap.add_argument("--sizes", default="640x360,1280x720")
     ap.add_argument("--samples", type=int, default=4)
     ap.add_argument("--engine", default="cycles")
-    ap.add_argument("--threads", type=int, default=1, help="Cycles threads (0 = all cores)")
+    ap.add_argument("--threads", type=int, default=0, help="Cycles threads (0 = all cores)")
     args = ap.parse_args()
 
     from colibri_gen.config import load_gen_config
@@ -37,21 +39,24 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             fr = FrameRenderer(cfg, tmp)
             fr.render(0)  # warm-up (BVH, shader compilation)
-            t_pipe, t_bare = [], []
+            t_pipe, t_bare, t_png = [], [], []
             for i in range(1, args.frames + 1):
                 t0 = time.perf_counter()
                 fr.render(i)  # leaves the scene in frame i's state
                 t_pipe.append(time.perf_counter() - t0)
                 t0 = time.perf_counter()
-                fr.renderer.render_bare(Path(tmp) / "bare.png")
+                fr.renderer.render_bare()
                 t_bare.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                fr.renderer.render_bare(Path(tmp) / "bare.png")
+                t_png.append(time.perf_counter() - t0)
             fr.close()
-        p, b = statistics.median(t_pipe), statistics.median(t_bare)
-        rows.append((size, args.engine, args.samples, args.frames, p * 1e3, b * 1e3, p / b))
-    print("| size | engine | samples | frames | pipeline ms/frame | bare bpy ms/frame | ratio |")
-    print("|---|---|---|---|---|---|---|")
+        p, b, g = (statistics.median(t) for t in (t_pipe, t_bare, t_png))
+        rows.append((size, args.engine, args.samples, args.frames, p * 1e3, b * 1e3, g * 1e3, p / b))
+    print("| size | engine | samples | frames | pipeline ms/frame | bare EXR ms/frame | bare PNG ms/frame | ratio |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]:.0f} | {r[5]:.0f} | {r[6]:.3f} |")
+        print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]:.0f} | {r[5]:.0f} | {r[6]:.0f} | {r[7]:.3f} |")
     print("\n(medians; ratio goal <= 1.10)")
 
 

@@ -36,6 +36,7 @@ def main() -> None:
     ap.add_argument("--crop-size", type=float, default=None, help="source px (default: 2.2x the hub at 20 mm)")
     ap.add_argument("--targets", default="plain,allocentric")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--device", default="cpu", help="cpu | cuda (training; evaluation runs on the same)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None, help="keep runs here (default: a temp folder)")
     args = ap.parse_args()
@@ -83,14 +84,14 @@ def main() -> None:
         t0 = time.perf_counter()
         train(task, TrainOptions(out=run, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
                                  val_every=args.steps, ckpt_every=args.steps, log_every=max(1, args.steps // 10),
-                                 lr_schedule="cosine", progress=False))
+                                 lr_schedule="cosine", progress=False, device=args.device))
         wall = time.perf_counter() - t0
-        reg = AxisRegressor.from_checkpoint(run / "last.pt")
+        reg = AxisRegressor.from_checkpoint(run / "last.pt", device=args.device)
         res = evaluate_pose(reg, data, records=test_recs)
         s = res["summary"]
         rows.append((target, s, wall, res["confidence_error_spearman"]))
     print(f"\nheld-out axis error after {args.steps} steps x batch {args.batch} (same for both targets), "
-          f"input {args.input_size} px, crop {crop_size:g} px, {args.threads} thread(s)")
+          f"input {args.input_size} px, crop {crop_size:g} px, {args.device}, {args.threads} thread(s)")
     print(f"data: {desc}; train {len(train_recs)} / held-out {len(test_recs)} frames\n")
     print("| target | n | median deg | mean deg | p90 deg | < 5 deg % | < 10 deg % | < 15 deg % | "
           "conf-error Spearman | train wall s |")

@@ -72,9 +72,11 @@ def camera_cmd(
     min_images: int = typer.Option(4, "--min-images", min=3, help="Usable images needed."),
     free_k3: bool = typer.Option(False, "--free-k3", help="Also estimate k3 (default: k3 = 0, narrow-field lens)."),
 ) -> None:
-    """Intrinsics from ChArUco images: detection, cv2.calibrateCamera, second pass with the
-    first intrinsics; writes camera_matrix, distortion_coefficients, image size, RMS and
-    per-image errors (+ OUT.report.json)."""
+    """Camera intrinsics from ChArUco board images (OpenCV FileStorage camera.yaml).
+
+    ChArUco detection, cv2.calibrateCamera, a second pass with the first intrinsics; writes
+    camera_matrix, distortion_coefficients, image size, RMS and per-image errors (+ OUT.report.json).
+    """
 
     def body() -> None:
         from colibri_core.camera import CameraModel
@@ -121,8 +123,11 @@ def hand_eye_cmd(
     robot_config: Path = typer.Option(None, "--robot-config", help="Robot config (for poses given as q only)."),
     robust: bool = typer.Option(False, "--robust", help="Soft-L1 loss (1 px) in the refinement."),
 ) -> None:
-    """Eye-in-hand T_tool_cam: board poses from the images, robot poses from POSES,
-    cv2.calibrateHandEye (one or all methods), reprojection refinement, held-out residuals."""
+    """Eye-in-hand hand-eye calibration: T_tool_cam from robot poses and board images.
+
+    Board poses from the images, robot poses from POSES, cv2.calibrateHandEye (one or all
+    methods), reprojection refinement, residuals on held-out views.
+    """
 
     def body() -> None:
         import numpy as np
@@ -206,9 +211,11 @@ def record_cmd(
     height: int = typer.Option(720, "--height", min=16, help="Requested camera height."),
     seed: int = typer.Option(0, "--seed", help="Seed of the pose set's aim offsets."),
 ) -> None:
-    """Move the robot through a pose set spanning both tilt axes, grab an image and the
-    measured pose at each (NNNNNN.png + poses.jsonl). Place the board DISTANCE_MM ahead of
-    the camera at home, facing it."""
+    """Record a calibration set: robot poses spanning both tilt axes, one image at each.
+
+    Writes NNNNNN.png + poses.jsonl (measured poses); resumes a partial recording. Place the
+    board --distance-mm ahead of the camera at home, facing it.
+    """
 
     def body() -> None:
         import numpy as np
@@ -300,8 +307,11 @@ def synth_cmd(
     seed: int = typer.Option(0, "--seed"),
     robot_config: Path = typer.Option(None, "--robot-config", help="Robot config (default configs/robot.yaml)."),
 ) -> None:
-    """A synthetic calibration set with known truth: board images drawn from simulated robot
-    poses + poses.jsonl + truth/ (camera.yaml, hand_eye.yaml, board.yaml, synth.json)."""
+    """Generate a synthetic calibration set with known truth (images, poses, truth/).
+
+    Board images drawn from simulated robot poses + poses.jsonl + truth/ (camera.yaml,
+    hand_eye.yaml, board.yaml, synth.json).
+    """
 
     def body() -> None:
         import numpy as np

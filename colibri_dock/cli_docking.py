@@ -117,6 +117,175 @@ def sim(
             console.print(f"wrote {p}")
 
 
+def replay(
+    log: Path = typer.Argument(..., help="A JSON-lines log of `colibri-dock run` or `sim --log-dir`."),
+    plots: Path | None = typer.Option(None, "--plots", help="Write trajectory / errors / speed plots here."),
+) -> None:
+    """Summarize a run log and plot it (trajectory, errors per stage, speed)."""
+    from colibri_dock.logging_jsonl import LogFormatError
+    from colibri_dock.replay import load_run, plot_run, summary_text
+
+    try:
+        run = load_run(log)
+    except LogFormatError as exc:
+        _fail(str(exc))
+    typer.echo(summary_text(run))
+    if plots is not None:
+        for p in plot_run(run, plots):
+            typer.echo(f"wrote {p}")
+
+
+def run(
+    port: str = typer.Option(..., "--port", help="Robot serial URL: /dev/ttyUSB0, a pty path, socket://host:port."),
+    camera: str = typer.Option(..., "--camera", help="Device index (0), video/folder path or replay:PATH, "
+                                                     "or sim[:SEED[:INDEX]] (a simulated scene on the live robot)."),
+    config: Path | None = typer.Option(None, "--config", "-c", help="Docking config (configs/dock/default.yaml)."),
+    models: Path | None = typer.Option(None, "--models", help="Exported models (colibri-train export)."),
+    calib: Path | None = typer.Option(None, "--calib", help="Camera intrinsics (OpenCV FileStorage YAML)."),
+    hand_eye: Path | None = typer.Option(None, "--hand-eye", help="T_tool_cam (FileStorage YAML)."),
+    perception: str = typer.Option("auto", "--perception", help="auto | learned | oracle | noisy (oracle/noisy "
+                                                                 "need --camera sim)."),
+    log: Path | None = typer.Option(None, "--log", help="JSON-lines log (default runs/dock_<time>.jsonl; "
+                                                        "never overwritten)."),
+    assume_enabled: bool = typer.Option(False, "--assume-enabled",
+                                        help="No terminal: allow motion without the operator's SPACE enable."),
+    home: bool = typer.Option(False, "--home", help="Home the robot first if it is not homed."),
+    max_time: float | None = typer.Option(None, "--max-time", min=0.1, help="Stop after this many seconds."),
+) -> None:
+    """Dock on the bench rig: camera -> perception -> staged planner -> safety layer -> robot.
+
+    Motion only while enabled: SPACE toggles the operator enable, q quits; every cycle is logged."""
+    import datetime as dt
+    import sys
+
+    from rich.console import Console
+
+    from colibri_core.camera import CalibrationFileError, CameraModel
+    from colibri_core.config import default_config_path, dump_config
+    from colibri_core.kinematics import Kinematics
+    from colibri_core.schemas import load_robot_config, load_trocar_config
+    from colibri_core.transforms import load_transform_yaml
+    from colibri_dock.logging_jsonl import JsonlLogger, file_sha256
+    from colibri_dock.planner import StagedPlanner
+    from colibri_dock.robot.base import RobotError
+    from colibri_dock.runtime import OperatorEnable, RigRuntime
+
+    cfg = _load_config(config)
+    operator = OperatorEnable(assume_enabled=assume_enabled)
+    if not operator.tty and not assume_enabled:
+        _fail("no terminal for the operator enable (SPACE): refusing to move; pass --assume-enabled to allow it")
+    sim_camera = camera == "sim" or camera.startswith("sim:")
+    if perception not in ("auto", "learned", "oracle", "noisy"):
+        _fail(f"--perception {perception!r}: expected auto, learned, oracle or noisy")
+    models_dir = models or (Path(cfg.perception.learned.models_dir) if cfg.perception.learned.models_dir else None)
+    if perception == "auto":
+        perception = "learned" if models_dir is not None else ("noisy" if sim_camera else "")
+        if not perception:
+            _fail("no models: pass --models DIR (colibri-train export), or use --camera sim with oracle/noisy")
+    if perception in ("oracle", "noisy") and not sim_camera:
+        _fail(f"--perception {perception} needs the simulator's truth: use --camera sim[:SEED[:INDEX]]")
+    if perception == "learned" and (models_dir is None or not models_dir.is_dir()):
+        _fail(f"--models {models_dir}: not a folder of exported models")
+    camera_file = calib or (Path(cfg.files.camera) if cfg.files.camera else default_config_path("camera.yaml"))
+    hand_eye_file = hand_eye or (Path(cfg.files.hand_eye) if cfg.files.hand_eye
+                                 else default_config_path("hand_eye.yaml"))
+    try:
+        cam_model = CameraModel.from_yaml(camera_file)
+        T_tool_cam = load_transform_yaml(hand_eye_file)
+        geometry = load_trocar_config(cfg.files.trocar)
+        robot_cfg = load_robot_config(cfg.files.robot)
+    except (CalibrationFileError, FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    if log is None:
+        log = Path("runs") / f"dock_{dt.datetime.now():%Y%m%d_%H%M%S}.jsonl"
+    if log.exists():
+        _fail(f"--log {log}: exists (logs are never overwritten)")
+    console = Console(stderr=True)
+    kin = Kinematics(robot_cfg)
+    from colibri_dock.robot.serial_robot import SerialRobot
+    from colibri_dock.safety import SafetyLayer
+    from colibri_dock.sim.trial import planner_limits
+
+    try:
+        robot = SerialRobot(port, config=robot_cfg)
+        robot.connect()
+    except (RobotError, OSError, ValueError) as exc:
+        _fail(f"--port {port}: {exc}")
+    source = scene = None
+    try:
+        st = robot.state()
+        if st.fault or st.estop:
+            _fail(f"robot reports a fault ({st.fault_reason or 'e-stop'}): clear it (colibri-dock robot) first", 1)
+        if not st.enabled:
+            robot.enable(True)
+        if not st.homed:
+            if not home:
+                _fail("robot not homed: pass --home (it moves!) or run `colibri-dock robot home`", 1)
+            robot.home()
+        safety = SafetyLayer(robot, cfg.safety, robot.clock)
+        from colibri_dock.perception import make_perception
+
+        percept = make_perception(perception, cam_model, geometry.trocar, cfg.perception,
+                                  models_dir=str(models_dir) if models_dir else None)
+        if sim_camera:
+            from colibri_dock.sim.scene import SimScene
+            from colibri_dock.sim.world import sample_trial
+
+            parts = camera.split(":")
+            seed = int(parts[1]) if len(parts) > 1 and parts[1] else 0
+            index = int(parts[2]) if len(parts) > 2 and parts[2] else 0
+            spec = sample_trial(cfg.sim, kin, cam_model, geometry, T_tool_cam, seed=seed, index=index)
+            render = None
+            if perception == "learned":
+                from colibri_dock.cameras.render_camera import RenderCamera
+
+                render = RenderCamera(cam_model)
+            scene = SimScene(spec, kin, render, t0=robot.clock.now())
+            console.print(f"sim scene {seed}:{index}: moving to its start pose")
+            robot.move_to(spec.q_start)
+            robot.wait_idle(30.0)
+            scene.t0 = robot.clock.now()
+        else:
+            from colibri_dock.cameras import open_camera
+
+            source = open_camera(camera, cam_model.width, cam_model.height)
+        planner = StagedPlanner(cfg, kin, cam_model, T_tool_cam, geometry.trocar,
+                                **planner_limits(safety, kin, cfg.control.velocity_ttl_s))
+        logger = JsonlLogger(log)
+        logger.header("run", dump_config(cfg), port=port, camera=camera, perception=perception,
+                      models_dir=str(models_dir) if models_dir else None,
+                      calibration={"camera_file": str(camera_file), "camera_sha256": file_sha256(camera_file),
+                                   "hand_eye_file": str(hand_eye_file), "hand_eye_sha256": file_sha256(hand_eye_file),
+                                   "T_tool_cam": T_tool_cam, "camera": cam_model.to_dict()},
+                      robot=robot.info.__dict__ if robot.info else None, argv=sys.argv)
+        if operator.tty and not assume_enabled:
+            console.print("[bold]SPACE[/bold]: enable / disable motion, [bold]q[/bold]: quit (commanded stop)")
+        live_status = None
+        if operator.tty:
+            def live_status(line: str) -> None:
+                console.print(line.ljust(console.width - 1)[: console.width - 1], end="\r", highlight=False)
+        runtime = RigRuntime(cfg, robot, safety, planner, percept, camera=source, scene=scene, logger=logger,
+                             operator=operator, status=live_status, max_time_s=max_time)
+        outcome = runtime.run()
+    except RobotError as exc:
+        _fail(f"robot: {exc}", 1)
+    finally:
+        if source is not None:
+            source.close()
+        import contextlib
+
+        with contextlib.suppress(Exception):
+            robot.stop()
+        with contextlib.suppress(Exception):
+            robot.close()
+    console.print("")
+    typer.echo(f"{outcome}: {runtime.reason} ({runtime.cycles} cycles, log {log})")
+    if outcome != "docked":
+        raise typer.Exit(1)
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the colibri-dock app."""
+    app.command("run")(run)
     app.command("sim")(sim)
+    app.command("replay")(replay)

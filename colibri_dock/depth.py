@@ -163,11 +163,13 @@ class TepPointEstimator:
     with a hub distance, an along-ray weight ``1 / (distance * hub_rel_sigma)^2``. Measurements
     older than ``window_s`` are forgotten (running sums, O(1) per frame); a ray that misses the
     current estimate by more than ``gate_sigma`` lateral stds (at least ``gate_min_mm``) is
-    rejected as an outlier and counted in ``rejected``.
+    rejected as an outlier and counted in ``rejected``; ``max_reject_run`` consecutive
+    rejections restart the estimate (it was poisoned by an early outlier, or the trocar moved).
     """
 
     def __init__(self, mode: str = "fused", window_s: float = 3.0, ray_sigma_rad: float = 1e-3,
-                 hub_rel_sigma: float = 0.02, gate_sigma: float = 6.0, gate_min_mm: float = 0.15) -> None:
+                 hub_rel_sigma: float = 0.02, gate_sigma: float = 6.0, gate_min_mm: float = 0.15,
+                 max_reject_run: int = 5) -> None:
         if mode not in ("ray", "hub", "fused"):
             raise ValueError(f"depth mode {mode!r}: expected ray, hub or fused")
         self.mode = mode
@@ -176,6 +178,7 @@ class TepPointEstimator:
         self.hub_rel_sigma = hub_rel_sigma
         self.gate_sigma = gate_sigma
         self.gate_min_mm = gate_min_mm
+        self.max_reject_run = max_reject_run
         self.reset()
 
     def reset(self) -> None:
@@ -185,6 +188,7 @@ class TepPointEstimator:
         self._est: PointEstimate | None = None
         self._dir_sum = np.zeros(3)
         self.rejected = 0
+        self._reject_run = 0
 
     def add(self, t: float, origin: np.ndarray, direction: np.ndarray, distance: float | None = None) -> bool:
         """Add a measurement; returns False if gated out as an outlier."""
@@ -201,7 +205,16 @@ class TepPointEstimator:
             sig = max(along, 1.0) * self.ray_sigma_rad
             if lateral > max(self.gate_min_mm, self.gate_sigma * sig):
                 self.rejected += 1
-                return False
+                self._reject_run += 1
+                if self._reject_run < self.max_reject_run:
+                    return False
+                # many consecutive rejections: the estimate itself is wrong (an early outlier or
+                # the trocar moved): start again from the new measurements
+                rejected = self.rejected
+                self.reset()
+                self.rejected = rejected
+                est = None
+        self._reject_run = 0
         if distance is not None:
             rho = float(distance)
         elif est is not None:

@@ -65,10 +65,13 @@ def _default(o: Any):
 class JsonlLogger:
     """Append-only JSON-lines writer (line-buffered; ``fsync`` every ``sync_every`` lines)."""
 
-    def __init__(self, path: str | Path, sync_every: int = 50) -> None:
+    def __init__(self, path: str | Path, sync_every: int = 50, mode: str = "x") -> None:
+        """``mode``: ``x`` (default) refuses to overwrite an existing log (nothing on disk is
+        lost), ``w`` replaces it (a re-run simulated trial)."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = self.path.open("a", encoding="utf-8", buffering=1)
+        self._fh = None
+        self._fh = self.path.open(mode, encoding="utf-8", buffering=1)
         self.sync_every = sync_every
         self._n = 0
 

@@ -304,7 +304,9 @@ class StagedPlanner:
         return self._settle >= self.pc.settle_cycles
 
     # ------------------------------------------------------------------ the cycle
-    def step(self, now: float, q: np.ndarray, estimate: Estimate | None = None) -> PlanStep:
+    def step(self, now: float, q: np.ndarray, estimate: Estimate | None = None, hold: bool = False) -> PlanStep:
+        """One control cycle. ``hold=True`` (operator enable released): perception is still
+        taken in, but the planner commands a stop and its stage clocks do not run."""
         q = np.asarray(q, float).reshape(5)
         pc = self.pc
         if self.t_start is None:
@@ -315,6 +317,10 @@ class StagedPlanner:
         self._q_hist.append((now, q.copy()))
         self._ingest(estimate, now)
         tel: dict = {}
+        if hold and self.stage not in (Stage.DONE, Stage.ABORTED):
+            if self.stage == Stage.INSERT:
+                self._insert_sent = False  # re-send the insertion move when enabled again
+            return PlanStep(self._stop(), self.stage, self.paused, False, "operator hold", tel)
 
         if self.stage in (Stage.DONE, Stage.ABORTED):
             return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)

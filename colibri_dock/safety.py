@@ -75,6 +75,9 @@ class SafetyConfig(StrictModel):
     * ``rate_policy`` [stop]: ``stop`` makes rate caps (velocity, tip speed, acceleration, step)
       violations; ``clamp`` scales the command down instead and records a ``clamp`` event.
     * ``path_samples`` [16]: points checked along a move for the insertion limits.
+    * ``state_max_age_s`` [0.0]: a command reuses the robot state this layer read (``state()``)
+      if it is at most this old instead of reading it again; 0 reuses it only when no time has
+      passed (same ``SimClock`` instant), which saves two round trips per simulated cycle.
     """
 
     workspace_margin_mm: float = Field(0.5, ge=0.0, le=10.0)
@@ -97,6 +100,7 @@ class SafetyConfig(StrictModel):
     inserted_tilt_tolerance_rad: float = Field(0.05, gt=0.0, le=1.0)
     rate_policy: Literal["stop", "clamp"] = "stop"
     path_samples: int = Field(16, ge=2, le=1000)
+    state_max_age_s: float = Field(0.0, ge=0.0, le=0.05)
 
 
 class SafetyViolation(RuntimeError):  # noqa: N818 - the name is the contract
@@ -174,6 +178,7 @@ class SafetyLayer:
         return ev
 
     def _safe_stop(self) -> None:
+        self.last_state = None
         try:
             self.robot.stop()
         except Exception as exc:  # noqa: BLE001 - escalate to an e-stop
@@ -210,8 +215,11 @@ class SafetyLayer:
         return self._guarded("state", run)
 
     def _ready_state(self, command: dict) -> RobotState:
-        st = self.robot.state()
-        self.last_state = st
+        st = self.last_state
+        age = self.clock.now() - st.timestamp if st is not None else math.inf
+        if st is None or not 0.0 <= age <= self.config.state_max_age_s:
+            st = self.robot.state()
+            self.last_state = st
         if st.estop:
             self.estop_latched = True
             self._cleared_since_estop = False
@@ -321,6 +329,7 @@ class SafetyLayer:
             if age > c.max_perception_age_s or age < -0.01:
                 self._record("stale_perception", "stale", f"perception {age * 1000:.0f} ms old "
                              f"(> {c.max_perception_age_s * 1000:.0f} ms): stop", cmd)
+                self.last_state = None
                 self.robot.stop()
                 self._prev_qdot, self._prev_t, self._prev_ttl = np.zeros(5), now, ttl_s
                 return np.zeros(5)
@@ -333,6 +342,7 @@ class SafetyLayer:
         self._check_workspace(q_cmd, q, "workspace", "commanded", cmd)
         self._check_workspace(q_stop, q, "predicted_workspace", "predicted", cmd)
         self._check_insertion([q_cmd, q_stop], cmd)
+        self.last_state = None  # the command changes the robot's flags
         self.robot.velocity(qdot, ttl_s)
         self._prev_qdot, self._prev_t, self._prev_ttl = qdot.copy(), now, ttl_s
         return qdot
@@ -412,12 +422,14 @@ class SafetyLayer:
             tip_max = max(self.tip_speed(qs, dq) for qs in samples) * s_dot
             if tip_max > c.max_tip_speed_mm_s:
                 v *= c.max_tip_speed_mm_s / tip_max
+        self.last_state = None
         self.robot.move_to(target, v)
         self._prev_qdot, self._prev_t, self._prev_ttl = np.zeros(5), self.clock.now(), 0.0
         return v
 
     def stop(self) -> None:
         """Controlled stop (always allowed)."""
+        self.last_state = None
         self._guarded("stop", self.robot.stop)
         self._prev_qdot = np.zeros(5)
 
@@ -426,6 +438,7 @@ class SafetyLayer:
         self.estop_latched = True
         self._cleared_since_estop = False
         self._record("estop", "estop", "e-stop commanded")
+        self.last_state = None
         try:
             self.robot.estop()
         except Exception as exc:  # noqa: BLE001
@@ -433,10 +446,12 @@ class SafetyLayer:
             raise SafetyViolation("exception", f"e-stop command failed: {exc}") from exc
 
     def enable(self, on: bool = True) -> None:
+        self.last_state = None
         self._guarded("enable", lambda: self.robot.enable(on))
 
     def clear(self) -> None:
         """``CLR`` on the robot and drop the layer's fault; homing is required afterwards."""
+        self.last_state = None
         self._guarded("clear", self.robot.clear)
         self.fault = None
         self._cleared_since_estop = True
@@ -445,6 +460,7 @@ class SafetyLayer:
         """Home the robot; completes the release of a latched e-stop after ``clear()``."""
         if self.estop_latched and not self._cleared_since_estop:
             self._violate("estop_latched", "e-stop latched: clear() before home()", {"verb": "home"}, latch=False)
+        self.last_state = None
         self._guarded("home", lambda: self.robot.home(timeout_s))
         if self.estop_latched:
             self.estop_latched = False

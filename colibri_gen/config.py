@@ -36,7 +36,7 @@ class RenderSettings(StrictModel):
     engine: Literal["cycles", "eevee", "workbench"] = "cycles"
     samples: int = Field(4, ge=1, le=4096)
     denoise: bool = False
-    threads: int = Field(1, ge=0, le=256)  # Cycles CPU threads per worker; 0 = all cores
+    threads: int = Field(0, ge=0, le=256)  # Cycles CPU threads per worker; 0 = the cores / the workers
     max_bounces: int = Field(4, ge=0, le=64)
     tmp_dir: str | None = None  # where a worker's scratch EXR goes; default /dev/shm or the temp dir
 

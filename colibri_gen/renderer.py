@@ -78,11 +78,15 @@ class SceneRenderer:
     ``render(T_cam_eye, T_eye_trocar, T_cam_tool=None, eye_visible=True, params=None)``: all
     poses 4x4 in mm, camera frame = OpenCV. ``params`` is a :class:`FrameParams` (or its dict)
     for the appearance; None gives a neutral look on a black background.
+
+    ``engine``/``samples``/``threads`` default to the config's ``render`` section (the bundled
+    default: Cycles, 4 samples); ``camera`` overrides ``camera_file``; ``width``/``height``
+    rescale the camera.
     """
 
     def __init__(self, gen_cfg: GenConfig | None = None, camera: CameraModel | None = None,
-                 width: int | None = None, height: int | None = None, engine: str | None = "cycles",
-                 samples: int | None = 4, apply_distortion: bool | None = None, threads: int | None = None,
+                 width: int | None = None, height: int | None = None, engine: str | None = None,
+                 samples: int | None = None, apply_distortion: bool | None = None, threads: int | None = None,
                  tmp_dir: str | Path | None = None, backgrounds=None) -> None:
         import bpy
 
@@ -176,8 +180,8 @@ class SceneRenderer:
         r.engine = ENGINES[self.engine]
         r.film_transparent = True
         r.use_persistent_data = True
-        if self.threads > 0:
-            r.threads_mode, r.threads = "FIXED", self.threads
+        n_threads = self.threads or max(1, (os.cpu_count() or 1) // max(1, self.cfg.workers.count))
+        r.threads_mode, r.threads = "FIXED", n_threads
         sc.view_settings.view_transform = "Standard"
         sc.view_settings.look = "None"
         sc.view_settings.exposure, sc.view_settings.gamma = 0.0, 1.0
@@ -309,8 +313,12 @@ class SceneRenderer:
         return {"rgba": rgba, "depth": depth if depth is not None else np.full((H, W), np.inf, np.float32),
                 "trocar": trocar if trocar is not None else zeros, "entry": entry if entry is not None else zeros}
 
-    def render_bare(self, path: str | Path) -> None:
-        """A plain ``bpy.ops.render.render`` of the current state to a PNG (benchmark baseline)."""
+    def render_bare(self, path: str | Path | None = None) -> None:
+        """A plain ``bpy.ops.render.render(write_still=True)`` of the current state (benchmark
+        baseline): to a PNG at ``path``, or with ``path=None`` to the same pass EXR the pipeline uses."""
+        if path is None:
+            self.bpy.ops.render.render(write_still=True)
+            return
         r = self.scene.render
         im = r.image_settings
         old = (im.media_type, im.file_format, im.color_depth, r.filepath)

@@ -123,6 +123,7 @@ class TrainOptions:
     warmup_steps: int = 0
     grad_clip: float | None = None
     progress: bool = True               # rich progress bar on rank 0
+    time_budget_s: float | None = None  # end the run (validate, save) once this much time was spent
     stop_after: int | None = None       # testing aid: stop the process loop at this step
     #                                     without a final save (as if killed)
     extra: dict[str, Any] = field(default_factory=dict)
@@ -486,7 +487,7 @@ def _train(task: Task, opts: TrainOptions, out: Path, device: str, rank: int, wo
     progress = _Progress(opts.progress and is_main, total, step, f"{task.name}")
     window_losses: list[float] = []
     all_losses: list[float] = []
-    t_window = time.perf_counter()
+    t_window = t_start = time.perf_counter()
     frames_window = 0
     model.train()
     validated_at = step if (resume_ckpt is not None and step >= total) else -1
@@ -521,6 +522,8 @@ def _train(task: Task, opts: TrainOptions, out: Path, device: str, rank: int, wo
                     optimizer.step()
                 step += 1
                 batch_in_epoch += 1
+                if opts.time_budget_s is not None and time.perf_counter() - t_start > opts.time_budget_s:
+                    total = step  # budget spent: this step is the last (validated and saved below)
                 lv = float(loss.detach())
                 window_losses.append(lv)
                 all_losses.append(lv)

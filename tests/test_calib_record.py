@@ -151,3 +151,22 @@ def test_pose_outside_limits_is_refused_before_moving(tmp_path, camera_model, T_
     with pytest.raises(RecordError, match="outside the robot limits on axis a"):
         record_calibration(robot, cam, tmp_path / "rec", [np.array([0, 0, 0, 0.9, 0.0])] * 3)
     assert not (tmp_path / "rec").exists()
+
+
+def test_ctrl_c_stops_the_robot_and_keeps_the_views(tmp_path, camera_model, T_tool_cam):
+    robot, cam, _ = _rig(camera_model, T_tool_cam)
+    qs = recording_poses(robot.kinematics, T_tool_cam, n_poses=4)
+
+    class Interrupting(FailingCamera):
+        def read(self):
+            self.reads += 1
+            if self.reads == self.fail_at:
+                raise KeyboardInterrupt
+            return self.camera.read()
+
+    stops = []
+    original_stop = robot.stop
+    robot.stop = lambda: (stops.append(1), original_stop())[1]
+    with pytest.raises(KeyboardInterrupt):
+        record_calibration(robot, Interrupting(cam, 3), tmp_path / "rec", qs, discard_frames=0)
+    assert stops and len(read_pose_records(tmp_path / "rec" / "poses.jsonl")) == 2

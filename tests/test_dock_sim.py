@@ -88,7 +88,7 @@ def test_trial_sampling_is_deterministic_and_in_range():
 def test_wilson_interval_known_values():
     lo, hi = wilson_interval(198, 200)
     assert lo == pytest.approx(0.9643, abs=1e-3) and hi == pytest.approx(0.9972, abs=1e-3)
-    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
 
 
 def test_sim_cli_json_and_logs_then_replay(tmp_path):

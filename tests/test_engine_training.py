@@ -130,9 +130,8 @@ def test_killed_subprocess_resumes(tmp_path):
     deadline = time.time() + 60
     try:
         while time.time() < deadline:
-            if (out / "last.pt").is_file() and (out / "metrics.jsonl").is_file():
-                if any(m["step"] >= 12 for m in read_metrics(out)):
-                    break
+            if (out / "last.pt").is_file() and any(m["step"] >= 12 for m in read_metrics(out)):
+                break
             time.sleep(0.05)
         assert proc.poll() is None, "run ended before it could be killed"
         proc.send_signal(signal.SIGKILL)

@@ -104,3 +104,46 @@ def test_distortion_applied_to_image_and_label(cfg):
         assert np.linalg.norm(c - und_px) > np.linalg.norm(c - dist_px)
     finally:
         r.close()
+
+
+def _cylinder_obj(path, radius, height, segments=48):
+    """A closed cylinder along +Y from y=0 to y=height (file units)."""
+    import math
+
+    lines = []
+    for y in (0.0, height):
+        for j in range(segments):
+            a = 2 * math.pi * j / segments
+            lines.append(f"v {radius * math.cos(a):.9f} {y:.9f} {radius * math.sin(a):.9f}")
+    lines.append(f"v 0 {height:.9f} 0")
+    lines.append("v 0 0 0")
+    top_c, bot_c = 2 * segments + 1, 2 * segments + 2
+    for j in range(segments):
+        k = (j + 1) % segments
+        lines.append(f"f {j + 1} {k + 1} {segments + k + 1} {segments + j + 1}")
+        lines.append(f"f {segments + j + 1} {segments + k + 1} {top_c}")
+        lines.append(f"f {k + 1} {j + 1} {bot_c}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_user_trocar_model_with_declared_tep_and_axis(tmp_path):
+    from colibri_gen.renderer import SceneRenderer
+
+    obj = tmp_path / "trocar.obj"
+    _cylinder_obj(obj, 0.001, 0.00135)  # metres, axis +Y, TEP at the centre of the top face
+    cfg = load_gen_config(overrides={"width": W, "height": H, "models": {"trocar": {
+        "path": str(obj), "point_mm": [0.0, 0.00135, 0.0], "axis": [0.0, 1.0, 0.0], "scale_to_mm": 1000.0}}})
+    cam = CameraModel(np.array([[453.1, 0.0, 165.0], [0.0, 452.4, 92.0], [0.0, 0.0, 1.0]]), W, H)
+    r = SceneRenderer(cfg, camera=cam, samples=4)
+    try:
+        for f in _frames(cfg, cam, 2, seed=3):
+            res = r.render(f.T_cam_eye, np.asarray(f.T_eye_trocar), None, False, f)
+            u, v = np.rint(res.tep_px).astype(int)
+            assert res.mask[v, u] == 255 and res.tep_visible
+            # the declared TEP is on the model's top face: rendered depth there equals the TEP depth
+            assert res.rendered_depth_at_tep_mm == pytest.approx(res.tep_z_mm, abs=0.02)
+            # the model is 2 mm wide: about 2 mm * fx / z pixels of mask across
+            width_px = (res.mask[v] > 0).sum()
+            assert width_px == pytest.approx(2.0 * cam.fx / res.tep_z_mm, rel=0.35)
+    finally:
+        r.close()

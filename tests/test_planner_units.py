@@ -214,3 +214,15 @@ def test_commands_respect_velocity_and_acceleration_limits():
         else:
             prev = np.zeros(5)
     assert loop.planner.stage == Stage.INSERT
+
+
+def test_operator_hold_stops_motion_and_freezes_stage_clock():
+    loop = Loop()
+    loop.run_until(Stage.ALIGN_AXIS)
+    t_stage = loop.planner._stage_time
+    for _ in range(20):
+        st = loop.planner.step(loop.t, loop.q, None, hold=True)
+        loop.t += loop.dt
+        assert st.command.kind in ("stop", "hold")
+    assert loop.planner._stage_time == t_stage and loop.planner.stage == Stage.ALIGN_AXIS
+    assert loop.run_until(Stage.DONE) is not None and loop.planner.stage == Stage.DONE

@@ -30,7 +30,7 @@ def test_bring_up_sequence(sim):
     res = run("robot", "home", "--port", url)
     assert res.exit_code == 0 and res.output.startswith("homed")
     res = run("robot", "move", "--port", url, "--x", "1.5", "--a-deg", "2", "--speed", "2")
-    assert res.exit_code == 0 and "x 1.500000" in res.output and "a 2.0000" in res.output
+    assert res.exit_code == 0 and "x 1.500000" in res.output and "a 1.9999" in res.output  # 5 urad encoder
     res = run("robot", "move", "--port", url, "--z", "0.5", "--relative")
     assert res.exit_code == 0 and "x 1.500000" in res.output and "z 0.500000" in res.output
     st = json.loads(run("robot", "status", "--port", url, "--json").output)

@@ -1,6 +1,7 @@
 """Dataset reading, split, augmentation geometry, COCO import / export and frame extraction."""
 
 import json
+import sys
 from pathlib import Path
 
 import cv2
@@ -15,15 +16,13 @@ from colibri_train.coco import export_coco, import_coco
 from colibri_train.data import TepHeatmapDataset, collect_frames, read_rgb, split_frames
 from colibri_train.frames import extract_frames
 
-import sys
-
 sys.path.insert(0, str(Path(__file__).parent))
 from train_fixtures import make_tep_dataset  # noqa: E402
 
 
 def _dot_image(w, h, tep):
     img = np.zeros((h, w, 3), np.uint8)
-    cv2.circle(img, (int(round(tep[0] * 16)), int(round(tep[1] * 16))), 2 * 16, (255, 255, 255), -1, cv2.LINE_AA, 4)
+    cv2.circle(img, (int(round(tep[0] * 16)), int(round(tep[1] * 16))), 5 * 16, (255, 255, 255), -1, cv2.LINE_AA, 4)
     return img
 
 
@@ -34,17 +33,18 @@ def _centroid(img):
     return np.array([(g * uu).sum() / g.sum(), (g * vv).sum() / g.sum()])
 
 
-def test_augment_moves_tep_with_the_image():
+@pytest.mark.parametrize(("p_coarse", "tol_px"), [(0.0, 0.2), (1.0, 0.5)])
+def test_augment_moves_tep_with_the_image(p_coarse, tol_px):
     rng = np.random.default_rng(0)
-    cfg = AugmentConfig(p_exclude=0.0, p_coarse=0.3, brightness=0, contrast=0, saturation=0, hue_deg=0, gamma=0,
-                        p_blur=0, p_noise=0)
+    cfg = AugmentConfig(p_exclude=0.0, p_coarse=p_coarse, brightness=0, contrast=0, saturation=0, hue_deg=0,
+                        gamma=0, p_blur=0, p_noise=0, rotate_deg=20)
     aug = TepAugment(cfg, output_size=(96, 80))
     for _ in range(25):
         tep = rng.uniform([20, 20], [140, 100])
         out, new_tep, _ = aug(_dot_image(160, 120, tep), tep, rng)
         assert out.shape == (80, 96, 3)
         assert new_tep is not None
-        assert np.linalg.norm(_centroid(out) - new_tep) < 0.35
+        assert np.linalg.norm(_centroid(out) - new_tep) < tol_px
 
 
 def test_augment_exclude_crops_give_empty_targets():
@@ -147,7 +147,7 @@ def test_coco_import_half_pixel_and_visibility(tmp_path):
         import_coco(p2, i2, tmp_path / "o2")
     # an existing dataset is not overwritten
     with pytest.raises(DatasetError, match="already holds a dataset"):
-        import_coco(path, imgs, tmp_path / "out")
+        import_coco(path, imgs, tmp_path / "out", unannotated="negative")
 
 
 def test_coco_round_trip(tmp_path):

@@ -164,9 +164,11 @@ def record_calibration(robot, camera, folder: str | Path, qs: list[np.ndarray], 
             recorded.append(rec)
             if progress:
                 progress(i, len(qs), rec)
-    except Exception as exc:  # noqa: BLE001 - any failure stops the robot and keeps the views
+    except BaseException as exc:  # any failure (Ctrl-C included) stops the robot and keeps the views
         with contextlib.suppress(Exception):
             robot.stop()
+        if not isinstance(exc, Exception):
+            raise
         n = skipped + len(recorded)
         raise RecordError(f"recording stopped at pose {n} of {len(qs)} ({type(exc).__name__}: {exc}); "
                           f"the {n} views recorded are kept in {folder} (run again to resume)") from exc

@@ -339,6 +339,8 @@ class DeviceModel:
             return (P.E_FAULT, f"fault latched: {self.fault_reason} (CLR, then HOME)")
         if not self.enabled:
             return (P.E_NOTENA, "drives not enabled (ENA 1)")
+        if need_home and self.mode in ("homing_move", "homing_index"):
+            return (P.E_BUSY, "homing in progress")
         if need_home and not self.homed:
             return (P.E_NOTHOMED, "not homed (HOME)")
         return None

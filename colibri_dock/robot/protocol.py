@@ -51,10 +51,7 @@ VERBS: dict[str, int] = {
 }
 
 _INT_RE = re.compile(rb"-?(0|[1-9][0-9]{0,9})\Z")
-_SEQ_RE = re.compile(rb"(0|[1-9][0-9]{0,4})\Z")
-_CRC_RE = re.compile(rb"[0-9A-F]{4}\Z")
 _TOKEN_RE = re.compile(rb"[!-)+-~]+\Z")  # printable ASCII without space and '*'
-_TEXT_RE = re.compile(rb"[ -)+-~]*\Z")  # printable ASCII with space, without '*'
 
 
 def crc16(data: bytes) -> int:
@@ -133,36 +130,30 @@ def encode_err(seq: int, code: str, text: str = "") -> bytes:
     return _frame_bytes("<", body)
 
 
+_REQ_FRAME_RE = re.compile(rb">((?:0|[1-9][0-9]{0,4})(?: [!-)+-~]+)+)\*([0-9A-F]{4})\r?\n?\Z")
+_REP_FRAME_RE = re.compile(rb"<((?:0|[1-9][0-9]{0,4}) [!-)+-~]+(?: [ -)+-~]*)?)\*([0-9A-F]{4})\r?\n?\Z")
+
+
 def decode_frame(line: bytes) -> Frame | None:
-    """Check framing and CRC of one line (without or with its ``\\n``). ``None``: drop it."""
+    """Check framing and CRC of one line (without or with its ``\\n``). ``None``: drop it.
+
+    Requests: ``>SEQ TOKEN...`` with single spaces; replies: ``<SEQ KIND`` then free text
+    (printable ASCII without ``*``). A trailing ``\\r`` is tolerated."""
     try:
-        if not isinstance(line, bytes | bytearray):
+        if not isinstance(line, bytes | bytearray) or len(line) > MAX_LINE + 2:
             return None
         line = bytes(line)
-        if line.endswith(b"\n"):
-            line = line[:-1]
-        if line.endswith(b"\r"):  # tolerated (terminal programs), not sent by this project
-            line = line[:-1]
-        if len(line) < 8 or len(line) > MAX_LINE or line[:1] not in (b">", b"<"):
+        m = _REQ_FRAME_RE.match(line) if line[:1] == b">" else _REP_FRAME_RE.match(line)
+        if m is None:
             return None
-        star = line.rfind(b"*")
-        if star != len(line) - 5:
+        body = m.group(1)
+        if len(body) + 6 > MAX_LINE or int(m.group(2), 16) != crc16(body):
             return None
-        body, crc = line[1:star], line[star + 1:]
-        if not _CRC_RE.match(crc) or int(crc, 16) != crc16(body):
-            return None
-        if not _TEXT_RE.match(body):
-            return None
-        tokens = body.split(b" ")
-        if any(not t for t in tokens[:2]) or len(tokens) < 2 or not _SEQ_RE.match(tokens[0]):
-            return None
+        tokens = body.decode("ascii").split(" ")
         seq = int(tokens[0])
         if seq >= SEQ_MOD:
             return None
-        start = line[:1].decode()
-        if start == ">" and any(not t for t in tokens):  # requests: single spaces only
-            return None
-        return Frame(start, seq, tuple(t.decode("ascii") for t in tokens[1:]), body)
+        return Frame(chr(line[0]), seq, tuple(tokens[1:]), body)
     except Exception:  # noqa: BLE001 - total by contract
         return None
 

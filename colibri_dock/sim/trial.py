@@ -176,7 +176,7 @@ class TrialRunner:
                 from colibri_core.config import dump_config
                 from colibri_dock.logging_jsonl import JsonlLogger
 
-                logger = JsonlLogger(self.log_dir / f"trial_{spec.index:04d}.jsonl")
+                logger = JsonlLogger(self.log_dir / f"trial_{spec.index:04d}.jsonl", mode="w")
                 logger.header("sim", dump_config(cfg), trial=spec.to_json(), perception=self.perception_kind,
                               robot=self.robot_kind, faults=faults.names,
                               calibration={"T_tool_cam": spec.T_tool_cam_calib,

@@ -12,7 +12,7 @@ render:
   engine: cycles             # cycles | eevee | workbench
   samples: 4                 # Cycles/EEVEE samples per pixel
   denoise: false             # OpenImageDenoise (slower; smooths sensor-like noise away)
-  threads: 1                 # Cycles CPU threads per worker (0 = all cores)
+  threads: 0                 # Cycles CPU threads per worker (0 = CPU cores / worker count)
   max_bounces: 4
   tmp_dir: null              # scratch for the worker's pass EXR (default /dev/shm)
 

@@ -1,0 +1,111 @@
+"""Learned perception: the exported networks (issues 4/5) with the paper's 7-frame filters.
+
+detector (``colibri_train.runtime_tep.TepDetector``) -> crop around the TEP -> axis regressor
+(``colibri_train.pose_runtime.AxisRegressor``) -> temporal filters
+(``colibri_train.temporal.TepTemporalFilter``, ``colibri_train.averaging.make_axis_filter``) ->
+optionally the hub's apparent size measured in the image (:func:`colibri_dock.depth.hub_major_from_image`).
+Backends (onnxruntime or torch) are imported when the models are loaded, never at import time.
+
+Note: the filters average in the *camera* frame, as the paper does; while the camera moves
+fast they lag. The planner fuses estimates in the robot base frame anyway (latency
+compensated), so ``filter_frames: 1`` is a reasonable choice on a fast robot; measure both.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from colibri_core.camera import CameraModel
+from colibri_core.schemas import TrocarGeometry
+from colibri_dock.perception.base import Estimate, Perception
+
+
+class LearnedPerception(Perception):
+    name = "learned"
+
+    def __init__(self, camera: CameraModel, trocar: TrocarGeometry, detector, regressor, filter_frames: int = 7,
+                 axis_average: str = "robust", min_confidence: float = 0.3, measure_hub: bool = True) -> None:
+        from colibri_train.averaging import make_axis_filter
+        from colibri_train.temporal import TepTemporalFilter
+
+        self.camera = camera
+        self.trocar = trocar
+        self.detector = detector
+        self.regressor = regressor
+        self.min_confidence = min_confidence
+        self.measure_hub = measure_hub
+        self.filter_frames = filter_frames
+        self._tep_filter = TepTemporalFilter(window=filter_frames)
+        self._axis_filter = make_axis_filter("markley" if axis_average == "markley" else "robust", window=filter_frames)
+        self.timings: dict[str, float] = {}
+
+    @classmethod
+    def from_config(cls, camera: CameraModel, trocar: TrocarGeometry, config, models_dir: str | None = None):
+        from colibri_train.pose_runtime import AxisRegressor
+        from colibri_train.runtime_tep import TepDetector
+
+        d = models_dir or config.models_dir
+        if d is None:
+            raise ValueError("learned perception needs a models folder (--models, colibri-train export output)")
+        d = Path(d)
+        if not d.is_dir():
+            raise FileNotFoundError(f"{d}: models folder not found")
+        backend = config.backend
+        if backend == "auto":
+            try:
+                import onnxruntime  # noqa: F401
+
+                backend = "onnx"
+            except ImportError:
+                backend = "torch"
+        detector = TepDetector.from_export(d, backend=backend)
+        regressor = AxisRegressor.from_export(d, backend=backend)
+        return cls(camera, trocar, detector, regressor, config.filter_frames, config.axis_average,
+                   config.min_confidence, config.measure_hub)
+
+    def reset(self) -> None:
+        self._tep_filter.reset()
+        self._axis_filter.reset()
+
+    def process(self, frame=None, truth=None, now: float | None = None) -> Estimate | None:
+        if frame is None:
+            raise ValueError("learned perception needs a camera frame")
+        rgb = frame.rgb
+        cam = self.camera if (self.camera.width, self.camera.height) == (rgb.shape[1], rgb.shape[0]) \
+            else self.camera.scaled(rgb.shape[1], rgb.shape[0])
+        t0 = time.perf_counter()
+        det = self.detector(rgb)
+        t1 = time.perf_counter()
+        self.timings = {"detector_s": t1 - t0}
+        if not det.found or det.tep_px is None or det.confidence < self.min_confidence:
+            self._tep_filter.update(None)
+            self._axis_filter.update(None)
+            return Estimate.missing(frame.timestamp, frame.index, reason="not_found", confidence=det.confidence)
+        ax = self.regressor(rgb, np.asarray(det.tep_px, float), cam)
+        t2 = time.perf_counter()
+        self.timings["regressor_s"] = t2 - t1
+        tep = self._tep_filter.update(np.asarray(det.tep_px, float))
+        axis = self._axis_filter.update(np.asarray(ax.axis_cam, float), float(ax.confidence))
+        tep = np.asarray(det.tep_px, float) if tep is None else np.asarray(tep, float)
+        axis = np.asarray(ax.axis_cam, float) if axis is None else np.asarray(axis, float)
+        hub = None
+        if self.measure_hub:
+            major, _score = _hub_major(rgb, cam, tep, axis, self.trocar.hub_diameter_mm)
+            if major is not None:
+                hub = major * self.camera.width / rgb.shape[1]
+            self.timings["hub_s"] = time.perf_counter() - t2
+        # report pixels in the calibrated camera's resolution
+        s = np.array([self.camera.width / rgb.shape[1], self.camera.height / rgb.shape[0]])
+        tep_full = (tep + 0.5) * s - 0.5
+        return Estimate(found=True, timestamp=frame.timestamp, tep_px=tep_full, axis_cam=axis / np.linalg.norm(axis),
+                        confidence=float(min(det.confidence, ax.confidence)), hub_major_px=hub,
+                        frame_index=frame.index, extra={"timings": dict(self.timings)})
+
+
+def _hub_major(rgb, cam, tep, axis, hub_d):
+    from colibri_dock.depth import hub_major_from_image
+
+    return hub_major_from_image(rgb, cam, tep, axis, hub_d)
