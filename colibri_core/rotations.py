@@ -133,12 +133,26 @@ def markley_mean(rotations: np.ndarray, weights: np.ndarray | None = None) -> np
 
 
 def markley_mean_axis(axes: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """Markley average of a symmetric object's axes: each axis becomes its canonical
-    (roll-free) rotation first, so an arbitrary, unsupervised roll cannot bias the mean.
-    Returns the mean axis (unit 3-vector)."""
-    axes = np.asarray(axes, dtype=float).reshape(-1, 3)
-    Rs = np.stack([rotation_from_axis(a) for a in axes])
-    return markley_mean(Rs, weights)[:, 2]
+    """Markley average of a symmetric object's axes; returns the mean axis (unit 3-vector).
+
+    Each axis becomes a canonical, roll-free rotation first, so an arbitrary, unsupervised
+    roll cannot bias the mean. The canonical rotations are built in a frame whose +Z is the
+    (weighted) direction mean of the axes: built from a fixed +Z instead, they become
+    near-singular for axes close to -Z (a trocar facing the camera), where a few degrees of
+    noise turn into large inconsistent rolls that drag the average.
+    """
+    A = np.asarray(axes, dtype=float).reshape(-1, 3)
+    if len(A) == 0:
+        raise ValueError("markley_mean_axis needs at least one axis")
+    A = _normalize(A)
+    w = np.ones(len(A)) if weights is None else np.asarray(weights, dtype=float).reshape(-1)
+    ref = (A * w[:, None]).sum(axis=0)
+    if np.linalg.norm(ref) < 1e-9:  # axes cancel out: any reference will do
+        ref = A[0]
+    R_ref = rotation_from_axis(ref)
+    local = A @ R_ref  # R_ref^T a, row by row: every axis now close to +Z
+    Rs = np.stack([rotation_from_axis(a) for a in local])
+    return R_ref @ markley_mean(Rs, w)[:, 2]
 
 
 def robust_axis_mean(

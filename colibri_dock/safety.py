@@ -103,6 +103,16 @@ class SafetyConfig(StrictModel):
     state_max_age_s: float = Field(0.0, ge=0.0, le=0.05)
 
 
+def _plain(x):
+    """A JSON-able copy of a command argument for the event log (never raises)."""
+    try:
+        if x is None or isinstance(x, int | float | str):
+            return x
+        return np.asarray(x, dtype=float).tolist()
+    except Exception:  # noqa: BLE001
+        return repr(x)[:200]
+
+
 class SafetyViolation(RuntimeError):  # noqa: N818 - the name is the contract
     """A safety check fired; the layer has already commanded a stop and latched a fault."""
 
@@ -310,14 +320,16 @@ class SafetyLayer:
         ``perception_time``: timestamp (on this layer's clock) of the perception the command is
         based on; older than ``max_perception_age_s`` (or in the future) -> a stop is commanded
         instead and zeros returned. ``None``: the command does not depend on perception."""
-        cmd = {"verb": "velocity", "qdot": np.asarray(qdot, float).tolist() if np.size(qdot) == 5 else str(qdot),
-               "ttl_s": ttl_s, "perception_time": perception_time}
+        cmd = {"verb": "velocity", "qdot": _plain(qdot), "ttl_s": _plain(ttl_s),
+               "perception_time": _plain(perception_time)}
         return self._guarded("velocity", lambda: self._velocity(qdot, ttl_s, perception_time, cmd), cmd)
 
     def _velocity(self, qdot, ttl_s, perception_time, cmd) -> np.ndarray:
         c = self.config
+        if ttl_s is None:
+            self._violate("ttl", "velocity command without a TTL", cmd)
         qdot = np.asarray(qdot, dtype=float).reshape(5)
-        if not (np.all(np.isfinite(qdot)) and ttl_s is not None and math.isfinite(ttl_s)
+        if not (np.all(np.isfinite(qdot)) and math.isfinite(ttl_s)
                 and (perception_time is None or math.isfinite(perception_time))):
             self._violate("nonfinite", "non-finite velocity, TTL or perception time", cmd)
         if not 0.0 < ttl_s <= c.max_ttl_s + 1e-12:
@@ -385,7 +397,7 @@ class SafetyLayer:
         most ``v_max`` mm/s (default and ceiling: ``max_velocity_mm_s``; lowered further so the
         tilts stay within ``max_velocity_rad_s`` and the tip within ``max_tip_speed_mm_s``).
         Returns the speed actually commanded."""
-        cmd = {"verb": "move_to", "q": np.asarray(q, float).tolist() if np.size(q) == 5 else str(q), "v_max": v_max}
+        cmd = {"verb": "move_to", "q": _plain(q), "v_max": _plain(v_max)}
         return self._guarded("move_to", lambda: self._move_to(q, v_max, cmd), cmd)
 
     def _move_to(self, q, v_max, cmd) -> float:

@@ -4,10 +4,9 @@ axis mean with outlier rejection, built on :mod:`colibri_core.rotations`.
 Both keep the last ``window`` frames (a frame without an estimate counts as a gap, so the
 window always spans the last ``window`` camera frames) and return the averaged axis, or None
 while fewer than ``min_valid`` estimates are in the window. The roll about the axis is never
-used: each axis is first turned into its canonical roll-free rotation (as
-:func:`colibri_core.rotations.markley_mean_axis` does, but about the window's mean direction, see
-:func:`markley_mean_axis_local`), so an arbitrary, unsupervised roll in the network's output
-cannot bias the mean.
+used: :func:`colibri_core.rotations.markley_mean_axis` turns each axis into its canonical
+roll-free rotation about the window's mean direction first, so an arbitrary, unsupervised roll
+in the network's output cannot bias the mean.
 """
 
 from __future__ import annotations
@@ -16,27 +15,7 @@ from collections import deque
 
 import numpy as np
 
-from colibri_core.rotations import markley_mean_axis, robust_axis_mean, rotation_from_axis
-
-
-def markley_mean_axis_local(axes: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """:func:`colibri_core.rotations.markley_mean_axis` made well conditioned everywhere.
-
-    The core canonicalises each axis by the minimal rotation from the camera's +Z, which is
-    near-singular for axes close to -Z, exactly where a trocar facing the camera points: there
-    a few degrees of noise become large, inconsistent "rolls" and bias the mean (measured: up to
-    3 deg off the direction mean for 4 deg noise near -Z, 0.003 deg near +Z). Here the axes are
-    first expressed in a frame whose +Z is the (weighted) direction mean of the window, averaged
-    by the core function there, and rotated back.
-    """
-    A = np.asarray(axes, dtype=float).reshape(-1, 3)
-    w = np.ones(len(A)) if weights is None else np.asarray(weights, dtype=float).reshape(-1)
-    ref = (A * w[:, None]).sum(axis=0)
-    if np.linalg.norm(ref) < 1e-9:  # axes cancel out: fall back to the first one
-        ref = A[0]
-    R_ref = rotation_from_axis(ref)
-    local = A @ R_ref  # R_ref^T a for each row
-    return R_ref @ markley_mean_axis(local, w)
+from colibri_core.rotations import markley_mean_axis, robust_axis_mean
 
 
 class _AxisWindow:
@@ -88,7 +67,7 @@ class MarkleyAxisFilter(_AxisWindow):
         if got is None:
             return None
         axes, w = got
-        mean = markley_mean_axis_local(axes, w)
+        mean = markley_mean_axis(axes, w)
         self.last = mean
         return mean
 

@@ -40,7 +40,7 @@ class TepDataConfig(StrictModel):
     split_seed: int = 0
     split_block: int = Field(1, ge=1)                # >1: whole blocks of consecutive frame ids per side
     input_size: list[int] | None = None              # [W, H] training crop; None: whole frames
-    val_max_frames: int = Field(200, ge=1)
+    val_max_frames: int = Field(50, ge=1)
     cache_images: bool = False
 
     @field_validator("input_size")

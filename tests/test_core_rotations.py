@@ -116,3 +116,12 @@ def test_robust_axis_mean_rejects_outliers():
     assert angle_between_axes(naive, true) > angle_between_axes(mean, true)
     with pytest.raises(ValueError):
         robust_axis_mean(np.array([[np.nan, 0, 1]]))
+
+
+def test_markley_axis_is_well_conditioned_facing_the_camera():
+    rng = np.random.default_rng(7)
+    for centre in ([0, 0, -1.0], [0, 0.03, -1.0], [0, 0, 1.0]):
+        c = np.asarray(centre) / np.linalg.norm(centre)
+        A = Rotation.from_rotvec(rng.normal(0, np.deg2rad(4.0), (7, 3))).apply(c)
+        direction_mean = A.sum(0) / np.linalg.norm(A.sum(0))
+        assert np.rad2deg(angle_between_axes(markley_mean_axis(A), direction_mean)) < 0.05

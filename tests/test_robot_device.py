@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from colibri_core.kinematics import Kinematics
 from colibri_dock.clock import SimClock
@@ -311,3 +313,38 @@ def test_fault_injection_10000_frames_in_process():
             assert counts.get(seq, 0) <= 1
     assert dev.limit_violations == 0
     assert n_err > 0 and robot.client.stats["timeouts"] > 0
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.binary(max_size=120), max_size=8))
+def test_device_never_executes_garbage(lines):
+    clock = SimClock()
+    dev = DeviceModel(clock=clock)
+    for line in lines:
+        reply = dev.handle_line(line)
+        clock.advance(0.01)
+        assert reply is None or P.parse_reply(reply) is not None
+    assert dev.executed_count == 0  # random bytes never pass the CRC and framing
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(sorted(P.VERBS)), st.lists(st.floats(-1.2, 1.2), min_size=5, max_size=5),
+                          st.integers(-5, 4_500_000), st.floats(0.0, 0.3)), max_size=25))
+def test_device_survives_any_valid_command_sequence_within_limits(cmds):
+    clock = SimClock()
+    dev, clock = ready_device(clock=clock, wdg_ms=5000)
+    kin = dev.kin
+    for seq, (verb, unit, last, dt) in enumerate(cmds, start=100):
+        if verb == "MOVA":
+            args = P.q_to_wire(np.array(unit) * kin.q_max) + [last]
+        elif verb == "VEL":
+            args = P.q_to_wire(np.array(unit) * kin.v_max) + [last % 130]
+        else:
+            args = [int(last % 7000)][: P.VERBS[verb]] if verb != "ENA" else [last % 3]
+        reply = P.parse_reply(dev.handle_line(P.encode_request(seq, verb, args).rstrip(b"\n")))
+        assert reply is not None and reply.seq == seq and (reply.ok or reply.code in P.ERROR_CODES)
+        clock.advance(dt)
+        dev.advance()
+        q = dev.actual_q()
+        assert np.all(q >= kin.q_min - 1e-9) and np.all(q <= kin.q_max + 1e-9)
+    assert dev.limit_violations == 0

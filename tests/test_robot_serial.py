@@ -119,7 +119,7 @@ def test_retry_with_same_seq_over_pty_executes_once():
             r3 = port.readline()
             assert r1 == r2 and P.parse_reply(r1).ok
             assert P.parse_reply(r3).seq == 5  # no reply to the bad frame came first
-            assert [e[2] for e in sim.device.executed].count("MOVA") == 1
+            assert [e[2] for e in sim.device.executed_log()].count("MOVA") == 1
             assert sim.device.cache_hits == 1 and sim.device.frames_dropped == 1
         finally:
             port.close()
@@ -235,7 +235,7 @@ def test_fault_injection_over_a_real_pty():
         finally:
             stats = dict(robot.client.stats) if robot.client is not None else {}
             robot.close()
-        executed = list(dev.executed)[n_before:]
+        executed = dev.executed_log()[n_before:]
     counts = {}
     for _, seq, verb, args in executed:
         assert sent.get(seq) == (verb, args), "executed something that was not sent"

@@ -225,3 +225,13 @@ def test_stall_fault_surfaces_as_robot_fault():
     st = robot.state()
     assert st.fault and st.fault_reason == "STALL_X"
     fire(robot, layer, "robot_fault", lambda: layer.move_to(Q0))
+
+
+def test_malformed_commands_become_violations_not_crashes():
+    robot, layer, _ = make()
+    fire(robot, layer, "ttl", lambda: layer.velocity(np.zeros(5), None))
+    layer.reset()
+    fire(robot, layer, "exception", lambda: layer.velocity("fast please", 0.05))
+    layer.reset()
+    fire(robot, layer, "exception", lambda: layer.move_to([1.0, 2.0]))  # wrong length
+    assert all(isinstance(e.command, dict) for e in layer.events)

@@ -91,22 +91,22 @@ def test_gaps_age_out_and_min_valid():
 
 @pytest.mark.parametrize("centre", [[0, 0, 1.0], [0.3, -0.2, -0.93], [0, 0.05, -1.0], [0, 0, -1.0]])
 def test_markley_mean_is_unbiased_for_axes_facing_the_camera(centre):
-    """The core's canonicalisation about +Z is singular at -Z (a trocar facing the camera); the
-    filter's local canonicalisation keeps the Markley mean at the direction mean everywhere."""
-    from colibri_core.rotations import markley_mean_axis
-    from colibri_train.averaging import markley_mean_axis_local
+    """Canonicalising about a fixed +Z is singular at -Z (a trocar facing the camera); the core's
+    canonicalisation about the mean direction keeps the Markley mean at the direction mean."""
+    from colibri_core.rotations import markley_mean, markley_mean_axis, rotation_from_axis
 
     rng = np.random.default_rng(3)
     c = np.asarray(centre) / np.linalg.norm(centre)
-    worst_local, worst_core = 0.0, 0.0
+    worst, worst_naive = 0.0, 0.0
     for _ in range(30):
         A = _noisy_axes(c, 7, 4.0, rng)
         v = A.sum(0) / np.linalg.norm(A.sum(0))
-        worst_local = max(worst_local, _err_deg(markley_mean_axis_local(A), v))
-        worst_core = max(worst_core, _err_deg(markley_mean_axis(A), v))
-    assert worst_local < 0.05
+        worst = max(worst, _err_deg(markley_mean_axis(A), v))
+        naive = markley_mean(np.stack([rotation_from_axis(a) for a in A]))[:, 2]
+        worst_naive = max(worst_naive, _err_deg(naive, v))
+    assert worst < 0.05
     if c[2] < -0.9:
-        assert worst_core > 0.3  # documents the core's bias this works around
+        assert worst_naive > 0.3  # the bias a fixed-+Z canonicalisation would have
 
 
 def test_weighted_markley_and_factory():

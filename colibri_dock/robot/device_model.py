@@ -271,6 +271,11 @@ class DeviceModel:
             self.fault_reason = reason
         self._to_ramp_stop()
 
+    def executed_log(self) -> list[tuple]:
+        """A copy of ``executed`` ((t, seq, verb, args) per executed command), thread-safe."""
+        with self.lock:
+            return list(self.executed)
+
     def actual_q(self) -> np.ndarray:
         """True (unquantised) joint position, stalled axes where they stuck."""
         with self.lock:

@@ -15,7 +15,7 @@ data:
   split_seed: 0
   split_block: 1                    # >1 keeps runs of consecutive frame ids (video sequences) on one side
   input_size: null                  # [W, H] training crops (e.g. [320, 320]); null: whole frames
-  val_max_frames: 200               # validation subset (full frames) evaluated at each validation
+  val_max_frames: 50                # validation subset (full frames) evaluated at each validation
   cache_images: false               # keep decoded PNGs in memory (small real sets)
 
 target:

@@ -1,0 +1,119 @@
+"""Docking benchmark: `sim --trials N` with noisy perception and realistic calibration error
+(goals: >= 99 % success, 0 safety violations, time <= 1.3x time-optimal, median < 20 s), the
+depth variants (ray / hub / fused, with and without depth-scheduled speed), a few `render`
+trials when exported models exist, and the learned perception's rate on CPU at 1280x720.
+
+    .venv/bin/python benchmarks/dock_sim.py [--trials 200] [--models DIR] [--variants]
+
+Prints markdown tables; run it alone on the machine for timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from colibri_dock.config import DockConfig
+from colibri_dock.sim.metrics import summarize
+from colibri_dock.sim.trial import run_simulation
+
+
+def realistic_config() -> DockConfig:
+    cfg = DockConfig()
+    cfg.sim.hand_eye_translation_sigma_mm = 0.05     # per axis
+    cfg.sim.hand_eye_rotation_sigma_rad = np.deg2rad(0.1)
+    return cfg
+
+
+def row(name: str, s: dict, wall: float) -> str:
+    lo, hi = s["success_ci95"]
+    t, r, lat, ang = s["time_to_dock_s"], s["ratio_to_optimal"], s["lateral_error_mm"], s["axis_error_deg"]
+
+    def f(x, p=2):
+        return "-" if x is None else f"{x:.{p}f}"
+
+    return (f"| {name} | {s['successes']}/{s['trials']} ({100 * s['success_rate']:.1f} %, CI {100 * lo:.1f}-"
+            f"{100 * hi:.1f}) | {f(t['median'])} / {f(t['p95'])} | {f(r['median'])} / {f(r['p95'])} | "
+            f"{f(lat['median'], 3)} / {f(lat['p95'], 3)} | {f(ang['median'])} / {f(ang['p95'])} | {s['pauses']} | "
+            f"{s['safety_violations']} | {wall:.0f} |")
+
+
+HEADER = ("| setting | success (95 % Wilson) | time to dock s, median / p95 | ratio to optimal, median / p95 | "
+          "lateral mm, median / p95 | axis deg, median / p95 | pauses | safety violations | wall s |\n"
+          "|---|---|---|---|---|---|---|---|---|")
+
+
+def perception_rate(models: str, seconds: float = 10.0) -> str:
+    from colibri_dock.cameras.base import Frame
+    from colibri_dock.perception import make_perception
+    from colibri_dock.sim.trial import load_sim_setup
+
+    cfg = DockConfig()
+    camera, geometry, _, _ = load_sim_setup(cfg)
+    out = ["| backend | frames/s at 1280x720 | detector ms | regressor ms | hub fit ms |", "|---|---|---|---|---|"]
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 255, (720, 1280, 3), dtype=np.uint8)
+    for backend in ("onnx", "torch"):
+        cfg.perception.learned.backend = backend
+        try:
+            p = make_perception("learned", camera, geometry.trocar, cfg.perception, models_dir=models)
+        except Exception as exc:  # noqa: BLE001
+            out.append(f"| {backend} | unavailable: {exc} | | | |")
+            continue
+        n, t0, tim = 0, time.perf_counter(), []
+        while time.perf_counter() - t0 < seconds:
+            p.process(frame=Frame(rgb, n / 30, n))
+            tim.append(getattr(p, "timings", {}))
+            n += 1
+        rate = n / (time.perf_counter() - t0)
+
+        def ms(k, tim=tim):
+            v = [t[k] for t in tim if k in t]
+            return f"{1000 * np.median(v):.1f}" if v else "-"
+
+        out.append(f"| {backend} | {rate:.1f} | {ms('detector_s')} | {ms('regressor_s')} | {ms('hub_s')} |")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--trials", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--models", default=None)
+    ap.add_argument("--render-trials", type=int, default=3)
+    ap.add_argument("--variants", action="store_true", help="also depth ray/hub and no depth-speed (50 trials each)")
+    args = ap.parse_args()
+    print("## Docking simulation (noisy perception, hand-eye error 0.05 mm + 0.1 deg per axis)\n")
+    print(HEADER)
+    settings = [("noisy, fused depth, depth speed (default)", {}, args.trials)]
+    if args.variants:
+        n = max(10, args.trials // 4)
+        settings += [("noisy, ray depth (paper)", {"depth": {"mode": "ray"}}, n),
+                     ("noisy, hub depth", {"depth": {"mode": "hub"}}, n),
+                     ("noisy, fused, no depth speed (steady 1 mm/s)", {"planner": {"use_depth_speed": False}}, n),
+                     ("noisy, combined alignment", {"planner": {"combine_alignment": True}}, n),
+                     ("oracle", {"perception": {"kind": "oracle"}}, n)]
+    for name, over, n in settings:
+        cfg = realistic_config()
+        from colibri_core.config import deep_update
+
+        cfg = DockConfig.model_validate(deep_update(cfg.model_dump(), over))
+        kind = "oracle" if over.get("perception", {}).get("kind") == "oracle" else "noisy"
+        t0 = time.perf_counter()
+        res = run_simulation(cfg, n, args.seed, perception=kind)
+        print(row(f"{name}, {n} trials", summarize(res), time.perf_counter() - t0), flush=True)
+    if args.models:
+        t0 = time.perf_counter()
+        res = run_simulation(realistic_config(), args.render_trials, args.seed, perception="render",
+                             models_dir=args.models, render_options={"width": 320, "height": 180, "samples": 2,
+                                                                     "engine": "workbench"})
+        print(row(f"render + exported models, {args.render_trials} trials", summarize(res),
+                  time.perf_counter() - t0))
+        print("\n## Perception rate (learned, CPU)\n")
+        print(perception_rate(args.models))
+
+
+if __name__ == "__main__":
+    main()
