@@ -197,3 +197,17 @@ def test_errors_are_one_line_and_destroy_nothing(ref, tmp_path):
     (junk / "notes.txt").write_text("keep me")
     p = run_cli("render", "--out", junk, *TINY, check=False)
     assert p.returncode == 2 and "not empty" in p.stderr and (junk / "notes.txt").read_text() == "keep me"
+
+
+def test_ctrl_c_keeps_finished_frames_and_resumes(ref, tmp_path):
+    out = tmp_path / "sigint"
+    proc = subprocess.Popen([*CLI, "render", "--out", str(out), "--count", "6", "--workers", "1", *TINY],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_labels(out, 1, proc)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "--resume" in err
+    done = by_id(out)
+    assert all(done[i] == by_id(ref)[i] for i in done)  # what was finished is intact
+    run_cli("render", "--out", out, "--count", 6, "--workers", 1, "--resume", *TINY)
+    assert sorted(by_id(out).values()) == sorted(by_id(ref).values())
