@@ -17,6 +17,7 @@ from pathlib import Path
 from colibri_core.dataset import DatasetWriter, FrameLabel
 from colibri_gen import __version__
 from colibri_gen.config import GenConfig, identity_config
+from colibri_gen.renderer import remove_scratch
 from colibri_gen.sampling import GenContext
 
 IDENTITY_KEYS = ("generator", "config", "seed", "camera", "backgrounds")
@@ -296,6 +297,7 @@ def _run_workers(cfg: GenConfig, writer: DatasetWriter, todo: list[int], summary
                         lost(s, why)
                         flush()
                         s.conn.close()
+                        remove_scratch(s.pid, cfg)
                         slots[slots.index(s)] = None
             flush()
     except KeyboardInterrupt:
@@ -303,6 +305,7 @@ def _run_workers(cfg: GenConfig, writer: DatasetWriter, todo: list[int], summary
         for s in slots:
             if s is not None:
                 s.kill()
+                remove_scratch(s.pid, cfg)
         slots = []
         flush()
     finally:

@@ -119,8 +119,8 @@ class SceneRenderer:
 
             backgrounds = BackgroundPool(self.cfg.background.folder)
         self.backgrounds = backgrounds
-        base = tmp_dir or self.cfg.render.tmp_dir or ("/dev/shm" if os.path.isdir("/dev/shm") else None)
-        self._tmp = tempfile.mkdtemp(prefix="colibri_gen_", dir=base)
+        base = tmp_dir or scratch_base(self.cfg)
+        self._tmp = tempfile.mkdtemp(prefix=f"colibri_gen_{os.getpid()}_", dir=base)
         self._exr = os.path.join(self._tmp, "passes.exr")
         self._build()
 
@@ -384,6 +384,21 @@ class SceneRenderer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def scratch_base(cfg: GenConfig) -> str | None:
+    """Where renderers put their per-process scratch folder (pass EXR)."""
+    return cfg.render.tmp_dir or ("/dev/shm" if os.path.isdir("/dev/shm") else None)
+
+
+def remove_scratch(pid: int, cfg: GenConfig) -> None:
+    """Remove the scratch folder of a (dead) renderer process ``pid``."""
+    import glob
+    import shutil
+
+    base = scratch_base(cfg) or tempfile.gettempdir()
+    for d in glob.glob(os.path.join(base, f"colibri_gen_{int(pid)}_*")):
+        shutil.rmtree(d, ignore_errors=True)
 
 
 def _appearance(params) -> dict:

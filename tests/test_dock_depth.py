@@ -1,0 +1,85 @@
+"""Depth: hub-size monocular depth, ray triangulation and fusion; the noisy perception model."""
+
+import numpy as np
+import pytest
+
+from colibri_core.camera import CameraModel
+from colibri_core.config import default_config_path
+from colibri_core.schemas import load_trocar_config
+from colibri_core.transforms import make_T
+from colibri_dock.config import NoisyPerceptionConfig
+from colibri_dock.depth import TepPointEstimator, hub_depth, hub_major_px
+from colibri_dock.perception.base import FrameTruth
+from colibri_dock.perception.noisy import NoisyPerception
+
+CAM = CameraModel.from_yaml(default_config_path("camera.yaml"))
+
+
+@pytest.mark.parametrize("p,axis", [((3.0, 2.0, 45.0), (0.2, -0.3, -0.9)), ((-8.0, 4.0, 30.0), (0.5, 0.1, -0.8)),
+                                    ((0.0, 0.0, 70.0), (0.0, 0.0, -1.0))])
+def test_hub_depth_inverts_the_projected_rim(p, axis):
+    p, axis = np.array(p), np.array(axis) / np.linalg.norm(axis)
+    major = hub_major_px(CAM, p, axis, 2.0)
+    assert major == pytest.approx(2.0 * CAM.fx / np.linalg.norm(p), rel=0.1)  # ~ f D / distance (off-axis: larger)
+    px = CAM.project(p[None])[0]
+    assert hub_depth(CAM, px, axis, major, 2.0, iterations=2) == pytest.approx(np.linalg.norm(p), abs=0.01)
+
+
+def test_ray_triangulation_needs_baseline_and_gates_outliers():
+    rng = np.random.default_rng(0)
+    tep = np.array([1.0, -2.0, 10.0])
+    est = TepPointEstimator(mode="ray", ray_sigma_rad=1e-3)
+    # camera centres spread over 8 mm: triangulation converges
+    for i in range(40):
+        c = np.array([rng.uniform(-4, 4), rng.uniform(-4, 4), -35.0])
+        u = tep - c + rng.normal(0, 0.01, 3)
+        est.add(i * 0.03, c, u)
+    assert np.linalg.norm(est.estimate.point - tep) < 0.05
+    assert est.estimate.along_std_mm < 0.1
+    n_before = est.estimate.n
+    assert not est.add(2.0, np.array([0.0, 0.0, -35.0]), tep + np.array([2.0, 0, 0]) - np.array([0, 0, -35.0]))
+    assert est.rejected == 1 and est.estimate.n == n_before
+    # parallel rays only: the depth stays unknown (large std) in ray mode ...
+    par = TepPointEstimator(mode="ray")
+    for i in range(20):
+        par.add(i * 0.03, np.array([0.0, 0.0, -35.0]), tep - np.array([0.0, 0.0, -35.0]))
+    assert par.estimate.along_std_mm > 1.0
+    # ... and is fixed by the hub distance in fused mode
+    fused = TepPointEstimator(mode="fused", hub_rel_sigma=0.01)
+    c = np.array([0.0, 0.0, -35.0])
+    for i in range(20):
+        fused.add(i * 0.03, c, tep - c, distance=np.linalg.norm(tep - c) * (1 + rng.normal(0, 0.01)))
+    assert np.linalg.norm(fused.estimate.point - tep) < 0.3 and fused.estimate.along_std_mm < 0.2
+
+
+def test_window_forgets_old_rays_so_a_moved_trocar_is_followed():
+    est = TepPointEstimator(mode="fused", window_s=1.0)
+    c = np.array([0.0, 0.0, -35.0])
+    for i in range(60):
+        t = i * 0.05
+        tep = np.array([0.0, 0.0, 10.0]) if t < 1.5 else np.array([0.5, 0.0, 10.0])
+        est.add(t, c + np.array([np.sin(i), np.cos(i), 0.0]), tep - c - np.array([np.sin(i), np.cos(i), 0]),
+                distance=float(np.linalg.norm(tep - c)))
+    assert abs(est.estimate.point[0] - 0.5) < 0.05
+
+
+def test_noisy_perception_latency_dropouts_and_noise():
+    geo = load_trocar_config()
+    cfg = NoisyPerceptionConfig(latency_s=0.1, latency_jitter_s=0.0, dropout_prob=0.2, occlusion_rate_hz=0.0,
+                                outlier_prob=0.0, tep_sigma_px=2.0)
+    p = NoisyPerception(CAM, geo.trocar, cfg, seed=1)
+    T = make_T(np.eye(3), [1.0, 0.5, 45.0])
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # trocar +Z towards the camera
+    true_px = CAM.project(T[:3, 3][None])[0]
+    out, errs = [], []
+    for i in range(600):
+        now = i / 30
+        e = p.process(truth=FrameTruth(now, T, frame_index=i), now=now)
+        if e is not None:
+            assert now - e.timestamp == pytest.approx(0.1, abs=1e-6)  # released after the latency
+            out.append(e.found)
+            if e.found:
+                errs.append(e.tep_px - true_px)
+    assert p.process(now=0.0) is None
+    assert 0.12 < 1 - np.mean(out) < 0.28  # dropouts ~ 20 %
+    assert np.std(np.asarray(errs), axis=0) == pytest.approx([2.0, 2.0], rel=0.2)
