@@ -17,7 +17,7 @@ from pathlib import Path
 from colibri_core.dataset import DatasetWriter, FrameLabel
 from colibri_gen import __version__
 from colibri_gen.config import GenConfig, identity_config
-from colibri_gen.renderer import remove_scratch
+from colibri_gen.renderer import remove_scratch, remove_stale_scratch
 from colibri_gen.sampling import GenContext
 
 IDENTITY_KEYS = ("generator", "config", "seed", "camera", "backgrounds")
@@ -153,6 +153,7 @@ def run_render(cfg: GenConfig, out: str | Path, frame_ids: list[int], resume: bo
     done = writer.done_ids()
     todo = [i for i in frame_ids if i not in done]
     summary = RunSummary(requested=len(frame_ids), skipped=len(frame_ids) - len(todo))
+    remove_stale_scratch(cfg)
     t0 = time.perf_counter()
     if todo:
         if cfg.workers.count == 0:

@@ -401,6 +401,25 @@ def remove_scratch(pid: int, cfg: GenConfig) -> None:
         shutil.rmtree(d, ignore_errors=True)
 
 
+def remove_stale_scratch(cfg: GenConfig) -> None:
+    """Remove scratch folders left by renderer processes that no longer exist (killed workers)."""
+    import glob
+    import shutil
+
+    base = scratch_base(cfg) or tempfile.gettempdir()
+    for d in glob.glob(os.path.join(base, "colibri_gen_*_*")):
+        try:
+            pid = int(os.path.basename(d).split("_")[2])
+        except (IndexError, ValueError):
+            continue
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+        except PermissionError:
+            continue
+
+
 def _appearance(params) -> dict:
     if params is None:
         return DEFAULT_APPEARANCE

@@ -139,6 +139,11 @@ def verify_dataset(root: str | Path, tol_px: float = 1e-3) -> dict[int | str, li
                 _check_heatmap(arr, lab, sigma, lambda m, f=fid: bad(f, m))
             if kind == "depth" and (not np.all(np.isfinite(arr)) or arr.min() < 0):
                 bad(fid, "depth: values must be finite and >= 0")
+            if kind == "mask" and lab.tep_visible and lab.tep_px is not None:
+                u, v = (int(np.clip(np.rint(x), 0, n - 1)) for x, n in zip(lab.tep_px, (cam.width, cam.height),
+                                                                             strict=True))
+                if arr[max(0, v - 1):v + 2, max(0, u - 1):u + 2].max() == 0:
+                    bad(fid, "mask: no trocar pixel at the visible TEP")
         if "image" not in lab.files:
             bad(fid, "no image file in the label")
         if lab.R_cam_trocar is None or lab.t_cam_trocar_mm is None or lab.axis_cam is None or lab.tep_px is None:

@@ -73,19 +73,23 @@ def worker_main(conn, cfg_dict: dict, root: str) -> None:
     except Exception as exc:  # noqa: BLE001
         conn.send(("fatal", f"{type(exc).__name__}: {exc}"))
         return
-    conn.send(("ready", os.getpid()))
-    while True:
-        try:
-            msg = conn.recv()
-        except (EOFError, OSError):
-            break
-        if msg is None:
-            break
-        t0 = time.perf_counter()
-        try:
-            label = fr.render(int(msg))
-        except Exception as exc:  # noqa: BLE001  (reported, the frame is retried by the parent)
-            conn.send(("error", int(msg), f"{type(exc).__name__}: {exc}"))
-            continue
-        conn.send(("done", int(msg), label, time.perf_counter() - t0))
-    fr.close()
+    try:
+        conn.send(("ready", os.getpid()))
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                break
+            if msg is None:
+                break
+            t0 = time.perf_counter()
+            try:
+                label = fr.render(int(msg))
+            except Exception as exc:  # noqa: BLE001  (reported, the frame is retried by the parent)
+                conn.send(("error", int(msg), f"{type(exc).__name__}: {exc}"))
+                continue
+            conn.send(("done", int(msg), label, time.perf_counter() - t0))
+    except (BrokenPipeError, EOFError, OSError):
+        pass  # the parent is gone
+    finally:
+        fr.close()

@@ -261,6 +261,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
                     _fail("pose export is not available (colibri_train.pose_export missing)")
                 sections["pose"] = export_pose(pose, out)
             path = write_models_json(out, sections)
+        except typer.Exit:
+            raise
         except errs as exc:
             _fail(_one_line(exc))
         except RuntimeError as exc:

@@ -438,10 +438,11 @@ def _train(task: Task, opts: TrainOptions, out: Path, device: str, rank: int, wo
     dev_type = "cuda" if device.startswith("cuda") else "cpu"
     ckpt_cfg = {"task": task.name, **task_cfg}
 
-    def checkpoint(path: Path, metrics: dict) -> None:
+    def checkpoint(path: Path, metrics: dict, with_optimizer: bool = True) -> None:
         if not is_main:
             return
-        save_checkpoint(path, task_name=task.name, model=net, optimizer=optimizer, step=step, epoch=epoch,
+        save_checkpoint(path, task_name=task.name, model=net, optimizer=optimizer if with_optimizer else None,
+                        step=step, epoch=epoch,
                         config=ckpt_cfg, metrics=metrics, rng=_rng_state(),
                         extra={"batch_in_epoch": batch_in_epoch, "best_score": best_score if math.isfinite(best_score)
                                else None, "world": world, "total_steps": total})
@@ -468,7 +469,7 @@ def _train(task: Task, opts: TrainOptions, out: Path, device: str, rank: int, wo
                                            **metrics})
             if metrics["val_score"] < best_score:
                 best_score = metrics["val_score"]
-                checkpoint(best_path, metrics)
+                checkpoint(best_path, metrics, with_optimizer=False)  # weights for use; last.pt resumes
         if ddp:
             dist.barrier()
         return last_val
