@@ -82,19 +82,23 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=200)
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--models", default=None)
+    ap.add_argument("--ray-trials", type=int, default=None, help="trials for ray-only depth (default --trials)")
     ap.add_argument("--render-trials", type=int, default=3)
     ap.add_argument("--variants", action="store_true", help="also depth ray/hub and no depth-speed (50 trials each)")
     args = ap.parse_args()
     print("## Docking simulation (noisy perception, hand-eye error 0.05 mm + 0.1 deg per axis)\n")
     print(HEADER)
-    settings = [("noisy, fused depth, depth speed (default)", {}, args.trials)]
+    staged = {"overlap_approach": False, "decel_mm_s2": 0.0, "acquire_frames": 5, "gain_rot": 5.0}
+    settings = [("noisy, fused depth, overlapped stages (default)", {}, args.trials),
+                ("noisy, ray depth only (paper)", {"depth": {"mode": "ray"}}, args.ray_trials or args.trials)]
     if args.variants:
         n = max(10, args.trials // 4)
-        settings += [("noisy, ray depth (paper)", {"depth": {"mode": "ray"}}, n),
+        settings += [("noisy, fused, sequential stages (round 1)", {"planner": staged}, n),
+                     ("noisy, ray, sequential stages", {"depth": {"mode": "ray"}, "planner": staged}, n),
                      ("noisy, hub depth", {"depth": {"mode": "hub"}}, n),
                      ("noisy, fused, no depth speed (steady 1 mm/s)", {"planner": {"use_depth_speed": False}}, n),
-                     ("noisy, combined alignment", {"planner": {"combine_alignment": True}}, n),
                      ("oracle", {"perception": {"kind": "oracle"}}, n)]
+    stage_rows = []
     for name, over, n in settings:
         cfg = realistic_config()
         from colibri_core.config import deep_update
@@ -103,12 +107,21 @@ def main() -> None:
         kind = "oracle" if over.get("perception", {}).get("kind") == "oracle" else "noisy"
         t0 = time.perf_counter()
         res = run_simulation(cfg, n, args.seed, perception=kind)
-        print(row(f"{name}, {n} trials", summarize(res), time.perf_counter() - t0), flush=True)
+        s = summarize(res)
+        print(row(f"{name}, {n} trials", s, time.perf_counter() - t0), flush=True)
+        st = s["stage_time_s"]
+        stage_rows.append(f"| {name} | " + " | ".join(
+            "-" if st[k]["median"] is None else f"{st[k]['median']:.2f} / {st[k]['p95']:.2f}"
+            for k in ("acquire", "align_axis", "align_xy", "approach", "insert"))
+            + f" | {s['time_optimal_s']['median']:.2f} |")
+    print("\n## Time per stage (successful trials, s, median / p95)\n")
+    print("| setting | acquire | align_axis | align_xy | approach | insert | time-optimal |\n|---|---|---|---|---|---|---|")
+    print("\n".join(stage_rows))
     if args.models:
         t0 = time.perf_counter()
         res = run_simulation(realistic_config(), args.render_trials, args.seed, perception="render",
                              models_dir=args.models, render_options={"width": 320, "height": 180, "samples": 2,
-                                                                     "engine": "workbench"})
+                                                                     "engine": "cycles"})
         print(row(f"render + exported models, {args.render_trials} trials", summarize(res),
                   time.perf_counter() - t0))
         print("\n## Perception rate (learned, CPU)\n")

@@ -50,8 +50,8 @@ def sim(
     log_dir: Path | None = typer.Option(None, "--log-dir", help="Write one JSON-lines log per trial (for replay)."),
     first: int = typer.Option(0, "--first", min=0, help="Index of the first trial (rerun trial i alone)."),
     render_size: str = typer.Option("320x180", "--render-size", help="WxH of rendered frames (render perception)."),
-    render_samples: int = typer.Option(4, "--render-samples", min=1, help="Render samples (render perception)."),
-    render_engine: str = typer.Option("eevee", "--render-engine", help="cycles | eevee | workbench"),
+    render_samples: int = typer.Option(2, "--render-samples", min=1, help="Render samples (render perception)."),
+    render_engine: str = typer.Option("cycles", "--render-engine", help="cycles | eevee | workbench"),
 ) -> None:
     """Closed-loop docking simulation over randomized trials; prints a markdown summary."""
     from rich.console import Console

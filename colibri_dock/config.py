@@ -87,7 +87,8 @@ class DepthConfig(StrictModel):
     hub_rel_sigma: float = Field(0.02, gt=0)          # relative std of one hub depth
     min_baseline_rad: float = Field(2.0 * DEG, ge=0)  # ray bundle conditioning for `ray`
     ray_sigma_px: float = Field(1.5, gt=0)            # lateral std of one ray
-    max_along_std_mm: float = Field(0.08, gt=0)       # depth std needed before the approach
+    max_along_std_mm: float = Field(0.15, gt=0)       # ray mode: depth std needed before the approach
+    depth_window_s: float = Field(20.0, ge=0)         # keep older rays this long for the depth only (0: off)
 
 
 class StageTimeouts(StrictModel):
@@ -101,7 +102,7 @@ class StageTimeouts(StrictModel):
 class PlannerConfig(StrictModel):
     """The staged planner (paper, Trajectory Planning) with ViSP's adaptive gain."""
 
-    acquire_frames: int = Field(5, ge=1)
+    acquire_frames: int = Field(3, ge=1)
     min_confidence: float = Field(0.3, ge=0, le=1)
     axis_window: int = Field(30, ge=1)                # frames averaged (base frame) for the trocar axis
     axis_tol_rad: float = Field(3.0 * DEG, gt=0)      # align-axis convergence (approach refines)
@@ -126,9 +127,14 @@ class PlannerConfig(StrictModel):
     timeouts: StageTimeouts = StageTimeouts()
     combine_alignment: bool = False                   # align axis and XY in one stage
     probe_mm: float = Field(2.0, ge=0)                # sideways probe for parallax (ray mode)
-    gain_rot: float = Field(5.0, gt=0)                # 1/s on the axis angle
+    gain_rot: float = Field(8.0, gt=0)                # 1/s on the axis angle
     gain_lateral: float = Field(6.0, gt=0)            # 1/s on the tip-to-ray offset while approaching
     depth_margin_sigma: float = Field(2.0, ge=0)      # approach stops this many depth stds short
+    overlap_approach: bool = True                     # move along the ray already while aligning
+    overlap_standoff_mm: float = Field(1.0, ge=0)     # ... but not closer than this (+ depth margin)
+    overlap_axis_rad: float = Field(20.0 * DEG, gt=0)  # along-ray speed scales with (1 - axis err / this)
+    overlap_lateral_mm: float = Field(6.0, gt=0)      # ... and with (1 - tip-to-ray offset / this)
+    decel_mm_s2: float = Field(20.0, ge=0)            # > 0: brake like a trapezoid (sqrt(2 a x)) before the gain tail
 
 
 class SuccessConfig(StrictModel):

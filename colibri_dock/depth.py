@@ -165,11 +165,17 @@ class TepPointEstimator:
     current estimate by more than ``gate_sigma`` lateral stds (at least ``gate_min_mm``) is
     rejected as an outlier and counted in ``rejected``; ``max_reject_run`` consecutive
     rejections restart the estimate (it was poisoned by an early outlier, or the trocar moved).
+
+    ``depth_window_s`` (> ``window_s``) keeps the measurements that left the lateral window for
+    longer, but uses them only *along the newest ray*: the depth information from the wide
+    baseline of the alignment moves (the approach itself moves the camera along its own TEP ray,
+    which adds no parallax) is kept, while the lateral position follows the recent rays (a
+    slowly moving trocar). Without it, ray-only depth forgets its baseline within ``window_s``.
     """
 
     def __init__(self, mode: str = "fused", window_s: float = 3.0, ray_sigma_rad: float = 1e-3,
                  hub_rel_sigma: float = 0.02, gate_sigma: float = 6.0, gate_min_mm: float = 0.15,
-                 max_reject_run: int = 5) -> None:
+                 max_reject_run: int = 5, depth_window_s: float | None = None) -> None:
         if mode not in ("ray", "hub", "fused"):
             raise ValueError(f"depth mode {mode!r}: expected ray, hub or fused")
         self.mode = mode
@@ -179,6 +185,7 @@ class TepPointEstimator:
         self.gate_sigma = gate_sigma
         self.gate_min_mm = gate_min_mm
         self.max_reject_run = max_reject_run
+        self.depth_window_s = float(depth_window_s) if depth_window_s and depth_window_s > window_s else None
         self.reset()
 
     def reset(self) -> None:
@@ -187,6 +194,9 @@ class TepPointEstimator:
         self._b = np.zeros(3)
         self._est: PointEstimate | None = None
         self._dir_sum = np.zeros(3)
+        self._old: deque[tuple[float, np.ndarray, np.ndarray]] = deque()  # left the lateral window
+        self._A_old = np.zeros((3, 3))
+        self._b_old = np.zeros(3)
         self.rejected = 0
         self._reject_run = 0
 
@@ -235,10 +245,18 @@ class TepPointEstimator:
         self._b += b
         self._dir_sum += u
         while self._meas and self._meas[0][0] < t - self.window_s:
-            _, A0, b0, u0 = self._meas.popleft()
+            t0, A0, b0, u0 = self._meas.popleft()
             self._A -= A0
             self._b -= b0
             self._dir_sum -= u0
+            if self.depth_window_s is not None:
+                self._old.append((t0, A0, b0))
+                self._A_old += A0
+                self._b_old += b0
+        while self._old and self._old[0][0] < t - self.depth_window_s:
+            _, A0, b0 = self._old.popleft()
+            self._A_old -= A0
+            self._b_old -= b0
         self._est = self._solve(u)
         return True
 
@@ -249,6 +267,18 @@ class TepPointEstimator:
             ref = np.zeros(3)
         A = self._A + prior_w * np.eye(3)
         b = self._b + prior_w * ref
+        if self._old:
+            # the older rays' information along the newest ray only (their depth, not their lateral)
+            try:
+                cov_old = _inv3(self._A_old + prior_w * np.eye(3))
+            except np.linalg.LinAlgError:
+                cov_old = None
+            if cov_old is not None:
+                p_old = cov_old @ (self._b_old + prior_w * ref)
+                w_along = 1.0 / max(float(u_last @ cov_old @ u_last), 1e-12)
+                uu = np.outer(u_last, u_last)
+                A = A + w_along * uu
+                b = b + w_along * uu @ p_old
         try:
             cov = _inv3(A)
         except np.linalg.LinAlgError:

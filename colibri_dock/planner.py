@@ -135,7 +135,8 @@ class StagedPlanner:
         f = self.camera.fx
         self.points = TepPointEstimator(mode=self.cfg.depth.mode, window_s=self.cfg.depth.window_s,
                                         ray_sigma_rad=self.cfg.depth.ray_sigma_px / f,
-                                        hub_rel_sigma=self.cfg.depth.hub_rel_sigma)
+                                        hub_rel_sigma=self.cfg.depth.hub_rel_sigma,
+                                        depth_window_s=self.cfg.depth.depth_window_s)
         self.stage = Stage.ACQUIRE
         self.paused = False
         self.reason = ""
@@ -154,6 +155,7 @@ class StagedPlanner:
         self._qdot_prev = np.zeros(5)
         self._hold_tip: np.ndarray | None = None
         self._probe: np.ndarray | None = None
+        self._probe_sign = 1.0
         self._insert_target: np.ndarray | None = None
         self._insert_sent = False
         self._stop_sent = False
@@ -266,8 +268,36 @@ class StagedPlanner:
         return qdot
 
     def _speed(self, x: float, v_cap: float) -> float:
+        """Speed towards a goal ``x`` mm away: ViSP's adaptive gain ``lambda(x) x``, capped; with
+        ``decel_mm_s2`` the braking follows ``sqrt(2 a (x - x_tail))`` (a trapezoid's ramp down to
+        the last ``x_tail = approach_tol_mm`` mm) where that is faster than the gain's
+        exponential tail."""
         pc = self.pc
-        return float(min(v_cap, adaptive_gain(x, pc.gain_zero, pc.gain_inf, pc.gain_slope) * x))
+        v = adaptive_gain(x, pc.gain_zero, pc.gain_inf, pc.gain_slope) * x
+        if pc.decel_mm_s2 > 0:
+            v = max(v, np.sqrt(2.0 * pc.decel_mm_s2 * max(x - pc.approach_tol_mm, 0.0)))
+        return float(min(v_cap, v))
+
+    def _overlap_velocity(self, q: np.ndarray, tep_est, tel: dict) -> np.ndarray:
+        """Tip velocity while aligning with ``overlap_approach``: towards the camera->TEP ray
+        (in the tool's XY plane) plus a move along the ray that grows as the axis and the
+        lateral offset converge, never closer than ``overlap_standoff_mm`` + the depth margin."""
+        pc = self.pc
+        T = self.kin.forward(q)
+        p, d = T[:3, 3], T[:3, 2]
+        offset = self._xy_offset(q, tep_est.point)
+        lateral = float(np.linalg.norm(offset))
+        w = p - self.T_base_cam(q)[:3, 3]
+        w_hat = w / np.linalg.norm(w)
+        x = float((tep_est.point - p) @ w_hat)
+        margin = pc.depth_margin_sigma * tep_est.along_std_mm
+        room = x - margin - pc.overlap_standoff_mm
+        axis_err = tel.get("axis_err_rad", np.pi)
+        scale = max(0.0, 1.0 - axis_err / pc.overlap_axis_rad) * max(0.0, 1.0 - lateral / pc.overlap_lateral_mm)
+        v_cap = self.v_tip_max if pc.use_depth_speed else pc.v_blind_mm_s
+        v_along = scale * self._speed(room, v_cap) if room > 0 else 0.0
+        tel.update(remaining_mm=x, lateral_mm=lateral)
+        return self._velocity_to(offset) + w_hat * v_along
 
     def _velocity(self, qdot: np.ndarray) -> Command:
         self._qdot_prev = qdot
@@ -373,11 +403,13 @@ class StagedPlanner:
                 return PlanStep(self._stop(), self.stage, False, False, "acquiring", tel)
 
         if self.stage == Stage.ALIGN_AXIS:
-            hold = self._hold_tip if self._hold_tip is not None else p
-            e = hold - p
-            v = e * pc.gain_lateral
-            if pc.combine_alignment:
-                v = v + self._xy_offset(q, tep_est.point) * pc.gain_lateral
+            if pc.overlap_approach:
+                v = self._overlap_velocity(q, tep_est, tel)
+            else:
+                hold = self._hold_tip if self._hold_tip is not None else p
+                v = (hold - p) * pc.gain_lateral
+                if pc.combine_alignment:
+                    v = v + self._xy_offset(q, tep_est.point) * pc.gain_lateral
             qdot = self._servo(q, self._cap(v, self.v_tip_max), d_target, pc.w_max_rad_s)
             if self._converged(tel["axis_err_rad"] < pc.axis_tol_rad):
                 self._enter(Stage.APPROACH if pc.combine_alignment and self._xy_ok(q, tep_est) else Stage.ALIGN_XY,
@@ -390,17 +422,22 @@ class StagedPlanner:
             tel["lateral_mm"] = lateral
             need_parallax = (self.cfg.depth.mode == "ray" and tep_est.along_std_mm > self.cfg.depth.max_along_std_mm)
             if need_parallax and pc.probe_mm > 0 and lateral < 3 * pc.xy_tol_mm and self._probe is None:
+                # sideways across the camera's view, alternating sides (each probe and its return
+                # add baseline; the depth window keeps it)
                 side = np.cross(d, self.T_base_cam(q)[:3, 2])
                 side = side / (np.linalg.norm(side) + 1e-12)
-                self._probe = p + side * pc.probe_mm
+                self._probe = p + self._probe_sign * side * pc.probe_mm
+                self._probe_sign = -self._probe_sign
             if self._probe is not None:
                 e = self._probe - p - d * ((self._probe - p) @ d)
                 if np.linalg.norm(e) < 0.1:
                     self._probe = None
                 v = self._velocity_to(e)
+            elif pc.overlap_approach:
+                v = self._overlap_velocity(q, tep_est, tel)
             else:
                 v = self._velocity_to(offset)
-            qdot = self._servo(q, v, d_target, pc.w_max_rad_s)
+            qdot = self._servo(q, self._cap(v, self.v_tip_max), d_target, pc.w_max_rad_s)
             ok = lateral < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad and not need_parallax
             if self._converged(ok):
                 self._enter(Stage.APPROACH, now)

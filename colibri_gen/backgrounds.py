@@ -110,13 +110,14 @@ class BackgroundPool:
 
     def render(self, params: dict, width: int, height: int) -> np.ndarray:
         """The background of one frame as float32 linear RGB (H, W, 3) in [0, 1]."""
+        gain = np.float32(params.get("gain", 1.0))
         if params.get("kind") == "photo" and len(self) > 0:
             img = self.photo(int(params["index"]) % len(self))
-            srgb = _crop_resize(img, params, width, height).astype(np.float32) / 255.0
-        else:
-            srgb = procedural_texture(params, width, height)
-        lin = srgb_to_linear(srgb) * float(params.get("gain", 1.0))
-        return np.clip(lin, 0.0, 1.0).astype(np.float32)
+            # uint8 sRGB -> linear through a 256-entry table (the same values srgb_to_linear gives)
+            lut = np.clip(_SRGB8_TO_LINEAR * gain, 0.0, 1.0).astype(np.float32)
+            return lut[_crop_resize(img, params, width, height)]
+        srgb = procedural_texture(params, width, height)
+        return np.clip(srgb_to_linear(srgb) * gain, 0.0, 1.0).astype(np.float32)
 
 
 def _crop_resize(img: np.ndarray, p: dict, width: int, height: int) -> np.ndarray:
@@ -173,3 +174,6 @@ def srgb_to_linear(x: np.ndarray) -> np.ndarray:
 def linear_to_srgb(x: np.ndarray) -> np.ndarray:
     x = np.clip(np.asarray(x, dtype=np.float32), 0.0, 1.0)
     return np.where(x <= 0.0031308, x * 12.92, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+_SRGB8_TO_LINEAR = srgb_to_linear(np.arange(256, dtype=np.float32) / np.float32(255.0))

@@ -19,6 +19,7 @@ from colibri_gen import __version__
 from colibri_gen.config import GenConfig, identity_config
 from colibri_gen.renderer import remove_scratch, remove_stale_scratch
 from colibri_gen.sampling import GenContext
+from colibri_gen.worker import PREFETCH
 
 IDENTITY_KEYS = ("generator", "config", "seed", "camera", "backgrounds")
 
@@ -109,8 +110,8 @@ class _Slot:
                                 name=f"colibri-gen-worker-{index}")
         self.proc.start()
         child.close()
-        self.frame: int | None = None
-        self.rendered = 0
+        self.frames: list[int] = []  # sent, not yet done (rendering or being written)
+        self.sent = 0
         self.ready = False
         self.pid = self.proc.pid
 
@@ -180,20 +181,31 @@ def _progress(total: int, enabled: bool):
 
 
 def _run_inline(cfg, writer: DatasetWriter, todo, summary: RunSummary, progress: bool) -> None:
-    from colibri_gen.worker import FrameRenderer
+    from colibri_gen.worker import FileWriter, FrameRenderer
 
     fr = FrameRenderer(cfg, writer.root)
-    try:
-        with _progress(len(todo), progress) as bar:
-            task = bar.add_task("render", total=len(todo))
+    errors: list[BaseException] = []
+    with _progress(len(todo), progress) as bar:
+        task = bar.add_task("render", total=len(todo))
+
+        def on_done(job, err) -> None:  # the writer thread, in submission (= frame) order
+            if err is not None:
+                errors.append(err)
+                summary.failed[job.frame_id] = f"writing files: {type(err).__name__}: {err}"
+                return
+            writer.write_frame(FrameLabel.from_dict(job.label))
+            summary.written += 1
+            bar.advance(task)
+
+        files = FileWriter(on_done)
+        try:
             for fid in todo:
-                writer.write_frame(FrameLabel.from_dict(fr.render(fid)))
-                summary.written += 1
-                bar.advance(task)
-    except KeyboardInterrupt:
-        summary.interrupted = True
-    finally:
-        fr.close()
+                files.submit(fr.render_job(fid))
+        except KeyboardInterrupt:
+            summary.interrupted = True
+        finally:
+            files.close()  # every rendered frame's files and label are finished
+            fr.close()
 
 
 def _run_workers(cfg: GenConfig, writer: DatasetWriter, todo: list[int], summary: RunSummary,
@@ -230,20 +242,38 @@ def _run_workers(cfg: GenConfig, writer: DatasetWriter, todo: list[int], summary
                 summary.written += 1
             next_out += 1
 
-    def lost(slot: _Slot, why: str) -> None:
-        fid = slot.frame
-        slot.frame = None
-        if fid is None:
-            return
-        retries[fid] = retries.get(fid, 0) + 1
-        if retries[fid] > cfg.workers.max_retries:
-            summary.failed[fid] = why
-            finished[fid] = None
-        else:
-            pending.appendleft(fid)
+    def lost(slot: _Slot, why: str, frames: list[int] | None = None) -> None:
+        """Frames of ``slot`` that will not be finished: retried, or failed after max_retries."""
+        lost_ids = list(slot.frames) if frames is None else frames
+        slot.frames = [f for f in slot.frames if f not in lost_ids]
+        for fid in reversed(lost_ids):
+            retries[fid] = retries.get(fid, 0) + 1
+            if retries[fid] > cfg.workers.max_retries:
+                summary.failed[fid] = why
+                finished[fid] = None
+            else:
+                pending.appendleft(fid)
 
     def busy() -> bool:
-        return any(s is not None and s.frame is not None for s in slots)
+        return any(s is not None and s.frames for s in slots)
+
+    def handle(s: _Slot, msg, bar, task) -> None:
+        if msg[0] == "ready":
+            s.ready = True
+        elif msg[0] == "done":
+            _, fid, lab, _secs = msg
+            if fid in s.frames:
+                s.frames.remove(fid)
+                finished[fid] = lab
+                bar.advance(task)
+                flush()
+        elif msg[0] == "error":
+            summary.crashes.append(f"frame {msg[1]}: {msg[2]}")
+            emit("error", frame=msg[1], message=msg[2])
+            lost(s, msg[2], [msg[1]] if msg[1] in s.frames else [])
+            flush()
+        elif msg[0] == "fatal":
+            raise RenderError(f"worker could not start: {msg[1]}")
 
     try:
         slots = [spawn() for _ in range(n_workers)]
@@ -251,14 +281,20 @@ def _run_workers(cfg: GenConfig, writer: DatasetWriter, todo: list[int], summary
             task = bar.add_task("render", total=len(todo))
             while pending or busy():
                 for i, s in enumerate(slots):
-                    if (s is None or s.frame is None) and pending:
-                        if s is None or s.rendered >= cfg.workers.restart_every or not s.proc.is_alive():
-                            if s is not None:
-                                s.stop()
-                            slots[i] = s = spawn()
-                        s.frame = pending.popleft()
+                    if not pending:
+                        break
+                    if s is None or not s.proc.is_alive() or (s.sent >= cfg.workers.restart_every and not s.frames):
+                        if s is not None and s.frames:
+                            continue  # a dying worker: its sentinel is handled below
+                        if s is not None:
+                            s.stop()
+                        slots[i] = s = spawn()
+                    while pending and len(s.frames) < PREFETCH and s.sent < cfg.workers.restart_every:
+                        fid = pending.popleft()
+                        s.frames.append(fid)
+                        s.sent += 1
                         with contextlib.suppress(BrokenPipeError, OSError):  # a death is noticed below
-                            s.conn.send(s.frame)
+                            s.conn.send(fid)
                 if not busy():
                     break
                 live = [s for s in slots if s is not None]
@@ -273,29 +309,18 @@ def _run_workers(cfg: GenConfig, writer: DatasetWriter, todo: list[int], summary
                             msg = s.conn.recv()
                         except (EOFError, OSError):
                             continue  # the sentinel reports the death
-                        if msg[0] == "ready":
-                            s.ready = True
-                        elif msg[0] == "done":
-                            _, fid, lab, _secs = msg
-                            finished[fid] = lab
-                            s.frame = None
-                            s.rendered += 1
-                            bar.advance(task)
-                            flush()
-                        elif msg[0] == "error":
-                            summary.crashes.append(f"frame {msg[1]}: {msg[2]}")
-                            emit("error", frame=msg[1], message=msg[2])
-                            lost(s, msg[2])
-                            flush()
-                        elif msg[0] == "fatal":
-                            raise RenderError(f"worker could not start: {msg[1]}")
+                        handle(s, msg, bar, task)
                     elif not s.proc.is_alive():
+                        with contextlib.suppress(EOFError, OSError):  # what it finished before dying counts
+                            while s.conn.poll():
+                                handle(s, s.conn.recv(), bar, task)
                         code = s.proc.exitcode
-                        why = f"worker pid {s.pid} died (exit code {code}) while rendering frame {s.frame}"
-                        if s.frame is not None:
+                        if s.frames:
+                            why = (f"worker pid {s.pid} died (exit code {code}) with frame(s) "
+                                   f"{', '.join(map(str, s.frames))} unfinished")
                             summary.crashes.append(why)
-                            emit("crash", pid=s.pid, frame=s.frame, exitcode=code)
-                        lost(s, why)
+                            emit("crash", pid=s.pid, frame=s.frames[0], exitcode=code)
+                            lost(s, why)
                         flush()
                         s.conn.close()
                         remove_scratch(s.pid, cfg)

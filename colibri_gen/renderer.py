@@ -59,6 +59,19 @@ class RenderResult:
     rendered_depth_at_tep_mm: float = float("inf")
 
 
+@dataclass
+class RawFrame:
+    """A rendered frame before post-processing: undistorted passes at the render (overscan) size."""
+
+    passes: dict[str, np.ndarray]  # rgba (premultiplied linear), depth (mm, ~1e10 = no hit), trocar, entry
+    appearance: dict
+    tep_px: np.ndarray
+    tep_visible: bool
+    tep_in_image: bool
+    tep_z_mm: float
+    rendered_depth_at_tep_mm: float
+
+
 def _setup_units(scene) -> None:
     """The one place units are decided: 1 Blender unit = 1 mm."""
     scene.unit_settings.system = "METRIC"
@@ -330,29 +343,18 @@ class SceneRenderer:
             im.media_type, im.file_format = old[0], old[1]
             im.color_depth, r.filepath = old[2], old[3]
 
-    def render(self, T_cam_eye: np.ndarray, T_eye_trocar: np.ndarray, T_cam_tool: np.ndarray | None = None,
-               eye_visible: bool = True, params: FrameParams | dict | None = None,
-               depth_tolerance_mm: float | None = None) -> RenderResult:
-        """Render one frame. Poses 4x4 in mm, OpenCV camera frame."""
-        from colibri_gen.backgrounds import linear_to_srgb
+    def render_passes(self, T_cam_eye: np.ndarray, T_eye_trocar: np.ndarray, T_cam_tool: np.ndarray | None = None,
+                      eye_visible: bool = True, params: FrameParams | dict | None = None,
+                      depth_tolerance_mm: float | None = None) -> RawFrame:
+        """Set the state and render: the undistorted passes plus the TEP label and its depth test.
 
+        What Blender must do; :meth:`finish` turns it into the output images (numpy/OpenCV only,
+        so it may run in another thread while the next frame renders)."""
         app = _appearance(params)
         T_cam_eye = np.asarray(T_cam_eye, float)
         self.set_state(T_cam_eye, np.asarray(T_eye_trocar, float), T_cam_tool, eye_visible, app)
         raw = self.render_raw()
         rc = self.warp.render_camera
-        bg = app.get("background") or {}
-        bg_lin = None if bg.get("kind", "none") == "none" else self.backgrounds.render(bg, rc.width, rc.height)
-        lin = composite(raw["rgba"], bg_lin)
-        lin = self.warp.apply(np.ascontiguousarray(lin, dtype=np.float32))
-        rgb = apply_post_effects(linear_to_srgb(lin), app.get("post"))
-        depth_raw = raw["depth"]
-        depth = self.warp.apply(depth_raw, nearest=True)
-        depth = np.where(depth >= NO_HIT_DEPTH, 0.0, depth).astype(np.float32)
-        trocar_cov = self.warp.apply(raw["trocar"])
-        entry_cov = self.warp.apply(raw["entry"]).astype(np.float32)
-        mask = np.where(trocar_cov >= 0.5, 255, 0).astype(np.uint8)
-        # labels and visibility
         p = (T_cam_eye @ np.asarray(T_eye_trocar, float))[:3, 3]
         tep_px = self.camera.project(p)[0]
         in_image = tep_in_frame(self.camera, p, 0.0)
@@ -361,16 +363,47 @@ class SceneRenderer:
         if in_image:
             u, v = rc.project(p, distort=False)[0]
             iu, iv = int(np.clip(np.rint(u), 0, rc.width - 1)), int(np.clip(np.rint(v), 0, rc.height - 1))
-            d_at = float(depth_raw[iv, iu])
+            d_at = float(raw["depth"][iv, iu])
         visible = bool(in_image and d_at >= p[2] - tol)
-        return RenderResult(rgb=rgb, depth_mm=depth, mask=mask, tep_px=tep_px, tep_visible=visible,
-                            entry_coverage=entry_cov, tep_in_image=bool(in_image), tep_z_mm=float(p[2]),
-                            rendered_depth_at_tep_mm=d_at)
+        return RawFrame(passes=raw, appearance=app, tep_px=tep_px, tep_visible=visible, tep_in_image=bool(in_image),
+                        tep_z_mm=float(p[2]), rendered_depth_at_tep_mm=d_at)
+
+    def finish(self, raw: RawFrame) -> RenderResult:
+        """Background composite, distortion warp, post effects, depth and masks of a rendered frame."""
+        from colibri_gen.backgrounds import linear_to_srgb
+
+        ps, app = raw.passes, raw.appearance
+        rc = self.warp.render_camera
+        bg = app.get("background") or {}
+        bg_lin = None if bg.get("kind", "none") == "none" else self.backgrounds.render(bg, rc.width, rc.height)
+        lin = composite(ps["rgba"], bg_lin)
+        lin = self.warp.apply(np.ascontiguousarray(lin, dtype=np.float32))
+        rgb = apply_post_effects(linear_to_srgb(lin), app.get("post"))
+        depth = self.warp.apply(ps["depth"], nearest=True)
+        depth = np.where(depth >= NO_HIT_DEPTH, 0.0, depth).astype(np.float32)
+        trocar_cov = self.warp.apply(ps["trocar"])
+        entry_cov = self.warp.apply(ps["entry"]).astype(np.float32)
+        mask = np.where(trocar_cov >= 0.5, 255, 0).astype(np.uint8)
+        return RenderResult(rgb=rgb, depth_mm=depth, mask=mask, tep_px=raw.tep_px, tep_visible=raw.tep_visible,
+                            entry_coverage=entry_cov, tep_in_image=raw.tep_in_image, tep_z_mm=raw.tep_z_mm,
+                            rendered_depth_at_tep_mm=raw.rendered_depth_at_tep_mm)
+
+    def render(self, T_cam_eye: np.ndarray, T_eye_trocar: np.ndarray, T_cam_tool: np.ndarray | None = None,
+               eye_visible: bool = True, params: FrameParams | dict | None = None,
+               depth_tolerance_mm: float | None = None) -> RenderResult:
+        """Render one frame. Poses 4x4 in mm, OpenCV camera frame."""
+        return self.finish(self.render_passes(T_cam_eye, T_eye_trocar, T_cam_tool, eye_visible, params,
+                                              depth_tolerance_mm))
+
+    def render_frame_passes(self, params: FrameParams) -> RawFrame:
+        """Render a sampled frame's passes (the dataset pipeline's call; :meth:`finish` completes it)."""
+        T_cam_tool = params.T_cam_tool if params.instrument_visible else None
+        return self.render_passes(params.T_cam_eye, np.asarray(params.T_eye_trocar), T_cam_tool, params.eye_visible,
+                                  params)
 
     def render_frame(self, params: FrameParams) -> RenderResult:
         """Render a sampled frame (the dataset pipeline's call)."""
-        T_cam_tool = params.T_cam_tool if params.instrument_visible else None
-        return self.render(params.T_cam_eye, np.asarray(params.T_eye_trocar), T_cam_tool, params.eye_visible, params)
+        return self.finish(self.render_frame_passes(params))
 
     def close(self) -> None:
         import shutil

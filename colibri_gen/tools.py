@@ -185,13 +185,65 @@ def _check_heatmap(hm: np.ndarray, lab: FrameLabel, sigma: float, bad) -> None:
 # ----------------------------------------------------------------------------- BOP export
 
 
+def trocar_model_mesh(meta: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """The dataset's procedural trocar as a triangle mesh in its own frame (mm), rebuilt from the
+    geometry recorded in ``dataset.json`` (the builder's own profiles); None for a user model."""
+    from blender_assets.trocar_profile import trocar_mesh
+    from colibri_core.schemas import TrocarEyeConfig
+
+    model = meta.get("trocar_model") or {}
+    cfg_models = ((meta.get("config") or {}).get("models") or {})
+    if cfg_models.get("trocar") is not None or "geometry" not in model:
+        return None
+    geo = TrocarEyeConfig.model_validate(model["geometry"])
+    return trocar_mesh(geo.trocar)
+
+
+def rasterize_mesh(camera, T_cam_model: np.ndarray, vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Occlusion-free silhouette (uint8 0/255) of a mesh at ``T_cam_model`` through ``camera``
+    (with its distortion, as the images); triangles with a vertex closer than 1 mm are skipped."""
+    import cv2
+
+    mask = np.zeros((camera.height, camera.width), np.uint8)
+    p_cam = vertices @ T_cam_model[:3, :3].T + T_cam_model[:3, 3]
+    front = p_cam[:, 2] > 1.0
+    uv = np.full((len(vertices), 2), np.nan)
+    if front.any():
+        uv[front] = camera.project(p_cam[front])
+    shift = 4
+    pts = np.rint(uv * (1 << shift))
+    W, H = camera.width, camera.height
+    for tri in triangles:
+        if not front[tri].all():
+            continue
+        q = pts[tri]
+        if (q[:, 0].max() < 0 or q[:, 1].max() < 0 or q[:, 0].min() > (W << shift)
+                or q[:, 1].min() > (H << shift)):
+            continue
+        cv2.fillConvexPoly(mask, q.astype(np.int32), 255, cv2.LINE_8, shift)
+    return mask
+
+
+def _bbox(mask: np.ndarray) -> tuple[list[int], int]:
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        return [-1, -1, -1, -1], 0
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)], int(len(xs))
+
+
 def export_bop(root: str | Path, out: str | Path, split: str = "train_pbr", depth_scale: float = 0.01) -> int:
-    """BOP layout: ``models_info.json`` and ``<split>/000000/{scene_camera,scene_gt,scene_gt_info}.json``
-    with ``rgb/``, ``depth/`` (uint16 PNG, ``depth_scale`` mm per unit) and ``mask_visib/``.
+    """BOP layout: ``models/obj_000001.ply`` + ``models/models_info.json`` (also at the top level)
+    and ``<split>/000000/{scene_camera,scene_gt,scene_gt_info}.json`` with ``rgb/``, ``depth/``
+    (uint16 PNG, ``depth_scale`` mm per unit), ``mask/`` (occlusion-free silhouette, rasterized
+    from the model at the labelled pose) and ``mask_visib/`` (the rendered trocar mask).
 
     BOP has no lens distortion; the intrinsics are written as they are (the images keep theirs).
+    For a user trocar model no PLY is written and ``px_count_all``/``bbox_obj`` fall back to the
+    visible values.
     """
     import cv2
+
+    from blender_assets.trocar_profile import model_info, write_ply
 
     ds = Dataset(root)
     meta = ds.meta
@@ -199,42 +251,56 @@ def export_bop(root: str | Path, out: str | Path, split: str = "train_pbr", dept
     scene = out / split / "000000"
     if scene.exists() and any(scene.iterdir()):
         raise DatasetError(f"{scene}: BOP scene folder is not empty; choose another OUT")
-    for sub in ("rgb", "depth", "mask_visib"):
+    for sub in ("rgb", "depth", "mask", "mask_visib"):
         (scene / sub).mkdir(parents=True, exist_ok=True)
-    geo = (meta.get("trocar_model") or {}).get("geometry", {}).get("trocar", {})
-    r = float(geo.get("collar_diameter_mm", 2.6)) / 2
-    h_top = 0.0
-    h_bot = -(float(geo.get("hub_height_mm", 1.1)) + float(geo.get("collar_height_mm", 0.25))
-              + float(geo.get("cannula_length_mm", 3.6)))
-    diameter = float(np.hypot(2 * r, h_top - h_bot))
-    atomic_write_json(out / "models_info.json", {"1": {
-        "diameter": diameter, "min_x": -r, "min_y": -r, "min_z": h_bot, "size_x": 2 * r, "size_y": 2 * r,
-        "size_z": h_top - h_bot, "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}})
+    symmetry = {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}
+    mesh = trocar_model_mesh(meta)
+    if mesh is not None:
+        write_ply(out / "models" / "obj_000001.ply", *mesh)
+        info1 = {**model_info(mesh[0]), **symmetry}
+    else:  # a user model: extent of the declared geometry's bounding cylinder
+        geo = (meta.get("trocar_model") or {}).get("geometry", {}).get("trocar", {})
+        r = float(geo.get("collar_diameter_mm", 2.6)) / 2
+        h = (float(geo.get("hub_height_mm", 1.1)) + float(geo.get("collar_height_mm", 0.25))
+             + float(geo.get("cannula_length_mm", 3.6)))
+        info1 = {"diameter": float(np.hypot(2 * r, h)), "min_x": -r, "min_y": -r, "min_z": -h, "size_x": 2 * r,
+                 "size_y": 2 * r, "size_z": h, **symmetry}
+    atomic_write_json(out / "models" / "models_info.json", {"1": info1})
+    atomic_write_json(out / "models_info.json", {"1": info1})
     K = ds.camera.K
     scene_camera, scene_gt, scene_gt_info = {}, {}, {}
     for lab in ds.labels:
         key = str(lab.frame_id)
         stem = f"{lab.frame_id:06d}"
+        R = np.asarray(lab.R_cam_trocar, float)
+        t = np.asarray(lab.t_cam_trocar_mm, float)
         scene_camera[key] = {"cam_K": K.reshape(-1).tolist(), "depth_scale": depth_scale}
-        scene_gt[key] = [{"cam_R_m2c": np.asarray(lab.R_cam_trocar).reshape(-1).tolist(),
-                          "cam_t_m2c": list(lab.t_cam_trocar_mm), "obj_id": 1}]
+        scene_gt[key] = [{"cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": t.tolist(), "obj_id": 1}]
         shutil.copyfile(ds.path(lab, "image"), scene / "rgb" / f"{stem}.png")
         info = {"bbox_obj": [-1, -1, -1, -1], "bbox_visib": [-1, -1, -1, -1], "px_count_all": 0,
                 "px_count_valid": 0, "px_count_visib": 0, "visib_fract": 0.0}
+        m_all = None
+        if mesh is not None:
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, t
+            m_all = rasterize_mesh(ds.camera, T, *mesh)
+            write_png(scene / "mask" / f"{stem}_000000.png", m_all)
+            info["bbox_obj"], info["px_count_all"] = _bbox(m_all)
+        if "mask" in lab.files:
+            m_vis = ds.mask(lab)
+            shutil.copyfile(ds.path(lab, "mask"), scene / "mask_visib" / f"{stem}_000000.png")
+            info["bbox_visib"], info["px_count_visib"] = _bbox(m_vis)
+            if m_all is None:  # no model to rasterize: 'all' is the visible extent
+                info["bbox_obj"], info["px_count_all"] = info["bbox_visib"], info["px_count_visib"]
+                m_all = m_vis
+            if info["px_count_all"]:
+                info["visib_fract"] = float(min(1.0, info["px_count_visib"] / info["px_count_all"]))
         if "depth" in lab.files:
             d = ds.depth(lab)
             d16 = np.clip(np.rint(d / depth_scale), 0, 65535).astype(np.uint16)
             cv2.imwrite(str(scene / "depth" / f"{stem}.png"), d16)
-            info["px_count_valid"] = int((d > 0).sum())
-        if "mask" in lab.files:
-            m = ds.mask(lab)
-            shutil.copyfile(ds.path(lab, "mask"), scene / "mask_visib" / f"{stem}_000000.png")
-            ys, xs = np.nonzero(m)
-            n = int(len(xs))
-            if n:
-                bb = [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
-                # the generator renders no occlusion-free pass: 'all' is the visible extent
-                info.update(bbox_obj=bb, bbox_visib=bb, px_count_all=n, px_count_visib=n, visib_fract=1.0)
+            if m_all is not None:
+                info["px_count_valid"] = int(((m_all > 0) & (d > 0)).sum())
         scene_gt_info[key] = [info]
     atomic_write_json(scene / "scene_camera.json", scene_camera)
     atomic_write_json(scene / "scene_gt.json", scene_gt)

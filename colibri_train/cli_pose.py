@@ -94,10 +94,11 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         from colibri_train.pose_task import PoseConfig, PoseTask, load_pose_config
 
         overrides: dict = {}
+        # absolute paths, so the run's saved config (and --resume) works from any directory
         if data:
-            overrides["data"] = [str(p) for p in data]
+            overrides["data"] = [str(p.expanduser().resolve()) for p in data]
         if val:
-            overrides["val"] = [str(p) for p in val]
+            overrides["val"] = [str(p.expanduser().resolve()) for p in val]
         if target is not None:
             overrides["target"] = target
         if loss is not None:
@@ -112,7 +113,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         if crop:
             overrides["crop"] = crop
         if backbone_weights is not None:
-            overrides["model"] = {"backbone_weights": str(backbone_weights)}
+            overrides["model"] = {"backbone_weights": str(backbone_weights.expanduser().resolve())}
         saved_cfg = Path(out) / "config.yaml"
         if resume and not data and config is None and saved_cfg.is_file():
             # `colibri-train pose --out RUN --resume` alone: the run's own task config

@@ -112,12 +112,12 @@ class MarkerPoseEstimator:
         # one Levenberg-Marquardt refinement from the IPPE start
         rvec, tvec = cv2.solvePnPRefineLM(self._obj, img_pts, self.camera.K, self.camera.dist,
                                           rvec.copy(), tvec.copy())
-        proj, _ = cv2.projectPoints(self._obj, rvec, tvec, self.camera.K, self.camera.dist)
-        rms = float(np.sqrt(np.mean(np.sum((proj.reshape(4, 2) - img_pts) ** 2, axis=1))))
-        if rms > self.max_reproj_px:
-            return None, f"reprojection error {rms:.2f} px > {self.max_reproj_px:g} px"
         R, _ = cv2.Rodrigues(rvec)
         T = make_T(R, tvec.reshape(3))
+        proj = self.camera.project_T(T, self._obj)
+        rms = float(np.sqrt(np.mean(np.sum((proj - img_pts) ** 2, axis=1))))
+        if rms > self.max_reproj_px:
+            return None, f"reprojection error {rms:.2f} px > {self.max_reproj_px:g} px"
         if T[2, 3] <= 0:
             return None, "marker pose behind the camera"
         return MarkerPose(T, int(ids[k]), img_pts, rms), ""

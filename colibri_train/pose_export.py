@@ -49,8 +49,11 @@ def export_pose(ckpt_path: str | Path, out_dir: str | Path, check: bool = True) 
                           dynamic_axes={"crops": {0: "batch"}, "rot6d": {0: "batch"}}, opset_version=OPSET,
                           dynamo=False)
     tmp.replace(onnx_path)
+    import hashlib
+
     section = {
         "file": ONNX_NAME,
+        "sha256": hashlib.sha256(onnx_path.read_bytes()).hexdigest(),
         "task": "pose",
         "input": {"name": "crops", "shape": ["batch", 3, n, n], "dtype": "float32", "layout": "NCHW",
                   "channels": "RGB", "range": [0.0, 1.0]},

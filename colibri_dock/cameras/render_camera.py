@@ -14,11 +14,12 @@ class RenderCamera(Camera):
 
     ``camera``: the calibrated camera model (rendered at ``width x height``, default its own
     size; intrinsics are rescaled with the pixel-centre convention). ``engine``: cycles | eevee |
-    workbench, ``samples``: render samples. ``read()`` renders the pose last set with
+    workbench (default Cycles, 2 samples: EEVEE needs a GPU context and took 85 s per 320x180 frame
+    on a CPU-only machine), ``samples``: render samples. ``read()`` renders the pose last set with
     :meth:`set_pose` (for use as a plain :class:`Camera`)."""
 
     def __init__(self, camera: CameraModel, width: int | None = None, height: int | None = None,
-                 engine: str | None = "eevee", samples: int | None = 4, gen_cfg=None, params=None) -> None:
+                 engine: str | None = "cycles", samples: int | None = 2, gen_cfg=None, params=None) -> None:
         from colibri_gen.renderer import SceneRenderer
 
         self.model = camera

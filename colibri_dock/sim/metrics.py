@@ -46,6 +46,8 @@ def summarize(results: list) -> dict:
         "lateral_error_mm": _stats([r.lateral_mm for r in results if r.lateral_mm is not None]),
         "axis_error_deg": _stats([math.degrees(r.axis_err_rad) for r in results if r.axis_err_rad is not None]),
         "tep_error_mm": _stats([r.tep_err_mm for r in results if r.tep_err_mm is not None]),
+        "stage_time_s": {k: _stats([r.stage_times.get(k) for r in ok])
+                         for k in ("acquire", "align_axis", "align_xy", "approach", "insert")},
         "pauses": int(sum(r.pauses for r in results)),
         "trials_with_pauses": int(sum(1 for r in results if r.pauses)),
         "safety_violations": int(sum(violations.values())),
