@@ -113,9 +113,11 @@ def main() -> None:
         stage_rows.append(f"| {name} | " + " | ".join(
             "-" if st[k]["median"] is None else f"{st[k]['median']:.2f} / {st[k]['p95']:.2f}"
             for k in ("acquire", "align_axis", "align_xy", "approach", "insert"))
-            + f" | {s['time_optimal_s']['median']:.2f} |")
+            + f" | {s['time_optimal_s']['median']:.2f} | {s['ratio_to_capped_optimal']['median']:.2f} |")
     print("\n## Time per stage (successful trials, s, median / p95)\n")
-    print("| setting | acquire | align_axis | align_xy | approach | insert | time-optimal |\n|---|---|---|---|---|---|---|")
+    print("| setting | acquire | align_axis | align_xy | approach | insert | time-optimal s, median "
+          "| ratio to optimal with the tip-speed cap, median |")
+    print("|---|---|---|---|---|---|---|---|")
     print("\n".join(stage_rows))
     if args.models:
         t0 = time.perf_counter()

@@ -7,14 +7,15 @@ from dataclasses import dataclass
 
 import bpy
 
+from blender_assets.instrument_dims import (
+    SHAFT_DIAMETER_MM,
+    SHAFT_LENGTH_MM,
+    TAPER_LENGTH_MM,
+    TIP_DIAMETER_MM,
+    TIP_LENGTH_MM,
+)
 from blender_assets.materials import principled
 from blender_assets.mesh import arc, new_empty, new_object, revolve
-
-SHAFT_DIAMETER_MM = 0.64   # 23G
-TIP_DIAMETER_MM = 0.10     # 40G-like
-TIP_LENGTH_MM = 1.5
-TAPER_LENGTH_MM = 0.6
-SHAFT_LENGTH_MM = 70.0     # long enough to leave the frame towards the camera
 
 
 @dataclass

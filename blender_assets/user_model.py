@@ -2,7 +2,9 @@
 
 The model is re-expressed in the generator's frame: the declared point (TEP for a trocar,
 tip for an instrument) becomes the origin and the declared axis becomes +Z (trocar: out of
-the eye; instrument: forward). ``scale_to_mm`` converts the file's units to mm.
+the eye; instrument: forward). ``scale_to_mm`` converts the file's units to mm (a glTF file
+is in metres by its specification: ``scale_to_mm: 1000``; the importer's own unit conversion
+is undone so every format reads the same way).
 """
 
 from __future__ import annotations
@@ -62,7 +64,12 @@ def import_model(path: str | Path, name: str, point_mm, axis, scale_to_mm: float
     if not meshes:
         raise ModelImportError(f"{path}: the file holds no mesh object")
     root = new_empty(name, collection)
-    T = Matrix(model_to_frame(point_mm, axis, scale_to_mm).tolist())
+    T_np = model_to_frame(point_mm, axis, scale_to_mm)
+    if ext in (".glb", ".gltf"):
+        # Blender's glTF importer converts the file's metres to scene units (here mm, unit scale
+        # 0.001); undo that so that every format means "file units times scale_to_mm"
+        T_np = T_np @ np.diag([*[bpy.context.scene.unit_settings.scale_length] * 3, 1.0])
+    T = Matrix(T_np.tolist())
     bpy.context.view_layer.update()
     for ob in new:
         if ob.parent is None or ob.parent not in new:

@@ -63,7 +63,12 @@ class LearnedPerceptionConfig(StrictModel):
     filter_frames: int = Field(7, ge=1, le=31)
     axis_average: Literal["markley", "robust"] = "robust"
     min_confidence: float = Field(0.3, ge=0, le=1)
-    measure_hub: bool = True                         # fit the hub ellipse in the image for depth
+    measure_hub: bool = False                        # fit the hub ellipse in the image (not reliable yet)
+    tracking: bool = True                            # after a detection: detector on an ROI around the last TEP
+    tracking_roi_px: int = Field(256, ge=32)         # ROI side (full-resolution pixels)
+    tracking_full_every: int = Field(30, ge=1)       # a whole-frame pass at least every N frames
+    flip_check: bool = False                         # pose net: second pass on the flipped crop (confidence)
+    coarse_to_fine: bool | None = None               # whole-frame pass; None: as exported
 
 
 class PerceptionConfig(StrictModel):
@@ -87,7 +92,7 @@ class DepthConfig(StrictModel):
     hub_rel_sigma: float = Field(0.02, gt=0)          # relative std of one hub depth
     min_baseline_rad: float = Field(2.0 * DEG, ge=0)  # ray bundle conditioning for `ray`
     ray_sigma_px: float = Field(1.5, gt=0)            # lateral std of one ray
-    max_along_std_mm: float = Field(0.15, gt=0)       # ray mode: depth std needed before the approach
+    max_along_std_mm: float = Field(0.1, gt=0)        # ray mode: depth std needed before the approach
     depth_window_s: float = Field(20.0, ge=0)         # keep older rays this long for the depth only (0: off)
 
 
@@ -126,7 +131,7 @@ class PlannerConfig(StrictModel):
     abort_lost_s: float = Field(3.0, gt=0)            # lost this long -> abort
     timeouts: StageTimeouts = StageTimeouts()
     combine_alignment: bool = False                   # align axis and XY in one stage
-    probe_mm: float = Field(2.0, ge=0)                # sideways probe for parallax (ray mode)
+    probe_mm: float = Field(4.0, ge=0)                # sideways probe for parallax (ray mode)
     gain_rot: float = Field(8.0, gt=0)                # 1/s on the axis angle
     gain_lateral: float = Field(6.0, gt=0)            # 1/s on the tip-to-ray offset while approaching
     depth_margin_sigma: float = Field(2.0, ge=0)      # approach stops this many depth stds short
@@ -134,7 +139,7 @@ class PlannerConfig(StrictModel):
     overlap_standoff_mm: float = Field(1.0, ge=0)     # ... but not closer than this (+ depth margin)
     overlap_axis_rad: float = Field(20.0 * DEG, gt=0)  # along-ray speed scales with (1 - axis err / this)
     overlap_lateral_mm: float = Field(6.0, gt=0)      # ... and with (1 - tip-to-ray offset / this)
-    decel_mm_s2: float = Field(20.0, ge=0)            # > 0: brake like a trapezoid (sqrt(2 a x)) before the gain tail
+    decel_mm_s2: float = Field(0.0, ge=0)             # > 0: brake like a trapezoid (sqrt(2 a x)) before the gain tail
 
 
 class SuccessConfig(StrictModel):

@@ -162,6 +162,7 @@ class StagedPlanner:
         self.pauses = 0
         self.stage_times: dict[str, float] = {}
         self.rejected_frames = 0
+        self.hub_depths = 0   # monocular depths taken in (none: the depth is triangulated only)
         self.t_start: float | None = None
 
     # ------------------------------------------------------------------ geometry
@@ -222,6 +223,8 @@ class StagedPlanner:
                 dist = hub_depth(self.camera, est.tep_px, axis_cam_for_hub, est.hub_major_px,
                                  self.trocar.hub_diameter_mm, iterations=1)
             ok = self.points.add(est.timestamp, c, ray, dist)
+            if ok and dist is not None:
+                self.hub_depths += 1
             if ok and axis is not None:
                 self._axes.append((est.timestamp, axis))
                 self._axis_cache = None
@@ -283,8 +286,7 @@ class StagedPlanner:
         (in the tool's XY plane) plus a move along the ray that grows as the axis and the
         lateral offset converge, never closer than ``overlap_standoff_mm`` + the depth margin."""
         pc = self.pc
-        T = self.kin.forward(q)
-        p, d = T[:3, 3], T[:3, 2]
+        p = self.kin.forward(q)[:3, 3]
         offset = self._xy_offset(q, tep_est.point)
         lateral = float(np.linalg.norm(offset))
         w = p - self.T_base_cam(q)[:3, 3]
@@ -420,7 +422,10 @@ class StagedPlanner:
             offset = self._xy_offset(q, tep_est.point)
             lateral = float(np.linalg.norm(offset))
             tel["lateral_mm"] = lateral
-            need_parallax = (self.cfg.depth.mode == "ray" and tep_est.along_std_mm > self.cfg.depth.max_along_std_mm)
+            # triangulated depth only (ray mode, or no hub measurements, e.g. learned perception
+            # with measure_hub off): wait for enough parallax
+            ray_only = self.cfg.depth.mode == "ray" or self.hub_depths == 0
+            need_parallax = ray_only and tep_est.along_std_mm > self.cfg.depth.max_along_std_mm
             if need_parallax and pc.probe_mm > 0 and lateral < 3 * pc.xy_tol_mm and self._probe is None:
                 # sideways across the camera's view, alternating sides (each probe and its return
                 # add baseline; the depth window keeps it)

@@ -66,10 +66,25 @@ class PoseSettings(RangedModel):
     camera_jitter_mm: float = Field(0.5, ge=0, le=20)
     camera_jitter_rad: float = Field(math.radians(1.0), ge=0, le=0.5)
     tep_margin_px: float = Field(12.0, ge=0, le=500)
-    hard_case_fraction: Prob = 0.1
-    hard_case_scale: float = Field(2.0, ge=1, le=20)  # widens the tool angle of hard cases
-    hard_lateral_offset_mm: Range = (2.0, 12.0)  # hard cases point this far beside the TEP
     max_attempts: int = Field(100, ge=1, le=10000)
+
+
+class HardCaseSettings(RangedModel):
+    """Frames whose TEP is NOT visible, on purpose (labelled ``tep_visible: false``, never dropped)."""
+
+    out_of_frame: Prob = 0.05  # the TEP projects outside the image (the trocar leaves the frame)
+    occluded_by_instrument: Prob = 0.05  # the instrument's shaft hides the TEP from the camera
+    out_of_frame_lateral_offset_mm: Range = (2.0, 12.0)  # how far beside the TEP the tool points
+    out_of_frame_tool_angle_scale: float = Field(2.0, ge=1, le=20)  # widens the tool-axis cone
+    out_of_frame_max_px: float = Field(160.0, ge=0, le=10000)  # TEP at most this far outside the image
+    occluder_behind_tip_mm: Range = (3.0, 10.0)  # where along the shaft (behind the tip) it covers the TEP
+    max_attempts: int = Field(200, ge=1, le=100000)
+
+    @model_validator(mode="after")
+    def _fractions_ok(self):
+        if self.out_of_frame + self.occluded_by_instrument > 1.0:
+            raise ValueError("out_of_frame + occluded_by_instrument must be <= 1")
+        return self
 
 
 class SceneSettings(StrictModel):
@@ -158,6 +173,7 @@ class GenConfig(StrictModel):
     distortion: DistortionSettings = DistortionSettings()
     outputs: OutputSettings = OutputSettings()
     pose: PoseSettings = PoseSettings()
+    hard_cases: HardCaseSettings = HardCaseSettings()
     scene: SceneSettings = SceneSettings()
     material: MaterialSettings = MaterialSettings()
     eye: EyeSettings = EyeSettings()

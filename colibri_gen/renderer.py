@@ -27,7 +27,8 @@ from colibri_gen.config import GenConfig, load_gen_config
 from colibri_gen.post import DistortionWarp, apply_post_effects, composite
 from colibri_gen.sampling import FrameParams, GenContext, tep_in_frame
 
-NO_HIT_DEPTH = 1e9  # Cycles writes ~1e10 where a ray hits nothing
+NO_HIT_DEPTH = 1e9  # Cycles writes ~1e10 where a ray hits nothing (EEVEE / Workbench: the clip end)
+CLIP_START_MM, CLIP_END_MM = 0.5, 5000.0
 MAX_LIGHTS = 8
 ENGINES = {"cycles": "CYCLES", "eevee": "BLENDER_EEVEE", "workbench": "BLENDER_WORKBENCH"}
 
@@ -88,6 +89,10 @@ def _as_matrix(T: np.ndarray):
 class SceneRenderer:
     """Renders the generator's scene at arbitrary poses.
 
+    Engines: ``cycles`` (default; all passes), ``eevee`` (all passes; needs OpenGL: on a
+    headless CPU machine it runs in software, slowly), ``workbench`` (fast, image and depth
+    only: it has no AOVs, so ``mask`` and ``entry_coverage`` are all zero; :attr:`has_masks`).
+
     ``render(T_cam_eye, T_eye_trocar, T_cam_tool=None, eye_visible=True, params=None)``: all
     poses 4x4 in mm, camera frame = OpenCV. ``params`` is a :class:`FrameParams` (or its dict)
     for the appearance; None gives a neutral look on a black background.
@@ -126,6 +131,7 @@ class SceneRenderer:
         if self.engine not in ENGINES:
             raise ValueError(f"engine must be one of {sorted(ENGINES)}, got {engine!r}")
         self.samples = int(samples or self.cfg.render.samples)
+        self.has_masks = self.engine != "workbench"  # the trocar / entry AOVs
         self.threads = self.cfg.render.threads if threads is None else int(threads)
         if backgrounds is None:
             from colibri_gen.backgrounds import BackgroundPool
@@ -183,7 +189,7 @@ class SceneRenderer:
         cd.sensor_width = bp.sensor_width_mm
         cd.lens = bp.lens_mm
         cd.shift_x, cd.shift_y = bp.shift_x, bp.shift_y
-        cd.clip_start, cd.clip_end = 0.5, 5000.0  # mm
+        cd.clip_start, cd.clip_end = CLIP_START_MM, CLIP_END_MM
         self.cam = bpy.data.objects.new("camera", cd)
         sc.collection.objects.link(self.cam)
         sc.camera = self.cam
@@ -380,7 +386,7 @@ class SceneRenderer:
         lin = self.warp.apply(np.ascontiguousarray(lin, dtype=np.float32))
         rgb = apply_post_effects(linear_to_srgb(lin), app.get("post"))
         depth = self.warp.apply(ps["depth"], nearest=True)
-        depth = np.where(depth >= NO_HIT_DEPTH, 0.0, depth).astype(np.float32)
+        depth = np.where(depth >= min(NO_HIT_DEPTH, 0.999 * CLIP_END_MM), 0.0, depth).astype(np.float32)
         trocar_cov = self.warp.apply(ps["trocar"])
         entry_cov = self.warp.apply(ps["entry"]).astype(np.float32)
         mask = np.where(trocar_cov >= 0.5, 255, 0).astype(np.uint8)

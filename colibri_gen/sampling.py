@@ -85,6 +85,7 @@ class FrameParams:
     background: dict[str, Any] = field(default_factory=dict)
     post: dict[str, Any] = field(default_factory=dict)
     render_seed: int = 0
+    hard_case_kind: str = "none"  # none | out_of_frame | occluded_by_instrument
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -158,10 +159,17 @@ def tep_in_frame(camera: CameraModel, p_cam: np.ndarray, margin_px: float) -> bo
     return bool(camera.in_image(camera.project(p_cam)[0:1], margin=margin_px)[0])
 
 
-def _sample_pose(cfg: GenConfig, ctx: GenContext, rng: np.random.Generator, hard: bool) -> dict:
-    pc = cfg.pose
+HARD_NONE, HARD_OUT_OF_FRAME, HARD_OCCLUDED = "none", "out_of_frame", "occluded_by_instrument"
+
+
+def _sample_pose(cfg: GenConfig, ctx: GenContext, rng: np.random.Generator, kind: str = HARD_NONE) -> dict | None:
+    """One draw of the docking-start pose. ``kind`` = a hard case: ``out_of_frame`` widens the
+    ranges; ``occluded_by_instrument`` solves the lateral offset so that the camera's line of
+    sight to the TEP crosses the instrument's shaft (None when the geometry does not allow it)."""
+    pc, hc = cfg.pose, cfg.hard_cases
     geo = ctx.geometry
-    scale = pc.hard_case_scale if hard else 1.0
+    out = kind == HARD_OUT_OF_FRAME
+    scale = hc.out_of_frame_tool_angle_scale if out else 1.0
     meridian = _u(rng, pc.meridian_rad)
     tilt = _u(rng, pc.trocar_tilt_rad)
     tilt_dir = float(rng.uniform(-np.pi, np.pi))
@@ -172,23 +180,71 @@ def _sample_pose(cfg: GenConfig, ctx: GenContext, rng: np.random.Generator, hard
     tool_angle = float(max_angle * np.sqrt(rng.uniform()))  # uniform over the cone's solid angle (small angles)
     tool_dir = float(rng.uniform(-np.pi, np.pi))
     z_tool = -_tilted(axis, tool_angle, tool_dir)
-    lat = _u(rng, pc.hard_lateral_offset_mm if hard else pc.lateral_offset_mm)
+    lat = _u(rng, hc.out_of_frame_lateral_offset_mm if out else pc.lateral_offset_mm)
     lat_dir = float(rng.uniform(-np.pi, np.pi))
     e1, e2 = _perp_basis(z_tool)
-    tip = tep - dist * z_tool + lat * (np.cos(lat_dir) * e1 + np.sin(lat_dir) * e2)
     roll = _u(rng, pc.tool_roll_rad)
-    T_e_tool = make_T(rotation_from_axis(z_tool, roll), tip)
+    R_tool = rotation_from_axis(z_tool, roll)
     jit_t = rng.normal(size=3)
     jit_t *= pc.camera_jitter_mm * rng.uniform() ** (1 / 3) / max(np.linalg.norm(jit_t), 1e-12)
     jit_r = rng.normal(size=3)
     jit_r *= pc.camera_jitter_rad * rng.uniform() / max(np.linalg.norm(jit_r), 1e-12)
     T_jit = make_T(Rotation.from_rotvec(jit_r).as_matrix(), jit_t)
+    if kind == HARD_OCCLUDED:
+        # camera centre C in the tool frame; the shaft point S = (0, 0, -behind) must lie on the
+        # segment C -> TEP, with the TEP at z = dist: TEP_tool = C + s (S - C)
+        behind = _u(rng, hc.occluder_behind_tip_mm)
+        C = (ctx.T_tool_cam @ T_jit)[:3, 3]
+        if not C[2] < -behind - 1e-3:
+            return None
+        s = (dist - C[2]) / (-behind - C[2])
+        xy = C[:2] * (1.0 - s)
+        lateral = -R_tool[:, :2] @ xy  # eye frame: tip = TEP - dist z_tool + lateral
+        lat = float(np.linalg.norm(lateral))
+        lat_dir = float(np.arctan2(lateral @ e2, lateral @ e1))
+    tip = tep - dist * z_tool + lat * (np.cos(lat_dir) * e1 + np.sin(lat_dir) * e2)
+    T_e_tool = make_T(R_tool, tip)
     T_e_cam = T_e_tool @ ctx.T_tool_cam @ T_jit
     return dict(meridian_rad=meridian, trocar_tilt_rad=tilt, trocar_tilt_direction_rad=tilt_dir,
                 tip_to_tep_mm=dist, tool_angle_rad=tool_angle, tool_angle_direction_rad=tool_dir,
                 lateral_offset_mm=lat, lateral_direction_rad=lat_dir, tool_roll_rad=roll,
                 camera_jitter_mm=jit_t.tolist(), camera_jitter_rotvec=jit_r.tolist(),
                 T_eye_trocar=T_et, T_eye_tool=T_e_tool, T_eye_cam=T_e_cam)
+
+
+def instrument_occludes_tep(p_tep_cam: np.ndarray, T_cam_tool: np.ndarray, radius_fraction: float = 0.8,
+                            clearance_mm: float = 0.5) -> bool:
+    """Geometric test (numpy): the camera's line of sight to the TEP passes through the
+    instrument's full-diameter shaft (within ``radius_fraction`` of its radius) at least
+    ``clearance_mm`` in front of the TEP. Instrument dimensions: ``blender_assets.instrument_dims``."""
+    from blender_assets.instrument_dims import SHAFT_DIAMETER_MM, SHAFT_LENGTH_MM, TAPER_LENGTH_MM, TIP_LENGTH_MM
+
+    p = np.asarray(p_tep_cam, float)
+    T = np.asarray(T_cam_tool, float)
+    tip, z = T[:3, 3], T[:3, 2]
+    t = np.linspace(TIP_LENGTH_MM + TAPER_LENGTH_MM, SHAFT_LENGTH_MM, 4000)
+    q = tip[None, :] - t[:, None] * z[None, :]  # points on the shaft's axis (camera frame)
+    L = float(np.linalg.norm(p))
+    u = p / L
+    along = np.clip(q @ u, 0.0, L)
+    d = np.linalg.norm(q - along[:, None] * u[None, :], axis=1)
+    hit = (d < radius_fraction * SHAFT_DIAMETER_MM / 2) & (along < L - clearance_mm) & (q[:, 2] > 0)
+    return bool(hit.any())
+
+
+def _hard_pose_ok(cfg: GenConfig, ctx: GenContext, pose: dict, kind: str) -> bool:
+    T_cam_eye = invert_T(pose["T_eye_cam"])
+    p_cam = apply_T(T_cam_eye, pose["T_eye_trocar"][:3, 3])
+    cam = ctx.camera
+    if kind == HARD_OUT_OF_FRAME:
+        if p_cam[2] <= 1e-6 or tep_in_frame(cam, p_cam, 0.0):
+            return False
+        m = cfg.hard_cases.out_of_frame_max_px
+        u, v = cam.project(p_cam, distort=False)[0]
+        return bool(-m <= u <= cam.width - 1 + m and -m <= v <= cam.height - 1 + m)
+    if not tep_in_frame(cam, p_cam, cfg.pose.tep_margin_px):
+        return False
+    return instrument_occludes_tep(p_cam, T_cam_eye @ pose["T_eye_tool"])
 
 
 def _camera_outside_eye(ctx: GenContext, T_e_cam: np.ndarray) -> bool:
@@ -256,36 +312,51 @@ def sample_frame_params(cfg: GenConfig, master_seed: int | None, frame_index: in
                         ctx: GenContext | None = None) -> FrameParams:
     """Every random value of frame ``frame_index``; a function of (master seed, index) only.
 
-    Non-hard frames are resampled until the TEP projects into the image (``pose.tep_margin_px``
-    inside); a ``pose.hard_case_fraction`` of frames keeps its first draw from widened ranges,
-    so out-of-frame and occluded TEPs occur and are labelled ``tep_visible: false``.
+    Ordinary frames are resampled until the TEP projects into the image (``pose.tep_margin_px``
+    inside). The configured fractions of hard cases (``hard_cases``) are drawn until they are
+    what they claim: ``out_of_frame`` (the TEP projects outside the image, at most
+    ``out_of_frame_max_px`` away) or ``occluded_by_instrument`` (the TEP is in the image but
+    the instrument's shaft crosses its line of sight); the renderer's depth test then labels
+    them ``tep_visible: false``. A hard case not found in ``hard_cases.max_attempts`` draws
+    becomes an ordinary frame (``hard_case_kind: none``).
     """
     seed = cfg.seed if master_seed is None else int(master_seed)
     ctx = ctx or GenContext.from_config(cfg)
     rng = _rng(seed, frame_index, STREAM_POSE)
-    hard = bool(rng.uniform() < cfg.pose.hard_case_fraction)
+    hc = cfg.hard_cases
+    r = rng.uniform()
+    kind = HARD_OUT_OF_FRAME if r < hc.out_of_frame else (
+        HARD_OCCLUDED if r < hc.out_of_frame + hc.occluded_by_instrument else HARD_NONE)
     eye_visible = bool(rng.uniform() >= cfg.scene.eye_off_fraction)
-    instrument_visible = bool(rng.uniform() < cfg.scene.instrument_fraction)
+    instrument_visible = bool(rng.uniform() < cfg.scene.instrument_fraction) or kind == HARD_OCCLUDED
     attempts = 0
-    pose: dict = {}
-    for attempts in range(1, cfg.pose.max_attempts + 1):  # noqa: B007
-        pose = _sample_pose(cfg, ctx, rng, hard)
-        if not _camera_outside_eye(ctx, pose["T_eye_cam"]):
-            continue
-        if hard:
-            break
-        p_cam = apply_T(invert_T(pose["T_eye_cam"]), pose["T_eye_trocar"][:3, 3])
-        if tep_in_frame(ctx.camera, p_cam, cfg.pose.tep_margin_px):
-            break
+    pose: dict | None = None
+    if kind != HARD_NONE:
+        for attempts in range(1, hc.max_attempts + 1):  # noqa: B007
+            pose = _sample_pose(cfg, ctx, rng, kind)
+            if pose is not None and _camera_outside_eye(ctx, pose["T_eye_cam"]) and _hard_pose_ok(cfg, ctx, pose, kind):
+                break
+            pose = None
+        if pose is None:
+            kind = HARD_NONE
+    if kind == HARD_NONE:
+        for attempts in range(1, cfg.pose.max_attempts + 1):  # noqa: B007
+            pose = _sample_pose(cfg, ctx, rng, HARD_NONE)
+            if not _camera_outside_eye(ctx, pose["T_eye_cam"]):
+                continue
+            p_cam = apply_T(invert_T(pose["T_eye_cam"]), pose["T_eye_trocar"][:3, 3])
+            if tep_in_frame(ctx.camera, p_cam, cfg.pose.tep_margin_px):
+                break
+    assert pose is not None
     for k in ("T_eye_trocar", "T_eye_tool", "T_eye_cam"):
         pose[k] = np.asarray(pose[k]).tolist()
     app = _sample_appearance(cfg, _rng(seed, frame_index, STREAM_APPEARANCE))
     bg = _sample_background(cfg, ctx, _rng(seed, frame_index, STREAM_BACKGROUND))
     post = _sample_post(cfg, _rng(seed, frame_index, STREAM_POST))
     render_seed = int(_rng(seed, frame_index, STREAM_RENDER).integers(0, 2**31 - 1))
-    return FrameParams(frame_id=int(frame_index), seed=frame_seed(seed, frame_index), hard_case=hard,
+    return FrameParams(frame_id=int(frame_index), seed=frame_seed(seed, frame_index), hard_case=kind != HARD_NONE,
                        attempts=attempts, eye_visible=eye_visible, instrument_visible=instrument_visible,
-                       background=bg, post=post, render_seed=render_seed, **pose, **app)
+                       background=bg, post=post, render_seed=render_seed, hard_case_kind=kind, **pose, **app)
 
 
 def sample_many(cfg: GenConfig, frame_ids, ctx: GenContext | None = None) -> list[FrameParams]:

@@ -64,7 +64,8 @@ class FrameRenderer:
         files = {"image": frame_relpath("image", frame_id)}
         label = make_label(params, self.camera, raw.tep_visible, raw.tep_in_image, files)
         outputs: list[tuple[str, Path]] = [("image", self.root / files["image"])]
-        for kind, on in (("heatmap", cfg.outputs.heatmap), ("depth", cfg.outputs.depth), ("mask", cfg.outputs.mask)):
+        mask_on = cfg.outputs.mask and self.renderer.has_masks  # Workbench renders no trocar mask
+        for kind, on in (("heatmap", cfg.outputs.heatmap), ("depth", cfg.outputs.depth), ("mask", mask_on)):
             if on:
                 files[kind] = frame_relpath(kind, frame_id)
                 outputs.append((kind, self.root / files[kind]))

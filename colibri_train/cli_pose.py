@@ -86,6 +86,9 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         log_every: int = typer.Option(10, "--log-every", min=1),
         amp: bool = typer.Option(False, "--amp", help="Mixed precision (bf16 on CPU, fp16 on CUDA)."),
         progress: bool = typer.Option(True, "--progress/--no-progress"),
+        time_budget: float = typer.Option(None, "--time-budget", min=1.0,
+                                          help="Seconds: end this invocation (validate, save) once spent; "
+                                               "--resume continues towards --steps."),
     ) -> None:
         """Train (or fine-tune with --init) the trocar-axis regressor on TEP-centred crops."""
         import yaml
@@ -133,7 +136,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         opts = TrainOptions(out=Path(out), steps=steps, epochs=epochs, batch=batch, lr=lr, device=device,
                             resume=resume, init=init, workers=workers, seed=seed, val_every=val_every,
                             ckpt_every=ckpt_every, log_every=log_every, amp=amp, lr_schedule=lr_schedule,
-                            warmup_steps=warmup_steps, progress=progress and sys.stderr.isatty())
+                            warmup_steps=warmup_steps, progress=progress and sys.stderr.isatty(),
+                            time_budget_s=time_budget)
         result = _run(train, task, opts)
         typer.echo(f"pose: {result.get('step')} steps; best val mean error "
                    f"{result.get('best_val_score') or float('nan'):.2f} deg; checkpoints in {out}")

@@ -112,6 +112,9 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         sets: list[str] = typer.Option(None, "--set", help="Any config key, e.g. --set augment.p_blur=0.5"),
         progress: bool = typer.Option(True, "--progress/--no-progress"),
         stop_after: int = typer.Option(None, "--stop-after", hidden=True, help="Testing: stop at this step."),
+        time_budget: float = typer.Option(None, "--time-budget", min=1.0,
+                                          help="Seconds: end this invocation (validate, save) once spent; "
+                                               "--resume continues towards --steps."),
     ) -> None:
         """Train (or fine-tune with --init) the TEP heatmap detector."""
         import yaml
@@ -176,7 +179,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
                                 resume=resume, init=init, workers=t.workers, seed=t.seed, val_every=t.val_every,
                                 ckpt_every=t.ckpt_every, log_every=t.log_every, amp=t.amp, lr_schedule=t.lr_schedule,
                                 warmup_steps=t.warmup_steps, grad_clip=t.grad_clip,
-                                progress=progress and sys.stderr.isatty(), stop_after=stop_after)
+                                progress=progress and sys.stderr.isatty(), stop_after=stop_after,
+                                time_budget_s=time_budget)
             n_tr, n_val = len(task.train_records), len(task.val_records)
             typer.echo(f"tep: {n_tr} training / {n_val} validation frames, model {cfg.model.encoder} U-Net, "
                        f"loss {cfg.loss}, sigma {cfg.target.sigma} px, run {out}", err=True)

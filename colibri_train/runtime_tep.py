@@ -203,9 +203,18 @@ class TepDetector:
             full = np.zeros((h, w), np.float32) if self.return_heatmap else None
             return TepResult(None, conf_c, full, False, None, {"coarse": t1 - t0, "total": t1 - t0})
         tep_c = (tep_c + 0.5) * np.array([w / ws, h / hs]) - 0.5
-        cw, ch = min(self.crop_size[0], w), min(self.crop_size[1], h)
-        x0 = int(np.clip(round(tep_c[0] - cw / 2), 0, w - cw))
-        y0 = int(np.clip(round(tep_c[1] - ch / 2), 0, h - ch))
+        tep, conf, full = self._window(img, tep_c, self.crop_size)
+        t2 = time.perf_counter()
+        return TepResult(tep, conf, full, tep is not None, tep_c, {"coarse": t1 - t0, "fine": t2 - t1,
+                                                                   "total": t2 - t0})
+
+    def _window(self, img: np.ndarray, centre_px: np.ndarray, size: tuple[int, int]):
+        """Detect in a full-resolution ``size`` window around ``centre_px`` (clamped into the
+        frame): ``(tep_px in frame pixels | None, confidence, frame-sized heatmap | None)``."""
+        h, w = img.shape[:2]
+        cw, ch = min(int(size[0]), w), min(int(size[1]), h)
+        x0 = int(np.clip(round(float(centre_px[0]) - cw / 2), 0, w - cw))
+        y0 = int(np.clip(round(float(centre_px[1]) - ch / 2), 0, h - ch))
         hm_f = self.heatmap(img[y0:y0 + ch, x0:x0 + cw])
         tep, conf = decode(hm_f, self.decoder)
         if tep is not None:
@@ -214,9 +223,21 @@ class TepDetector:
         if self.return_heatmap:
             full = np.zeros((h, w), np.float32)
             full[y0:y0 + ch, x0:x0 + cw] = hm_f
-        t2 = time.perf_counter()
-        return TepResult(tep, conf, full, tep is not None, tep_c, {"coarse": t1 - t0, "fine": t2 - t1,
-                                                                   "total": t2 - t0})
+        return tep, conf, full
+
+    def detect_roi(self, rgb: np.ndarray, centre_px, size: tuple[int, int] | int = (256, 256)) -> TepResult:
+        """Tracking: run the network only on a full-resolution ``size`` (W, H) window around
+        ``centre_px`` (e.g. the last filtered TEP); the result is in full-frame pixels (the
+        heatmap, if returned, is zero outside the window). Same size check as ``__call__``."""
+        import time
+
+        img = self._check(rgb)
+        if np.isscalar(size):
+            size = (int(size), int(size))
+        t0 = time.perf_counter()
+        tep, conf, full = self._window(img, np.asarray(centre_px, float).reshape(2), size)
+        return TepResult(tep, conf, full, tep is not None, None, {"roi": time.perf_counter() - t0,
+                                                                  "total": time.perf_counter() - t0})
 
 
 def _coarse_scale_from_cfg(cfg: dict) -> float:

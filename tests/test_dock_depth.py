@@ -83,3 +83,34 @@ def test_noisy_perception_latency_dropouts_and_noise():
     assert p.process(now=0.0) is None
     assert 0.12 < 1 - np.mean(out) < 0.28  # dropouts ~ 20 %
     assert np.std(np.asarray(errs), axis=0) == pytest.approx([2.0, 2.0], rel=0.2)
+
+
+def test_depth_window_keeps_the_alignment_baseline_through_a_parallax_free_approach():
+    """Round-1 failure of ray-only depth: the approach moves the camera along its own TEP ray (no
+    parallax) and the 3 s window forgot the wide-baseline alignment rays. ``depth_window_s`` keeps
+    their depth information (along the newest ray) while the lateral position follows new rays."""
+    tep = np.array([0.0, 0.0, 10.0])
+
+    def run(depth_window_s, shift):
+        rng = np.random.default_rng(1)
+        est = TepPointEstimator(mode="ray", window_s=1.0, ray_sigma_rad=1e-3, depth_window_s=depth_window_s)
+        t = 0.0
+        for _ in range(30):  # alignment: camera centres spread over 8 mm
+            c = np.array([rng.uniform(-4, 4), rng.uniform(-4, 4), -35.0])
+            est.add(t, c, tep - c + rng.normal(0, 0.01, 3))
+            t += 0.03
+        c0 = np.array([1.0, 0.5, -35.0])
+        for k in range(90):  # approach: the camera slides along its ray towards the (moved) TEP
+            c = c0 + (tep + shift - c0) * (0.5 * k / 90)
+            est.add(t, c, tep + shift - c + rng.normal(0, 0.005, 3))
+            t += 0.03
+        return est.estimate, (tep + shift - c) / np.linalg.norm(tep + shift - c)
+
+    (kept, _), (forgot, _) = run(20.0, np.zeros(3)), run(None, np.zeros(3))
+    assert kept.along_std_mm < 0.2 and forgot.along_std_mm > 0.5  # 6x: the baseline is gone
+    assert np.linalg.norm(forgot.point - tep) > 1.0
+    assert np.linalg.norm(kept.point - tep) < 0.1
+    # the trocar moved 0.1 mm sideways after the alignment: the lateral position follows the new rays
+    moved, u = run(20.0, np.array([0.1, 0.0, 0.0]))
+    err = moved.point - (tep + np.array([0.1, 0.0, 0.0]))
+    assert np.linalg.norm(err - (err @ u) * u) < 0.02

@@ -40,7 +40,8 @@ def models_dir(tmp_path_factory) -> Path:
     save_checkpoint(root / "pose.pt", task_name="pose", model=AxisNet(hidden=32), step=0, epoch=0, config=pose_cfg,
                     metrics={})
     out = root / "export"
-    sections = {"tep": export_tep(root / "tep.pt", out), "pose": export_pose(root / "pose.pt", out)}
+    sections = {"tep": export_tep(root / "tep.pt", out, check=False),
+                "pose": export_pose(root / "pose.pt", out, check=False)}
     write_models_json(out, sections)
     return out
 
@@ -103,8 +104,8 @@ print("TORCH" if "torch" in sys.modules else "NO_TORCH", e.found)
 
 
 def test_sim_render_closes_the_loop_through_cycles_frames_and_the_exported_models(models_dir, tmp_path):
-    """`colibri-dock sim --perception render`: a few control cycles at 96x54, 1 spp (success is
-    not expected with untrained models)."""
+    """`colibri-dock sim --perception render`: a few control cycles at 64x36, 1 spp, resampled
+    to the detector's 96x54 (success is not expected with untrained models)."""
     from typer.testing import CliRunner
 
     from colibri_dock.cli import app
@@ -113,7 +114,7 @@ def test_sim_render_closes_the_loop_through_cycles_frames_and_the_exported_model
     cfg = tmp_path / "dock.yaml"
     cfg.write_text("sim: {time_limit_s: 0.1}\nperception: {learned: {min_confidence: 0.0, measure_hub: false}}\n")
     r = CliRunner().invoke(app, ["sim", "--perception", "render", "--trials", "1", "--models", str(models_dir),
-                                 "--config", str(cfg), "--render-size", "96x54", "--render-samples", "1",
+                                 "--config", str(cfg), "--render-size", "64x36", "--render-samples", "1",
                                  "--log-dir", str(tmp_path / "logs"), "--json", str(tmp_path / "s.json")])
     assert r.exit_code == 0, r.output
     records = read_log(tmp_path / "logs" / "trial_0000.jsonl")
@@ -126,3 +127,65 @@ def test_sim_render_closes_the_loop_through_cycles_frames_and_the_exported_model
     # the learned perception's output (an untrained detector's peak), in full-resolution pixels
     assert any(e["found"] and e["tep_px"] is not None for e in ests)
     assert (tmp_path / "s.json").is_file()
+
+
+class _BlobNet:
+    """A stand-in network: the 'heatmap' is a Gaussian-blurred red channel (peak on the bright
+    red spot), so the detector's window / frame coordinate bookkeeping can be checked exactly."""
+
+    name = "blob"
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        import cv2
+
+        r = x[0, 0] * (x[0, 0] > 0.9)
+        return cv2.GaussianBlur(r, (0, 0), 2.0)[None, None] / max(float(r.max()), 1e-6) if r.max() > 0 \
+            else np.zeros_like(x[:, :1])
+
+
+def _spot_frame(u: int, v: int, W: int = 320, H: int = 180) -> np.ndarray:
+    rgb = np.full((H, W, 3), 40, np.uint8)
+    rgb[v - 1:v + 2, u - 1:u + 2] = (255, 40, 40)
+    return rgb
+
+
+def test_detect_roi_reports_full_frame_pixels_and_matches_the_whole_frame_pass():
+    from colibri_train.runtime_tep import TepDetector
+
+    det = TepDetector(_BlobNet(), expected_size=(320, 180), coarse_to_fine=False)
+    rgb = _spot_frame(201, 67)
+    full = det(rgb)
+    roi = det.detect_roi(rgb, centre_px=(180.0, 80.0), size=64)
+    assert full.found and roi.found
+    assert np.allclose(full.tep_px, [201, 67], atol=0.5)
+    assert np.allclose(roi.tep_px, full.tep_px, atol=0.05)
+    assert roi.heatmap.shape == (180, 320) and roi.heatmap[:, :100].max() == 0.0  # zero outside the window
+    # a window clamped at the frame border still reports frame pixels
+    edge = det.detect_roi(_spot_frame(5, 5), centre_px=(0.0, 0.0), size=(48, 32))
+    assert np.allclose(edge.tep_px, [5, 5], atol=0.5)
+    # the spot outside the window: not found there
+    assert not det.detect_roi(rgb, centre_px=(40.0, 40.0), size=48).found
+
+
+def test_tracking_uses_the_roi_then_falls_back_to_the_whole_frame(models_dir):
+    from colibri_dock.perception.learned import LearnedPerception
+    from colibri_train.pose_runtime import AxisRegressor
+    from colibri_train.runtime_tep import TepDetector
+
+    camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
+    det = TepDetector(_BlobNet(), expected_size=(320, 180), coarse_to_fine=False)
+    reg = AxisRegressor.from_export(models_dir, backend="onnx", flip_check=False)
+    p = LearnedPerception(camera, load_trocar_config().trocar, det, reg, filter_frames=1, min_confidence=0.3,
+                          measure_hub=False, tracking=True, tracking_roi_px=64, tracking_full_every=4)
+    tep = []
+    for i in range(6):  # the spot drifts 2 px per frame: the ROI follows it
+        e = p.process(frame=Frame(_spot_frame(150 + 2 * i, 90), i / 30, i), now=i / 30)
+        tep.append(e.tep_px)
+        assert e.found
+    assert p.passes == {"full": 2, "roi": 4}  # frame 0 (nothing tracked) and frame 5 (every 4)
+    s = camera.width / 320
+    assert np.allclose(tep[3], [(156 + 0.5) * s - 0.5, (90 + 0.5) * s - 0.5], atol=0.5 * s)
+    # the spot jumps out of the ROI: the ROI finds nothing, the whole frame does (same frame)
+    e = p.process(frame=Frame(_spot_frame(40, 30), 6 / 30, 6), now=6 / 30)
+    assert e.found and p.passes == {"full": 3, "roi": 4}
+    assert np.allclose(e.tep_px, [(40 + 0.5) * s - 0.5, (30 + 0.5) * s - 0.5], atol=0.5 * s)

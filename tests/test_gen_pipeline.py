@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.blender
@@ -105,16 +106,60 @@ def test_preview_and_bop_export(ref, tmp_path):
     sheet = cv2.imread(str(tmp_path / "sheet.png"))
     assert sheet.shape == (180, 320, 3)
     run_cli("export-bop", ref, tmp_path / "bop")
-    info = json.loads((tmp_path / "bop" / "models_info.json").read_text())
-    assert info["1"]["symmetries_continuous"] == [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
-    scene = tmp_path / "bop" / "train_pbr" / "000000"
+    bop = tmp_path / "bop"
+    scene = bop / "train_pbr" / "000000"
+    for rel in ("models/obj_000001.ply", "models/models_info.json", "models_info.json",
+                "train_pbr/000000/scene_gt.json", "train_pbr/000000/scene_camera.json",
+                "train_pbr/000000/scene_gt_info.json"):
+        assert (bop / rel).is_file(), rel
+    # models_info as the BOP toolkit reads it: str(obj_id) -> diameter, min/size x/y/z (mm), symmetries
+    info = json.loads((bop / "models" / "models_info.json").read_text())["1"]
+    assert set(info) >= {"diameter", "min_x", "min_y", "min_z", "size_x", "size_y", "size_z"}
+    assert info["symmetries_continuous"] == [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
+    from blender_assets.trocar_profile import read_ply
+
+    verts, tris = read_ply(bop / "models" / "obj_000001.ply")
+    assert len(tris) > 500 and tris.max() < len(verts)
+    geo = json.loads((ref / "dataset.json").read_text())["trocar_model"]["geometry"]["trocar"]
+    assert info["size_x"] == pytest.approx(geo["collar_diameter_mm"], abs=1e-4)  # mm, from the mesh
+    assert info["min_z"] == pytest.approx(verts[:, 2].min()) and verts[:, 2].max() == pytest.approx(0.0, abs=1e-9)
+    d = np.sqrt(((verts[:, None] - verts[None]) ** 2).sum(-1)).max()
+    assert info["diameter"] == pytest.approx(d, abs=1e-6)
     gt = json.loads((scene / "scene_gt.json").read_text())
     cam = json.loads((scene / "scene_camera.json").read_text())
     gti = json.loads((scene / "scene_gt_info.json").read_text())
-    lab = json.loads(label_lines(ref)[0])
-    assert gt["0"][0]["cam_t_m2c"] == lab["t_cam_trocar_mm"] and len(gt["0"][0]["cam_R_m2c"]) == 9
-    assert len(cam) == 6 and len(cam["0"]["cam_K"]) == 9 and gti["0"][0]["px_count_visib"] > 0
-    assert len(list((scene / "rgb").iterdir())) == 6
+    assert len(cam) == 6 and len(cam["0"]["cam_K"]) == 9 and len(list((scene / "rgb").iterdir())) == 6
+    from colibri_core.camera import CameraModel
+
+    camera = CameraModel.from_dict(json.loads((ref / "dataset.json").read_text())["camera"])
+    for ln in label_lines(ref):
+        lab = json.loads(ln)
+        key = str(lab["frame_id"])
+        g = gt[key][0]
+        assert g["obj_id"] == 1 and g["cam_t_m2c"] == lab["t_cam_trocar_mm"]  # mm
+        R = np.asarray(g["cam_R_m2c"]).reshape(3, 3)  # row-major
+        assert np.allclose(R, lab["R_cam_trocar"]) and np.allclose(R[:, 2], lab["axis_cam"])
+        # x_cam = R x_model + t: the model's origin projects to the labelled TEP
+        assert np.allclose(camera.project(R @ np.zeros(3) + np.asarray(g["cam_t_m2c"]))[0], lab["tep_px"], atol=1e-6)
+        assert np.allclose(np.asarray(cam[key]["cam_K"]).reshape(3, 3), camera.K)
+        inf = gti[key][0]
+        assert set(inf) == {"bbox_obj", "bbox_visib", "px_count_all", "px_count_valid", "px_count_visib",
+                            "visib_fract"}
+        if lab["tep_visible"]:
+            # occlusion-free silhouette (rasterized PLY at the label pose) contains the rendered mask
+            m_all = cv2.imread(str(scene / "mask" / f"{int(key):06d}_000000.png"), cv2.IMREAD_GRAYSCALE) > 0
+            m_vis = cv2.imread(str(scene / "mask_visib" / f"{int(key):06d}_000000.png"), cv2.IMREAD_GRAYSCALE) > 0
+            assert m_vis.sum() > 0 and (m_vis & m_all).sum() >= 0.9 * m_vis.sum()
+            assert inf["px_count_all"] >= 0.9 * inf["px_count_visib"] and 0 < inf["visib_fract"] <= 1.0
+            assert 0 < inf["px_count_valid"] <= inf["px_count_all"]
+
+
+def test_workbench_engine_renders_a_verifiable_dataset(tmp_path):
+    out = tmp_path / "wb"
+    run_cli("render", "--out", out, "--count", 2, "--workers", 1, "--engine", "workbench", *TINY)
+    lab = json.loads(label_lines(out)[0])
+    assert set(lab["files"]) == {"image", "heatmap", "depth"}  # Workbench has no AOVs: no trocar mask
+    run_cli("verify", out)
 
 
 def _workers_of(pid: int):

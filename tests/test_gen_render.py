@@ -126,13 +126,29 @@ def _cylinder_obj(path, radius, height, segments=48):
     path.write_text("\n".join(lines) + "\n")
 
 
-def test_user_trocar_model_with_declared_tep_and_axis(tmp_path):
+def _obj_to_glb(obj, glb):
+    """Convert with Blender's own importer/exporter (glTF is Y-up; the importer turns it back to Z-up)."""
+    import bpy
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.wm.obj_import(filepath=str(obj), forward_axis="Y", up_axis="Z")
+    bpy.ops.export_scene.gltf(filepath=str(glb), export_format="GLB")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    assert glb.is_file() and glb.read_bytes()[:4] == b"glTF"
+
+
+@pytest.mark.parametrize("fmt", ["obj", "glb"])
+def test_user_trocar_model_with_declared_tep_and_axis(tmp_path, fmt):
     from colibri_gen.renderer import SceneRenderer
 
     obj = tmp_path / "trocar.obj"
     _cylinder_obj(obj, 0.001, 0.00135)  # metres, axis +Y, TEP at the centre of the top face
+    path = obj
+    if fmt == "glb":
+        path = tmp_path / "trocar.glb"
+        _obj_to_glb(obj, path)
     cfg = load_gen_config(overrides={"width": W, "height": H, "models": {"trocar": {
-        "path": str(obj), "point_mm": [0.0, 0.00135, 0.0], "axis": [0.0, 1.0, 0.0], "scale_to_mm": 1000.0}}})
+        "path": str(path), "point_mm": [0.0, 0.00135, 0.0], "axis": [0.0, 1.0, 0.0], "scale_to_mm": 1000.0}}})
     cam = CameraModel(np.array([[453.1, 0.0, 165.0], [0.0, 452.4, 92.0], [0.0, 0.0, 1.0]]), W, H)
     r = SceneRenderer(cfg, camera=cam, samples=4)
     try:
@@ -145,5 +161,49 @@ def test_user_trocar_model_with_declared_tep_and_axis(tmp_path):
             # the model is 2 mm wide: about 2 mm * fx / z pixels of mask across
             width_px = (res.mask[v] > 0).sum()
             assert width_px == pytest.approx(2.0 * cam.fx / res.tep_z_mm, rel=0.35)
+    finally:
+        r.close()
+
+
+def test_workbench_renders_a_tiny_frame_with_depth(cfg):
+    """Workbench: fast image + depth (no AOVs, so no mask). EEVEE is not tested here: on this
+    headless CPU machine it runs on software OpenGL at ~12 s per 160x90 frame (docs/generator.md)."""
+    from colibri_gen.renderer import SceneRenderer
+
+    w, h = 160, 90
+    cam = CameraModel(np.array([[226.5, 0.0, 84.0], [0.0, 226.2, 43.5], [0.0, 0.0, 1.0]]), w, h)
+    r = SceneRenderer(cfg, camera=cam, engine="workbench", samples=1)
+    try:
+        assert r.scene.render.engine == "BLENDER_WORKBENCH" and not r.has_masks
+        f = _frames(cfg, cam, 1, seed=2)[0]
+        res = r.render(f.T_cam_eye, np.asarray(f.T_eye_trocar), None, f.eye_visible, f)
+        assert res.rgb.shape == (h, w, 3) and res.rgb.std() > 1.0  # not a blank frame
+        assert res.tep_visible and res.rendered_depth_at_tep_mm == pytest.approx(res.tep_z_mm, abs=0.05)
+        assert res.depth_mm.min() == 0.0 and res.depth_mm.max() < 200.0  # the background is 0, not the clip end
+    finally:
+        r.close()
+
+
+def test_hard_cases_render_as_not_visible():
+    """An occluded-by-instrument frame is hidden by the rendered shaft (depth test), an
+    out-of-frame frame has its TEP outside the image; both are labelled not visible."""
+    from colibri_gen.renderer import SceneRenderer
+
+    cfg = load_gen_config(overrides={"width": W, "height": H, "distortion": {"apply": False}})
+    ctx = GenContext.from_config(cfg)
+    kinds: dict[str, object] = {}
+    i = 0
+    while len(kinds) < 2:
+        f = sample_frame_params(cfg, 4, i, ctx)
+        i += 1
+        if f.hard_case_kind != "none":
+            kinds.setdefault(f.hard_case_kind, f)
+    r = SceneRenderer(cfg, samples=1)
+    try:
+        occ = r.render_frame_passes(kinds["occluded_by_instrument"])
+        assert occ.tep_in_image and not occ.tep_visible
+        assert occ.rendered_depth_at_tep_mm < occ.tep_z_mm - cfg.outputs.depth_tolerance_mm
+        out = r.render_frame_passes(kinds["out_of_frame"])
+        assert not out.tep_in_image and not out.tep_visible
     finally:
         r.close()

@@ -63,7 +63,7 @@ def test_eye_off_fraction_and_ranges(cfg, ctx, frames):
         assert cfg.lights.count[0] <= len(f.lights) <= cfg.lights.count[1]
         assert pc.tip_to_tep_mm[0] <= f.tip_to_tep_mm <= pc.tip_to_tep_mm[1]
         assert f.trocar_tilt_rad <= pc.trocar_tilt_rad[1] + 1e-12
-        scale = pc.hard_case_scale if f.hard_case else 1.0
+        scale = cfg.hard_cases.out_of_frame_tool_angle_scale if f.hard_case_kind == "out_of_frame" else 1.0
         assert f.tool_angle_rad <= pc.tool_axis_max_angle_rad * scale + 1e-12
         T_et, T_etool, T_ecam = (np.asarray(x) for x in (f.T_eye_trocar, f.T_eye_tool, f.T_eye_cam))
         assert is_rigid(T_et) and is_rigid(T_etool) and is_rigid(T_ecam)
@@ -84,16 +84,48 @@ def test_eye_off_fraction_and_ranges(cfg, ctx, frames):
         assert np.linalg.norm(f.camera_jitter_rotvec) <= pc.camera_jitter_rad + 1e-9
 
 
-def test_ordinary_frames_have_the_tep_in_frame_and_hard_cases_exist(cfg, ctx, frames):
-    hard = [f for f in frames if f.hard_case]
-    assert 0.05 < len(hard) / len(frames) < 0.16
+def test_hard_cases_are_sampled_as_configured_and_are_what_they_claim(cfg, ctx, frames):
+    from colibri_gen.sampling import instrument_occludes_tep
+
+    hc = cfg.hard_cases
+    kinds = [f.hard_case_kind for f in frames]
+    n = len(frames)
+    for kind, frac in (("out_of_frame", hc.out_of_frame), ("occluded_by_instrument", hc.occluded_by_instrument)):
+        k = kinds.count(kind)
+        sd = np.sqrt(n * frac * (1 - frac))
+        assert abs(k - n * frac) < 3.5 * sd, (kind, k)  # 5 % each configured
+    cam = ctx.camera
     for f in frames:
         p = apply_T(f.T_cam_eye, np.asarray(f.T_eye_trocar)[:3, 3])
-        if not f.hard_case and f.attempts < cfg.pose.max_attempts:
-            assert tep_in_frame(ctx.camera, p, cfg.pose.tep_margin_px)
-        assert 30 < p[2] < 70  # the rig's working distance at docking start
-    assert any(not tep_in_frame(ctx.camera, apply_T(f.T_cam_eye, np.asarray(f.T_eye_trocar)[:3, 3]), 0)
-               for f in hard)
+        assert 30 < p[2] < 75  # the rig's working distance at docking start
+        assert f.hard_case == (f.hard_case_kind != "none")
+        if f.hard_case_kind == "none":
+            assert f.attempts == cfg.pose.max_attempts or tep_in_frame(cam, p, cfg.pose.tep_margin_px)
+        elif f.hard_case_kind == "out_of_frame":
+            assert not tep_in_frame(cam, p, 0.0)  # -> tep_in_image false, tep_visible false
+            u, v = cam.project(p, distort=False)[0]
+            m = hc.out_of_frame_max_px
+            assert -m <= u <= cam.width - 1 + m and -m <= v <= cam.height - 1 + m
+        else:  # in the image, behind the shaft, and the instrument is rendered
+            assert f.instrument_visible and tep_in_frame(cam, p, cfg.pose.tep_margin_px)
+            assert instrument_occludes_tep(p, f.T_cam_tool)
+    # ordinary frames with the instrument are (almost) never hidden by it by chance
+    plain = [f for f in frames if f.hard_case_kind == "none" and f.instrument_visible]
+    hidden = sum(instrument_occludes_tep(apply_T(f.T_cam_eye, np.asarray(f.T_eye_trocar)[:3, 3]), f.T_cam_tool)
+                 for f in plain)
+    assert hidden <= 0.01 * len(plain)
+
+
+def test_hard_case_fractions_follow_the_config(ctx):
+    cfg = load_gen_config(overrides={"width": 320, "height": 180, "hard_cases": {
+        "out_of_frame": 0.3, "occluded_by_instrument": 0.0}})
+    kinds = [sample_frame_params(cfg, 1, i, ctx).hard_case_kind for i in range(200)]
+    assert kinds.count("occluded_by_instrument") == 0
+    assert 0.2 < kinds.count("out_of_frame") / 200 < 0.4
+    cfg0 = load_gen_config(overrides={"hard_cases": {"out_of_frame": 0.0, "occluded_by_instrument": 0.0}})
+    assert all(sample_frame_params(cfg0, 1, i, ctx).hard_case_kind == "none" for i in range(100))
+    with pytest.raises(ConfigError, match="out_of_frame"):
+        load_gen_config(overrides={"hard_cases": {"out_of_frame": 0.7, "occluded_by_instrument": 0.6}})
 
 
 def test_label_is_the_projection_of_the_pose(cfg, ctx, frames):

@@ -47,12 +47,26 @@ def _train(*args) -> str:
     return res.output
 
 
+def _config_with_hard_cases(path: Path) -> Path:
+    """The bundled generator config with a larger share of hard cases (``tep_visible: false``
+    frames), so 8 frames surely hold negatives."""
+    import yaml
+
+    cfg = yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / "gen" / "default.yaml").read_text())
+    if "hard_cases" in cfg:
+        cfg["hard_cases"].update(out_of_frame=0.25, occluded_by_instrument=0.25)
+    else:  # the earlier schema
+        cfg["pose"]["hard_case_fraction"] = 0.5
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
 @pytest.fixture(scope="module")
 def chain(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("chain")
     ds, runs, models = root / "ds", root / "runs", root / "models"
-    _gen("render", "--out", ds, "--count", COUNT, "--seed", SEED, "--width", W, "--height", H,
-         "--samples", 1, "--workers", 1, "--quiet")
+    _gen("render", "--out", ds, "--config", _config_with_hard_cases(root / "gen.yaml"), "--count", COUNT,
+         "--seed", SEED, "--width", W, "--height", H, "--samples", 1, "--workers", 1, "--quiet")
     verify = _gen("verify", ds)
     _train("tep", "--data", ds, "--out", runs / "tep", "--steps", 3, "--batch", 2, "--encoder", "resnet18",
            "--input-size", "64x64", "--val-every", 3, "--no-progress")
@@ -80,7 +94,7 @@ def test_dataset_is_complete_verified_and_has_a_negative(chain):
         assert len(list((ds / sub).iterdir())) == COUNT, sub
     meta = json.loads((ds / "dataset.json").read_text())
     assert (meta["camera"]["width"], meta["camera"]["height"]) == (W, H)
-    # seed 0 has hard cases among its first frames; the checks below need at least one negative
+    # the checks below need at least one negative (a quarter of the frames are hard cases)
     assert any(not lab["tep_visible"] for lab in labels), "no tep_visible: false frame in the tiny set"
     assert any(lab["tep_visible"] for lab in labels)
 
@@ -125,7 +139,7 @@ def test_exported_runtimes_run_on_a_dataset_frame_at_the_dataset_resolution(chai
     det = TepDetector.from_export(chain["models"])
     res = det(rgb)
     assert res.heatmap.shape == (H, W) and np.all(np.isfinite(res.heatmap))
-    assert 0.0 <= res.heatmap.min() and res.heatmap.max() <= 1.0 and 0.0 <= res.confidence <= 1.0
+    assert res.heatmap.min() >= 0.0 and res.heatmap.max() <= 1.0 and 0.0 <= res.confidence <= 1.0
     if res.found:
         assert res.tep_px.shape == (2,) and -0.5 <= res.tep_px[0] <= W - 0.5 and -0.5 <= res.tep_px[1] <= H - 0.5
     with pytest.raises(DetectorError):  # another size is refused with one line, not silently mis-detected

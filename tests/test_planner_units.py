@@ -226,3 +226,42 @@ def test_operator_hold_stops_motion_and_freezes_stage_clock():
         assert st.command.kind in ("stop", "hold")
     assert loop.planner._stage_time == t_stage and loop.planner.stage == Stage.ALIGN_AXIS
     assert loop.run_until(Stage.DONE) is not None and loop.planner.stage == Stage.DONE
+
+
+def _distance_to_tep(loop):
+    tip, _ = loop.tip_and_axis()
+    return float(np.linalg.norm(tip - loop.T_bt[:3, 3]))
+
+
+@pytest.mark.parametrize("overlap", [True, False])
+def test_overlapped_alignment_approaches_while_aligning_but_keeps_the_standoff(overlap):
+    cfg = DockConfig()
+    cfg.planner.overlap_approach = overlap
+    loop = Loop(cfg)
+    d0 = None
+    closest = np.inf
+    while loop.planner.stage in (Stage.ACQUIRE, Stage.ALIGN_AXIS, Stage.ALIGN_XY) and loop.t < 10.0:
+        if loop.planner.stage == Stage.ALIGN_AXIS and d0 is None:
+            d0 = _distance_to_tep(loop)
+        loop.step()
+        if loop.planner.stage in (Stage.ALIGN_AXIS, Stage.ALIGN_XY):
+            closest = min(closest, _distance_to_tep(loop))
+    assert loop.planner.stage == Stage.APPROACH
+    if overlap:
+        assert closest < d0 - 1.5                        # it travelled towards the TEP while aligning ...
+        assert closest > cfg.planner.overlap_standoff_mm  # ... but not into the standoff
+    else:
+        assert closest > d0 - 0.5                        # staged: the approach starts from afar
+    st = loop.run_until(Stage.DONE)
+    assert st is not None and loop.planner.stage == Stage.DONE
+
+
+def test_ray_only_depth_waits_for_parallax_before_the_approach():
+    cfg = DockConfig()
+    cfg.depth.mode = "ray"
+    loop = Loop(cfg)
+    st = loop.run_until(Stage.APPROACH, max_s=15.0)
+    assert st is not None and loop.planner.stage == Stage.APPROACH
+    assert loop.planner.points.estimate.along_std_mm <= cfg.depth.max_along_std_mm
+    loop.run_until(Stage.INSERT)
+    assert _distance_to_tep(loop) < 0.15  # the triangulated depth put the tip at the TEP

@@ -27,7 +27,8 @@ class LearnedPerception(Perception):
     name = "learned"
 
     def __init__(self, camera: CameraModel, trocar: TrocarGeometry, detector, regressor, filter_frames: int = 7,
-                 axis_average: str = "robust", min_confidence: float = 0.3, measure_hub: bool = True) -> None:
+                 axis_average: str = "robust", min_confidence: float = 0.3, measure_hub: bool = True,
+                 tracking: bool = False, tracking_roi_px: int = 256, tracking_full_every: int = 30) -> None:
         from colibri_train.averaging import make_axis_filter
         from colibri_train.temporal import TepTemporalFilter
 
@@ -41,6 +42,12 @@ class LearnedPerception(Perception):
         self._tep_filter = TepTemporalFilter(window=filter_frames)
         self._axis_filter = make_axis_filter("markley" if axis_average == "markley" else "robust", window=filter_frames)
         self.timings: dict[str, float] = {}
+        self.tracking = bool(tracking) and hasattr(detector, "detect_roi")
+        self.tracking_roi_px = int(tracking_roi_px)
+        self.tracking_full_every = int(tracking_full_every)
+        self._track_px: np.ndarray | None = None   # last filtered TEP (detector-image pixels)
+        self._since_full = 0
+        self.passes = {"full": 0, "roi": 0}
 
     @classmethod
     def from_config(cls, camera: CameraModel, trocar: TrocarGeometry, config, models_dir: str | None = None):
@@ -61,26 +68,50 @@ class LearnedPerception(Perception):
                 backend = "onnx"
             except ImportError:
                 backend = "torch"
-        detector = TepDetector.from_export(d, backend=backend)
-        regressor = AxisRegressor.from_export(d, backend=backend)
+        detector = TepDetector.from_export(d, backend=backend, coarse_to_fine=config.coarse_to_fine)
+        regressor = AxisRegressor.from_export(d, backend=backend, flip_check=config.flip_check)
         return cls(camera, trocar, detector, regressor, config.filter_frames, config.axis_average,
-                   config.min_confidence, config.measure_hub)
+                   config.min_confidence, config.measure_hub, config.tracking, config.tracking_roi_px,
+                   config.tracking_full_every)
 
     def reset(self) -> None:
         self._tep_filter.reset()
         self._axis_filter.reset()
+        self._track_px = None
+        self._since_full = 0
+
+    def _detect(self, rgb: np.ndarray):
+        """Tracking: the ROI around the last filtered TEP; the whole frame (as exported: naive or
+        coarse-to-fine) when nothing is tracked, every ``tracking_full_every`` frames, or when the
+        ROI finds nothing confident."""
+        if self.tracking and self._track_px is not None and self._since_full < self.tracking_full_every:
+            det = self.detector.detect_roi(rgb, self._track_px, self.tracking_roi_px)
+            if det.found and det.tep_px is not None and det.confidence >= self.min_confidence:
+                self._since_full += 1
+                self.passes["roi"] += 1
+                return det, "roi"
+        self._since_full = 0
+        self.passes["full"] += 1
+        return self.detector(rgb), "full"
 
     def process(self, frame=None, truth=None, now: float | None = None) -> Estimate | None:
         if frame is None:
             raise ValueError("learned perception needs a camera frame")
         rgb = frame.rgb
+        want = getattr(self.detector, "expected_size", None)
+        if want is not None and (rgb.shape[1], rgb.shape[0]) != tuple(want):
+            # e.g. small simulated renders for a detector exported at the camera size: resample
+            import cv2
+
+            rgb = cv2.resize(rgb, (int(want[0]), int(want[1])), interpolation=cv2.INTER_LINEAR)
         cam = self.camera if (self.camera.width, self.camera.height) == (rgb.shape[1], rgb.shape[0]) \
             else self.camera.scaled(rgb.shape[1], rgb.shape[0])
         t0 = time.perf_counter()
-        det = self.detector(rgb)
+        det, mode = self._detect(rgb)
         t1 = time.perf_counter()
-        self.timings = {"detector_s": t1 - t0}
+        self.timings = {"detector_s": t1 - t0, "detector_" + mode: 1.0}
         if not det.found or det.tep_px is None or det.confidence < self.min_confidence:
+            self._track_px = None
             self._tep_filter.update(None)
             self._axis_filter.update(None)
             return Estimate.missing(frame.timestamp, frame.index, reason="not_found", confidence=det.confidence)
@@ -91,6 +122,7 @@ class LearnedPerception(Perception):
         axis = self._axis_filter.update(np.asarray(ax.axis_cam, float), float(ax.confidence))
         tep = np.asarray(det.tep_px, float) if tep is None else np.asarray(tep, float)
         axis = np.asarray(ax.axis_cam, float) if axis is None else np.asarray(axis, float)
+        self._track_px = tep.copy()
         hub = None
         if self.measure_hub:
             major, _score = _hub_major(rgb, cam, tep, axis, self.trocar.hub_diameter_mm)

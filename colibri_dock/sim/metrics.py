@@ -43,6 +43,7 @@ def summarize(results: list) -> dict:
         "time_total_s": _stats([r.t_total_s for r in ok]),
         "time_optimal_s": _stats([r.t_min_s for r in ok]),
         "ratio_to_optimal": _stats([r.ratio for r in ok]),
+        "ratio_to_capped_optimal": _stats([getattr(r, "ratio_capped", None) for r in ok]),
         "lateral_error_mm": _stats([r.lateral_mm for r in results if r.lateral_mm is not None]),
         "axis_error_deg": _stats([math.degrees(r.axis_err_rad) for r in results if r.axis_err_rad is not None]),
         "tep_error_mm": _stats([r.tep_err_mm for r in results if r.tep_err_mm is not None]),

@@ -22,6 +22,11 @@ def markdown_summary(summary: dict, title: str = "Docking simulation") -> str:
         ("time to dock (s), median / p95", f"{_f(t['median'])} / {_f(t['p95'])}"),
         ("ratio to time-optimal, median / p95", f"{_f(r['median'])} / {_f(r['p95'])}"),
         ("time-optimal (s), median", _f(s["time_optimal_s"]["median"])),
+        ("ratio to time-optimal with the tip-speed cap, median / p95",
+         f"{_f(s.get('ratio_to_capped_optimal', {}).get('median'))} / "
+         f"{_f(s.get('ratio_to_capped_optimal', {}).get('p95'))}"),
+        ("time per stage (s), median: " + ", ".join(s.get("stage_time_s", {})),
+         " / ".join(_f(v["median"]) for v in s.get("stage_time_s", {}).values())),
         ("lateral error at entry (mm), median / p95 / max",
          f"{_f(lat['median'], '{:.3f}')} / {_f(lat['p95'], '{:.3f}')} / {_f(lat['max'], '{:.3f}')}"),
         ("axis error at entry (deg), median / p95 / max",

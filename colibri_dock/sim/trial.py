@@ -36,6 +36,7 @@ class TrialResult:
     t_dock_s: float | None = None     # start -> tip crosses the entry plane
     t_total_s: float = 0.0            # start -> planner finished (insertion done / abort)
     t_min_s: float = 0.0              # time-optimal start -> docked pose under the robot limits
+    t_min_capped_s: float = 0.0       # ... also under the planner's tip-speed cap (straight tip path)
     lateral_mm: float | None = None   # tip offset from the TEP where it crossed the entry plane
     axis_err_rad: float | None = None  # tool axis vs trocar axis at the crossing
     pauses: int = 0
@@ -54,9 +55,14 @@ class TrialResult:
     def ratio(self) -> float | None:
         return None if self.t_dock_s is None or self.t_min_s <= 0 else self.t_dock_s / self.t_min_s
 
+    @property
+    def ratio_capped(self) -> float | None:
+        return None if self.t_dock_s is None or self.t_min_capped_s <= 0 else self.t_dock_s / self.t_min_capped_s
+
     def to_json(self) -> dict:
         d = asdict(self)
         d["ratio"] = self.ratio
+        d["ratio_capped"] = self.ratio_capped
         return d
 
 
@@ -168,8 +174,11 @@ class TrialRunner:
             Violation = safety_violation_type()
             executor = CommandExecutor(safety, cfg.control.velocity_ttl_s)
             perception = self._perception(spec)
-            planner = StagedPlanner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar,
-                                    **planner_limits(safety, self.kin, cfg.control.velocity_ttl_s))
+            limits = planner_limits(safety, self.kin, cfg.control.velocity_ttl_s)
+            planner = StagedPlanner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar, **limits)
+            result.t_min_capped_s = capped_min_time(self.kin, spec.q_start, spec.q_docked,
+                                                    min(planner.v_tip_max, limits["tip_speed_max"]),
+                                                    float(np.min(limits["a_limit"][:3])))
             if faults.deep_insertion:
                 planner.pc.insertion_depth_mm = faults.deep_insertion_mm
             if self.log_dir is not None:
@@ -308,6 +317,15 @@ class TrialRunner:
             self._learned.close()
         if self._render_camera is not None:
             self._render_camera.close()
+
+
+def capped_min_time(kin: Kinematics, q_from: np.ndarray, q_to: np.ndarray, v_tip: float, a_tip: float) -> float:
+    """A lower bound closer to what the planner may do: the joint-space optimum
+    (``Kinematics.min_time``) or a straight tip path at the tip-speed cap ``v_tip`` with a
+    trapezoid of acceleration ``a_tip``, whichever is longer."""
+    d = float(np.linalg.norm(kin.forward(q_to)[:3, 3] - kin.forward(q_from)[:3, 3]))
+    t_tip = 2.0 * np.sqrt(d / a_tip) if d <= v_tip * v_tip / a_tip else d / v_tip + v_tip / a_tip
+    return max(kin.min_time(q_from, q_to), float(t_tip))
 
 
 def planner_limits(safety, kin: Kinematics, ttl_s: float) -> dict:

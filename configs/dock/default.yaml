@@ -36,7 +36,12 @@ perception:
     filter_frames: 7      # the paper's 7-frame TEP filter and axis average
     axis_average: robust  # markley (the paper) | robust (outlier-rejecting axis mean)
     min_confidence: 0.3
-    measure_hub: true     # fit the hub ellipse in the image (monocular depth)
+    measure_hub: false    # fit the hub ellipse in the image (monocular depth); off: -67..+50 % on renders
+    tracking: true        # after a detection: the detector runs on an ROI around the last filtered TEP ...
+    tracking_roi_px: 256  # ... of this side (full-resolution pixels) ...
+    tracking_full_every: 30   # ... with a whole-frame pass at least every N frames (and whenever the ROI loses it)
+    flip_check: false     # pose net: also the flipped crop (confidence from the disagreement; 2x the cost)
+    coarse_to_fine: null  # whole-frame detector pass: true | false | null (as exported)
 
 depth:
   mode: fused             # ray (the paper: triangulated from the rays of the moving camera) | hub | fused
@@ -44,10 +49,11 @@ depth:
   hub_rel_sigma: 0.02     # assumed relative std of one hub depth
   ray_sigma_px: 1.5       # assumed lateral std of one TEP ray
   min_baseline_rad: 0.0349
-  max_along_std_mm: 0.08  # ray mode: depth std needed before the approach (else a sideways probe)
+  max_along_std_mm: 0.1   # ray mode: depth std needed before the approach (else a sideways probe)
+  depth_window_s: 20.0    # older rays kept this long, for the depth (along the newest ray) only; 0: off
 
 planner:
-  acquire_frames: 5       # good frames before moving
+  acquire_frames: 3       # good frames before moving
   min_confidence: 0.3
   axis_window: 30         # axis estimates averaged in the base frame
   axis_tol_rad: 0.0524    # 3 deg: align-axis done (the approach keeps refining)
@@ -71,9 +77,14 @@ planner:
   resume_frames: 4        # good frames to resume after the trocar was lost
   abort_lost_s: 3.0       # lost longer -> abort (commanded stop)
   combine_alignment: false  # true: align axis and XY in one stage
-  probe_mm: 2.0           # ray mode: sideways probe for parallax
-  gain_rot: 5.0           # 1/s on the axis angle
+  probe_mm: 4.0           # ray mode: sideways probe for parallax
+  gain_rot: 8.0           # 1/s on the axis angle
   gain_lateral: 6.0       # 1/s on the tip-to-ray offset during the approach
+  overlap_approach: true  # move along the camera->TEP ray already while aligning (axis, XY) ...
+  overlap_standoff_mm: 1.0  # ... never closer than this + the depth margin ...
+  overlap_axis_rad: 0.349   # ... at a speed x (1 - axis error / this) ...
+  overlap_lateral_mm: 6.0   # ... x (1 - tip-to-ray offset / this)
+  decel_mm_s2: 0.0        # > 0: trapezoid-like braking sqrt(2 a x) where faster than the gain's tail
   timeouts: {acquire_s: 5.0, align_axis_s: 8.0, align_xy_s: 8.0, approach_s: 30.0, insert_s: 10.0}
 
 success:                  # simulation: tip crosses the entry plane within the lumen radius ...

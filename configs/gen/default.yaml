@@ -37,10 +37,16 @@ pose:                        # the docking-start configuration (tool and camera 
   camera_jitter_mm: 0.5              # camera offset from the nominal T_tool_cam (ball radius)
   camera_jitter_rad: 0.01745         # and rotation (1 deg)
   tep_margin_px: 12.0                # ordinary frames are resampled until the TEP is this far inside
-  hard_case_fraction: 0.1            # frames kept from widened ranges: out of frame / occluded TEPs
-  hard_case_scale: 2.0               # widening of the tool angle for those
-  hard_lateral_offset_mm: [2.0, 12.0] # and their lateral offset (some leave the frame)
   max_attempts: 100
+
+hard_cases:                  # frames whose TEP is not visible on purpose: labelled tep_visible false
+  out_of_frame: 0.05                 # fraction whose TEP projects outside the image
+  occluded_by_instrument: 0.05       # fraction whose TEP is hidden behind the instrument's shaft
+  out_of_frame_lateral_offset_mm: [2.0, 12.0]  # out of frame: the tool points this far beside the TEP
+  out_of_frame_tool_angle_scale: 2.0 # ... with the tool-axis cone widened this much
+  out_of_frame_max_px: 160.0         # ... and the TEP at most this far outside the image
+  occluder_behind_tip_mm: [3.0, 10.0] # occluded: the shaft crosses the TEP's line of sight this far behind the tip
+  max_attempts: 200                  # draws per hard case before it falls back to an ordinary frame
 
 scene:
   eye_off_fraction: 0.2      # paper: the eye is not rendered in 20 % of the frames
