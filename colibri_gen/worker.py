@@ -14,6 +14,7 @@ worker -> parent: ``("ready", pid)``, ``("done", frame_id, label_dict, seconds)`
 
 from __future__ import annotations
 
+import contextlib
 import os
 import queue
 import signal
@@ -28,6 +29,7 @@ from colibri_gen.labels import label_heatmap, make_label
 from colibri_gen.sampling import GenContext, sample_frame_params
 
 PREFETCH = 2  # frames outstanding per worker: one rendering, one being written
+WRITER_NICENESS = 5  # the writer thread yields the CPU to Blender's render threads
 
 
 class FrameJob:
@@ -113,6 +115,8 @@ class FileWriter:
         self._thread.start()
 
     def _loop(self) -> None:
+        with contextlib.suppress(AttributeError, OSError):  # Linux: niceness is per thread
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), WRITER_NICENESS)
         while True:
             job = self._q.get()
             if job is None:

@@ -134,10 +134,13 @@ class TrainOptions:
 
 class EpochSampler(torch.utils.data.Sampler):
     """Per-epoch permutation seeded by ``(seed, epoch)``, sharded over DDP ranks, resumable at
-    any position within the epoch (``set_start``)."""
+    any position within the epoch (``set_start``). With ``batch`` > 1 an epoch whose last batch
+    would hold a single sample gets one repeated sample more (BatchNorm cannot train on one)."""
 
-    def __init__(self, n: int, seed: int = 0, rank: int = 0, world: int = 1, shuffle: bool = True) -> None:
+    def __init__(self, n: int, seed: int = 0, rank: int = 0, world: int = 1, shuffle: bool = True,
+                 batch: int = 1) -> None:
         self.n, self.seed, self.rank, self.world, self.shuffle = n, seed, rank, world, shuffle
+        self.batch = max(1, int(batch))
         self.epoch = 0
         self.start = 0
 
@@ -148,7 +151,8 @@ class EpochSampler(torch.utils.data.Sampler):
         self.start = int(start)
 
     def per_rank(self) -> int:
-        return math.ceil(self.n / self.world)
+        k = math.ceil(self.n / self.world)
+        return k + 1 if self.batch > 1 and k % self.batch == 1 else k
 
     def indices(self) -> list[int]:
         if self.shuffle:
@@ -370,7 +374,7 @@ def _train(task: Task, opts: TrainOptions, out: Path, device: str, rank: int, wo
         load_model_weights(model, resume_ckpt["model"], last_path)
     optimizer = task.optimizer(model, opts.lr)
 
-    sampler = EpochSampler(len(train_ds), seed=opts.seed, rank=rank, world=world)
+    sampler = EpochSampler(len(train_ds), seed=opts.seed, rank=rank, world=world, batch=opts.batch)
     loader_kw: dict[str, Any] = {"batch_size": opts.batch, "sampler": sampler, "num_workers": opts.workers,
                                  "drop_last": False, "pin_memory": device.startswith("cuda")}
     if task.collate_fn is not None:

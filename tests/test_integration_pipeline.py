@@ -241,3 +241,19 @@ def test_negative_frames_are_negatives_not_positives(chain):
     # the two-stage evaluation: visible frames only, each with a ground-truth TEP
     ev_pipe = json.loads((chain["root"] / "eval_pipe.json").read_text())
     assert {f["frame_id"] for f in ev_pipe["frames"]} == pos_ids
+
+
+def test_epochs_never_end_in_a_single_sample_batch():
+    """5 positives with --batch 2 crashed pose training (BatchNorm on one sample); the sampler
+    now pads such an epoch with one repeated frame, deterministically."""
+    from colibri_train.engine import EpochSampler
+
+    for n, batch, world in ((5, 2, 1), (9, 4, 1), (1, 2, 1), (7, 3, 2), (4, 2, 1)):
+        for rank in range(world):
+            s = EpochSampler(n, seed=1, rank=rank, world=world, batch=batch)
+            idx = s.indices()
+            assert len(idx) % batch != 1 and set(idx) <= set(range(n)), (n, batch, world, idx)
+            assert set().union(*(EpochSampler(n, seed=1, rank=r, world=world, batch=batch).indices()
+                                 for r in range(world))) == set(range(n))
+            assert idx == EpochSampler(n, seed=1, rank=rank, world=world, batch=batch).indices()
+    assert EpochSampler(4, batch=2).per_rank() == 4 and EpochSampler(6, batch=1).per_rank() == 6
