@@ -17,11 +17,10 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-## The main job on embedded defaults: a small rendered dataset, its contact sheet and a check.
+## The main job on embedded defaults: render a small dataset (+ contact sheet, verify), a short
+## CPU training of both networks, ONNX export, evaluation, and closed-loop docking simulations.
 demo: $(STAMP)
-	$(BIN)/colibri-gen render --out $(OUT)/dataset --resume
-	$(BIN)/colibri-gen preview $(OUT)/dataset --out $(OUT)/preview.png
-	$(BIN)/colibri-gen verify $(OUT)/dataset
+	PATH="$(abspath $(BIN)):$$PATH" OUT=$(OUT) scripts/demo.sh
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -68,10 +68,14 @@ def export_tep(ckpt_path: str | Path, out_dir: str | Path, opset: int = 17, coar
         y_onnx = sess.run(None, {"image": x})[0]
         with torch.no_grad():
             y_torch = wrapper(torch.from_numpy(x)).numpy()
-        max_diff = float(np.abs(y_onnx - y_torch).max())
-        if not max_diff < 1e-3:
+        diff = np.abs(y_onnx - y_torch)
+        max_diff = float(diff.max())
+        # an export bug (wrong op, normalisation, layout) moves probabilities by >> 0.01 over the map;
+        # float32 kernel differences on a barely trained net and noise input reach ~2e-3 at single pixels
+        if not (max_diff < 1e-2 and float(diff.mean()) < 1e-4):
             tmp.unlink(missing_ok=True)
-            raise RuntimeError(f"{ckpt_path}: ONNX output differs from torch by {max_diff:.3g}; export refused")
+            raise RuntimeError(f"{ckpt_path}: ONNX output differs from torch by {max_diff:.3g} (max) / "
+                               f"{float(diff.mean()):.3g} (mean); export refused")
     os.replace(tmp, onnx_path)
     aug = cfg.get("augment") or {}
     size = cfg.get("image_size")

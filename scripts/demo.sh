@@ -38,7 +38,11 @@ resume_flag() { if [[ -f "$1/last.pt" ]]; then echo --resume; fi; }
 mkdir -p "$OUT" "$RUNS" "$EVAL"
 
 step "1/8 render the default small dataset (24 frames, 640x360, Cycles) -> $DATA"
-colibri-gen render --out "$DATA" --resume
+colibri-gen render --out "$DATA" --resume || {
+    rc=$?
+    [[ $rc -eq 2 ]] && echo "demo: $DATA was rendered by another generator config/version; start over with: rm -rf $OUT" >&2
+    exit "$rc"
+}
 
 step "2/8 contact sheet -> $OUT/preview.png"
 colibri-gen preview "$DATA" --out "$OUT/preview.png"

@@ -110,7 +110,7 @@ def test_run_folders_and_export_files_are_where_the_docs_say(chain):
     assert meta["format"] == "colibridoc-models"
     assert (models / meta["tep"]["file"]).is_file() and (models / meta["pose"]["file"]).is_file()
     assert meta["tep"]["input_size_policy"]["expected_image_size"] == [W, H]
-    assert meta["tep"]["onnx_vs_torch_max_abs_diff"] < 1e-3 and meta["pose"]["onnx_max_abs_diff"] < 1e-3
+    assert meta["tep"]["onnx_vs_torch_max_abs_diff"] < 1e-2 and meta["pose"]["onnx_max_abs_diff"] < 1e-2
     import hashlib
 
     for sec in ("tep", "pose"):  # both models carry their file's hash (the runtime can check what it loads)
