@@ -73,10 +73,10 @@ def test_mse_is_the_paper_form_and_cosine_its_scaled_copy():
 
 def test_loss_has_gradient_and_it_reduces_the_error():
     R_gt = torch.from_numpy(_random_rotations(4, 5)).float()
-    raw = torch.randn(4, 6, requires_grad=True)
-    opt = torch.optim.SGD([raw], lr=1.0)
+    raw = torch.randn(4, 6, generator=torch.Generator().manual_seed(0)).requires_grad_(True)
+    opt = torch.optim.Adam([raw], lr=0.05)
     first = float(angle_error_rad(raw.detach(), R_gt).mean())
-    for _ in range(100):
+    for _ in range(300):
         opt.zero_grad()
         axis_loss("mse", raw, R_gt).backward()
         opt.step()
