@@ -10,6 +10,8 @@ from collections.abc import Sequence
 
 import bpy
 
+from blender_assets.lathe import revolve_arrays
+
 Profile = Sequence[tuple[float, float]]
 
 
@@ -22,32 +24,10 @@ def revolve(name: str, polylines: Sequence[Profile], segments: int = 64,
     ``e_theta x direction`` (e.g. up an outer wall: outwards). ``material_slots[i]`` is the
     material index of polyline ``i``.
     """
-    verts: list[tuple[float, float, float]] = []
-    faces: list[tuple[int, ...]] = []
-    face_mat: list[int] = []
-    cos = [math.cos(2 * math.pi * j / segments) for j in range(segments)]
-    sin = [math.sin(2 * math.pi * j / segments) for j in range(segments)]
-    for pi, line in enumerate(polylines):
-        slot = material_slots[pi] if material_slots else 0
-        rings: list[list[int]] = []
-        for r, z in line:
-            if r <= 1e-9:
-                verts.append((0.0, 0.0, z))
-                rings.append([len(verts) - 1] * segments)
-            else:
-                base = len(verts)
-                verts.extend((r * cos[j], r * sin[j], z) for j in range(segments))
-                rings.append(list(range(base, base + segments)))
-        for a, b in zip(rings[:-1], rings[1:], strict=True):
-            for j in range(segments):
-                k = (j + 1) % segments
-                quad = [a[j], a[k], b[k], b[j]]
-                uniq = list(dict.fromkeys(quad))
-                if len(uniq) >= 3:
-                    faces.append(tuple(uniq))
-                    face_mat.append(slot)
+    verts, faces, face_line = revolve_arrays(polylines, segments)
+    face_mat = [material_slots[i] if material_slots else 0 for i in face_line]
     mesh = bpy.data.meshes.new(name)
-    mesh.from_pydata(verts, [], faces)
+    mesh.from_pydata(verts.tolist(), [], faces)
     mesh.polygons.foreach_set("use_smooth", [True] * len(faces))
     mesh.polygons.foreach_set("material_index", face_mat)
     mesh.update()

@@ -6,11 +6,11 @@ opening on top of the hub), +Z the trocar axis out of the eye; millimetres.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+from blender_assets.lathe import revolve_arrays
 
 LUMEN_RECESS_MM = 0.01  # the valve sits just inside the opening; the TEP stays the opening's centre
 SEGMENTS = 96
@@ -47,38 +47,12 @@ def trocar_profiles(g) -> dict[str, list[Profile]]:
     return {"hub": hub, "collar": collar, "lumen": lumen}
 
 
-def revolve_arrays(polylines: Sequence[Profile], segments: int = SEGMENTS) -> tuple[np.ndarray, list[tuple[int, ...]]]:
-    """Vertices (N, 3) and faces (quads / triangles, vertex indices) of the surface of revolution
-    about +Z; each polyline has its own vertices (sharp corners between polylines)."""
-    verts: list[tuple[float, float, float]] = []
-    faces: list[tuple[int, ...]] = []
-    cos = [math.cos(2 * math.pi * j / segments) for j in range(segments)]
-    sin = [math.sin(2 * math.pi * j / segments) for j in range(segments)]
-    for line in polylines:
-        rings: list[list[int]] = []
-        for r, z in line:
-            if r <= 1e-9:
-                verts.append((0.0, 0.0, z))
-                rings.append([len(verts) - 1] * segments)
-            else:
-                base = len(verts)
-                verts.extend((r * cos[j], r * sin[j], z) for j in range(segments))
-                rings.append(list(range(base, base + segments)))
-        for a, b in zip(rings[:-1], rings[1:], strict=True):
-            for j in range(segments):
-                k = (j + 1) % segments
-                uniq = list(dict.fromkeys([a[j], a[k], b[k], b[j]]))
-                if len(uniq) >= 3:
-                    faces.append(tuple(uniq))
-    return np.asarray(verts, dtype=np.float64).reshape(-1, 3), faces
-
-
 def trocar_mesh(g, segments: int = SEGMENTS) -> tuple[np.ndarray, np.ndarray]:
     """The whole trocar as one triangle mesh: vertices (N, 3) mm and triangles (M, 3) int."""
     all_v, all_f = [], []
     n = 0
     for lines in trocar_profiles(g).values():
-        v, faces = revolve_arrays(lines, segments)
+        v, faces, _ = revolve_arrays(lines, segments)
         for f in faces:
             for t in range(1, len(f) - 1):  # fan triangulation (quads -> 2 triangles)
                 all_f.append((f[0] + n, f[t] + n, f[t + 1] + n))

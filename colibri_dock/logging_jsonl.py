@@ -25,7 +25,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from colibri_core.jsonio import json_default
 
 
 def software_version() -> str:
@@ -47,19 +47,7 @@ def file_sha256(path: str | Path | None) -> str | None:
 
 
 def data_sha256(data: Any) -> str:
-    return hashlib.sha256(json.dumps(data, sort_keys=True, default=_default).encode()).hexdigest()
-
-
-def _default(o: Any):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    if hasattr(o, "value"):
-        return o.value
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=json_default).encode()).hexdigest()
 
 
 class JsonlLogger:
@@ -78,7 +66,7 @@ class JsonlLogger:
     def write(self, record: dict) -> None:
         if self._fh is None:
             return
-        self._fh.write(json.dumps(record, default=_default, separators=(",", ":")) + "\n")
+        self._fh.write(json.dumps(record, default=json_default, separators=(",", ":")) + "\n")
         self._n += 1
         if self.sync_every and self._n % self.sync_every == 0:
             self.flush(sync=True)

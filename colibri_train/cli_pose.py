@@ -9,6 +9,8 @@ from pathlib import Path
 
 import typer
 
+from colibri_core.jsonio import json_default
+
 POSE_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, KeyError)
 
 
@@ -279,17 +281,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
 def _write_json(path: Path, obj: dict) -> None:
     from colibri_core.dataset import atomic_write_json
 
-    _run(atomic_write_json, Path(path), json.loads(json.dumps(obj, default=_json_default)))
+    _run(atomic_write_json, Path(path), json.loads(json.dumps(obj, default=json_default)))
     typer.echo(f"metrics: {path}")
 
 
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
