@@ -119,3 +119,39 @@ def load_model_weights(model, state_dict: dict, source: str | Path) -> None:
                          f"{tuple(state_dict[k].shape)}, model {tuple(own[k].shape)})")
         raise CheckpointError(f"{source}: checkpoint is of another model: " + "; ".join(parts))
     net.load_state_dict(state_dict, strict=True)
+
+
+def load_pretrained_weights(module, path: str | Path, *, what: str, strip_prefixes: tuple[str, ...] = ("module.",),
+                            error: type[Exception] = CheckpointError) -> None:
+    """Load a local pretrained state dict file (e.g. torchvision ImageNet ResNet weights saved with
+    ``torch.save(model.state_dict())``) into ``module``: ``state_dict`` / ``model`` wrappers are
+    unwrapped, ``strip_prefixes`` removed from the keys, classifier keys (``fc.*``) ignored; every
+    tensor of ``module`` must be present with its shape. Problems raise ``error`` with one line
+    naming the file. The one loader behind ``--encoder-weights`` and ``--backbone-weights``."""
+    import torch
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: {what} weights file not found")
+    try:
+        state = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as exc:  # pickle / zip errors of all kinds
+        raise error(f"{path}: not a readable state dict ({str(exc).splitlines()[0][:120]})") from None
+    for wrapper in ("state_dict", "model"):
+        if isinstance(state, dict) and isinstance(state.get(wrapper), dict):
+            state = state[wrapper]
+    if not isinstance(state, dict):
+        raise error(f"{path}: expected a state dict (name -> tensor)")
+
+    def strip(key: str) -> str:
+        for prefix in strip_prefixes:
+            key = key.removeprefix(prefix)
+        return key
+
+    state = {strip(k): v for k, v in state.items() if not strip(k).startswith("fc.")}
+    own = module.state_dict()
+    bad = [k for k in own if k not in state or tuple(state[k].shape) != tuple(own[k].shape)]
+    if bad:
+        raise error(f"{path}: not {what} weights ({len(bad)} tensors missing or of another shape, "
+                    f"e.g. '{bad[0]}')")
+    module.load_state_dict({k: state[k] for k in own}, strict=True)

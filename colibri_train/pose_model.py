@@ -56,28 +56,10 @@ class AxisNet(nn.Module):
 def load_backbone_weights(model: AxisNet, path: str | Path) -> None:
     """Load a local torchvision ResNet34 state dict into the backbone (its ``fc.*`` is ignored;
     a ``backbone.`` prefix, e.g. from an AxisNet checkpoint, is accepted)."""
-    path = Path(path)
-    if not path.is_file():
-        raise BackboneWeightsError(f"{path}: backbone weights file not found")
-    try:
-        sd = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # pickle / zip errors of all kinds
-        raise BackboneWeightsError(f"{path}: not a torch state dict ({type(exc).__name__})") from None
-    if isinstance(sd, dict) and "state_dict" in sd and isinstance(sd["state_dict"], dict):
-        sd = sd["state_dict"]
-    if isinstance(sd, dict) and "model" in sd and isinstance(sd["model"], dict):
-        sd = sd["model"]
-    if not isinstance(sd, dict):
-        raise BackboneWeightsError(f"{path}: not a state dict")
-    sd = {(k[len("backbone."):] if k.startswith("backbone.") else k): v for k, v in sd.items()}
-    sd = {k: v for k, v in sd.items() if not k.startswith("fc.")}
-    own = model.backbone.state_dict()
-    missing = [k for k in own if k not in sd]
-    bad = [k for k in own if k in sd and tuple(sd[k].shape) != tuple(own[k].shape)]
-    if missing or bad:
-        what = f"missing {missing[:3]}" if missing else f"shape mismatch at {bad[:3]}"
-        raise BackboneWeightsError(f"{path}: not a ResNet34 state dict ({what})")
-    model.backbone.load_state_dict({k: sd[k] for k in own}, strict=True)
+    from colibri_train.checkpoint import load_pretrained_weights
+
+    load_pretrained_weights(model.backbone, path, what="ResNet34 backbone",
+                            strip_prefixes=("module.", "backbone."), error=BackboneWeightsError)
 
 
 def build_pose_model(hidden: int = 256, dropout: float = 0.0, backbone_weights: str | Path | None = None) -> AxisNet:

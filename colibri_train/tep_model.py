@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F  # noqa: N812
 
-from colibri_train.checkpoint import CheckpointError
+from colibri_train.checkpoint import load_pretrained_weights
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -70,28 +70,8 @@ class TepProbabilities(torch.nn.Module):
 def load_encoder_weights(model: TepNet, path: str | Path) -> None:
     """Load a local encoder state dict (e.g. torchvision ``resnet34`` ImageNet weights saved with
     ``torch.save(model.state_dict())``); classifier keys (``fc.*``) are ignored."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: encoder weights file not found")
-    try:
-        state = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise CheckpointError(f"{path}: not a readable state dict ({str(exc).splitlines()[0][:120]})") from None
-    if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
-        state = state["state_dict"]
-    if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
-        state = state["model"]
-    if not isinstance(state, dict):
-        raise CheckpointError(f"{path}: expected a state dict (name -> tensor)")
-    state = {k.removeprefix("module.").removeprefix("encoder."): v for k, v in state.items()
-             if not k.startswith("fc.")}
-    enc = model.unet.encoder
-    own = enc.state_dict()
-    bad = [k for k in own if k not in state or tuple(state[k].shape) != tuple(own[k].shape)]
-    if bad:
-        raise CheckpointError(f"{path}: not {model.encoder_name} encoder weights ({len(bad)} tensors missing or "
-                              f"of another shape, e.g. '{bad[0]}')")
-    enc.load_state_dict({k: state[k] for k in own}, strict=True)
+    load_pretrained_weights(model.unet.encoder, path, what=f"{model.encoder_name} encoder",
+                            strip_prefixes=("module.", "encoder."))
 
 
 def build_tep_model(cfg: dict) -> TepNet:
