@@ -83,6 +83,7 @@ def main() -> None:
     ap.add_argument("--roi", type=int, default=256)
     ap.add_argument("--models", default=None, help="a real export folder (models.json) instead of untrained ones")
     ap.add_argument("--no-torch", action="store_true", help="skip the torch backend")
+    ap.add_argument("--full-every", type=int, default=30, help="tracking: a whole-frame pass every N frames")
     args = ap.parse_args()
     import torch
 
@@ -126,10 +127,12 @@ def main() -> None:
         print("| mode | pose input | Hz | ms | whole-frame passes / frames |\n|---|---|---|---|---|")
         for d in dirs.values():
             for tracking in (False, True):
-                det = TepDetector.from_export(d, backend="onnx", coarse_to_fine=True, threads=args.threads)
+                det = TepDetector.from_export(d, backend="onnx", coarse_to_fine=True, threads=args.threads,
+                                              return_heatmap=False)  # as LearnedPerception.from_config
                 reg = AxisRegressor.from_export(d, backend="onnx", flip_check=False)
                 p = LearnedPerception(camera, trocar, det, reg, min_confidence=0.0, measure_hub=False,
-                                      tracking=tracking, tracking_roi_px=args.roi, tracking_full_every=30)
+                                      tracking=tracking, tracking_roi_px=args.roi,
+                                      tracking_full_every=args.full_every)
                 i = [0]
 
                 def step(p=p, i=i):
@@ -137,7 +140,8 @@ def main() -> None:
                     p.process(frame=Frame(rgb, i[0] / 30, i[0]))
 
                 hz, ms = rate(step, args.seconds, min_runs=10)
-                mode = "tracking (ROI, whole frame every 30)" if tracking else "coarse-to-fine every frame"
+                mode = (f"tracking (ROI, whole frame every {args.full_every})" if tracking
+                        else "coarse-to-fine every frame")
                 print(f"| {mode} | {reg.spec.input_size} | {hz:.1f} | {ms:.1f} | {p.passes['full']} / {i[0]} |",
                       flush=True)
 

@@ -138,9 +138,9 @@ class AxisRegressor:
             raise PoseModelError(f"{onnx_path}: ONNX model not found")
         import onnxruntime as ort
 
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = int(threads)
+        from colibri_train.runtime_tep import _session_options
+
+        opts = _session_options(ort, threads)  # no spinning: shares the cores with the detector
         try:
             sess = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types

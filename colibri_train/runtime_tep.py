@@ -54,6 +54,20 @@ def preprocess(rgb: np.ndarray, stride: int = STRIDE) -> np.ndarray:
     return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
 
 
+def _session_options(ort, threads: int | None = None):
+    """ONNX Runtime session options for the docking runtime: ``threads`` intra-op threads and
+    **no thread-pool spinning**. The runtime runs two sessions back to back (detector, then pose
+    net) on a few cores; with the default spinning, the idle session's threads busy-wait after
+    each run and steal the cores from the other one (measured on 2 cores: detector ROI 52 ->
+    ~110 ms, pose net 7.5 -> ~25 ms when alternated). Shared with :mod:`colibri_train.pose_runtime`."""
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = int(threads)
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    return opts
+
+
 class _OnnxBackend:
     name = "onnx"
 
@@ -62,9 +76,7 @@ class _OnnxBackend:
 
         if not path.is_file():
             raise DetectorError(f"{path}: ONNX model file not found")
-        opts = ort.SessionOptions()
-        if threads:
-            opts.intra_op_num_threads = int(threads)
+        opts = _session_options(ort, threads)
         try:
             self.session = ort.InferenceSession(str(path), sess_options=opts,
                                                 providers=providers or ["CPUExecutionProvider"])

@@ -68,7 +68,9 @@ class LearnedPerception(Perception):
                 backend = "onnx"
             except ImportError:
                 backend = "torch"
-        detector = TepDetector.from_export(d, backend=backend, coarse_to_fine=config.coarse_to_fine)
+        # no frame-sized heatmap per call (the perception only uses the TEP and its confidence)
+        detector = TepDetector.from_export(d, backend=backend, coarse_to_fine=config.coarse_to_fine,
+                                           return_heatmap=False)
         regressor = AxisRegressor.from_export(d, backend=backend, flip_check=config.flip_check)
         return cls(camera, trocar, detector, regressor, config.filter_frames, config.axis_average,
                    config.min_confidence, config.measure_hub, config.tracking, config.tracking_roi_px,
