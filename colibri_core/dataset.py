@@ -125,14 +125,27 @@ def write_png(path: Path, image: np.ndarray) -> None:
     atomic_write_bytes(Path(path), buf.tobytes())
 
 
-def read_png(path: Path, rgb: bool = True) -> np.ndarray:
+def read_rgb(path: str | Path, error: type[Exception] | None = None, what: str = "image") -> np.ndarray:
+    """An image file (PNG, JPEG, ...) as RGB uint8 (H, W, 3); a missing or unreadable file raises
+    ``error`` (default :class:`DatasetError`) with one line naming it. The one image reader."""
     import cv2
 
-    flag = cv2.IMREAD_COLOR if rgb else cv2.IMREAD_GRAYSCALE
-    img = cv2.imread(str(path), flag)
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise (error or DatasetError)(f"{path}: {what} missing or not readable")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def read_png(path: Path, rgb: bool = True) -> np.ndarray:
+    """A dataset PNG: RGB (H, W, 3) or, with ``rgb=False``, single channel (H, W)."""
+    if rgb:
+        return read_rgb(path)
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if img is None:
         raise DatasetError(f"{path}: missing or not a readable image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB) if rgb else img
+    return img
 
 
 def write_exr(path: Path, array: np.ndarray, channel: str = "Y") -> None:

@@ -55,7 +55,6 @@ def sim(
 ) -> None:
     """Closed-loop docking simulation over randomized trials; prints a markdown summary."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from colibri_dock.sim.faults import DockFaults, FaultSpecError
     from colibri_dock.sim.metrics import summarize
@@ -86,8 +85,9 @@ def sim(
         render_options = {"width": w, "height": h, "samples": render_samples, "engine": render_engine}
     console = Console(stderr=True)
     ok = 0
-    with Progress(TextColumn("[bold]sim"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                  TimeRemainingColumn(), console=console, transient=True) as bar:
+    from colibri_core.progress import progress_bar
+
+    with progress_bar("sim", "{task.fields[info]}", console=console, transient=True) as bar:
         task = bar.add_task("sim", total=trials, info="")
 
         def progress(i, res):

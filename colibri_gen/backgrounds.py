@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from colibri_core.dataset import read_rgb
+
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 # scikit-image's photographs that ship with the wheel (checked offline; 'retina' etc. are cached data)
 SKIMAGE_PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "camera", "coins", "moon", "brick", "grass",
@@ -78,12 +80,7 @@ class BackgroundPool:
 
     @staticmethod
     def _read_file(path: Path) -> np.ndarray:
-        import cv2
-
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise BackgroundError(f"{path}: background image is not readable")
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        return read_rgb(path, BackgroundError, "background image")
 
     def photo(self, index: int) -> np.ndarray:
         if index in self._cache:

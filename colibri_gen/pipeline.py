@@ -166,18 +166,9 @@ def run_render(cfg: GenConfig, out: str | Path, frame_ids: list[int], resume: bo
 
 
 def _progress(total: int, enabled: bool):
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+    from colibri_core.progress import progress_bar
 
-    return Progress(TextColumn("[bold]rendering"), BarColumn(), MofNCompleteColumn(), TextColumn("elapsed"),
-                    TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), disable=not enabled,
-                    transient=False)
+    return progress_bar("rendering", enabled=enabled)
 
 
 def _run_inline(cfg, writer: DatasetWriter, todo, summary: RunSummary, progress: bool) -> None:

@@ -267,18 +267,9 @@ class _Progress:
         self.bar = None
         if not enabled:
             return
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
+        from colibri_core.progress import progress_bar
 
-        self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                            TextColumn("loss {task.fields[loss]}"), TextColumn("{task.fields[info]}"),
-                            TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn())
+        self.bar = progress_bar("{task.description}", "loss {task.fields[loss]}", "{task.fields[info]}")
         self.bar.start()
         self.task = self.bar.add_task(name, total=total, completed=start, loss="-", info="")
 

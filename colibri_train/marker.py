@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from colibri_core.camera import CameraModel
-from colibri_core.dataset import DatasetWriter, FrameLabel, atomic_write_json
+from colibri_core.dataset import DatasetWriter, FrameLabel, atomic_write_json, read_rgb
 from colibri_core.transforms import compose, make_T
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -143,18 +143,12 @@ def iter_frames(source: str | Path, every: int = 1) -> Iterator[tuple[int, str, 
         for i, p in enumerate(files):
             if i % every:
                 continue
-            bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise MarkerLabelError(f"{p}: not a readable image")
-            yield i, p.name, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            yield i, p.name, read_rgb(p, MarkerLabelError)
         return
     if not src.exists():
         raise MarkerLabelError(f"{src}: no such file or folder")
     if src.suffix.lower() in IMAGE_EXTS:
-        bgr = cv2.imread(str(src), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise MarkerLabelError(f"{src}: not a readable image")
-        yield 0, src.name, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        yield 0, src.name, read_rgb(src, MarkerLabelError)
         return
     cap = cv2.VideoCapture(str(src))
     try:

@@ -125,3 +125,23 @@ def test_heatmap_centred_on_subpixel_tep_and_truncated():
     assert not gaussian_heatmap(64, 48, [-100.0, 5.0]).any()
     with pytest.raises(ValueError):
         gaussian_heatmap(8, 8, [1, 1], sigma=0)
+
+
+def test_read_rgb_is_rgb_and_errors_name_the_file(tmp_path):
+    import cv2
+
+    from colibri_core.dataset import read_rgb
+
+    bgr = np.zeros((4, 5, 3), np.uint8)
+    bgr[..., 2] = 200  # red in OpenCV's BGR order
+    cv2.imwrite(str(tmp_path / "red.png"), bgr)
+    assert read_rgb(tmp_path / "red.png")[0, 0].tolist() == [200, 0, 0]
+    (tmp_path / "bad.jpg").write_bytes(b"nope")
+
+    class MyError(Exception):
+        pass
+
+    with pytest.raises(MyError, match="bad.jpg: photo missing or not readable"):
+        read_rgb(tmp_path / "bad.jpg", MyError, "photo")
+    with pytest.raises(DatasetError, match="missing or not readable"):
+        read_rgb(tmp_path / "absent.png")

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from colibri_core.camera import CameraModel
+from colibri_core.dataset import read_rgb
 from colibri_dock.calibration.board import BoardDetector, BoardSpec, Detection
 
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -72,12 +73,7 @@ def list_images(folder: str | Path) -> list[Path]:
 
 def read_image(path: Path) -> np.ndarray:
     """RGB uint8 image; a clear error for an unreadable file."""
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise CalibrationError(f"{path}: not a readable image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return read_rgb(path, CalibrationError)
 
 
 def _calibrate(detections: list[Detection], spec: BoardSpec, size: tuple[int, int],

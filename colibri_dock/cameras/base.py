@@ -46,6 +46,12 @@ class Camera(ABC):
     @abstractmethod
     def close(self) -> None: ...
 
+    def _emit(self, rgb: np.ndarray, timestamp: float) -> Frame:
+        """The next :class:`Frame` of this camera (contiguous uint8 RGB, running index)."""
+        index = getattr(self, "_index", 0)
+        self._index = index + 1
+        return Frame(rgb=np.ascontiguousarray(rgb, dtype=np.uint8), timestamp=float(timestamp), index=index)
+
     def __enter__(self) -> Camera:
         return self
 

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
-
 from colibri_dock.cameras.base import Camera, CameraError, Frame
 
 
@@ -46,9 +44,7 @@ class OpenCVCamera(Camera):
             raise CameraError(f"camera {self.source!r}: no frame (disconnected?)")
         rgb = cv2.cvtColor(bgr, cv2.COLOR_GRAY2RGB if bgr.ndim == 2 else cv2.COLOR_BGR2RGB)
         self.height, self.width = rgb.shape[:2]
-        frame = Frame(rgb=np.ascontiguousarray(rgb, dtype=np.uint8), timestamp=t, index=self._index)
-        self._index += 1
-        return frame
+        return self._emit(rgb, t)
 
     def close(self) -> None:
         if self._cap is not None:

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colibri_core.dataset import read_rgb
 from colibri_dock.cameras.base import Camera, CameraError, Frame
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
@@ -57,12 +58,7 @@ class ReplayCamera(Camera):
 
     @staticmethod
     def _load(path: Path) -> np.ndarray:
-        import cv2
-
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise CameraError(f"replay {path}: cannot read image")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return read_rgb(path, CameraError, "replay image")
 
     def read(self) -> Frame:
         import cv2
@@ -86,9 +82,7 @@ class ReplayCamera(Camera):
             delay = self._t0 + t - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
-        frame = Frame(rgb=np.ascontiguousarray(rgb, dtype=np.uint8), timestamp=t, index=self._index)
-        self._index += 1
-        return frame
+        return self._emit(rgb, t)
 
     def close(self) -> None:
         if self._cap is not None:
