@@ -250,7 +250,7 @@ def run(
 
             source = open_camera(camera, cam_model.width, cam_model.height)
         planner = StagedPlanner(cfg, kin, cam_model, T_tool_cam, geometry.trocar,
-                                **planner_limits(safety, kin, cfg.control.velocity_ttl_s))
+                                **planner_limits(safety, kin, cfg.control.velocity_ttl_s, cfg.planner))
         logger = JsonlLogger(log)
         logger.header("run", dump_config(cfg), port=port, camera=camera, perception=perception,
                       models_dir=str(models_dir) if models_dir else None,

@@ -50,6 +50,8 @@ class NoisyPerceptionConfig(StrictModel):
     axis_outlier_prob: float = Field(0.02, ge=0, le=1)
     axis_outlier_rad: float = Field(25.0 * DEG, ge=0)
     hub_sigma_px: float = Field(1.0, ge=0)           # noise on the hub ellipse's major axis
+    hub_rel_sigma: float = Field(0.02, ge=0)          # ... relative, per frame (measured on renders: ~2 %)
+    hub_bias_rel_sigma: float = Field(0.01, ge=0)     # ... a per-trial relative bias (left after hub_scale)
     latency_s: float = Field(0.05, ge=0, le=1)
     latency_jitter_s: float = Field(0.01, ge=0, le=1)
     dropout_prob: float = Field(0.03, ge=0, le=1)     # single-frame misses
@@ -63,7 +65,9 @@ class LearnedPerceptionConfig(StrictModel):
     filter_frames: int = Field(7, ge=1, le=31)
     axis_average: Literal["markley", "robust"] = "robust"
     min_confidence: float = Field(0.3, ge=0, le=1)
-    measure_hub: bool = False                        # fit the hub ellipse in the image (not reliable yet)
+    measure_hub: bool = True                         # fit the hub in the image (monocular depth)
+    hub_scale: float = Field(0.985, gt=0)            # x the measured major axis: the fit's bias on renders
+    #                                                  (+1.5 %, benchmarks/results/dock_hub.md); recalibrate
     tracking: bool = True                            # after a detection: detector on an ROI around the last TEP
     tracking_roi_px: int = Field(256, ge=32)         # ROI side (full-resolution pixels)
     tracking_full_every: int = Field(30, ge=1)       # a whole-frame pass at least every N frames
@@ -88,8 +92,9 @@ class DepthConfig(StrictModel):
     """
 
     mode: Literal["ray", "hub", "fused"] = "fused"
-    window_s: float = Field(3.0, gt=0)                # forget older rays (trocar motion)
-    hub_rel_sigma: float = Field(0.02, gt=0)          # relative std of one hub depth
+    window_s: float = Field(1.0, gt=0)                # forget older rays for the lateral position (trocar motion)
+    hub_rel_sigma: float = Field(0.02, gt=0)          # relative std of one hub depth (per frame)
+    hub_bias_rel_sigma: float = Field(0.01, ge=0)     # ... of its bias per view (not averaged away); 0: none
     min_baseline_rad: float = Field(2.0 * DEG, ge=0)  # ray bundle conditioning for `ray`
     ray_sigma_px: float = Field(1.5, gt=0)            # lateral std of one ray
     max_along_std_mm: float = Field(0.1, gt=0)        # ray mode: depth std needed before the approach
@@ -119,7 +124,7 @@ class PlannerConfig(StrictModel):
     gain_zero: float = Field(10.0, gt=0)               # lambda(0)        [1/s]
     gain_inf: float = Field(6.0, gt=0)                # lambda(infinity) [1/s]
     gain_slope: float = Field(60.0, gt=0)             # lambda'(0)       [1/(s mm)]
-    v_max_mm_s: float = Field(4.5, gt=0)              # tip speed cap (<= 0.9 x safety max_tip_speed)
+    v_max_mm_s: float = Field(4.85, gt=0)             # tip speed cap (<= limit_fraction x safety max_tip_speed)
     w_max_rad_s: float = Field(0.35, gt=0)            # tilt speed cap
     use_depth_speed: bool = True                      # fast while far, slow near (depth known)
     v_blind_mm_s: float = Field(1.0, gt=0)            # approach speed when no depth is trusted
@@ -137,8 +142,14 @@ class PlannerConfig(StrictModel):
     depth_margin_sigma: float = Field(2.0, ge=0)      # approach stops this many depth stds short
     overlap_approach: bool = True                     # move along the ray already while aligning
     overlap_standoff_mm: float = Field(1.0, ge=0)     # ... but not closer than this (+ depth margin)
-    overlap_axis_rad: float = Field(20.0 * DEG, gt=0)  # along-ray speed scales with (1 - axis err / this)
-    overlap_lateral_mm: float = Field(6.0, gt=0)      # ... and with (1 - tip-to-ray offset / this)
+    overlap_axis_rad: float = Field(0.0, ge=0)        # > 0: along-ray speed x (1 - axis err / this); 0: off
+    overlap_lateral_mm: float = Field(0.0, ge=0)      # > 0: ... x (1 - tip-to-ray offset / this); 0: off
+    pass_through: bool = True                         # aligned near the TEP: cross it at v_near into the
+    #                                                   insertion (no stop); false: stop at the TEP, then move
+    pass_through_overshoot_sigma: float = Field(2.0, ge=0)  # stay on the ray this many depth stds past the TEP
+    pass_through_overshoot_max_mm: float = Field(0.3, ge=0)   # ... at most this far
+    limit_fraction: float = Field(0.97, gt=0, le=1)   # share of the safety layer's speed / step caps used
+    accel_fraction: float = Field(0.9, gt=0, le=1)    # share of its acceleration caps used
     decel_mm_s2: float = Field(0.0, ge=0)             # > 0: brake like a trapezoid (sqrt(2 a x)) before the gain tail
 
 

@@ -78,48 +78,239 @@ def hub_depth(camera: CameraModel, tep_px: np.ndarray, axis_cam: np.ndarray, maj
 
 def hub_major_from_image(rgb: np.ndarray, camera: CameraModel, tep_px: np.ndarray, axis_cam: np.ndarray,
                          hub_diameter_mm: float, distance_range_mm: tuple[float, float] = (15.0, 120.0),
-                         steps: int = 60) -> tuple[float | None, float]:
-    """Measure the hub's apparent size in an image by a model-based edge fit.
+                         steps: int = 60, *, trocar=None, min_major_px: float = 12.0,
+                         max_runner_up: float = 0.8, tep_search_px: float = 2.0, min_lumen_contrast: float = 0.3,
+                         min_edge_contrast: float = 0.1) -> tuple[float | None, float]:
+    """Measure the hub's apparent size (major axis of the projected top rim, pixels of ``camera``).
 
-    For candidate distances along the TEP ray, the rim ellipse is predicted from the TEP and
-    the axis; the score is the mean image-gradient magnitude along the predicted contour, in
-    the direction of the contour normal. Returns ``(major_px, score)`` of the best candidate
-    after a coarse-to-fine 1D search (``None`` when the TEP ray is degenerate).
+    A model-based fit of the whole visible top of the trocar for each candidate distance ``rho``
+    of the TEP along its ray (the TEP pixel and the trocar axis are given): the dark lumen's rim
+    (with its polarity: dark inside) and the outer edge of the flat, uniform top face (where the
+    rim chamfer starts, or the rim below it) are projected exactly (``CameraModel.project``,
+    distortion included) and probed one pixel inside and outside along their normals; the score
+    ``sqrt(lumen * top)`` needs both at once (see :func:`_hub_scores`), so a lumen-only lock (a
+    third of the size) or a collar / texture lock scores low. Coarse log-spaced search over
+    ``distance_range_mm`` (``steps``), a sub-pixel refinement of the TEP pixel (within
+    ``tep_search_px`` image pixels), then a fine search with a parabolic peak.
+
+    ``trocar``: a :class:`~colibri_core.schemas.TrocarGeometry` for the lumen / collar / chamfer
+    (default: the 23G defaults; the hub diameter is always ``hub_diameter_mm``).
+
+    The image is compared in linear intensity (sRGB decoded, a 3x3 median against fireflies and
+    salt noise, a light blur) inside a region of interest around the TEP, so the cost does not
+    grow with the frame size beyond the hub's own size.
+
+    Returns ``(major_px, quality)``; ``major_px`` is None when the fit is unusable: degenerate
+    ray or TEP outside the image, the top face not visible, the hub smaller than
+    ``min_major_px`` image pixels or not inside the image, no dark lumen (its edge step below
+    ``min_lumen_contrast`` of the top face's intensity) or no top face edge (below
+    ``min_edge_contrast``), or ambiguous (a runner-up peak at a distance more than 20 % away
+    scores more than ``max_runner_up`` of the best). ``quality`` in [0, 1] (0 when rejected) is
+    the best peak's dominance ``1 - runner_up / best``.
     """
-    import cv2
+    fit = _fit_hub(rgb, camera, tep_px, axis_cam, hub_diameter_mm, distance_range_mm, steps, trocar=trocar,
+                   min_major_px=min_major_px, max_runner_up=max_runner_up, tep_search_px=tep_search_px,
+                   min_lumen_contrast=min_lumen_contrast, min_edge_contrast=min_edge_contrast)
+    return fit.major_px, fit.quality
 
-    gray = cv2.cvtColor(np.asarray(rgb, np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
-    gray = cv2.GaussianBlur(gray, (0, 0), 1.0)
-    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
-    H, W = gray.shape
-    ray = camera.unproject(np.asarray(tep_px, float)[None])[0]
-    if not np.all(np.isfinite(ray)) or ray[2] <= 0:
-        return None, 0.0
+
+@dataclass
+class _HubFit:
+    """Diagnostics of :func:`hub_major_from_image` (``major_px`` None: rejected, ``reason`` says why)."""
+
+    major_px: float | None
+    quality: float
+    reason: str = ""
+    distance_mm: float = float("nan")
+    score: float = 0.0
+    runner_up: float = 0.0
+    lumen_contrast: float = 0.0        # lumen edge step / the top face's intensity (linear)
+    edge_contrast: float = 0.0         # top face edge term / the top face's intensity
+    tep_px: np.ndarray | None = None   # refined TEP pixel (camera pixels)
+
+
+@dataclass(frozen=True)
+class _HubEdges:
+    """The radii / heights (mm, trocar frame, z = 0 at the TEP) of the edges the fit scores."""
+
+    lumen_r: float
+    top_r: float      # outer radius of the flat top face (where the rim chamfer starts)
+    hub_r: float
+    rim_z: float      # top of the hub wall (below the chamfer)
+    wall_z: float     # bottom of the hub wall (collar top)
+    collar_r: float
+
+
+def _hub_edges(hub_diameter_mm: float, trocar) -> _HubEdges:
+    from blender_assets.trocar_profile import trocar_profiles
+    from colibri_core.schemas import TrocarGeometry
+
+    g = (trocar if trocar is not None else TrocarGeometry()).model_copy(
+        update={"hub_diameter_mm": float(hub_diameter_mm)})
+    pts = np.array([p for line in trocar_profiles(g)["hub"] for p in line], float)
+    hub_r = 0.5 * float(hub_diameter_mm)
+    top = pts[np.abs(pts[:, 1]) < 1e-9, 0]
+    wall = pts[np.abs(pts[:, 0] - hub_r) < 1e-9, 1]
+    return _HubEdges(lumen_r=0.5 * g.lumen_diameter_mm, top_r=float(top.max()), hub_r=hub_r,
+                     rim_z=float(wall.max()), wall_z=float(wall.min()), collar_r=0.5 * g.collar_diameter_mm)
+
+
+def _srgb_to_linear_lut() -> np.ndarray:
+    c = np.arange(256) / 255.0
+    return (255.0 * np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)).astype(np.float32)
+
+
+_SRGB_TO_LINEAR = _srgb_to_linear_lut()
+
+
+class _EdgeImage:
+    """Smoothed linear intensity of a region of interest, sampled bilinearly at image points."""
+
+    def __init__(self, rgb: np.ndarray, centre: np.ndarray, half: int, sigma: float = 0.8) -> None:
+        import cv2
+
+        H, W = rgb.shape[:2]
+        u0, v0 = int(round(centre[0])), int(round(centre[1]))
+        self.x0, self.y0 = max(0, u0 - half), max(0, v0 - half)
+        x1, y1 = min(W, u0 + half + 1), min(H, v0 + half + 1)
+        roi = np.ascontiguousarray(rgb[self.y0:y1, self.x0:x1])
+        gray = cv2.cvtColor(roi, cv2.COLOR_RGB2GRAY)
+        gray = cv2.medianBlur(gray, 3)  # renders' fireflies, sensor salt noise
+        gray = _SRGB_TO_LINEAR[gray]    # edges where the coverage is half (sRGB would shrink dark discs)
+        self.gray = cv2.GaussianBlur(gray, (0, 0), sigma)
+
+    def sample(self, uv: np.ndarray) -> np.ndarray:
+        """Intensity at points ``uv`` (..., 2); NaN outside the region."""
+        import cv2
+
+        shape = uv.shape[:-1]
+        n = int(np.prod(shape))
+        cols = 1024  # remap wants fewer than 32767 columns
+        m = np.full((2, -(-n // cols) * cols), -1e6, np.float32)
+        m[0, :n] = uv[..., 0].ravel() - self.x0
+        m[1, :n] = uv[..., 1].ravel() - self.y0
+        m = m.reshape(2, -1, cols)
+        out = cv2.remap(self.gray, m[0], m[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+        return out.ravel()[:n].reshape(shape)
+
+
+def _hub_scores(img: _EdgeImage, cam: CameraModel, rays: np.ndarray, rhos: np.ndarray, axis: np.ndarray,
+                edges: _HubEdges, radial: np.ndarray, delta_px: float = 1.0):
+    """``(score, lumen, top, mu)`` (each (N,)) of the hub model with its TEP at ``rays[i] * rhos[i]``.
+
+    ``radial``: (n, 3) unit vectors around the axis (``hub_rim_points`` of a unit circle). Each
+    model edge is probed ``delta_px`` inside and outside along its projected normal:
+
+    * lumen rim: outside minus inside (the lumen is dark), signed;
+    * top face: its intensity ``mu`` is the median on a ring between the lumen and the rim; at its
+      outer edge (the chamfer start, or the rim below it, whichever fits at that point) the
+      outside must differ from ``mu`` and the inside must not: ``|I_out - mu| - |I_in - mu|``
+      (any lighting polarity; metal speckle outside helps, a grey level inside hurts).
+    The score is ``sqrt(lumen * top)``: both must fit at once."""
+    N, n = len(rhos), radial.shape[0]
+    tep = rays * rhos[:, None]                                         # (N, 3)
+    e = radial[None]                                                   # (1, n, 3)
+    ring = 0.5 * (edges.lumen_r + edges.top_r)
+    p = np.concatenate([tep[:, None] + edges.lumen_r * e,               # dark lumen rim
+                        tep[:, None] + edges.top_r * e,                 # top face's outer edge
+                        tep[:, None] + edges.hub_r * e + edges.rim_z * axis,  # the rim below the chamfer
+                        tep[:, None] + ring * e], axis=1)               # inside the top face
+    q = p[:, :3 * n] + 0.02 * np.concatenate([e, e, e], axis=1)
+    uv = cam.project(np.concatenate([p.reshape(-1, 3), q.reshape(-1, 3)]))
+    uv_p, uv_q = uv[:N * 4 * n].reshape(N, 4 * n, 2), uv[N * 4 * n:].reshape(N, 3 * n, 2)
+    nrm = uv_q - uv_p[:, :3 * n]
+    nrm *= delta_px / (np.linalg.norm(nrm, axis=-1, keepdims=True) + 1e-12)
+    c = uv_p[:, :3 * n]
+    vals = img.sample(np.stack([c - nrm, c + nrm, ], axis=0))       # (2, N, 3n): inside, outside
+    mu = np.nanmedian(img.sample(uv_p[:, 3 * n:]), axis=1)[:, None]   # (N, 1)
+    lumen = np.nanmean(vals[1, :, :n] - vals[0, :, :n], axis=1)
+    # the top face ends at the chamfer or, where the chamfer looks like the face, at the rim below it
+    dev = np.abs(vals[1, :, n:] - mu) - np.abs(vals[0, :, n:] - mu)
+    t = np.fmax(dev[:, :n], dev[:, n:])
+    top = np.nanmean(t, axis=1)
+    lumen, top = np.nan_to_num(lumen), np.nan_to_num(top)
+    score = np.sqrt(np.maximum(lumen, 0.0) * np.maximum(top, 0.0))
+    return score, lumen, top, np.nan_to_num(mu[:, 0])
+
+
+def _fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
+             distance_range_mm=(15.0, 120.0), steps: int = 60, trocar=None, min_major_px: float = 12.0,
+             max_runner_up: float = 0.8, tep_search_px: float = 2.0, min_lumen_contrast: float = 0.3,
+             min_edge_contrast: float = 0.1) -> _HubFit:
+    """The fit behind :func:`hub_major_from_image`, with its diagnostics."""
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8:
+        rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+    if rgb.ndim == 2:
+        rgb = np.repeat(rgb[..., None], 3, axis=2)
+    H, W = rgb.shape[:2]
     cam = camera if (camera.width, camera.height) == (W, H) else camera.scaled(W, H)
+    axis = np.asarray(axis_cam, float)
+    axis = axis / np.linalg.norm(axis)
+    ray = camera.unproject(np.asarray(tep_px, float).reshape(1, 2))[0]
+    if not np.all(np.isfinite(ray)) or ray[2] <= 0 or not np.all(np.isfinite(axis)):
+        return _HubFit(None, 0.0, "degenerate TEP ray or axis")
+    if float(-ray @ axis) <= 0.05:
+        return _HubFit(None, 0.0, "the hub's top face is not visible (axis points away from the camera)")
+    edges = _hub_edges(hub_diameter_mm, trocar)
+    tep_img = cam.project(ray[None])[0]
+    if not cam.in_image(tep_img[None])[0]:
+        return _HubFit(None, 0.0, "the TEP is outside the image")
+    f = 0.5 * (cam.fx + cam.fy)
+    lo, hi = float(distance_range_mm[0]), float(distance_range_mm[1])
+    half = int(np.ceil(1.3 * f * edges.collar_r / lo + tep_search_px + 6))
+    img = _EdgeImage(rgb, tep_img, half)
+    coarse_dirs = hub_rim_points(np.zeros(3), axis, 2.0, n=48)
+    fine_dirs = hub_rim_points(np.zeros(3), axis, 2.0, n=96)
 
-    def score(rho: float) -> float:
-        pts = hub_rim_points(ray * rho, axis_cam, hub_diameter_mm, n=72)
-        uv = cam.project(pts)
-        centre = uv.mean(axis=0)
-        normal = uv - centre
-        normal /= np.linalg.norm(normal, axis=1, keepdims=True) + 1e-9
-        u = np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)
-        v = np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1)
-        g = np.abs(gx[v, u] * normal[:, 0] + gy[v, u] * normal[:, 1])
-        return float(np.mean(g))
+    def along(r: np.ndarray, rhos: np.ndarray, dirs: np.ndarray):
+        return _hub_scores(img, cam, np.repeat(r[None], len(rhos), 0), rhos, axis, edges, dirs)
 
-    lo, hi = np.log(distance_range_mm[0]), np.log(distance_range_mm[1])
-    best_rho, best = None, -1.0
-    for _ in range(3):
-        cands = np.exp(np.linspace(lo, hi, steps if best_rho is None else 21))
-        scores = [score(r) for r in cands]
-        i = int(np.argmax(scores))
-        best_rho, best = float(cands[i]), float(scores[i])
-        span = (hi - lo) / (len(cands) - 1)
-        lo, hi = np.log(best_rho) - 2 * span, np.log(best_rho) + 2 * span
-    major = hub_major_px(cam, ray * best_rho, axis_cam, hub_diameter_mm) * camera.width / W
-    return float(major), best
+    # coarse: log-spaced distances with the given TEP ray
+    log_r = np.linspace(np.log(lo), np.log(hi), max(int(steps), 8))
+    s = along(ray, np.exp(log_r), coarse_dirs)[0]
+    ib = int(np.argmax(s))
+    rho = float(np.exp(log_r[ib]))
+    # runner-up: the best other local maximum at a distance more than 20 % away
+    peaks = [i for i in range(len(s)) if (i == 0 or s[i] >= s[i - 1]) and (i == len(s) - 1 or s[i] >= s[i + 1])]
+    far = [s[i] for i in peaks if abs(log_r[i] - log_r[ib]) > np.log(1.2)]
+    runner_up = float(max(far)) if far else 0.0
+    # the TEP pixel at that distance (the networks' TEP is good to a pixel or two)
+    if tep_search_px > 0:
+        g = np.linspace(-tep_search_px, tep_search_px, 5)
+        du, dv = np.meshgrid(g, g)
+        rays = cam.unproject(tep_img[None] + np.stack([du.ravel(), dv.ravel()], 1))
+        sc = _hub_scores(img, cam, rays, np.full(len(rays), rho), axis, edges, coarse_dirs)[0]
+        ray = rays[int(np.argmax(sc))]
+    # fine: around the coarse peak, parabolic interpolation of the best sample
+    step = log_r[1] - log_r[0]
+    fine = np.linspace(np.log(rho) - 1.5 * step, np.log(rho) + 1.5 * step, 21)
+    sf, lf, tf, mf = along(ray, np.exp(fine), fine_dirs)
+    j = int(np.argmax(sf))
+    x = fine[j]
+    if 0 < j < len(fine) - 1:
+        den = sf[j - 1] - 2 * sf[j] + sf[j + 1]
+        if den < 0:
+            x += 0.5 * (sf[j - 1] - sf[j + 1]) / den * (fine[1] - fine[0])
+    rho = float(np.exp(x))
+    best, lumen, top, mu = float(sf[j]), float(lf[j]), float(tf[j]), max(float(mf[j]), 1.0)
+    major_img = hub_major_px(cam, ray * rho, axis, hub_diameter_mm)
+    fit = _HubFit(major_img * camera.width / W, 0.0, "", rho, best, runner_up, lumen / mu, top / mu,
+                  camera.project((ray * rho)[None])[0])
+    uv = cam.project(hub_rim_points(ray * rho, axis, 2.0 * edges.collar_r, n=24))
+    if not cam.in_image(uv, 1.0).all():
+        fit.major_px, fit.reason = None, "the hub is not inside the image"
+    elif major_img < min_major_px:
+        fit.major_px, fit.reason = None, f"the hub is too small ({major_img:.1f} px < {min_major_px:g})"
+    elif lumen < min_lumen_contrast * mu:
+        fit.major_px, fit.reason = None, f"no dark lumen (edge contrast {lumen / mu:.2f} of the top face)"
+    elif top < min_edge_contrast * mu:
+        fit.major_px, fit.reason = None, f"no top face edge (contrast {top / mu:.2f})"
+    elif runner_up > max_runner_up * best:
+        fit.major_px, fit.reason = None, f"ambiguous (runner-up {runner_up / best:.2f} of the best)"
+    if fit.major_px is not None:
+        fit.quality = float(np.clip(1.0 - runner_up / best, 0.0, 1.0))
+    return fit
 
 
 # ----------------------------------------------------------------------------- fusion
@@ -171,21 +362,31 @@ class TepPointEstimator:
     baseline of the alignment moves (the approach itself moves the camera along its own TEP ray,
     which adds no parallax) is kept, while the lateral position follows the recent rays (a
     slowly moving trocar). Without it, ray-only depth forgets its baseline within ``window_s``.
+
+    ``hub_bias_rel_sigma`` > 0: the hub depths are not independent per frame (the fit has a bias
+    per view that averaging does not remove), so they enter as one along-ray measurement, the
+    mean hub point of the window with the variance ``(rho hub_rel_sigma)^2 / N + (rho
+    hub_bias_rel_sigma)^2``; 0: each frame's hub depth enters on its own (independent errors).
     """
 
     def __init__(self, mode: str = "fused", window_s: float = 3.0, ray_sigma_rad: float = 1e-3,
                  hub_rel_sigma: float = 0.02, gate_sigma: float = 6.0, gate_min_mm: float = 0.15,
-                 max_reject_run: int = 5, depth_window_s: float | None = None) -> None:
+                 max_reject_run: int = 5, depth_window_s: float | None = None,
+                 prior_distance_mm: float = 45.0, min_distance_mm: float = 10.0,
+                 hub_bias_rel_sigma: float = 0.0) -> None:
         if mode not in ("ray", "hub", "fused"):
             raise ValueError(f"depth mode {mode!r}: expected ray, hub or fused")
         self.mode = mode
         self.window_s = window_s
         self.ray_sigma_rad = ray_sigma_rad
         self.hub_rel_sigma = hub_rel_sigma
+        self.hub_bias_rel_sigma = float(hub_bias_rel_sigma)
         self.gate_sigma = gate_sigma
         self.gate_min_mm = gate_min_mm
         self.max_reject_run = max_reject_run
         self.depth_window_s = float(depth_window_s) if depth_window_s and depth_window_s > window_s else None
+        self.prior_distance_mm = float(prior_distance_mm)   # nominal camera-to-TEP distance (weak prior)
+        self.min_distance_mm = float(min_distance_mm)       # floor of the distance in the ray weights
         self.reset()
 
     def reset(self) -> None:
@@ -197,6 +398,10 @@ class TepPointEstimator:
         self._old: deque[tuple[float, np.ndarray, np.ndarray]] = deque()  # left the lateral window
         self._A_old = np.zeros((3, 3))
         self._b_old = np.zeros(3)
+        self._prior_point: np.ndarray | None = None
+        self._hub: deque[tuple[float, np.ndarray, float]] = deque()  # (t, hub point, distance)
+        self._hub_sum = np.zeros(3)
+        self._hub_rho_sum = 0.0
         self.rejected = 0
         self._reject_run = 0
 
@@ -230,13 +435,23 @@ class TepPointEstimator:
         elif est is not None:
             rho = float((est.point - o) @ u)
         else:
-            rho = 45.0
-        rho = max(rho, 1.0)
+            rho = self.prior_distance_mm
+        if self._prior_point is None:
+            # the weak prior of the first solves: the nominal distance along the first ray (a prior
+            # at the base origin made early ray-only estimates collapse towards the camera, where the
+            # distance-scaled ray weights then claimed a sub-mm depth from a 0.1 deg baseline)
+            self._prior_point = o + self.prior_distance_mm * u
+        rho = max(rho, self.min_distance_mm)
         uu = np.outer(u, u)
         w_lat = 1.0 / (rho * self.ray_sigma_rad) ** 2
         A = w_lat * (np.eye(3) - uu)
         b = A @ o
-        if distance is not None:
+        if distance is not None and self.hub_bias_rel_sigma > 0:
+            point = o + rho * u
+            self._hub.append((t, point, rho))
+            self._hub_sum += point
+            self._hub_rho_sum += rho
+        elif distance is not None:
             w_al = 1.0 / (rho * self.hub_rel_sigma) ** 2
             A = A + w_al * uu
             b = b + w_al * uu @ (o + rho * u)
@@ -253,6 +468,11 @@ class TepPointEstimator:
                 self._old.append((t0, A0, b0))
                 self._A_old += A0
                 self._b_old += b0
+        hub_keep = self.depth_window_s or self.window_s
+        while self._hub and self._hub[0][0] < t - hub_keep:
+            _, p0, r0 = self._hub.popleft()
+            self._hub_sum -= p0
+            self._hub_rho_sum -= r0
         while self._old and self._old[0][0] < t - self.depth_window_s:
             _, A0, b0 = self._old.popleft()
             self._A_old -= A0
@@ -261,10 +481,8 @@ class TepPointEstimator:
         return True
 
     def _solve(self, u_last: np.ndarray) -> PointEstimate | None:
-        ref = self._est.point if self._est is not None else None
+        ref = self._est.point if self._est is not None else self._prior_point
         prior_w = 1e-6  # keeps the system invertible while the rays are (nearly) parallel
-        if ref is None:
-            ref = np.zeros(3)
         A = self._A + prior_w * np.eye(3)
         b = self._b + prior_w * ref
         if self._old:
@@ -279,6 +497,14 @@ class TepPointEstimator:
                 uu = np.outer(u_last, u_last)
                 A = A + w_along * uu
                 b = b + w_along * uu @ p_old
+        if self._hub:
+            # the window's hub depths as one along-ray measurement with a bias floor
+            n_h = len(self._hub)
+            rho = self._hub_rho_sum / n_h
+            var = (rho * self.hub_rel_sigma) ** 2 / n_h + (rho * self.hub_bias_rel_sigma) ** 2
+            uu = np.outer(u_last, u_last)
+            A = A + uu / var
+            b = b + uu @ (self._hub_sum / n_h) / var
         try:
             cov = _inv3(A)
         except np.linalg.LinAlgError:

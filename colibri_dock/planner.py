@@ -112,10 +112,14 @@ class StagedPlanner:
     keep the commands inside what the safety layer accepts.
     """
 
+    REACH_MIN_RAYS = 10   # rays behind an estimate before its reachability counts
+    REACH_CONFIRM = 10    # consecutive out-of-reach verdicts that abort while aligning
+
     def __init__(self, config: DockConfig, kinematics: Kinematics, camera: CameraModel,
                  T_tool_cam: np.ndarray, trocar: TrocarGeometry,
                  v_limit: np.ndarray | None = None, a_limit: np.ndarray | None = None,
-                 rest_dt_s: float = 0.02, tip_speed_max: float | None = None) -> None:
+                 rest_dt_s: float = 0.02, tip_speed_max: float | None = None,
+                 q_lo: np.ndarray | None = None, q_hi: np.ndarray | None = None) -> None:
         self.cfg = config
         self.pc = config.planner
         self.kin = kinematics
@@ -128,6 +132,9 @@ class StagedPlanner:
         self.rest_dt_s = float(rest_dt_s)  # the safety layer counts a start from rest over this time
         self.v_tip_max = min(self.pc.v_max_mm_s, tip_speed_max) if tip_speed_max else self.pc.v_max_mm_s
         self.ttl_s = config.control.velocity_ttl_s
+        # joint range the docked + inserted pose must lie in (the safety layer's soft limits)
+        self.q_lo = np.asarray(q_lo if q_lo is not None else kinematics.q_min, float)
+        self.q_hi = np.asarray(q_hi if q_hi is not None else kinematics.q_max, float)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -136,6 +143,7 @@ class StagedPlanner:
         self.points = TepPointEstimator(mode=self.cfg.depth.mode, window_s=self.cfg.depth.window_s,
                                         ray_sigma_rad=self.cfg.depth.ray_sigma_px / f,
                                         hub_rel_sigma=self.cfg.depth.hub_rel_sigma,
+                                        hub_bias_rel_sigma=self.cfg.depth.hub_bias_rel_sigma,
                                         depth_window_s=self.cfg.depth.depth_window_s)
         self.stage = Stage.ACQUIRE
         self.paused = False
@@ -157,7 +165,10 @@ class StagedPlanner:
         self._probe: np.ndarray | None = None
         self._probe_sign = 1.0
         self._insert_target: np.ndarray | None = None
+        self._insert_reference: dict | None = None
         self._insert_sent = False
+        self._aligned = 0
+        self._unreachable = 0
         self._stop_sent = False
         self.pauses = 0
         self.stage_times: dict[str, float] = {}
@@ -242,12 +253,6 @@ class StagedPlanner:
         """Joint velocity for a tip velocity ``v_lin`` (mm/s, base) and a rotation of the tool
         axis towards ``d_target`` about the tip, within joint velocity / acceleration caps."""
         dt = self.dt
-        now = self._last_now
-        if self._last_vel_t is None or now > self._last_vel_t + self.ttl_s:
-            self._qdot_prev = np.zeros(5)  # the previous command has expired: starting from rest
-            dt_acc = self.rest_dt_s
-        else:
-            dt_acc = max(self.rest_dt_s, min(dt, now - self._last_vel_t))
         T = self.kin.forward(q)
         p, d = T[:3, 3], T[:3, 2]
         d_next = d
@@ -263,7 +268,16 @@ class StagedPlanner:
         r = np.max(np.abs(qdot) / self.v_limit)
         if r > 1.0:
             qdot = qdot / r
-        # acceleration cap relative to the previous command
+        return self._accel_limited(qdot)
+
+    def _accel_limited(self, qdot: np.ndarray) -> np.ndarray:
+        """``qdot`` with its change from the previous command within the acceleration caps."""
+        now = self._last_now
+        if self._last_vel_t is None or now > self._last_vel_t + self.ttl_s:
+            self._qdot_prev = np.zeros(5)  # the previous command has expired: starting from rest
+            dt_acc = self.rest_dt_s
+        else:
+            dt_acc = max(self.rest_dt_s, min(self.dt, now - self._last_vel_t))
         dq = qdot - self._qdot_prev
         r = np.max(np.abs(dq) / (self.a_limit * dt_acc))
         if r > 1.0:
@@ -295,7 +309,11 @@ class StagedPlanner:
         margin = pc.depth_margin_sigma * tep_est.along_std_mm
         room = x - margin - pc.overlap_standoff_mm
         axis_err = tel.get("axis_err_rad", np.pi)
-        scale = max(0.0, 1.0 - axis_err / pc.overlap_axis_rad) * max(0.0, 1.0 - lateral / pc.overlap_lateral_mm)
+        scale = 1.0
+        if pc.overlap_axis_rad > 0:
+            scale *= max(0.0, 1.0 - axis_err / pc.overlap_axis_rad)
+        if pc.overlap_lateral_mm > 0:
+            scale *= max(0.0, 1.0 - lateral / pc.overlap_lateral_mm)
         v_cap = self.v_tip_max if pc.use_depth_speed else pc.v_blind_mm_s
         v_along = scale * self._speed(room, v_cap) if room > 0 else 0.0
         tel.update(remaining_mm=x, lateral_mm=lateral)
@@ -404,6 +422,9 @@ class StagedPlanner:
             else:
                 return PlanStep(self._stop(), self.stage, False, False, "acquiring", tel)
 
+        if self.stage in (Stage.ALIGN_AXIS, Stage.ALIGN_XY) and self._check_reach(tep_est, axis):
+            return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+
         if self.stage == Stage.ALIGN_AXIS:
             if pc.overlap_approach:
                 v = self._overlap_velocity(q, tep_est, tel)
@@ -445,6 +466,8 @@ class StagedPlanner:
             qdot = self._servo(q, self._cap(v, self.v_tip_max), d_target, pc.w_max_rad_s)
             ok = lateral < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad and not need_parallax
             if self._converged(ok):
+                if self._check_reach(tep_est, axis, force=True):
+                    return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
                 self._enter(Stage.APPROACH, now)
             return PlanStep(self._velocity(qdot), self.stage, False, False, "", tel)
 
@@ -459,15 +482,33 @@ class StagedPlanner:
             margin = pc.depth_margin_sigma * tep_est.along_std_mm
             tel.update(remaining_mm=x, lateral_mm=lateral)
             v_cap = self.v_tip_max if pc.use_depth_speed else pc.v_blind_mm_s
-            if x - margin < pc.near_mm:  # near (within the depth uncertainty): slow
+            near = x - margin < pc.near_mm
+            if near:  # near (within the depth uncertainty): slow
                 v_cap = min(v_cap, pc.v_near_mm_s)
+            aligned = lateral < pc.approach_lateral_tol_mm and tel["axis_err_rad"] < pc.approach_axis_tol_rad
+            self._aligned = self._aligned + 1 if aligned else 0
             v_along = self._speed(x, v_cap) if x > 0 else -self._speed(-x, pc.v_near_mm_s)
+            # along the ray past the estimate by this much before the tool-Z insertion takes over
+            # (on the ray the tip meets the true TEP whatever the depth error)
+            overshoot = min(pc.pass_through_overshoot_sigma * tep_est.along_std_mm, pc.pass_through_overshoot_max_mm)
+            through = (pc.pass_through and near and self._aligned >= pc.settle_cycles
+                       and x > -pc.approach_tol_mm - overshoot)
+            if through:  # aligned: keep v_near up to the TEP and cross it into the insertion
+                v_along = min(v_cap, pc.v_near_mm_s)
+                tel["pass_through"] = True
             v = w_hat * v_along + self._cap(offset * pc.gain_lateral, self.v_tip_max)
             qdot = self._servo(q, self._cap(v, self.v_tip_max), d_target, pc.w_max_rad_s)
-            ok = (abs(x) < pc.approach_tol_mm and lateral < pc.approach_lateral_tol_mm
-                  and tel["axis_err_rad"] < pc.approach_axis_tol_rad)
+            if through and x + overshoot <= max(pc.approach_tol_mm, v_along * self.dt):
+                # the tip reaches the TEP within this cycle: the insertion takes over while moving
+                self._enter(Stage.INSERT, now)
+                self._start_insertion(q, p, d, tep, x)
+                return self._insert_step(q, tel)
+            ok = abs(x) < pc.approach_tol_mm and aligned
             if self._converged(ok):
                 self._enter(Stage.INSERT, now)
+                if pc.pass_through:
+                    self._start_insertion(q, p, d, tep, x)
+                    return self._insert_step(q, tel)
                 # pure tool-Z: only the prismatic joint moves; it reaches x + depth beyond here
                 dz = max(0.0, x) + pc.insertion_depth_mm
                 self._insert_target = q + np.array([0.0, 0.0, dz, 0.0, 0.0])
@@ -475,6 +516,12 @@ class StagedPlanner:
                 self._qdot_prev = np.zeros(5)
                 return PlanStep(self._stop(), self.stage, False, False, "", tel)
             return PlanStep(self._velocity(qdot), self.stage, False, False, "", tel)
+
+        if self.stage == Stage.INSERT and pc.pass_through:
+            if self._insert_target is None:  # converged at rest (not crossed while moving)
+                tep = tep_est.point if tep_est is not None else p
+                self._start_insertion(q, p, d, tep, float((tep - p) @ d))
+            return self._insert_step(q, tel)
 
         if self.stage == Stage.INSERT:
             tgt = self._insert_target
@@ -494,6 +541,74 @@ class StagedPlanner:
             return PlanStep(Command("hold"), self.stage, False, False, "", tel)
 
         raise AssertionError(f"unhandled stage {self.stage}")
+
+    # ------------------------------------------------------------------ reachability
+    def docked_q(self, tep: np.ndarray, axis: np.ndarray, depth_mm: float = 0.0) -> np.ndarray:
+        """Joints with the tip ``depth_mm`` past the TEP along the insertion direction ``-axis``."""
+        d = -np.asarray(axis, float) / np.linalg.norm(axis)
+        T = make_T(np.eye(3), np.asarray(tep, float) + d * depth_mm)
+        T[:3, 2] = d
+        return self.kin.inverse(T)
+
+    def unreachable_reason(self, tep: np.ndarray, axis: np.ndarray) -> str | None:
+        """Why the docked pose (tip at the TEP, tool along the trocar) or the end of the insertion
+        lies outside the joint range (the safety layer's soft limits); None when both are inside."""
+        for what, depth in (("docked pose", 0.0), ("inserted pose", self.pc.insertion_depth_mm)):
+            q = self.docked_q(tep, axis, depth)
+            bad = (q < self.q_lo) | (q > self.q_hi) | ~np.isfinite(q)
+            if bad.any():
+                i = int(np.argmax(bad))
+                return (f"trocar out of reach: the {what} needs axis {'xyzab'[i]} = {q[i]:.4f}, outside "
+                        f"[{self.q_lo[i]:.4f}, {self.q_hi[i]:.4f}]")
+        return None
+
+    def _check_reach(self, tep_est, axis: np.ndarray | None, force: bool = False) -> str | None:
+        """Reachability while aligning, once the estimate rests on ``REACH_MIN_RAYS`` rays and its
+        depth is known to ~1 mm: out of reach for ``REACH_CONFIRM`` cycles in a row aborts (an early
+        outlier ray can mislead the first estimates for a few frames). ``force`` (entering the
+        approach, the estimate converged): one verdict aborts."""
+        if axis is None or tep_est is None:
+            return None
+        if not force and (tep_est.n < self.REACH_MIN_RAYS or tep_est.along_std_mm > 1.0):
+            return None
+        why = self.unreachable_reason(tep_est.point, axis)
+        self._unreachable = self._unreachable + 1 if why else 0
+        if why and (force or self._unreachable >= self.REACH_CONFIRM):
+            self.abort(why)
+            return why
+        return None
+
+    # ------------------------------------------------------------------ insertion
+    def _start_insertion(self, q: np.ndarray, p: np.ndarray, d: np.ndarray, tep: np.ndarray, x: float) -> None:
+        """Insertion by velocity on the prismatic (tool-Z) joint alone: from here to the entry
+        plane (``x`` mm along the camera->tip ray, >= 0) plus ``insertion_depth_mm``. The safety
+        layer's insertion reference is the tool axis line through the tip, entered at the TEP's
+        depth along it."""
+        along = float((tep - p) @ d)
+        self._insert_target = q + np.array([0.0, 0.0, max(0.0, along) + self.pc.insertion_depth_mm, 0.0, 0.0])
+        self._insert_reference = {"entry_point": p + d * along, "direction": d.copy()}
+        self._insert_sent = False
+
+    def _insert_step(self, q: np.ndarray, tel: dict) -> PlanStep:
+        """One cycle of the velocity insertion: pure tool-Z at ``v_insert_mm_s``, braking at the
+        acceleration cap onto the target depth, then a stop and ``done``. Independent of
+        perception (the tool hides the trocar)."""
+        pc = self.pc
+        remaining = float(self._insert_target[2] - q[2])
+        tel["insert_remaining_mm"] = remaining
+        if remaining < max(0.01, 2 * self.kin.resolution[2]):
+            self._enter(Stage.DONE, self._last_now)
+            self.reason = "inserted"
+            return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+        a = float(self.a_limit[2])
+        vz = min(pc.v_insert_mm_s, float(self.v_limit[2]), np.sqrt(2.0 * a * remaining), remaining / self.dt)
+        qdot = self._accel_limited(np.array([0.0, 0.0, vz, 0.0, 0.0]))
+        cmd = self._velocity(qdot)
+        cmd.perception_time = None  # does not depend on perception
+        if not self._insert_sent:
+            self._insert_sent = True
+            cmd.reference = self._insert_reference
+        return PlanStep(cmd, self.stage, False, False, "", tel)
 
     # ------------------------------------------------------------------ helpers
     @staticmethod

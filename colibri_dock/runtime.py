@@ -53,6 +53,9 @@ class CommandExecutor:
         if cmd.kind == "hold":
             return
         self.sent += 1
+        if cmd.reference is not None:
+            self.safety.set_insertion_reference(entry_point=np.asarray(cmd.reference["entry_point"], float),
+                                                direction=np.asarray(cmd.reference["direction"], float))
         if cmd.kind == "velocity":
             ttl = self.ttl_s if cmd.ttl_s is None else cmd.ttl_s
             qdot = self._shape(np.asarray(cmd.qdot, float), ttl)
@@ -60,9 +63,6 @@ class CommandExecutor:
             return
         self._last_qdot, self._last_ttl = np.zeros(5), 0.0
         if cmd.kind == "move":
-            if cmd.reference is not None:
-                self.safety.set_insertion_reference(entry_point=np.asarray(cmd.reference["entry_point"], float),
-                                                    direction=np.asarray(cmd.reference["direction"], float))
             self.safety.move_to(np.asarray(cmd.q_target, float), cmd.v_max)
         elif cmd.kind == "stop":
             self.safety.stop()

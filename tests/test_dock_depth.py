@@ -114,3 +114,43 @@ def test_depth_window_keeps_the_alignment_baseline_through_a_parallax_free_appro
     moved, u = run(20.0, np.array([0.1, 0.0, 0.0]))
     err = moved.point - (tep + np.array([0.1, 0.0, 0.0]))
     assert np.linalg.norm(err - (err @ u) * u) < 0.02
+
+
+def test_hub_bias_floor_keeps_the_fused_depth_honest():
+    """A hub fit biased by +3 % on one view: per-frame independence claims a depth std far below
+    the bias; the bias floor (hub_bias_rel_sigma) keeps the std at the bias level, so the planner's
+    margins stay real."""
+    tep = np.array([0.0, 0.0, 10.0])
+    c = np.array([0.0, 0.0, -35.0])
+    rho = float(np.linalg.norm(tep - c))
+    rng = np.random.default_rng(3)
+    results = {}
+    for bias_sigma in (0.0, 0.03):
+        est = TepPointEstimator(mode="fused", hub_rel_sigma=0.02, hub_bias_rel_sigma=bias_sigma, window_s=10.0)
+        for i in range(300):
+            est.add(i / 30, c, tep - c, distance=rho * 1.03 * (1 + rng.normal(0, 0.02)))
+        results[bias_sigma] = est.estimate
+    err = abs(results[0.0].point[2] - tep[2])
+    assert err == pytest.approx(0.03 * rho, rel=0.15)             # the bias is not averaged away ...
+    assert results[0.0].along_std_mm < 0.1 * err                 # ... but independence claims it was
+    assert results[0.03].along_std_mm == pytest.approx(0.03 * rho, rel=0.05)  # the floor: the bias level
+    assert abs(results[0.03].point[2] - tep[2]) < 2 * results[0.03].along_std_mm
+
+
+def test_noisy_hub_model_has_a_per_trial_bias():
+    geo = load_trocar_config()
+    cfg = NoisyPerceptionConfig(latency_s=0.0, latency_jitter_s=0.0, dropout_prob=0.0, occlusion_rate_hz=0.0,
+                                outlier_prob=0.0, hub_sigma_px=0.0, hub_rel_sigma=0.0, hub_bias_rel_sigma=0.01)
+    T = make_T(np.eye(3), [1.0, 0.5, 45.0])
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    from colibri_dock.perception.oracle import OraclePerception
+
+    truth = OraclePerception(CAM, geo.trocar).process(truth=FrameTruth(0.0, T, frame_index=0), now=0.0).hub_major_px
+    ratios = []
+    for seed in range(40):
+        p = NoisyPerception(CAM, geo.trocar, cfg, seed=seed)
+        es = [p.process(truth=FrameTruth(i / 30, T, frame_index=i), now=i / 30) for i in range(5)]
+        r = [e.hub_major_px / truth for e in es if e is not None and e.found]
+        assert np.ptp(r) < 1e-9          # one bias for the whole trial ...
+        ratios.append(r[0] - 1.0)
+    assert 0.005 < np.std(ratios) < 0.02  # ... drawn per trial with the configured spread

@@ -265,3 +265,85 @@ def test_ray_only_depth_waits_for_parallax_before_the_approach():
     assert loop.planner.points.estimate.along_std_mm <= cfg.depth.max_along_std_mm
     loop.run_until(Stage.INSERT)
     assert _distance_to_tep(loop) < 0.15  # the triangulated depth put the tip at the TEP
+
+
+def _commands_from(loop, stage, until=Stage.DONE, max_s=20.0):
+    """(stage, command) of every cycle from ``stage`` on until ``until`` (or finished)."""
+    loop.run_until(stage)
+    out = []
+    t_end = loop.t + max_s
+    while loop.t < t_end:
+        st = loop.step()
+        out.append((loop.planner.stage, st.command))
+        if loop.planner.stage == until or st.finished:
+            break
+    return out
+
+
+def test_pass_through_crosses_the_tep_into_the_insertion_without_stopping():
+    loop = Loop()
+    pc = loop.cfg.planner
+    assert pc.pass_through
+    cmds = _commands_from(loop, Stage.APPROACH)
+    assert loop.planner.stage == Stage.DONE
+    kinds = [c.kind for s, c in cmds if s in (Stage.APPROACH, Stage.INSERT)]
+    assert "stop" not in kinds and "move" not in kinds  # no halt at the TEP
+    insert = [c for s, c in cmds if s == Stage.INSERT and c.kind == "velocity"]
+    assert insert, "the insertion runs on velocity commands"
+    assert insert[0].reference is not None and insert[0].perception_time is None
+    # after the blend from the approach direction: only the tool-Z joint moves, at v_insert at most
+    settled = [np.asarray(c.qdot) for c in insert[3:]]
+    assert all(np.allclose(qd[[0, 1, 3, 4]], 0.0, atol=1e-9) for qd in settled)
+    assert max(qd[2] for qd in settled) == pytest.approx(pc.v_insert_mm_s, rel=1e-6)
+    # the tip reached the TEP still moving (>= half the near speed)
+    first_insert = next(c for s, c in cmds if s == Stage.INSERT)
+    assert np.linalg.norm(np.asarray(first_insert.qdot)[:3]) > 0.5 * pc.v_near_mm_s
+
+
+def test_without_pass_through_the_tip_stops_at_the_tep_then_moves_in():
+    cfg = DockConfig()
+    cfg.planner.pass_through = False
+    loop = Loop(cfg)
+    cmds = _commands_from(loop, Stage.APPROACH)
+    assert loop.planner.stage == Stage.DONE
+    kinds = [c.kind for s, c in cmds if s == Stage.INSERT]
+    assert kinds[0] == "stop" and "move" in kinds
+
+
+def test_no_pass_through_while_misaligned():
+    cfg = DockConfig()
+    cfg.planner.axis_tol_rad = np.deg2rad(17.0)   # the alignment stages pass with the 10 deg error ...
+    cfg.planner.w_max_rad_s = 1e-4                # ... which the tool can hardly reduce
+    cfg.planner.timeouts.approach_s = 3.0
+    loop = Loop(cfg)
+    loop.run_until(Stage.APPROACH)
+    st = loop.run_until(max_s=10.0)
+    assert loop.planner.stage == Stage.ABORTED and "approach timed out" in loop.planner.reason
+    assert st.command.kind == "stop"
+    tip, d = loop.tip_and_axis()
+    depth_past_entry = float((tip - loop.T_bt[:3, 3]) @ d)
+    assert depth_past_entry < 0.06   # it waited at the TEP instead of crossing into the trocar
+
+
+def test_unreachable_trocar_aborts_before_the_approach_with_a_reason():
+    loop = Loop()
+    a = 0.6  # the docked tool would need tilt a = 0.6 rad, beyond the +-0.5 rad travel
+    d = np.array([0.0, -np.sin(a), np.cos(a)])
+    from colibri_core.rotations import rotation_from_axis
+
+    loop.T_bt[:3, :3] = rotation_from_axis(-d)
+    tip0 = loop.T_bt[:3, 3] - d * 10.0
+    T = make_T(np.eye(3), tip0)
+    T[:3, 2] = d
+    loop.q = KIN.inverse(T)
+    assert loop.planner.unreachable_reason(loop.T_bt[:3, 3], loop.T_bt[:3, 2]) is not None
+    st = loop.run_until(max_s=5.0)
+    assert loop.planner.stage == Stage.ABORTED and "out of reach" in loop.planner.reason
+    assert "axis a" in loop.planner.reason
+    assert st.command.kind == "stop" and Stage.APPROACH not in loop.transitions
+    tip, _ = loop.tip_and_axis()
+    # stopped soon after acquiring (10 rays behind the estimate, 10 confirming cycles), far from the TEP
+    assert loop.t < 1.5 and np.linalg.norm(tip - tip0) < 3.0
+    # the nominal world is reachable
+    ok = Loop()
+    assert ok.planner.unreachable_reason(ok.T_bt[:3, 3], ok.T_bt[:3, 2]) is None

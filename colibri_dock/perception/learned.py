@@ -28,7 +28,8 @@ class LearnedPerception(Perception):
 
     def __init__(self, camera: CameraModel, trocar: TrocarGeometry, detector, regressor, filter_frames: int = 7,
                  axis_average: str = "robust", min_confidence: float = 0.3, measure_hub: bool = True,
-                 tracking: bool = False, tracking_roi_px: int = 256, tracking_full_every: int = 30) -> None:
+                 tracking: bool = False, tracking_roi_px: int = 256, tracking_full_every: int = 30,
+                 hub_scale: float = 1.0) -> None:
         from colibri_train.averaging import make_axis_filter
         from colibri_train.temporal import TepTemporalFilter
 
@@ -38,6 +39,7 @@ class LearnedPerception(Perception):
         self.regressor = regressor
         self.min_confidence = min_confidence
         self.measure_hub = measure_hub
+        self.hub_scale = float(hub_scale)   # calibration of the hub fit (x the measured major axis)
         self.filter_frames = filter_frames
         self._tep_filter = TepTemporalFilter(window=filter_frames)
         self._axis_filter = make_axis_filter("markley" if axis_average == "markley" else "robust", window=filter_frames)
@@ -74,7 +76,7 @@ class LearnedPerception(Perception):
         regressor = AxisRegressor.from_export(d, backend=backend, flip_check=config.flip_check)
         return cls(camera, trocar, detector, regressor, config.filter_frames, config.axis_average,
                    config.min_confidence, config.measure_hub, config.tracking, config.tracking_roi_px,
-                   config.tracking_full_every)
+                   config.tracking_full_every, config.hub_scale)
 
     def reset(self) -> None:
         self._tep_filter.reset()
@@ -127,9 +129,9 @@ class LearnedPerception(Perception):
         self._track_px = tep.copy()
         hub = None
         if self.measure_hub:
-            major, _score = _hub_major(rgb, cam, tep, axis, self.trocar.hub_diameter_mm)
+            major, _score = _hub_major(rgb, cam, tep, axis, self.trocar)
             if major is not None:
-                hub = major * self.camera.width / rgb.shape[1]
+                hub = major * self.hub_scale * self.camera.width / rgb.shape[1]
             self.timings["hub_s"] = time.perf_counter() - t2
         # report pixels in the calibrated camera's resolution
         s = np.array([self.camera.width / rgb.shape[1], self.camera.height / rgb.shape[0]])
@@ -139,7 +141,7 @@ class LearnedPerception(Perception):
                         frame_index=frame.index, extra={"timings": dict(self.timings)})
 
 
-def _hub_major(rgb, cam, tep, axis, hub_d):
+def _hub_major(rgb, cam, tep, axis, trocar):
     from colibri_dock.depth import hub_major_from_image
 
-    return hub_major_from_image(rgb, cam, tep, axis, hub_d)
+    return hub_major_from_image(rgb, cam, tep, axis, trocar.hub_diameter_mm, trocar=trocar)

@@ -2,9 +2,9 @@
 
 Per frame: Gaussian TEP noise (``tep_sigma_px``) with occasional outliers, axis noise (a
 random rotation of ``axis_sigma_rad`` per component) with occasional axis outliers, noise on
-the hub ellipse size, single-frame dropouts, longer occlusions (Poisson starts, uniform
-durations) and a latency with jitter: an estimate of the frame captured at ``t`` becomes
-available at ``t + latency``. Set the parameters from measured detector errors
+the hub ellipse size (pixels, relative, and a per-trial relative bias), single-frame dropouts,
+longer occlusions (Poisson starts, uniform durations) and a latency with jitter: an estimate of
+the frame captured at ``t`` becomes available at ``t + latency``. Set the parameters from measured detector errors
 (``colibri-train eval``): ``tep_sigma_px`` from the robust std of the pixel error,
 ``outlier_prob`` from the failure rate (> 20 px), ``axis_sigma_rad`` from the median angle error
 (median of a 2D Rayleigh ~ 1.18 sigma).
@@ -51,6 +51,10 @@ class NoisyPerception(Perception):
         self._occluded_until = -np.inf
         self._last_t: float | None = None
         self._last_ready = -np.inf
+        # a per-trial bias of the hub measurement (what is left after its calibration), drawn from
+        # a stream of its own so the other noise sequences do not depend on it
+        bias_sigma = float(getattr(self.config, "hub_bias_rel_sigma", 0.0))
+        self.hub_bias_rel = float(np.random.default_rng([self.seed, 7]).normal(0.0, bias_sigma)) if bias_sigma else 0.0
 
     def _corrupt(self, est: Estimate) -> Estimate:
         c, rng = self.config, self.rng
@@ -67,7 +71,10 @@ class NoisyPerception(Perception):
         axis = perturb_axis(est.axis_cam, c.axis_sigma_rad, rng)
         if rng.random() < c.axis_outlier_prob:
             axis = perturb_axis(axis, c.axis_outlier_rad, rng)
-        hub = None if est.hub_major_px is None else max(1.0, est.hub_major_px + rng.normal(0.0, c.hub_sigma_px))
+        hub = None
+        if est.hub_major_px is not None:
+            scale = (1.0 + self.hub_bias_rel) * (1.0 + rng.normal(0.0, c.hub_rel_sigma))
+            hub = max(1.0, est.hub_major_px * scale + rng.normal(0.0, c.hub_sigma_px))
         if not self.camera.in_image(tep[None])[0]:
             return Estimate.missing(est.timestamp, est.frame_index, reason="out_of_image")
         conf = float(np.clip(rng.normal(0.9, 0.05), 0.0, 1.0)) if not outlier else float(rng.uniform(0.3, 0.9))

@@ -19,7 +19,7 @@ from colibri_core.kinematics import Kinematics
 from colibri_core.rotations import angle_between_axes
 from colibri_core.schemas import RobotConfig, TrocarEyeConfig
 from colibri_core.transforms import invert_T
-from colibri_dock.config import DockConfig
+from colibri_dock.config import DockConfig, PlannerConfig
 from colibri_dock.perception.base import FrameTruth, Perception
 from colibri_dock.planner import Command, Stage, StagedPlanner
 from colibri_dock.robot.base import RobotError
@@ -174,7 +174,7 @@ class TrialRunner:
             Violation = safety_violation_type()
             executor = CommandExecutor(safety, cfg.control.velocity_ttl_s)
             perception = self._perception(spec)
-            limits = planner_limits(safety, self.kin, cfg.control.velocity_ttl_s)
+            limits = planner_limits(safety, self.kin, cfg.control.velocity_ttl_s, cfg.planner)
             planner = StagedPlanner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar, **limits)
             result.t_min_capped_s = capped_min_time(self.kin, spec.q_start, spec.q_docked,
                                                     min(planner.v_tip_max, limits["tip_speed_max"]),
@@ -328,14 +328,17 @@ def capped_min_time(kin: Kinematics, q_from: np.ndarray, q_to: np.ndarray, v_tip
     return max(kin.min_time(q_from, q_to), float(t_tip))
 
 
-def planner_limits(safety, kin: Kinematics, ttl_s: float) -> dict:
-    """Joint velocity / acceleration caps inside what the safety layer accepts: its speed caps,
-    its per-command step cap over the TTL (x 0.9) and its acceleration caps (x 0.8)."""
+def planner_limits(safety, kin: Kinematics, ttl_s: float, planner: PlannerConfig | None = None) -> dict:
+    """Joint velocity / acceleration caps inside what the safety layer accepts: its speed caps and
+    its per-command step cap over the TTL (x ``planner.limit_fraction``), its acceleration caps
+    (x ``planner.accel_fraction``) and its tip-speed cap (x ``limit_fraction``)."""
+    pc = planner if planner is not None else PlannerConfig()
     v = np.minimum(kin.v_max, safety.v_cap)
-    v = np.minimum(v, safety.step_cap / ttl_s) * 0.9
-    a = np.minimum(kin.a_max, safety.a_cap) * 0.8
+    v = np.minimum(v, safety.step_cap / ttl_s) * pc.limit_fraction
+    a = np.minimum(kin.a_max, safety.a_cap) * pc.accel_fraction
     return {"v_limit": v, "a_limit": a, "rest_dt_s": float(safety.config.accel_min_dt_s),
-            "tip_speed_max": 0.9 * float(safety.config.max_tip_speed_mm_s)}
+            "tip_speed_max": pc.limit_fraction * float(safety.config.max_tip_speed_mm_s),
+            "q_lo": np.asarray(safety.q_lo, float), "q_hi": np.asarray(safety.q_hi, float)}
 
 
 def _cycle_record(t, now, frame_index, est, planner, step, cmd, q, st, tip, T_bt, tip_tr) -> dict:

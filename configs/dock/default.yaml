@@ -24,7 +24,9 @@ perception:
     axis_sigma_rad: 0.0349  # 2 deg per tangent component
     axis_outlier_prob: 0.02
     axis_outlier_rad: 0.436   # 25 deg
-    hub_sigma_px: 1.0     # noise of the hub ellipse's major axis (monocular depth)
+    hub_sigma_px: 1.0     # noise of the hub ellipse's major axis (monocular depth) ...
+    hub_rel_sigma: 0.02   # ... relative per frame (the fit on renders: ~2 %) ...
+    hub_bias_rel_sigma: 0.01   # ... and a per-trial relative bias (what hub_scale leaves: ~1 % on renders)
     latency_s: 0.05       # capture -> estimate available
     latency_jitter_s: 0.01
     dropout_prob: 0.03    # single-frame misses
@@ -36,7 +38,8 @@ perception:
     filter_frames: 7      # the paper's 7-frame TEP filter and axis average
     axis_average: robust  # markley (the paper) | robust (outlier-rejecting axis mean)
     min_confidence: 0.3
-    measure_hub: false    # fit the hub ellipse in the image (monocular depth); off: -67..+50 % on renders
+    measure_hub: true     # fit the hub in the image (monocular depth; 1.3-1.6 % median error on renders)
+    hub_scale: 0.985      # x the measured major axis: removes the fit's +1.5 % bias on renders; recalibrate on the rig
     tracking: true        # after a detection: the detector runs on an ROI around the last filtered TEP ...
     tracking_roi_px: 256  # ... of this side (full-resolution pixels) ...
     tracking_full_every: 30   # ... with a whole-frame pass at least every N frames (and whenever the ROI loses it)
@@ -45,8 +48,9 @@ perception:
 
 depth:
   mode: fused             # ray (the paper: triangulated from the rays of the moving camera) | hub | fused
-  window_s: 3.0           # forget older rays (follows a slowly moving trocar)
-  hub_rel_sigma: 0.02     # assumed relative std of one hub depth
+  window_s: 1.0           # forget older rays for the lateral position (follows a moving trocar)
+  hub_rel_sigma: 0.02     # assumed relative std of one hub depth, per frame (the fit on renders: ~1-2 %) ...
+  hub_bias_rel_sigma: 0.01  # ... and of its bias per view, which averaging does not remove (renders: ~1 %)
   ray_sigma_px: 1.5       # assumed lateral std of one TEP ray
   min_baseline_rad: 0.0349
   max_along_std_mm: 0.1   # ray mode: depth std needed before the approach (else a sideways probe)
@@ -65,7 +69,7 @@ planner:
   gain_zero: 10.0         # ViSP adaptive gain lambda(0) [1/s]
   gain_inf: 6.0           # lambda(inf) [1/s]
   gain_slope: 60.0        # lambda'(0) [1/(s mm)]
-  v_max_mm_s: 4.5         # tip speed cap (<= 0.9 x safety.max_tip_speed_mm_s)
+  v_max_mm_s: 4.85        # tip speed cap (<= limit_fraction x safety.max_tip_speed_mm_s)
   w_max_rad_s: 0.35       # tilt speed cap
   use_depth_speed: true   # true: full speed while far (depth known), false: v_blind_mm_s (the paper's steady approach)
   v_blind_mm_s: 1.0
@@ -82,8 +86,14 @@ planner:
   gain_lateral: 6.0       # 1/s on the tip-to-ray offset during the approach
   overlap_approach: true  # move along the camera->TEP ray already while aligning (axis, XY) ...
   overlap_standoff_mm: 1.0  # ... never closer than this + the depth margin ...
-  overlap_axis_rad: 0.349   # ... at a speed x (1 - axis error / this) ...
-  overlap_lateral_mm: 6.0   # ... x (1 - tip-to-ray offset / this)
+  overlap_axis_rad: 0.0     # > 0: ... at a speed x (1 - axis error / this); 0: full speed (the standoff guards)
+  overlap_lateral_mm: 0.0   # > 0: ... x (1 - tip-to-ray offset / this); 0: off
+  pass_through: true        # aligned near the TEP: cross it at v_near_mm_s straight into the insertion
+  #                           (velocity on the tool-Z joint); false: stop at the TEP, then a pure-Z move
+  pass_through_overshoot_sigma: 2.0  # stay on the camera->TEP ray this many depth stds past the estimated TEP ...
+  pass_through_overshoot_max_mm: 0.3  # ... at most this far, before the tool-Z insertion takes over
+  limit_fraction: 0.97      # share of the safety layer's joint-speed, step and tip-speed caps used
+  accel_fraction: 0.9       # share of its acceleration caps used
   decel_mm_s2: 0.0        # > 0: trapezoid-like braking sqrt(2 a x) where faster than the gain's tail
   timeouts: {acquire_s: 5.0, align_axis_s: 8.0, align_xy_s: 8.0, approach_s: 30.0, insert_s: 10.0}
 
