@@ -4,7 +4,8 @@ Exports *untrained* models (weights do not change the cost): the TEP U-Net (resn
 trained configuration) and the pose net at the given crop input sizes, then times
 (a) the detector alone: naive whole frame, coarse-to-fine, tracking ROI; ONNX Runtime vs torch,
 (b) the pose net per crop size, with and without the flip check,
-(c) the whole ``LearnedPerception.process`` in tracking mode (ROI detector + pose, no hub fit).
+(c) the whole ``LearnedPerception.process`` (coarse-to-fine every frame / tracking; ``--hub``: with the
+hub fit, best with ``--frame`` a render of the trocar and a trained ``--models`` export).
 
     .venv/bin/python benchmarks/dock_perception_rate.py [--threads 2] [--seconds 5] [--models DIR]
 
@@ -84,6 +85,10 @@ def main() -> None:
     ap.add_argument("--models", default=None, help="a real export folder (models.json) instead of untrained ones")
     ap.add_argument("--no-torch", action="store_true", help="skip the torch backend")
     ap.add_argument("--full-every", type=int, default=30, help="tracking: a whole-frame pass every N frames")
+    ap.add_argument("--hub", action="store_true", help="also the whole perception with the hub fit (measure_hub)")
+    ap.add_argument("--frame", default=None, help="an image (e.g. a 1280x720 render of the trocar) instead of the "
+                    "synthetic test frame; with --centre U,V its TEP pixel")
+    ap.add_argument("--centre", default=None, help="TEP pixel of --frame, U,V (1280x720 pixels)")
     args = ap.parse_args()
     import torch
 
@@ -99,6 +104,13 @@ def main() -> None:
     camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
     trocar = load_trocar_config().trocar
     rgb, centre = test_frame()
+    if args.frame:
+        import cv2
+
+        from colibri_core.dataset import read_rgb
+
+        rgb = cv2.resize(read_rgb(args.frame), (1280, 720), interpolation=cv2.INTER_LINEAR)
+        centre = np.array([float(x) for x in args.centre.split(",")]) if args.centre else np.array([640.0, 360.0])
     with tempfile.TemporaryDirectory() as tmp:
         if args.models:
             dirs = {0: Path(args.models)}
@@ -123,14 +135,15 @@ def main() -> None:
                 hz, ms = rate(lambda r=reg: r(rgb, centre, camera), args.seconds)
                 label = f"pose net {reg.spec.input_size} px" + (" + flip check" if flip else "")
                 print(f"| {label} | onnx | {hz:.1f} | {ms:.1f} |", flush=True)
-        print("\n## Whole learned perception (ONNX, no hub fit)\n")
-        print("| mode | pose input | Hz | ms | whole-frame passes / frames |\n|---|---|---|---|---|")
+        print("\n## Whole learned perception (ONNX)\n")
+        print("| mode | pose input | hub fit | Hz | ms | whole-frame passes / frames |\n|---|---|---|---|---|---|")
+        variants = [(t, False) for t in (False, True)] + ([(True, True)] if args.hub else [])
         for d in dirs.values():
-            for tracking in (False, True):
+            for tracking, hub in variants:
                 det = TepDetector.from_export(d, backend="onnx", coarse_to_fine=True, threads=args.threads,
                                               return_heatmap=False)  # as LearnedPerception.from_config
                 reg = AxisRegressor.from_export(d, backend="onnx", flip_check=False)
-                p = LearnedPerception(camera, trocar, det, reg, min_confidence=0.0, measure_hub=False,
+                p = LearnedPerception(camera, trocar, det, reg, min_confidence=0.0, measure_hub=hub,
                                       tracking=tracking, tracking_roi_px=args.roi,
                                       tracking_full_every=args.full_every)
                 i = [0]
@@ -142,8 +155,8 @@ def main() -> None:
                 hz, ms = rate(step, args.seconds, min_runs=10)
                 mode = (f"tracking (ROI, whole frame every {args.full_every})" if tracking
                         else "coarse-to-fine every frame")
-                print(f"| {mode} | {reg.spec.input_size} | {hz:.1f} | {ms:.1f} | {p.passes['full']} / {i[0]} |",
-                      flush=True)
+                print(f"| {mode} | {reg.spec.input_size} | {'yes' if hub else 'no'} | {hz:.1f} | {ms:.1f} | "
+                      f"{p.passes['full']} / {i[0]} |", flush=True)
 
 
 if __name__ == "__main__":

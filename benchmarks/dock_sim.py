@@ -84,11 +84,17 @@ def main() -> None:
     ap.add_argument("--models", default=None)
     ap.add_argument("--ray-trials", type=int, default=None, help="trials for ray-only depth (default --trials)")
     ap.add_argument("--render-trials", type=int, default=3)
-    ap.add_argument("--variants", action="store_true", help="also depth ray/hub and no depth-speed (50 trials each)")
+    ap.add_argument("--variants", action="store_true",
+                    help="also depth ray/hub, no depth-speed, round-1/2 planners, hub bias (trials/4 each)")
     args = ap.parse_args()
     print("## Docking simulation (noisy perception, hand-eye error 0.05 mm + 0.1 deg per axis)\n")
     print(HEADER)
     staged = {"overlap_approach": False, "decel_mm_s2": 0.0, "acquire_frames": 5, "gain_rot": 5.0}
+    def bias(b: float) -> dict:
+        return {"perception": {"noisy": {"hub_bias_rel_sigma": b}}}
+
+    round2 = {"pass_through": False, "overlap_axis_rad": 0.349, "overlap_lateral_mm": 6.0, "limit_fraction": 0.9,
+              "accel_fraction": 0.8, "v_max_mm_s": 4.5}
     settings = [("noisy, fused depth, overlapped stages (default)", {}, args.trials),
                 ("noisy, ray depth only (paper)", {"depth": {"mode": "ray"}}, args.ray_trials or args.trials)]
     if args.variants:
@@ -97,7 +103,16 @@ def main() -> None:
                      ("noisy, ray, sequential stages", {"depth": {"mode": "ray"}, "planner": staged}, n),
                      ("noisy, hub depth", {"depth": {"mode": "hub"}}, n),
                      ("noisy, fused, no depth speed (steady 1 mm/s)", {"planner": {"use_depth_speed": False}}, n),
-                     ("oracle", {"perception": {"kind": "oracle"}}, n)]
+                     ("oracle", {"perception": {"kind": "oracle"}}, n),
+                     ("noisy, fused, round-2 planner (stop at the TEP, scaled overlap, caps 0.9 / 0.8, 3 s window)",
+                      {"planner": round2, "depth": {"window_s": 3.0}}, n),
+                     ("noisy, fused, pass-through without overshoot",
+                      {"planner": {"pass_through_overshoot_sigma": 0.0}}, n),
+                     ("noisy, fused, hub bias 0.5 % per trial", bias(0.005), n),
+                     ("noisy, fused, hub bias 2 % per trial", bias(0.02), n),
+                     ("noisy, fused, hand-eye error as calibrated in issue 8 (0.03 mm + 0.03 deg per axis)",
+                      {"sim": {"hand_eye_translation_sigma_mm": 0.03,
+                               "hand_eye_rotation_sigma_rad": float(np.deg2rad(0.03))}}, n)]
     stage_rows = []
     for name, over, n in settings:
         cfg = realistic_config()

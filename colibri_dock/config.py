@@ -98,6 +98,7 @@ class DepthConfig(StrictModel):
     min_baseline_rad: float = Field(2.0 * DEG, ge=0)  # ray bundle conditioning for `ray`
     ray_sigma_px: float = Field(1.5, gt=0)            # lateral std of one ray
     max_along_std_mm: float = Field(0.1, gt=0)        # ray mode: depth std needed before the approach
+    max_along_std_fused_mm: float = Field(0.0, ge=0)  # fused / hub: the same (probes if above); 0: never
     depth_window_s: float = Field(20.0, ge=0)         # keep older rays this long for the depth only (0: off)
 
 

@@ -446,7 +446,8 @@ class StagedPlanner:
             # triangulated depth only (ray mode, or no hub measurements, e.g. learned perception
             # with measure_hub off): wait for enough parallax
             ray_only = self.cfg.depth.mode == "ray" or self.hub_depths == 0
-            need_parallax = ray_only and tep_est.along_std_mm > self.cfg.depth.max_along_std_mm
+            need_std = self.cfg.depth.max_along_std_mm if ray_only else self.cfg.depth.max_along_std_fused_mm
+            need_parallax = need_std > 0 and tep_est.along_std_mm > need_std
             if need_parallax and pc.probe_mm > 0 and lateral < 3 * pc.xy_tol_mm and self._probe is None:
                 # sideways across the camera's view, alternating sides (each probe and its return
                 # add baseline; the depth window keeps it)

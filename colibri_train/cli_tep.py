@@ -282,18 +282,21 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         decoders: str = typer.Option("subpixel,paper", "--decoders", help="Comma list: subpixel, centroid, paper."),
         device: str = typer.Option("cpu", "--device"),
         coarse_to_fine: bool = typer.Option(False, "--coarse-to-fine", help="Evaluate the coarse-to-fine mode."),
+        crop_size: str = typer.Option(None, "--crop-size",
+                                      help="Coarse-to-fine: full-resolution crop WxH (default 256x256)."),
         temporal: bool = typer.Option(False, "--temporal", help="Also the paper's 7-frame filter (sequences)."),
         max_frames: int = typer.Option(None, "--max-frames", min=1),
     ) -> None:
         """Pixel error (median / mean / std, % of the image), PCK@2/5/10 px, failure rate, per decoder."""
         errs = _expected_errors()
+        crop = _parse_size(crop_size, "--crop-size") if crop_size else None
         try:
             from colibri_core.dataset import atomic_write_json
             from colibri_train.tep_eval import evaluate_tep, offsets_and_errors
 
             names = [d.strip() for d in decoders.split(",") if d.strip()]
             res = evaluate_tep(ckpt, data, names, device=device, coarse_to_fine=coarse_to_fine, temporal=temporal,
-                               max_frames=max_frames, progress=sys.stderr.isatty())
+                               max_frames=max_frames, progress=sys.stderr.isatty(), crop_size=crop)
             if json_out is not None:
                 atomic_write_json(json_out, res)
             if plots is not None:

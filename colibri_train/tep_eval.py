@@ -22,13 +22,15 @@ DECODER_VARIANTS = {
 
 def evaluate_tep(ckpt: str | Path, data: Sequence[str | Path], decoders: Sequence[str] = ("subpixel", "paper"),
                  device: str = "cpu", coarse_to_fine: bool = False, temporal: bool = False,
-                 max_frames: int | None = None, progress: bool = False) -> dict:
+                 max_frames: int | None = None, progress: bool = False,
+                 crop_size: tuple[int, int] | None = None) -> dict:
     """Metrics per decoder (``{"decoders": {name: metrics}, "frames": [...]}``); with ``temporal``
     also the paper's 7-frame filter over the frames in id order (per dataset folder)."""
     for d in decoders:
         if d not in DECODER_VARIANTS:
             raise ValueError(f"decoder '{d}': expected one of {', '.join(DECODER_VARIANTS)}")
-    det = TepDetector.from_checkpoint(ckpt, device=device, decoder=None, coarse_to_fine=coarse_to_fine)
+    kw = {"crop_size": tuple(crop_size)} if crop_size else {}
+    det = TepDetector.from_checkpoint(ckpt, device=device, decoder=None, coarse_to_fine=coarse_to_fine, **kw)
     records = collect_frames(data, require="tep")
     if max_frames:
         records = records[:max_frames]
@@ -62,6 +64,9 @@ def evaluate_tep(ckpt: str | Path, data: Sequence[str | Path], decoders: Sequenc
         frames.append(row)
     out: dict = {"checkpoint": str(ckpt), "data": [str(d) for d in data], "image_size": list(size),
                  "coarse_to_fine": coarse_to_fine, "decoders": {}, "frames": frames}
+    if coarse_to_fine:
+        out["coarse_scale"] = float(det.coarse_scale)
+        out["crop_size"] = [int(x) for x in getattr(det, "crop_size", (0, 0))]
     for d in decoders:
         out["decoders"][d] = tep_metrics(preds[d], gts, size)
         if temporal:

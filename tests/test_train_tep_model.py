@@ -205,3 +205,15 @@ def test_coarse_to_fine_geometry_on_a_1280x720_frame():
     be3 = _FakeBackend()
     r3 = TepDetector(be3, coarse_to_fine=True)(img2 * 0)
     assert not r3.found and r3.tep_px is None and len(be3.calls) == 1
+
+
+def test_eval_cli_coarse_to_fine_with_a_crop_size(trained, tmp_path):
+    ds, run = trained
+    r = _cli("eval", "tep", "--ckpt", run / "best.pt", "--data", ds, "--json", tmp_path / "c.json",
+             "--decoders", "subpixel", "--coarse-to-fine", "--crop-size", "48x48")
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "c.json").read_text())
+    assert res["coarse_to_fine"] and res["crop_size"] == [48, 48] and 0 < res["coarse_scale"] <= 1
+    assert res["decoders"]["subpixel"]["n_labelled"] == 6
+    bad = _cli("eval", "tep", "--ckpt", run / "best.pt", "--data", ds, "--coarse-to-fine", "--crop-size", "4x4")
+    assert bad.exit_code != 0 and "--crop-size" in bad.output

@@ -54,6 +54,7 @@ depth:
   ray_sigma_px: 1.5       # assumed lateral std of one TEP ray
   min_baseline_rad: 0.0349
   max_along_std_mm: 0.1   # ray mode: depth std needed before the approach (else a sideways probe)
+  max_along_std_fused_mm: 0.0  # fused / hub: the same (0: never probe; 0.2 fixes the worst hub biases but costs ~1 s)
   depth_window_s: 20.0    # older rays kept this long, for the depth (along the newest ray) only; 0: off
 
 planner:
