@@ -245,6 +245,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         opset: int = typer.Option(17, "--opset"),
         coarse_to_fine: bool = typer.Option(False, "--coarse-to-fine/--naive", help="Runtime default mode."),
         crop: str = typer.Option("256x256", "--crop", help="Coarse-to-fine full-resolution window WxH."),
+        coarse_fallback: bool = typer.Option(False, "--coarse-fallback",
+                                             help="Coarse-to-fine: whole-frame pass when the coarse pass misses."),
     ) -> None:
         """Export ONNX models and models.json for the docking runtime."""
         if tep is None and pose is None:
@@ -257,7 +259,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
             if tep is not None:
                 crop_wh = _parse_size(crop, "--crop")
                 sections["tep"] = export_tep(tep, out, opset=opset, coarse_to_fine=coarse_to_fine,
-                                             crop_size=(crop_wh[0], crop_wh[1]))
+                                             crop_size=(crop_wh[0], crop_wh[1]), coarse_fallback=coarse_fallback)
             if pose is not None:
                 try:
                     from colibri_train.pose_export import export_pose
@@ -284,6 +286,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         coarse_to_fine: bool = typer.Option(False, "--coarse-to-fine", help="Evaluate the coarse-to-fine mode."),
         crop_size: str = typer.Option(None, "--crop-size",
                                       help="Coarse-to-fine: full-resolution crop WxH (default 256x256)."),
+        coarse_fallback: bool = typer.Option(False, "--coarse-fallback",
+                                             help="Coarse-to-fine: whole-frame pass when the coarse pass misses."),
         temporal: bool = typer.Option(False, "--temporal", help="Also the paper's 7-frame filter (sequences)."),
         max_frames: int = typer.Option(None, "--max-frames", min=1),
     ) -> None:
@@ -296,7 +300,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
 
             names = [d.strip() for d in decoders.split(",") if d.strip()]
             res = evaluate_tep(ckpt, data, names, device=device, coarse_to_fine=coarse_to_fine, temporal=temporal,
-                               max_frames=max_frames, progress=sys.stderr.isatty(), crop_size=crop)
+                               max_frames=max_frames, progress=sys.stderr.isatty(), crop_size=crop,
+                               coarse_fallback=coarse_fallback)
             if json_out is not None:
                 atomic_write_json(json_out, res)
             if plots is not None:

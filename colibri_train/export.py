@@ -34,7 +34,7 @@ def _sha256(path: Path) -> str:
 
 
 def export_tep(ckpt_path: str | Path, out_dir: str | Path, opset: int = 17, coarse_to_fine: bool = False,
-               crop_size: tuple[int, int] = (256, 256), check: bool = True) -> dict:
+               crop_size: tuple[int, int] = (256, 256), check: bool = True, coarse_fallback: bool = False) -> dict:
     """Write ``out_dir/tep.onnx``; returns the ``tep`` section of ``models.json``. With ``check``,
     ONNX Runtime's output on a random input is compared with torch's (max abs diff recorded)."""
     import torch
@@ -96,7 +96,7 @@ def export_tep(ckpt_path: str | Path, out_dir: str | Path, opset: int = 17, coar
         "heatmap": cfg.get("target"),
         "decoder": cfg.get("decoder"),
         "coarse_to_fine": {"enabled": bool(coarse_to_fine), "coarse_scale": float(aug.get("coarse_scale", 0.25)),
-                           "crop_size": [int(crop_size[0]), int(crop_size[1])]},
+                           "crop_size": [int(crop_size[0]), int(crop_size[1])], "fallback": bool(coarse_fallback)},
         "onnx_opset": opset,
         "onnx_vs_torch_max_abs_diff": max_diff,
     }

@@ -110,7 +110,7 @@ class TepDetector:
 
     def __init__(self, backend, decoder: DecoderSettings | None = None, expected_size: tuple[int, int] | None = None,
                  coarse_to_fine: bool = False, coarse_scale: float = 0.25, crop_size: tuple[int, int] = (256, 256),
-                 return_heatmap: bool = True) -> None:
+                 return_heatmap: bool = True, coarse_fallback: bool = False) -> None:
         if not 0 < coarse_scale <= 1:
             raise DetectorError(f"coarse_scale must be in (0, 1], got {coarse_scale}")
         self.backend = backend
@@ -120,6 +120,9 @@ class TepDetector:
         self.coarse_scale = float(coarse_scale)
         self.crop_size = (int(crop_size[0]), int(crop_size[1]))
         self.return_heatmap = return_heatmap
+        # coarse-to-fine: when the coarse pass finds nothing, run the whole-frame pass at full resolution
+        # (a small trocar can vanish in the shrunk frame; costs a naive pass on frames without a trocar)
+        self.coarse_fallback = bool(coarse_fallback)
 
     # -- construction
     @classmethod
@@ -167,6 +170,7 @@ class TepDetector:
         c2f = sec.get("coarse_to_fine", {})
         kwargs.setdefault("coarse_scale", float(c2f.get("coarse_scale", 0.25)))
         kwargs.setdefault("crop_size", tuple(c2f.get("crop_size", (256, 256))))
+        kwargs.setdefault("coarse_fallback", bool(c2f.get("fallback", False)))
         use_c2f = bool(c2f.get("enabled", False)) if coarse_to_fine is None else coarse_to_fine
         if backend == "onnx":
             be = _OnnxBackend(export_dir / sec.get("file", "tep.onnx"), providers, threads)
@@ -211,6 +215,12 @@ class TepDetector:
         hm_c = self.heatmap(small)
         tep_c, conf_c = decode(hm_c, DecoderSettings.from_dict({**self.decoder.to_dict(), "decoder": "subpixel"}))
         t1 = time.perf_counter()
+        if tep_c is None and self.coarse_fallback:
+            hm = self.heatmap(img)
+            tep, conf = decode(hm, self.decoder)
+            t2 = time.perf_counter()
+            return TepResult(tep, conf, hm if self.return_heatmap else None, tep is not None, None,
+                             {"coarse": t1 - t0, "fallback": t2 - t1, "total": t2 - t0})
         if tep_c is None:
             full = np.zeros((h, w), np.float32) if self.return_heatmap else None
             return TepResult(None, conf_c, full, False, None, {"coarse": t1 - t0, "total": t1 - t0})

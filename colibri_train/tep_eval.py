@@ -23,13 +23,15 @@ DECODER_VARIANTS = {
 def evaluate_tep(ckpt: str | Path, data: Sequence[str | Path], decoders: Sequence[str] = ("subpixel", "paper"),
                  device: str = "cpu", coarse_to_fine: bool = False, temporal: bool = False,
                  max_frames: int | None = None, progress: bool = False,
-                 crop_size: tuple[int, int] | None = None) -> dict:
+                 crop_size: tuple[int, int] | None = None, coarse_fallback: bool = False) -> dict:
     """Metrics per decoder (``{"decoders": {name: metrics}, "frames": [...]}``); with ``temporal``
     also the paper's 7-frame filter over the frames in id order (per dataset folder)."""
     for d in decoders:
         if d not in DECODER_VARIANTS:
             raise ValueError(f"decoder '{d}': expected one of {', '.join(DECODER_VARIANTS)}")
-    kw = {"crop_size": tuple(crop_size)} if crop_size else {}
+    kw: dict = {"crop_size": tuple(crop_size)} if crop_size else {}
+    if coarse_fallback:
+        kw["coarse_fallback"] = True
     det = TepDetector.from_checkpoint(ckpt, device=device, decoder=None, coarse_to_fine=coarse_to_fine, **kw)
     records = collect_frames(data, require="tep")
     if max_frames:
@@ -67,6 +69,7 @@ def evaluate_tep(ckpt: str | Path, data: Sequence[str | Path], decoders: Sequenc
     if coarse_to_fine:
         out["coarse_scale"] = float(det.coarse_scale)
         out["crop_size"] = [int(x) for x in getattr(det, "crop_size", (0, 0))]
+        out["coarse_fallback"] = bool(coarse_fallback)
     for d in decoders:
         out["decoders"][d] = tep_metrics(preds[d], gts, size)
         if temporal:

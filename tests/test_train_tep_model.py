@@ -217,3 +217,32 @@ def test_eval_cli_coarse_to_fine_with_a_crop_size(trained, tmp_path):
     assert res["decoders"]["subpixel"]["n_labelled"] == 6
     bad = _cli("eval", "tep", "--ckpt", run / "best.pt", "--data", ds, "--coarse-to-fine", "--crop-size", "4x4")
     assert bad.exit_code != 0 and "--crop-size" in bad.output
+
+
+def test_coarse_fallback_runs_the_whole_frame_when_the_coarse_pass_misses():
+    import cv2
+
+    img = np.full((720, 1280, 3), 40, np.uint8)
+    cv2.circle(img, (400, 300), 2, (255, 255, 255), -1)     # vanishes when shrunk 4x
+    be = _FakeBackend()
+    plain = TepDetector(be, coarse_to_fine=True, coarse_scale=0.25)(img)
+    assert not plain.found and len(be.calls) == 1
+    be2 = _FakeBackend()
+    fb = TepDetector(be2, coarse_to_fine=True, coarse_scale=0.25, coarse_fallback=True)(img)
+    assert fb.found and np.linalg.norm(fb.tep_px - (400, 300)) < 0.5
+    assert be2.calls == [(320, 192), (1280, 736)] and "fallback" in fb.timings_s
+    # a frame the coarse pass handles never pays for the fallback
+    cv2.circle(img, (900, 200), 48, (255, 255, 255), -1)
+    be3 = _FakeBackend()
+    TepDetector(be3, coarse_to_fine=True, coarse_scale=0.25, coarse_fallback=True)(img)
+    assert len(be3.calls) == 2 and be3.calls[1] == (256, 256)
+
+
+def test_export_records_the_coarse_fallback_for_the_runtime(trained, tmp_path):
+    ds, run = trained
+    out = tmp_path / "export_fb"
+    r = _cli("export", "--tep", run / "best.pt", "--out", out, "--coarse-to-fine", "--coarse-fallback")
+    assert r.exit_code == 0, r.output
+    assert json.loads((out / "models.json").read_text())["tep"]["coarse_to_fine"]["fallback"] is True
+    det = TepDetector.from_export(out)
+    assert det.coarse_to_fine and det.coarse_fallback
