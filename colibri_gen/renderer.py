@@ -45,6 +45,28 @@ DEFAULT_APPEARANCE = {
 }
 
 
+
+@contextlib.contextmanager
+def blender_stdout_silenced():
+    """Blender prints a line per render ("Saved: ...") from C straight to file descriptor 1;
+    point it at /dev/null for the duration (errors still go to stderr)."""
+    import sys
+
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):  # no usable fd 1: nothing to silence
+        yield
+        return
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
 @dataclass
 class RenderResult:
     """One rendered frame at the output camera (distorted when the camera has distortion)."""
@@ -313,7 +335,8 @@ class SceneRenderer:
 
     def render_raw(self) -> dict[str, np.ndarray]:
         """Render the current state; the undistorted passes at the render (overscan) size."""
-        self.bpy.ops.render.render(write_still=True)
+        with blender_stdout_silenced():
+            self.bpy.ops.render.render(write_still=True)
         ch = self._read_passes()
 
         def get(*suffixes):

@@ -103,7 +103,7 @@ print("TORCH" if "torch" in sys.modules else "NO_TORCH", e.found)
     assert "NO_TORCH" in r.stdout, r.stdout
 
 
-def test_sim_render_closes_the_loop_through_cycles_frames_and_the_exported_models(models_dir, tmp_path):
+def test_sim_render_closes_the_loop_through_cycles_frames_and_the_exported_models(models_dir, tmp_path, capfd):
     """`colibri-dock sim --perception render`: a few control cycles at 64x36, 1 spp, resampled
     to the detector's 96x54 (success is not expected with untrained models)."""
     from typer.testing import CliRunner
@@ -127,6 +127,7 @@ def test_sim_render_closes_the_loop_through_cycles_frames_and_the_exported_model
     # the learned perception's output (an untrained detector's peak), in full-resolution pixels
     assert any(e["found"] and e["tep_px"] is not None for e in ests)
     assert (tmp_path / "s.json").is_file()
+    assert "Saved:" not in capfd.readouterr().out   # Blender's per-render line is silenced
 
 
 class _BlobNet:
