@@ -53,8 +53,9 @@ def export_untrained(out: Path, pose_sizes: list[int]) -> dict[int, Path]:
     return dirs
 
 
-def rate(fn, seconds: float, min_runs: int = 3) -> tuple[float, float]:
-    """(calls per second, median ms) of ``fn()`` over about ``seconds``."""
+def rate(fn, seconds: float, min_runs: int = 3, mean: bool = False) -> tuple[float, float]:
+    """(calls per second, median ms) of ``fn()`` over about ``seconds`` (``mean``: from the mean
+    time, for loops whose frames differ in cost)."""
     fn()  # warm-up
     times = []
     t_end = time.perf_counter() + seconds
@@ -62,7 +63,7 @@ def rate(fn, seconds: float, min_runs: int = 3) -> tuple[float, float]:
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    med = float(np.median(times))
+    med = float(np.mean(times) if mean else np.median(times))
     return 1.0 / med, 1000.0 * med
 
 
@@ -136,14 +137,16 @@ def main() -> None:
                 label = f"pose net {reg.spec.input_size} px" + (" + flip check" if flip else "")
                 print(f"| {label} | onnx | {hz:.1f} | {ms:.1f} |", flush=True)
         print("\n## Whole learned perception (ONNX)\n")
-        print("| mode | pose input | hub fit | Hz | ms | whole-frame passes / frames |\n|---|---|---|---|---|---|")
-        variants = [(t, False) for t in (False, True)] + ([(True, True)] if args.hub else [])
+        print("| mode | pose input | hub fit | Hz (mean) | mean ms | whole-frame passes / frames |\n|---|---|---|---|---|---|")
+        # (tracking, hub fit on every N-th frame; 0: no hub fit)
+        variants = [(t, 0) for t in (False, True)] + ([(True, 1), (True, 2)] if args.hub else [])
         for d in dirs.values():
             for tracking, hub in variants:
                 det = TepDetector.from_export(d, backend="onnx", coarse_to_fine=True, threads=args.threads,
                                               return_heatmap=False)  # as LearnedPerception.from_config
                 reg = AxisRegressor.from_export(d, backend="onnx", flip_check=False)
-                p = LearnedPerception(camera, trocar, det, reg, min_confidence=0.0, measure_hub=hub,
+                p = LearnedPerception(camera, trocar, det, reg, min_confidence=0.0, measure_hub=hub > 0,
+                                      hub_every=max(1, hub),
                                       tracking=tracking, tracking_roi_px=args.roi,
                                       tracking_full_every=args.full_every)
                 i = [0]
@@ -152,10 +155,10 @@ def main() -> None:
                     i[0] += 1
                     p.process(frame=Frame(rgb, i[0] / 30, i[0]))
 
-                hz, ms = rate(step, args.seconds, min_runs=10)
+                hz, ms = rate(step, args.seconds, min_runs=10, mean=True)
                 mode = (f"tracking (ROI, whole frame every {args.full_every})" if tracking
                         else "coarse-to-fine every frame")
-                print(f"| {mode} | {reg.spec.input_size} | {'yes' if hub else 'no'} | {hz:.1f} | {ms:.1f} | "
+                print(f"| {mode} | {reg.spec.input_size} | {f'every {hub}' if hub else 'no'} | {hz:.1f} | {ms:.1f} | "
                       f"{p.passes['full']} / {i[0]} |", flush=True)
 
 

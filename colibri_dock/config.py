@@ -66,6 +66,7 @@ class LearnedPerceptionConfig(StrictModel):
     axis_average: Literal["markley", "robust"] = "robust"
     min_confidence: float = Field(0.3, ge=0, le=1)
     measure_hub: bool = True                         # fit the hub in the image (monocular depth)
+    hub_every: int = Field(2, ge=1)                  # fit the hub on every N-th frame (~20-35 ms per fit)
     hub_scale: float = Field(0.985, gt=0)            # x the measured major axis: the fit's bias on renders
     #                                                  (+1.5 %, benchmarks/results/dock_hub.md); recalibrate
     tracking: bool = True                            # after a detection: detector on an ROI around the last TEP

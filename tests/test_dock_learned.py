@@ -190,3 +190,28 @@ def test_tracking_uses_the_roi_then_falls_back_to_the_whole_frame(models_dir):
     e = p.process(frame=Frame(_spot_frame(40, 30), 6 / 30, 6), now=6 / 30)
     assert e.found and p.passes == {"full": 3, "roi": 4}
     assert np.allclose(e.tep_px, [(40 + 0.5) * s - 0.5, (30 + 0.5) * s - 0.5], atol=0.5 * s)
+
+
+def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
+    import colibri_dock.perception.learned as learned_mod
+    from colibri_dock.perception.learned import LearnedPerception
+    from colibri_train.pose_runtime import AxisRegressor
+    from colibri_train.runtime_tep import TepDetector
+
+    calls = []
+
+    def fake_fit(rgb, cam, tep, axis, trocar):
+        calls.append(rgb.shape)
+        return 40.0, 0.9   # major axis in the pixels of the (320-wide) frame
+
+    monkeypatch.setattr(learned_mod, "_hub_major", fake_fit)
+    camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
+    det = TepDetector(_BlobNet(), expected_size=(320, 180), coarse_to_fine=False)
+    reg = AxisRegressor.from_export(models_dir, backend="onnx", flip_check=False)
+    p = LearnedPerception(camera, load_trocar_config().trocar, det, reg, filter_frames=1, min_confidence=0.3,
+                          measure_hub=True, tracking=False, hub_every=2, hub_scale=0.985)
+    ests = [p.process(frame=Frame(_spot_frame(150, 90), i / 30, i), now=i / 30) for i in range(5)]
+    assert len(calls) == 3                                   # frames 0, 2, 4
+    hubs = [e.hub_major_px for e in ests]
+    assert hubs[1] is None and hubs[3] is None
+    assert hubs[0] == pytest.approx(40.0 * 0.985 * camera.width / 320)   # calibrated, full-resolution pixels

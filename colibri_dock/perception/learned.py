@@ -29,7 +29,7 @@ class LearnedPerception(Perception):
     def __init__(self, camera: CameraModel, trocar: TrocarGeometry, detector, regressor, filter_frames: int = 7,
                  axis_average: str = "robust", min_confidence: float = 0.3, measure_hub: bool = True,
                  tracking: bool = False, tracking_roi_px: int = 256, tracking_full_every: int = 30,
-                 hub_scale: float = 1.0) -> None:
+                 hub_scale: float = 1.0, hub_every: int = 1) -> None:
         from colibri_train.averaging import make_axis_filter
         from colibri_train.temporal import TepTemporalFilter
 
@@ -40,6 +40,8 @@ class LearnedPerception(Perception):
         self.min_confidence = min_confidence
         self.measure_hub = measure_hub
         self.hub_scale = float(hub_scale)   # calibration of the hub fit (x the measured major axis)
+        self.hub_every = max(1, int(hub_every))  # fit the hub on every N-th frame with a TEP (cost)
+        self._hub_count = 0
         self.filter_frames = filter_frames
         self._tep_filter = TepTemporalFilter(window=filter_frames)
         self._axis_filter = make_axis_filter("markley" if axis_average == "markley" else "robust", window=filter_frames)
@@ -76,13 +78,14 @@ class LearnedPerception(Perception):
         regressor = AxisRegressor.from_export(d, backend=backend, flip_check=config.flip_check)
         return cls(camera, trocar, detector, regressor, config.filter_frames, config.axis_average,
                    config.min_confidence, config.measure_hub, config.tracking, config.tracking_roi_px,
-                   config.tracking_full_every, config.hub_scale)
+                   config.tracking_full_every, config.hub_scale, config.hub_every)
 
     def reset(self) -> None:
         self._tep_filter.reset()
         self._axis_filter.reset()
         self._track_px = None
         self._since_full = 0
+        self._hub_count = 0
 
     def _detect(self, rgb: np.ndarray):
         """Tracking: the ROI around the last filtered TEP; the whole frame (as exported: naive or
@@ -128,7 +131,8 @@ class LearnedPerception(Perception):
         axis = np.asarray(ax.axis_cam, float) if axis is None else np.asarray(axis, float)
         self._track_px = tep.copy()
         hub = None
-        if self.measure_hub:
+        self._hub_count += 1
+        if self.measure_hub and (self._hub_count - 1) % self.hub_every == 0:
             major, _score = _hub_major(rgb, cam, tep, axis, self.trocar)
             if major is not None:
                 hub = major * self.hub_scale * self.camera.width / rgb.shape[1]

@@ -39,6 +39,7 @@ perception:
     axis_average: robust  # markley (the paper) | robust (outlier-rejecting axis mean)
     min_confidence: 0.3
     measure_hub: true     # fit the hub in the image (monocular depth; 1.3-1.6 % median error on renders)
+    hub_every: 2          # ... on every N-th frame with a TEP (a fit costs ~20-35 ms at 1280x720; 1: every frame)
     hub_scale: 0.985      # x the measured major axis: removes the fit's +1.5 % bias on renders; recalibrate on the rig
     tracking: true        # after a detection: the detector runs on an ROI around the last filtered TEP ...
     tracking_roi_px: 256  # ... of this side (full-resolution pixels) ...
