@@ -137,7 +137,8 @@ def main() -> None:
                 label = f"pose net {reg.spec.input_size} px" + (" + flip check" if flip else "")
                 print(f"| {label} | onnx | {hz:.1f} | {ms:.1f} |", flush=True)
         print("\n## Whole learned perception (ONNX)\n")
-        print("| mode | pose input | hub fit | Hz (mean) | mean ms | whole-frame passes / frames |\n|---|---|---|---|---|---|")
+        print("| mode | pose input | hub fit | Hz (mean) | mean ms | whole-frame passes / frames |\n"
+              "|---|---|---|---|---|---|")
         # (tracking, hub fit on every N-th frame; 0: no hub fit)
         variants = [(t, 0) for t in (False, True)] + ([(True, 1), (True, 2)] if args.hub else [])
         for d in dirs.values():
