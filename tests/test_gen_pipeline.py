@@ -183,9 +183,21 @@ def _wait_labels(out: Path, n: int, proc, timeout=120.0) -> None:
     raise AssertionError("timed out waiting for labels")
 
 
+def _same_as_ref(out: Path, ref: Path, n: int) -> None:
+    """Every frame 0..n-1 exactly once, and those the reference run has with identical labels."""
+    assert sorted(json.loads(ln)["frame_id"] for ln in label_lines(out)) == list(range(n))
+    got = by_id(out)
+    assert all(got[i] == ln for i, ln in by_id(ref).items())
+
+
+# the interrupted runs render N_LONG frames so that work is left when the signal arrives, however
+# fast the machine (labels are written by a background thread and can lag the renders)
+N_LONG = 24
+
+
 def test_killed_worker_loses_no_frame(ref, tmp_path):
     out = tmp_path / "crash"
-    proc = subprocess.Popen([*CLI, "render", "--out", str(out), "--count", "6", "--workers", "1",
+    proc = subprocess.Popen([*CLI, "render", "--out", str(out), "--count", str(N_LONG), "--workers", "1",
                              "--restart-every", "4", *TINY], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_labels(out, 1, proc)
     workers = _workers_of(proc.pid)
@@ -194,13 +206,13 @@ def test_killed_worker_loses_no_frame(ref, tmp_path):
     _, err = proc.communicate(timeout=240)
     assert proc.returncode == 0, err
     assert "died" in err
-    assert label_lines(out) == label_lines(ref)  # every frame exactly once, same labels
+    _same_as_ref(out, ref, N_LONG)  # every frame exactly once, same labels
     run_cli("verify", out)
 
 
 def test_killed_run_resumes_to_every_frame_exactly_once(ref, tmp_path):
     out = tmp_path / "resume"
-    proc = subprocess.Popen([*CLI, "render", "--out", str(out), "--count", "6", "--workers", "1", *TINY],
+    proc = subprocess.Popen([*CLI, "render", "--out", str(out), "--count", str(N_LONG), "--workers", "1", *TINY],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     _wait_labels(out, 2, proc)
     workers = _workers_of(proc.pid)
@@ -209,11 +221,10 @@ def test_killed_run_resumes_to_every_frame_exactly_once(ref, tmp_path):
     for w in workers:  # orphaned workers exit on their own when the pipe closes; do not wait for it
         w.wait(30)
     n_before = len(label_lines(out))
-    assert 2 <= n_before < 6
-    p = run_cli("render", "--out", out, "--count", 6, "--workers", 1, "--resume", *TINY)
-    assert f"{6 - n_before} frame(s) written, {n_before} already present" in p.stdout
-    assert sorted(by_id(out).values()) == sorted(by_id(ref).values())
-    assert len(label_lines(out)) == 6
+    assert 2 <= n_before < N_LONG
+    p = run_cli("render", "--out", out, "--count", N_LONG, "--workers", 1, "--resume", *TINY)
+    assert f"{N_LONG - n_before} frame(s) written, {n_before} already present" in p.stdout
+    _same_as_ref(out, ref, N_LONG)
     run_cli("verify", out)
 
 
@@ -246,13 +257,16 @@ def test_errors_are_one_line_and_destroy_nothing(ref, tmp_path):
 
 def test_ctrl_c_keeps_finished_frames_and_resumes(ref, tmp_path):
     out = tmp_path / "sigint"
-    proc = subprocess.Popen([*CLI, "render", "--out", str(out), "--count", "6", "--workers", "1", *TINY],
+    n = N_LONG
+    proc = subprocess.Popen([*CLI, "render", "--out", str(out), "--count", str(n), "--workers", "1", *TINY],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     _wait_labels(out, 1, proc)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130 and "--resume" in err
     done = by_id(out)
-    assert all(done[i] == by_id(ref)[i] for i in done)  # what was finished is intact
-    run_cli("render", "--out", out, "--count", 6, "--workers", 1, "--resume", *TINY)
-    assert sorted(by_id(out).values()) == sorted(by_id(ref).values())
+    assert 1 <= len(done) < n
+    ref_lines = by_id(ref)
+    assert all(done[i] == ref_lines[i] for i in done if i in ref_lines)  # what was finished is intact
+    run_cli("render", "--out", out, "--count", n, "--workers", 1, "--resume", *TINY)
+    _same_as_ref(out, ref, n)
