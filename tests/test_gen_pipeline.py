@@ -258,8 +258,11 @@ def test_errors_are_one_line_and_destroy_nothing(ref, tmp_path):
 def test_ctrl_c_keeps_finished_frames_and_resumes(ref, tmp_path):
     out = tmp_path / "sigint"
     n = N_LONG
+    # as from a terminal: a suite run in a background job (`cmd &` in a script) inherits SIGINT
+    # ignored, and Python then installs no KeyboardInterrupt handler in the child
     proc = subprocess.Popen([*CLI, "render", "--out", str(out), "--count", str(n), "--workers", "1", *TINY],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     _wait_labels(out, 1, proc)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
