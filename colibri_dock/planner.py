@@ -432,13 +432,13 @@ class StagedPlanner:
             if through and x + overshoot <= max(pc.approach_tol_mm, v_along * self.dt):
                 # the tip reaches the TEP within this cycle: the insertion takes over while moving
                 self._enter(Stage.INSERT, now)
-                self._start_insertion(q, p, d, tep, x)
+                self._start_insertion(q, p, d, tep)
                 return self._insert_step(q, tel)
             ok = abs(x) < pc.approach_tol_mm and aligned
             if self._converged(ok):
                 self._enter(Stage.INSERT, now)
                 if pc.pass_through:
-                    self._start_insertion(q, p, d, tep, x)
+                    self._start_insertion(q, p, d, tep)
                     return self._insert_step(q, tel)
                 # pure tool-Z: only the prismatic joint moves; it reaches x + depth beyond here
                 dz = max(0.0, x) + pc.insertion_depth_mm
@@ -451,7 +451,7 @@ class StagedPlanner:
         if self.stage == Stage.INSERT and pc.pass_through:
             if self._insert_target is None:  # converged at rest (not crossed while moving)
                 tep = tep_est.point if tep_est is not None else p
-                self._start_insertion(q, p, d, tep, float((tep - p) @ d))
+                self._start_insertion(q, p, d, tep)
             return self._insert_step(q, tel)
 
         if self.stage == Stage.INSERT:
@@ -510,9 +510,9 @@ class StagedPlanner:
         return None
 
     # ------------------------------------------------------------------ insertion
-    def _start_insertion(self, q: np.ndarray, p: np.ndarray, d: np.ndarray, tep: np.ndarray, x: float) -> None:
-        """Insertion by velocity on the prismatic (tool-Z) joint alone: from here to the entry
-        plane (``x`` mm along the camera->tip ray, >= 0) plus ``insertion_depth_mm``. The safety
+    def _start_insertion(self, q: np.ndarray, p: np.ndarray, d: np.ndarray, tep: np.ndarray) -> None:
+        """Insertion by velocity on the prismatic (tool-Z) joint alone: from the tip ``p`` to the
+        TEP's depth along the tool axis ``d`` (if still ahead) plus ``insertion_depth_mm``. The safety
         layer's insertion reference is the tool axis line through the tip, entered at the TEP's
         depth along it."""
         along = float((tep - p) @ d)

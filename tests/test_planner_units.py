@@ -347,3 +347,67 @@ def test_unreachable_trocar_aborts_before_the_approach_with_a_reason():
     # the nominal world is reachable
     ok = Loop()
     assert ok.planner.unreachable_reason(ok.T_bt[:3, 3], ok.T_bt[:3, 2]) is None
+
+
+def _approach_entry_std(cfg):
+    loop = Loop(cfg)
+    st = loop.run_until(Stage.APPROACH, max_s=15.0)
+    assert st is not None and loop.planner.stage == Stage.APPROACH
+    return loop.planner.points.estimate.along_std_mm, loop.planner._probe_sign
+
+
+def test_fused_mode_probes_for_parallax_only_when_asked():
+    default_std, default_sign = _approach_entry_std(DockConfig())
+    cfg = DockConfig()
+    cfg.depth.max_along_std_fused_mm = 0.5 * default_std
+    probed_std, probed_sign = _approach_entry_std(cfg)
+    assert default_sign == 1.0                               # default (0): no sideways probe ...
+    assert probed_sign == -1.0                               # ... asked: at least one probe
+    assert probed_std <= cfg.depth.max_along_std_fused_mm < default_std
+
+
+class _BiasedHubLoop(Loop):
+    """The hub looks ``scale`` x larger than it is: the fused depth comes out short."""
+
+    def __init__(self, cfg, scale):
+        super().__init__(cfg)
+        process = self.oracle.process
+
+        def biased(**kw):
+            e = process(**kw)
+            if e is not None and e.hub_major_px is not None:
+                e.hub_major_px *= scale
+            return e
+
+        self.oracle.process = biased
+
+
+def _lateral_at_entry(cfg, scale):
+    loop = _BiasedHubLoop(cfg, scale)
+    prev = None
+    while loop.t < 20.0:
+        loop.step()
+        tip, _ = loop.tip_and_axis()
+        z = float((tip - loop.T_bt[:3, 3]) @ loop.T_bt[:3, 2])   # height above the entry plane
+        if prev is not None and prev[1] > 0 >= z:
+            w = prev[1] / (prev[1] - z)
+            cross = prev[0] + w * (tip - prev[0]) - loop.T_bt[:3, 3]
+            return float(np.linalg.norm(cross - (cross @ loop.T_bt[:3, 2]) * loop.T_bt[:3, 2]))
+        prev = (tip, z)
+    raise AssertionError("never crossed the entry plane")
+
+
+def test_biased_hub_depth_the_bias_floor_and_the_overshoot_keep_the_entry_on_target():
+    """A hub that looks larger than it is makes the fused depth short; switching to the tool-Z
+    insertion short of the true TEP turns that into a lateral error e sin(theta)."""
+    independent = DockConfig()                  # round-2 fusion: every hub depth independent
+    independent.depth.hub_bias_rel_sigma = 0.0
+    independent.planner.pass_through_overshoot_sigma = 0.0
+    floor_only = DockConfig()                   # the bias floor, no overshoot
+    floor_only.planner.pass_through_overshoot_sigma = 0.0
+    default = DockConfig()                      # the floor + 2 depth stds (<= 0.3 mm) on the ray past the estimate
+    assert _lateral_at_entry(default, 1.0) < 0.02                               # no bias: exact
+    assert _lateral_at_entry(independent, 1.04) > 0.15                          # a 4 % bias: trusted, a near miss
+    assert _lateral_at_entry(floor_only, 1.04) < 0.05                           # the rays outweigh it
+    lat_floor, lat_default = _lateral_at_entry(floor_only, 1.15), _lateral_at_entry(default, 1.15)
+    assert lat_floor > 0.04 and lat_default < 0.5 * lat_floor                   # a 15 % bias: the overshoot helps
