@@ -87,6 +87,8 @@ def main() -> None:
     ap.add_argument("--no-torch", action="store_true", help="skip the torch backend")
     ap.add_argument("--full-every", type=int, default=30, help="tracking: a whole-frame pass every N frames")
     ap.add_argument("--hub", action="store_true", help="also the whole perception with the hub fit (measure_hub)")
+    ap.add_argument("--tip", default="", help="also with the instrument-tip detector on every N-th frame, e.g. 1,2 "
+                    "(best with --frame a render showing the instrument; nominal hand-eye)")
     ap.add_argument("--frame", default=None, help="an image (e.g. a 1280x720 render of the trocar) instead of the "
                     "synthetic test frame; with --centre U,V its TEP pixel")
     ap.add_argument("--centre", default=None, help="TEP pixel of --frame, U,V (1280x720 pixels)")
@@ -137,19 +139,26 @@ def main() -> None:
                 label = f"pose net {reg.spec.input_size} px" + (" + flip check" if flip else "")
                 print(f"| {label} | onnx | {hz:.1f} | {ms:.1f} |", flush=True)
         print("\n## Whole learned perception (ONNX)\n")
-        print("| mode | pose input | hub fit | Hz (mean) | mean ms | whole-frame passes / frames |\n"
-              "|---|---|---|---|---|---|")
-        # (tracking, hub fit on every N-th frame; 0: no hub fit)
-        variants = [(t, 0) for t in (False, True)] + ([(True, 1), (True, 2)] if args.hub else [])
+        print("| mode | pose input | hub fit | tip detector | Hz (mean) | mean ms | whole-frame passes / frames |\n"
+              "|---|---|---|---|---|---|---|")
+        # (tracking, hub fit on every N-th frame, tip detector on every N-th frame; 0: off)
+        variants = [(t, 0, 0) for t in (False, True)] + ([(True, 1, 0), (True, 2, 0)] if args.hub else [])
+        variants += [(True, 2 if args.hub else 0, int(n)) for n in args.tip.split(",") if n]
+        from colibri_core.transforms import load_transform_yaml
+        from colibri_dock.perception.tip import TipDetector
+
+        T_tool_cam = load_transform_yaml(default_config_path("hand_eye.yaml"))
         for d in dirs.values():
-            for tracking, hub in variants:
+            for tracking, hub, tip in variants:
                 det = TepDetector.from_export(d, backend="onnx", coarse_to_fine=True, threads=args.threads,
                                               return_heatmap=False)  # as LearnedPerception.from_config
                 reg = AxisRegressor.from_export(d, backend="onnx", flip_check=False)
                 p = LearnedPerception(camera, trocar, det, reg, min_confidence=0.0, measure_hub=hub > 0,
                                       hub_every=max(1, hub),
                                       tracking=tracking, tracking_roi_px=args.roi,
-                                      tracking_full_every=args.full_every)
+                                      tracking_full_every=args.full_every,
+                                      tip_detector=TipDetector(camera, T_tool_cam) if tip else None,
+                                      tip_every=max(1, tip))
                 i = [0]
 
                 def step(p=p, i=i):
@@ -159,7 +168,8 @@ def main() -> None:
                 hz, ms = rate(step, args.seconds, min_runs=10, mean=True)
                 mode = (f"tracking (ROI, whole frame every {args.full_every})" if tracking
                         else "coarse-to-fine every frame")
-                print(f"| {mode} | {reg.spec.input_size} | {f'every {hub}' if hub else 'no'} | {hz:.1f} | {ms:.1f} | "
+                print(f"| {mode} | {reg.spec.input_size} | {f'every {hub}' if hub else 'no'} | "
+                      f"{f'every {tip} (found {p.tip_sightings})' if tip else 'no'} | {hz:.1f} | {ms:.1f} | "
                       f"{p.passes['full']} / {i[0]} |", flush=True)
 
 

@@ -45,6 +45,14 @@ HEADER = ("| setting | success (95 % Wilson) | time to dock s, median / p95 | ra
           "|---|---|---|---|---|---|---|---|---|")
 
 
+def tip_cell(s: dict) -> str:
+    """The planner's tip pixel vs the true one, after its correction and from the calibration alone."""
+    a, b = s.get("tip_residual_px", {}), s.get("tip_calibration_error_px", {})
+    if not a or a.get("median") is None:
+        return "-"
+    return f"{a['median']:.2f} / {a['p95']:.2f} (calibration {b['median']:.2f} / {b['p95']:.2f})"
+
+
 def perception_rate(models: str, seconds: float = 10.0) -> str:
     from colibri_dock.cameras.base import Frame
     from colibri_dock.perception import make_perception
@@ -95,6 +103,7 @@ def main() -> None:
 
     round2 = {"pass_through": False, "overlap_axis_rad": 0.349, "overlap_lateral_mm": 6.0, "limit_fraction": 0.9,
               "accel_fraction": 0.8, "v_max_mm_s": 4.5}
+    twice = {"sim": {"hand_eye_translation_sigma_mm": 0.1, "hand_eye_rotation_sigma_rad": float(np.deg2rad(0.2))}}
     settings = [("noisy, fused depth, overlapped stages (default)", {}, args.trials),
                 ("noisy, ray depth only (paper)", {"depth": {"mode": "ray"}}, args.ray_trials or args.trials)]
     if args.variants:
@@ -110,6 +119,16 @@ def main() -> None:
                       {"planner": {"pass_through_overshoot_sigma": 0.0}}, n),
                      ("noisy, fused, hub bias 0.5 % per trial", bias(0.005), n),
                      ("noisy, fused, hub bias 2 % per trial", bias(0.02), n),
+                     ("noisy, fused, no tip correction (hand-eye as calibrated; round 3)",
+                      {"planner": {"tip": {"enabled": False}}}, n),
+                     ("noisy, fused, tip correction without waiting for it (wait_s 0)",
+                      {"planner": {"tip": {"wait_s": 0.0}}}, n),
+                     ("noisy, fused, tip detector 3x worse (sigma 3 px, bias 3 px, 30 % seen, 10 % outliers of 20 px)",
+                      {"perception": {"noisy": {"tip_sigma_px": 3.0, "tip_bias_sigma_px": 3.0, "tip_detect_prob": 0.3,
+                                                "tip_outlier_prob": 0.1, "tip_outlier_sigma_px": 20.0}}}, n),
+                     ("noisy, fused, hand-eye error 2x (0.1 mm + 0.2 deg per axis)", twice, n),
+                     ("noisy, fused, hand-eye error 2x, no tip correction",
+                      {**twice, "planner": {"tip": {"enabled": False}}}, n),
                      ("noisy, fused, hand-eye error as calibrated in issue 8 (0.03 mm + 0.03 deg per axis)",
                       {"sim": {"hand_eye_translation_sigma_mm": 0.03,
                                "hand_eye_rotation_sigma_rad": float(np.deg2rad(0.03))}}, n)]
@@ -128,11 +147,13 @@ def main() -> None:
         stage_rows.append(f"| {name} | " + " | ".join(
             "-" if st[k]["median"] is None else f"{st[k]['median']:.2f} / {st[k]['p95']:.2f}"
             for k in ("acquire", "align_axis", "align_xy", "approach", "insert"))
-            + f" | {s['time_optimal_s']['median']:.2f} | {s['ratio_to_capped_optimal']['median']:.2f} |")
+            + f" | {s['time_optimal_s']['median']:.2f} | {s['ratio_to_capped_optimal']['median']:.2f} | "
+            + tip_cell(s) + " |")
     print("\n## Time per stage (successful trials, s, median / p95)\n")
     print("| setting | acquire | align_axis | align_xy | approach | insert | time-optimal s, median "
-          "| ratio to optimal with the tip-speed cap, median |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| ratio to optimal with the tip-speed cap, median | tip pixel error px after / before the correction, "
+          "median / p95 |")
+    print("|---|---|---|---|---|---|---|---|---|")
     print("\n".join(stage_rows))
     if args.models:
         t0 = time.perf_counter()

@@ -110,6 +110,25 @@ def rotation_from_axis(axis, roll: float = 0.0) -> np.ndarray:
     return R0 @ Rotation.from_rotvec([0.0, 0.0, roll]).as_matrix()
 
 
+def rotation_between(a, b) -> np.ndarray:
+    """The minimal rotation matrix taking direction ``a`` onto direction ``b`` (3-vectors, any
+    length; antiparallel inputs get a half turn about an axis perpendicular to ``a``)."""
+    from scipy.spatial.transform import Rotation
+
+    a = _normalize(np.asarray(a, dtype=float))
+    b = _normalize(np.asarray(b, dtype=float))
+    k = np.cross(a, b)
+    s, c = float(np.linalg.norm(k)), float(np.dot(a, b))
+    if s < 1e-15:
+        if c > 0:
+            return np.eye(3)
+        helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        k, s = np.cross(a, helper), 1.0
+        k = k / np.linalg.norm(k)
+        return Rotation.from_rotvec(k * np.pi).as_matrix()
+    return Rotation.from_rotvec(k / s * np.arctan2(s, c)).as_matrix()
+
+
 # ----------------------------------------------------------------------------- averaging
 
 

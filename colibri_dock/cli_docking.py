@@ -226,7 +226,7 @@ def run(
         from colibri_dock.perception import make_perception
 
         percept = make_perception(perception, cam_model, geometry.trocar, cfg.perception,
-                                  models_dir=str(models_dir) if models_dir else None)
+                                  models_dir=str(models_dir) if models_dir else None, T_tool_cam=T_tool_cam)
         if sim_camera:
             from colibri_dock.sim.scene import SimScene
             from colibri_dock.sim.world import sample_trial

@@ -57,6 +57,13 @@ class NoisyPerceptionConfig(StrictModel):
     dropout_prob: float = Field(0.03, ge=0, le=1)     # single-frame misses
     occlusion_rate_hz: float = Field(0.05, ge=0)      # starts of longer occlusions
     occlusion_duration_s: tuple[float, float] = (0.2, 1.0)
+    # the instrument tip (perception/tip.py on renders, benchmarks/results/dock_tip.md: found in ~90 % of
+    # start frames and ~20 % near the hub; ~1.2 px median error at 1280x720; a few 6-14 px wrong fits)
+    tip_detect_prob: float = Field(0.6, ge=0, le=1)   # the instrument tip is seen in this share of frames
+    tip_sigma_px: float = Field(1.0, ge=0)            # its pixel noise per frame and axis
+    tip_bias_sigma_px: float = Field(1.0, ge=0)       # ... a per-trial bias per axis (not averaged away)
+    tip_outlier_prob: float = Field(0.05, ge=0, le=1)
+    tip_outlier_sigma_px: float = Field(10.0, ge=0)
 
 
 class LearnedPerceptionConfig(StrictModel):
@@ -74,6 +81,10 @@ class LearnedPerceptionConfig(StrictModel):
     tracking_full_every: int = Field(30, ge=1)       # a whole-frame pass at least every N frames
     flip_check: bool = False                         # pose net: second pass on the flipped crop (confidence)
     coarse_to_fine: bool | None = None               # whole-frame pass; None: as exported
+    measure_tip: bool = True                         # find the instrument tip in the image (hand-eye check)
+    tip_every: int = Field(2, ge=1)                  # ... on every N-th frame (~30 ms per call at 1280x720)
+    tip_frames: int = Field(40, ge=0)                # ... until it was found this often (the planner's
+    #                                                  planner.tip.refine_frames); 0: on every N-th frame always
 
 
 class PerceptionConfig(StrictModel):
@@ -111,6 +122,23 @@ class StageTimeouts(StrictModel):
     insert_s: float = Field(10.0, gt=0)
 
 
+class TipCorrectionConfig(StrictModel):
+    """The hand-eye correction from the instrument tip seen in the image.
+
+    The camera rides on the tool, so the tip's pixel is constant; where it is seen differs
+    from where the calibrated ``T_tool_cam`` puts it by the calibration's (or a bent tip's)
+    error. The planner rotates the calibrated camera frame so that the tip projects where it is
+    seen: then "tip on the camera->TEP ray" holds in the image itself."""
+
+    enabled: bool = True
+    min_frames: int = Field(5, ge=1)                  # tip sightings before the first correction
+    refine_frames: int = Field(40, ge=1)              # re-estimated at 2x, 4x, ... min_frames up to this
+    wait_s: float = Field(0.5, ge=0)                  # acquire waits this long for min_frames, then uses
+    #                                                   the calibration alone
+    max_spread_px: float = Field(3.0, gt=0)           # robust spread of the sightings above this: not used
+    max_correction_px: float = Field(40.0, gt=0)      # seen this far from the calibrated tip: abort
+
+
 class PlannerConfig(StrictModel):
     """The staged planner (paper, Trajectory Planning) with ViSP's adaptive gain."""
 
@@ -137,6 +165,7 @@ class PlannerConfig(StrictModel):
     resume_frames: int = Field(4, ge=1)               # good frames to resume after a loss
     abort_lost_s: float = Field(3.0, gt=0)            # lost this long -> abort
     timeouts: StageTimeouts = StageTimeouts()
+    tip: TipCorrectionConfig = TipCorrectionConfig()
     combine_alignment: bool = False                   # align axis and XY in one stage
     probe_mm: float = Field(4.0, ge=0)                # sideways probe for parallax (ray mode)
     gain_rot: float = Field(8.0, gt=0)                # 1/s on the axis angle

@@ -30,6 +30,7 @@ from colibri_dock.config import DockConfig
 from colibri_dock.depth import TepPointEstimator, hub_depth
 from colibri_dock.perception.base import Estimate
 from colibri_dock.plan_types import MOTION_STAGES, Command, PlanStep, Stage, adaptive_gain, rotate_towards
+from colibri_dock.tip_correction import TipCorrector
 
 __all__ = ["MOTION_STAGES", "Command", "PlanStep", "Stage", "StagedPlanner", "adaptive_gain"]
 
@@ -37,7 +38,9 @@ __all__ = ["MOTION_STAGES", "Command", "PlanStep", "Stage", "StagedPlanner", "ad
 class StagedPlanner:
     """``step(now, q, estimate) -> PlanStep`` once per control cycle.
 
-    ``T_tool_cam`` is the *calibrated* hand-eye transform (the simulation's truth may differ).
+    ``T_tool_cam`` is the *calibrated* hand-eye transform (the simulation's truth may differ);
+    with ``planner.tip`` enabled it is corrected from the instrument tip seen in the images
+    (:mod:`colibri_dock.tip_correction`) and ``self.T_tool_cam`` is the corrected one.
     ``speed_limits`` (joint velocity, acceleration caps; default: the kinematics' limits x 0.9)
     keep the commands inside what the safety layer accepts.
     """
@@ -54,7 +57,7 @@ class StagedPlanner:
         self.pc = config.planner
         self.kin = kinematics
         self.camera = camera
-        self.T_tool_cam = np.asarray(T_tool_cam, float)
+        self.T_tool_cam_calibrated = np.asarray(T_tool_cam, float)
         self.trocar = trocar
         self.dt = 1.0 / config.control.rate_hz
         self.v_limit = np.asarray(v_limit if v_limit is not None else kinematics.v_max * 0.9, float)
@@ -68,13 +71,21 @@ class StagedPlanner:
         self.reset()
 
     # ------------------------------------------------------------------ state
+    def _new_points(self) -> TepPointEstimator:
+        return TepPointEstimator(mode=self.cfg.depth.mode, window_s=self.cfg.depth.window_s,
+                                 ray_sigma_rad=self.cfg.depth.ray_sigma_px / self.camera.fx,
+                                 hub_rel_sigma=self.cfg.depth.hub_rel_sigma,
+                                 hub_bias_rel_sigma=self.cfg.depth.hub_bias_rel_sigma,
+                                 depth_window_s=self.cfg.depth.depth_window_s)
+
     def reset(self) -> None:
-        f = self.camera.fx
-        self.points = TepPointEstimator(mode=self.cfg.depth.mode, window_s=self.cfg.depth.window_s,
-                                        ray_sigma_rad=self.cfg.depth.ray_sigma_px / f,
-                                        hub_rel_sigma=self.cfg.depth.hub_rel_sigma,
-                                        hub_bias_rel_sigma=self.cfg.depth.hub_bias_rel_sigma,
-                                        depth_window_s=self.cfg.depth.depth_window_s)
+        self.points = self._new_points()
+        self.T_tool_cam = self.T_tool_cam_calibrated.copy()
+        tc = self.pc.tip
+        self.tip = (TipCorrector(self.camera, self.T_tool_cam_calibrated, tc.min_frames, tc.refine_frames,
+                                 tc.max_spread_px, tc.max_correction_px) if tc.enabled else None)
+        self._placed: deque[tuple[float, np.ndarray, Estimate]] = deque(maxlen=4096)  # re-placed on a correction
+        self.hand_eye_revision = 0   # +1 per tip correction of T_tool_cam (logged by the callers)
         self.stage = Stage.ACQUIRE
         self.paused = False
         self.reason = ""
@@ -146,29 +157,19 @@ class StagedPlanner:
         if est is None:
             return
         self._last_perception_t = est.timestamp
+        if self.tip is not None and est.tip_px is not None:
+            self.tip.add(est.tip_px)
+            if self.tip.update() is not None:
+                self.T_tool_cam = self.tip.T_tool_cam
+                self.hand_eye_revision += 1
+                self._replace_rays()
         good = (est.found and est.tep_px is not None and est.axis_cam is not None
                 and est.confidence >= self.pc.min_confidence
                 and now - est.timestamp <= self.cfg.perception.stale_after_s)
         if good:
             q_f = self.q_at(est.timestamp)
-            T = self.T_base_cam(q_f)
-            R, c = T[:3, :3], T[:3, 3]
-            ray = R @ self.camera.unproject(np.asarray(est.tep_px, float)[None])[0]
-            axis = R @ (np.asarray(est.axis_cam, float) / np.linalg.norm(est.axis_cam))
-            mean_axis = self.axis_base
-            if mean_axis is not None and len(self._axes) >= 3 and angle_between_axes(axis, mean_axis) > np.deg2rad(12):
-                axis = None  # an axis outlier: keep the TEP, drop the axis
-            dist = None
-            if est.hub_major_px is not None and self.cfg.depth.mode != "ray":
-                axis_cam_for_hub = R.T @ (mean_axis if mean_axis is not None else axis if axis is not None else ray)
-                dist = hub_depth(self.camera, est.tep_px, axis_cam_for_hub, est.hub_major_px,
-                                 self.trocar.hub_diameter_mm, iterations=1)
-            ok = self.points.add(est.timestamp, c, ray, dist)
-            if ok and dist is not None:
-                self.hub_depths += 1
-            if ok and axis is not None:
-                self._axes.append((est.timestamp, axis))
-                self._axis_cache = None
+            ok = self._place(est.timestamp, q_f, est)
+            self._placed.append((est.timestamp, q_f, est))
             good = ok and self.axis_base is not None
             if not ok:
                 self.rejected_frames += 1
@@ -177,6 +178,45 @@ class StagedPlanner:
             self._last_good_t = est.timestamp
         else:
             self._good_streak = 0
+
+    def _place(self, t: float, q_f: np.ndarray, est: Estimate) -> bool:
+        """Put a good estimate's TEP ray (and hub depth) and axis into the base frame with the joints
+        ``q_f`` at its capture time; False when the depth estimator rejects it."""
+        T = self.T_base_cam(q_f)
+        R, c = T[:3, :3], T[:3, 3]
+        ray = R @ self.camera.unproject(np.asarray(est.tep_px, float)[None])[0]
+        axis = R @ (np.asarray(est.axis_cam, float) / np.linalg.norm(est.axis_cam))
+        mean_axis = self.axis_base
+        if mean_axis is not None and len(self._axes) >= 3 and angle_between_axes(axis, mean_axis) > np.deg2rad(12):
+            axis = None  # an axis outlier: keep the TEP, drop the axis
+        dist = None
+        if est.hub_major_px is not None and self.cfg.depth.mode != "ray":
+            axis_cam_for_hub = R.T @ (mean_axis if mean_axis is not None else axis if axis is not None else ray)
+            dist = hub_depth(self.camera, est.tep_px, axis_cam_for_hub, est.hub_major_px,
+                             self.trocar.hub_diameter_mm, iterations=1)
+        ok = self.points.add(t, c, ray, dist)
+        if ok and dist is not None:
+            self.hub_depths += 1
+        if ok and axis is not None:
+            self._axes.append((t, axis))
+            self._axis_cache = None
+        return ok
+
+    def hand_eye_event(self) -> dict:
+        """What a log records when the tip correction changed ``T_tool_cam``."""
+        return {"T_tool_cam": self.T_tool_cam.tolist(), "tip": self.tip.status.to_json() if self.tip else None}
+
+    def _replace_rays(self) -> None:
+        """The hand-eye changed: place the kept estimates again (same order, same joints)."""
+        keep = max(self.cfg.depth.window_s, self.cfg.depth.depth_window_s)
+        newest = self._placed[-1][0] if self._placed else 0.0
+        self.points = self._new_points()
+        self._axes.clear()
+        self._axis_cache = None
+        self.hub_depths = 0
+        for t, q_f, est in list(self._placed):
+            if t >= newest - keep:
+                self._place(t, q_f, est)
 
     # ------------------------------------------------------------------ motion
     def _servo(self, q: np.ndarray, v_lin: np.ndarray, d_target: np.ndarray | None, w_cap: float) -> np.ndarray:
@@ -345,8 +385,20 @@ class StagedPlanner:
             tel["tep_base"] = [float(x) for x in tep_est.point]
             tel["depth_std_mm"] = float(tep_est.along_std_mm)
 
+        if self.tip is not None:
+            if self.tip.status.state == "too_far":
+                corr = np.hypot(*self.tip.status.correction_px)
+                self.abort(f"instrument tip seen {corr:.1f} px from where the hand-eye calibration puts it "
+                           f"(limit {pc.tip.max_correction_px:.0f} px): check the calibration and the instrument")
+                return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+            tel["tip"] = self.tip.status.state
+
         if self.stage == Stage.ACQUIRE:
-            if self._good_streak >= pc.acquire_frames and axis is not None and tep_est is not None:
+            tip_wait = self.tip is not None and self.tip.status.state == "waiting"
+            if tip_wait and now - self.t_start > pc.tip.wait_s:
+                self.tip.give_up()
+                tip_wait = False
+            if self._good_streak >= pc.acquire_frames and axis is not None and tep_est is not None and not tip_wait:
                 self._hold_tip = p.copy()
                 self._enter(Stage.ALIGN_AXIS, now)
             else:

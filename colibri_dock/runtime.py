@@ -170,7 +170,7 @@ class RigRuntime:
         log = self.logger
         t0 = self.clock.now()
         next_t = t0
-        last_stage, last_enabled = self.planner.stage, None
+        last_stage, last_enabled, last_hand_eye = self.planner.stage, None, 0
         try:
             self.operator.start()
             while True:
@@ -194,7 +194,11 @@ class RigRuntime:
                     log.write(self._record(t, frame, est, step, q, st))
                     if self.planner.stage != last_stage:
                         log.event(t, "stage", f"{last_stage.value} -> {self.planner.stage.value}")
+                    if self.planner.hand_eye_revision != last_hand_eye:
+                        log.event(t, "hand_eye", "T_tool_cam corrected from the seen instrument tip",
+                                  **self.planner.hand_eye_event())
                 last_stage = self.planner.stage
+                last_hand_eye = self.planner.hand_eye_revision
                 self.cycles += 1
                 if self.status is not None:
                     self.status(self._status_line(t, est, step, enabled))

@@ -14,6 +14,7 @@ from colibri_core.rotations import (
     robust_axis_mean,
     rot6d_from_matrix,
     rotation_angle,
+    rotation_between,
     rotation_from_axis,
 )
 
@@ -74,6 +75,19 @@ def test_rotation_from_axis_is_canonical():
         R_roll = rotation_from_axis(axis, roll=0.7)
         np.testing.assert_allclose(R_roll[:, 2], R[:, 2], atol=1e-12)
         assert rotation_angle(R, R_roll) == pytest.approx(0.7)
+
+
+def test_rotation_between_is_minimal_and_maps_a_onto_b():
+    rng = np.random.default_rng(5)
+    pairs = [(rng.normal(size=3), rng.normal(size=3)) for _ in range(50)]
+    pairs += [(np.array([0, 0, 2.0]), np.array([0, 0, 1.0])), (np.array([1.0, 0, 0]), np.array([-3.0, 0, 0])),
+              (np.array([0, 0, 1.0]), np.array([1e-9, 0, 1.0]))]
+    for a, b in pairs:
+        R = rotation_between(a, b)
+        assert np.linalg.det(R) == pytest.approx(1.0)
+        np.testing.assert_allclose(R @ (a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-9)
+        # minimal: its angle is the angle between the vectors
+        assert rotation_angle(np.eye(3), R) == pytest.approx(float(angle_between_axes(a, b)), abs=1e-9)
 
 
 def test_markley_matches_scipy_mean():

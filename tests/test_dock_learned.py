@@ -80,6 +80,49 @@ def test_learned_perception_onnx_returns_well_formed_estimates(models_dir):
         json.dumps(e.to_json())
 
 
+def test_learned_perception_reports_the_tip_in_the_calibrated_cameras_pixels(models_dir):
+    """The tip detector runs on the frame as given (here 96x54) on every tip_every-th frame, with or
+    without a TEP; its pixel comes back in the 1280x720 camera's pixels (pixel-centre scaling)."""
+    from colibri_core.transforms import load_transform_yaml
+    from colibri_dock.perception.tip import TipDetector, TipObservation
+
+    camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
+    cfg = DockConfig().perception
+    cfg.learned.backend, cfg.learned.measure_hub, cfg.learned.tip_every = "onnx", False, 2
+    T_tool_cam = load_transform_yaml(default_config_path("hand_eye.yaml"))
+    seen_sizes = []
+
+    class FixedTip:
+        def detect(self, rgb):
+            seen_sizes.append(rgb.shape[:2])
+            return TipObservation(tip_px=np.array([47.5, 30.0]), score=2.0, shaft_dir_px=np.array([0.0, 1.0]))
+
+    for min_conf in (0.0, 1.0):  # found / not found (an untrained peak is never fully confident)
+        cfg.learned.min_confidence = min_conf
+        p = make_perception("learned", camera, load_trocar_config().trocar, cfg, models_dir=str(models_dir),
+                            T_tool_cam=T_tool_cam)
+        assert isinstance(p.tip_detector, TipDetector)  # built from the calibrated hand-eye
+        p.tip_detector = FixedTip()
+        ests = [p.process(frame=f, now=f.timestamp) for f in _frames(4)]
+        assert all(e.found == (min_conf == 0.0) for e in ests)
+        tips = [e.tip_px for e in ests]
+        assert tips[1] is None and tips[3] is None  # every 2nd frame
+        np.testing.assert_allclose(tips[0], [(47.5 + 0.5) * 1280 / 96 - 0.5, (30.0 + 0.5) * 720 / 54 - 0.5])
+        assert ests[0].to_json()["tip_px"] == pytest.approx(list(tips[0]))
+    assert seen_sizes == [(54, 96)] * 4
+    # it stops looking once it found the tip tip_frames times (the planner's correction is frozen then)
+    cfg.learned.tip_every, cfg.learned.tip_frames = 1, 3
+    p = make_perception("learned", camera, load_trocar_config().trocar, cfg, models_dir=str(models_dir),
+                        T_tool_cam=T_tool_cam)
+    p.tip_detector = FixedTip()
+    assert [p.process(frame=f, now=f.timestamp).tip_px is not None for f in _frames(5)] == [True] * 3 + [False] * 2
+    p.reset()
+    assert p.process(frame=_frames(1)[0], now=0.0).tip_px is not None
+    cfg.learned.measure_tip = False
+    assert make_perception("learned", camera, load_trocar_config().trocar, cfg, models_dir=str(models_dir),
+                           T_tool_cam=T_tool_cam).tip_detector is None
+
+
 def test_onnx_backend_does_not_import_torch(models_dir):
     code = f"""
 import sys

@@ -36,6 +36,10 @@ def test_run_docks_against_sim_robot_and_logs_every_cycle(sim_robot_url, tmp_pat
         assert key in cycles[10], key
     assert recs[-1]["type"] == "end" and recs[-1]["outcome"] == "docked"
     assert any(x["type"] == "event" and x["kind"] == "stop" for x in recs)
+    # the tip seen in the frames corrects the hand-eye; each correction is logged with the new transform
+    he = [x for x in recs if x["type"] == "event" and x["kind"] == "hand_eye"]
+    assert he and he[-1]["tip"]["state"] == "corrected" and np.asarray(he[-1]["T_tool_cam"]).shape == (4, 4)
+    assert any(c["estimate"] and c["estimate"]["tip_px"] for c in cycles)
     assert {c["stage"] for c in cycles} >= {"acquire", "align_axis", "approach", "insert"}
     # the log replays
     r = CliRunner().invoke(app, ["replay", str(log)])

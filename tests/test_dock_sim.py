@@ -106,6 +106,8 @@ def test_sim_cli_json_and_logs_then_replay(tmp_path):
     lines = [json.loads(x) for x in log.read_text().splitlines()]
     assert lines[0]["type"] == "header" and lines[-1]["type"] == "end"
     assert {"stage", "q", "command", "estimate", "robot"} <= set(lines[1])
+    assert [x["tip"]["sightings"] for x in lines if x.get("kind") == "hand_eye"][:2] == [5, 10]  # logged corrections
+    assert data["trials"][0]["tip"]["state"] == "corrected" and data["summary"]["tip_states"] == {"corrected": 2}
     r = runner.invoke(app, ["replay", str(log), "--plots", str(tmp_path / "replay")])
     assert r.exit_code == 0, r.output
     assert (tmp_path / "replay" / "trajectory.png").is_file()

@@ -60,7 +60,8 @@ class Loop:
         T_cam = KIN.forward(self.q) @ T_TOOL_CAM
         est = None
         if not self.hidden:
-            est = self.oracle.process(truth=FrameTruth(self.t, invert_T(T_cam) @ self.T_bt))
+            est = self.oracle.process(truth=FrameTruth(self.t, invert_T(T_cam) @ self.T_bt,
+                                                       T_cam_tool=invert_T(T_TOOL_CAM)))
         st = self.planner.step(self.t, self.q, est)
         cmd = st.command
         if not self.frozen:

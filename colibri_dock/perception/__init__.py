@@ -9,9 +9,11 @@ from colibri_dock.perception.base import Estimate, FrameTruth, Perception
 __all__ = ["Estimate", "FrameTruth", "Perception", "make_perception"]
 
 
-def make_perception(kind: str, camera, trocar, config, models_dir=None, seed: int = 0) -> Perception:
+def make_perception(kind: str, camera, trocar, config, models_dir=None, seed: int = 0,
+                    T_tool_cam=None) -> Perception:
     """Build a perception of ``kind`` ``oracle`` | ``noisy`` | ``learned`` (``render`` in the
-    simulation is ``learned`` fed by a render camera)."""
+    simulation is ``learned`` fed by a render camera). ``T_tool_cam`` (the calibrated hand-eye)
+    lets the learned perception look for the instrument tip where the calibration predicts it."""
     if kind == "oracle":
         from colibri_dock.perception.oracle import OraclePerception
 
@@ -23,5 +25,6 @@ def make_perception(kind: str, camera, trocar, config, models_dir=None, seed: in
     if kind in ("learned", "render"):
         from colibri_dock.perception.learned import LearnedPerception
 
-        return LearnedPerception.from_config(camera, trocar, config.learned, models_dir=models_dir)
+        return LearnedPerception.from_config(camera, trocar, config.learned, models_dir=models_dir,
+                                             T_tool_cam=T_tool_cam)
     raise ValueError(f"unknown perception {kind!r} (oracle, noisy, learned)")

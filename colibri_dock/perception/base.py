@@ -5,6 +5,8 @@ convention), the trocar axis in the camera frame (``axis_cam``, unit, pointing o
 eye), a confidence in [0, 1], the frame's capture ``timestamp`` (s, not the time the result
 became available) and ``found``. ``hub_major_px`` is the apparent hub diameter (major axis of
 the projected hub ellipse) when the perception measures it; the monocular depth uses it.
+``tip_px`` is the instrument tip's pixel when the perception sees it (the camera rides on the
+tool, so it is constant up to the hand-eye error: the planner corrects the calibration with it).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ class Estimate:
     confidence: float = 0.0
     hub_major_px: float | None = None
     frame_index: int = -1
+    tip_px: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
 
     @staticmethod
@@ -37,17 +40,20 @@ class Estimate:
             "axis_cam": None if self.axis_cam is None else [float(x) for x in self.axis_cam],
             "confidence": float(self.confidence),
             "hub_major_px": None if self.hub_major_px is None else float(self.hub_major_px),
+            "tip_px": None if self.tip_px is None else [float(x) for x in self.tip_px],
         }
 
 
 @dataclass
 class FrameTruth:
-    """What the simulator knows about a frame: the trocar pose in the camera frame at capture."""
+    """What the simulator knows about a frame: the trocar pose in the camera frame at capture
+    (and the true tool pose in it, whose origin is the instrument tip, when it is known)."""
 
     timestamp: float
     T_cam_trocar: np.ndarray
     frame_index: int = -1
     occluded: bool = False
+    T_cam_tool: np.ndarray | None = None
 
 
 class Perception(ABC):

@@ -3,7 +3,9 @@
 detector (``colibri_train.runtime_tep.TepDetector``) -> crop around the TEP -> axis regressor
 (``colibri_train.pose_runtime.AxisRegressor``) -> temporal filters
 (``colibri_train.temporal.TepTemporalFilter``, ``colibri_train.averaging.make_axis_filter``) ->
-optionally the hub's apparent size measured in the image (:func:`colibri_dock.depth.hub_major_from_image`).
+optionally the hub's apparent size measured in the image (:func:`colibri_dock.depth.hub_major_from_image`)
+and the instrument tip's pixel (:class:`colibri_dock.perception.tip.TipDetector`, for the planner's
+hand-eye correction; on frames with or without a TEP).
 Backends (onnxruntime or torch) are imported when the models are loaded, never at import time.
 
 Note: the filters average in the *camera* frame, as the paper does; while the camera moves
@@ -29,7 +31,8 @@ class LearnedPerception(Perception):
     def __init__(self, camera: CameraModel, trocar: TrocarGeometry, detector, regressor, filter_frames: int = 7,
                  axis_average: str = "robust", min_confidence: float = 0.3, measure_hub: bool = True,
                  tracking: bool = False, tracking_roi_px: int = 256, tracking_full_every: int = 30,
-                 hub_scale: float = 1.0, hub_every: int = 1) -> None:
+                 hub_scale: float = 1.0, hub_every: int = 1, tip_detector=None, tip_every: int = 1,
+                 tip_frames: int = 0) -> None:
         from colibri_train.averaging import make_axis_filter
         from colibri_train.temporal import TepTemporalFilter
 
@@ -52,9 +55,15 @@ class LearnedPerception(Perception):
         self._track_px: np.ndarray | None = None   # last filtered TEP (detector-image pixels)
         self._since_full = 0
         self.passes = {"full": 0, "roi": 0}
+        self.tip_detector = tip_detector
+        self.tip_every = max(1, int(tip_every))
+        self.tip_frames = int(tip_frames)   # stop looking after this many sightings (0: never)
+        self._tip_count = 0
+        self.tip_sightings = 0
 
     @classmethod
-    def from_config(cls, camera: CameraModel, trocar: TrocarGeometry, config, models_dir: str | None = None):
+    def from_config(cls, camera: CameraModel, trocar: TrocarGeometry, config, models_dir: str | None = None,
+                    T_tool_cam: np.ndarray | None = None):
         from colibri_train.pose_runtime import AxisRegressor
         from colibri_train.runtime_tep import TepDetector
 
@@ -76,9 +85,15 @@ class LearnedPerception(Perception):
         detector = TepDetector.from_export(d, backend=backend, coarse_to_fine=config.coarse_to_fine,
                                            return_heatmap=False)
         regressor = AxisRegressor.from_export(d, backend=backend, flip_check=config.flip_check)
+        tip = None
+        if config.measure_tip and T_tool_cam is not None:
+            from colibri_dock.perception.tip import TipDetector
+
+            tip = TipDetector(camera, T_tool_cam)
         return cls(camera, trocar, detector, regressor, config.filter_frames, config.axis_average,
                    config.min_confidence, config.measure_hub, config.tracking, config.tracking_roi_px,
-                   config.tracking_full_every, config.hub_scale, config.hub_every)
+                   config.tracking_full_every, config.hub_scale, config.hub_every, tip, config.tip_every,
+                   config.tip_frames)
 
     def reset(self) -> None:
         self._tep_filter.reset()
@@ -86,6 +101,25 @@ class LearnedPerception(Perception):
         self._track_px = None
         self._since_full = 0
         self._hub_count = 0
+        self._tip_count = 0
+        self.tip_sightings = 0
+
+    def _tip_px(self, rgb: np.ndarray) -> np.ndarray | None:
+        """The instrument tip on every ``tip_every``-th frame until it was found ``tip_frames`` times,
+        in the calibrated camera's pixels."""
+        if self.tip_detector is None or (self.tip_frames and self.tip_sightings >= self.tip_frames):
+            return None
+        self._tip_count += 1
+        if (self._tip_count - 1) % self.tip_every:
+            return None
+        t0 = time.perf_counter()
+        obs = self.tip_detector.detect(rgb)
+        self.timings["tip_s"] = time.perf_counter() - t0
+        if obs is None:
+            return None
+        self.tip_sightings += 1
+        s = np.array([self.camera.width / rgb.shape[1], self.camera.height / rgb.shape[0]])
+        return (np.asarray(obs.tip_px, float) + 0.5) * s - 0.5
 
     def _detect(self, rgb: np.ndarray):
         """Tracking: the ROI around the last filtered TEP; the whole frame (as exported: naive or
@@ -104,7 +138,7 @@ class LearnedPerception(Perception):
     def process(self, frame=None, truth=None, now: float | None = None) -> Estimate | None:
         if frame is None:
             raise ValueError("learned perception needs a camera frame")
-        rgb = frame.rgb
+        rgb = raw = frame.rgb
         want = getattr(self.detector, "expected_size", None)
         if want is not None and (rgb.shape[1], rgb.shape[0]) != tuple(want):
             # e.g. small simulated renders for a detector exported at the camera size: resample
@@ -121,7 +155,9 @@ class LearnedPerception(Perception):
             self._track_px = None
             self._tep_filter.update(None)
             self._axis_filter.update(None)
-            return Estimate.missing(frame.timestamp, frame.index, reason="not_found", confidence=det.confidence)
+            miss = Estimate.missing(frame.timestamp, frame.index, reason="not_found", confidence=det.confidence)
+            miss.tip_px = self._tip_px(raw)  # at the frame's own resolution (a 2 px wide fine tip)
+            return miss
         ax = self.regressor(rgb, np.asarray(det.tep_px, float), cam)
         t2 = time.perf_counter()
         self.timings["regressor_s"] = t2 - t1
@@ -140,9 +176,10 @@ class LearnedPerception(Perception):
         # report pixels in the calibrated camera's resolution
         s = np.array([self.camera.width / rgb.shape[1], self.camera.height / rgb.shape[0]])
         tep_full = (tep + 0.5) * s - 0.5
+        tip = self._tip_px(raw)
         return Estimate(found=True, timestamp=frame.timestamp, tep_px=tep_full, axis_cam=axis / np.linalg.norm(axis),
                         confidence=float(min(det.confidence, ax.confidence)), hub_major_px=hub,
-                        frame_index=frame.index, extra={"timings": dict(self.timings)})
+                        frame_index=frame.index, tip_px=tip, extra={"timings": dict(self.timings)})
 
 
 def _hub_major(rgb, cam, tep, axis, trocar):

@@ -7,7 +7,9 @@ longer occlusions (Poisson starts, uniform durations) and a latency with jitter:
 the frame captured at ``t`` becomes available at ``t + latency``. Set the parameters from measured detector errors
 (``colibri-train eval``): ``tep_sigma_px`` from the robust std of the pixel error,
 ``outlier_prob`` from the failure rate (> 20 px), ``axis_sigma_rad`` from the median angle error
-(median of a 2D Rayleigh ~ 1.18 sigma).
+(median of a 2D Rayleigh ~ 1.18 sigma). The instrument tip pixel is seen with probability
+``tip_detect_prob`` per frame, with Gaussian noise, occasional outliers and a per-trial bias
+(``tip_bias_sigma_px`` per image axis: what the tip detector's error leaves after averaging).
 """
 
 from __future__ import annotations
@@ -55,6 +57,18 @@ class NoisyPerception(Perception):
         # a stream of its own so the other noise sequences do not depend on it
         bias_sigma = float(getattr(self.config, "hub_bias_rel_sigma", 0.0))
         self.hub_bias_rel = float(np.random.default_rng([self.seed, 7]).normal(0.0, bias_sigma)) if bias_sigma else 0.0
+        tip_bias = float(getattr(self.config, "tip_bias_sigma_px", 0.0))
+        self.tip_bias_px = np.random.default_rng([self.seed, 8]).normal(0.0, tip_bias, 2) if tip_bias else np.zeros(2)
+        self._tip_rng = np.random.default_rng([self.seed, 9])  # own stream: the other sequences stay as they were
+
+    def _corrupt_tip(self, tip_px: np.ndarray | None) -> np.ndarray | None:
+        c, rng = self.config, self._tip_rng
+        if tip_px is None or rng.random() >= c.tip_detect_prob:
+            return None
+        tip = tip_px + self.tip_bias_px + rng.normal(0.0, c.tip_sigma_px, 2)
+        if rng.random() < c.tip_outlier_prob:
+            tip = tip + rng.normal(0.0, c.tip_outlier_sigma_px, 2)
+        return tip
 
     def _corrupt(self, est: Estimate) -> Estimate:
         c, rng = self.config, self.rng
@@ -79,7 +93,8 @@ class NoisyPerception(Perception):
             return Estimate.missing(est.timestamp, est.frame_index, reason="out_of_image")
         conf = float(np.clip(rng.normal(0.9, 0.05), 0.0, 1.0)) if not outlier else float(rng.uniform(0.3, 0.9))
         return Estimate(found=True, timestamp=est.timestamp, tep_px=tep, axis_cam=axis, confidence=conf,
-                        hub_major_px=hub, frame_index=est.frame_index, extra={"outlier": bool(outlier)})
+                        hub_major_px=hub, frame_index=est.frame_index, extra={"outlier": bool(outlier)},
+                        tip_px=self._corrupt_tip(est.tip_px))
 
     def process(self, frame=None, truth: FrameTruth | None = None, now: float | None = None) -> Estimate | None:
         c, rng = self.config, self.rng

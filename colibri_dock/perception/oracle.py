@@ -1,4 +1,4 @@
-"""Oracle perception: the simulator's true TEP, axis and hub ellipse."""
+"""Oracle perception: the simulator's true TEP, axis, hub ellipse and instrument tip pixel."""
 
 from __future__ import annotations
 
@@ -34,7 +34,19 @@ class OraclePerception(Perception):
         axis = T[:3, 2] / np.linalg.norm(T[:3, 2])
         major = hub_major_px(self.camera, tep_cam, axis, self.trocar.hub_diameter_mm)
         return Estimate(found=True, timestamp=truth.timestamp, tep_px=tep_px, axis_cam=axis,
-                        confidence=1.0, hub_major_px=major, frame_index=truth.frame_index)
+                        confidence=1.0, hub_major_px=major, frame_index=truth.frame_index,
+                        tip_px=self.tip_px(truth))
+
+    def tip_px(self, truth: FrameTruth) -> np.ndarray | None:
+        """The true tip pixel (the tool origin seen with the true hand-eye), None when unknown
+        or outside the image."""
+        if truth.T_cam_tool is None:
+            return None
+        tip_cam = np.asarray(truth.T_cam_tool, float)[:3, 3]
+        if tip_cam[2] <= 1.0:
+            return None
+        px = self.camera.project(tip_cam[None])[0]
+        return px if self.camera.in_image(px[None], self.margin_px)[0] else None
 
     def process(self, frame=None, truth: FrameTruth | None = None, now: float | None = None) -> Estimate | None:
         if truth is None:

@@ -45,8 +45,13 @@ def summarize(results: list) -> dict:
         "ratio_to_optimal": _stats([r.ratio for r in ok]),
         "ratio_to_capped_optimal": _stats([getattr(r, "ratio_capped", None) for r in ok]),
         "lateral_error_mm": _stats([r.lateral_mm for r in results if r.lateral_mm is not None]),
+        "inside_lateral_max_mm": _stats([getattr(r, "inside_lateral_max_mm", None) for r in ok]),
         "axis_error_deg": _stats([math.degrees(r.axis_err_rad) for r in results if r.axis_err_rad is not None]),
         "tep_error_mm": _stats([r.tep_err_mm for r in results if r.tep_err_mm is not None]),
+        "tip_states": dict(Counter(r.tip.get("state", "off") for r in results if getattr(r, "tip", None))),
+        "tip_residual_px": _stats([r.tip.get("residual_px") for r in results if getattr(r, "tip", None)]),
+        "tip_calibration_error_px": _stats([r.tip.get("calibration_error_px") for r in results
+                                            if getattr(r, "tip", None)]),
         "stage_time_s": {k: _stats([r.stage_times.get(k) for r in ok])
                          for k in ("acquire", "align_axis", "align_xy", "approach", "insert")},
         "pauses": int(sum(r.pauses for r in results)),

@@ -25,7 +25,8 @@ class SimScene:
 
     def truth(self, q: np.ndarray, now: float) -> FrameTruth:
         self._index += 1
-        return FrameTruth(now, self.T_cam_trocar(q, now), frame_index=self._index - 1)
+        return FrameTruth(now, self.T_cam_trocar(q, now), frame_index=self._index - 1,
+                          T_cam_tool=invert_T(self.spec.T_tool_cam_true))
 
     def frame(self, q: np.ndarray, now: float):
         if self.render_camera is None:

@@ -25,6 +25,7 @@ from colibri_dock.planner import Command, Stage, StagedPlanner
 from colibri_dock.robot.base import RobotError
 from colibri_dock.sim.faults import DockFaults
 from colibri_dock.sim.world import TrialSpec
+from colibri_dock.tip_correction import calibrated_tip_px
 
 
 @dataclass
@@ -48,6 +49,8 @@ class TrialResult:
     depth_err_mm: float | None = None  # final TEP estimate vs truth (along-ray error incl.)
     tep_err_mm: float | None = None
     rejected_frames: int = 0
+    tip: dict = field(default_factory=dict)  # hand-eye correction from the seen tip: state, pixel errors
+    inside_lateral_max_mm: float | None = None  # largest tip offset from the trocar axis below the entry plane
     safety_events: dict = field(default_factory=dict)
     spec: dict = field(default_factory=dict)
 
@@ -64,6 +67,16 @@ class TrialResult:
         d["ratio"] = self.ratio
         d["ratio_capped"] = self.ratio_capped
         return d
+
+
+def _tip_record(camera, planner: StagedPlanner, spec: TrialSpec) -> dict:
+    """The planner's tip correction and how far its tip pixel (and the calibration's) is from the
+    true one."""
+    true_px = calibrated_tip_px(camera, spec.T_tool_cam_true)
+    rec = planner.tip.status.to_json() if planner.tip is not None else {"state": "off"}
+    rec["calibration_error_px"] = float(np.linalg.norm(calibrated_tip_px(camera, spec.T_tool_cam_calib) - true_px))
+    rec["residual_px"] = float(np.linalg.norm(calibrated_tip_px(camera, planner.T_tool_cam) - true_px))
+    return rec
 
 
 class _RobotSession:
@@ -137,8 +150,9 @@ class TrialRunner:
 
         if self.perception_kind in ("render", "learned"):
             if self._learned is None:
+                # every trial's calibrated hand-eye is the same nominal one (the truth differs)
                 self._learned = make_perception("learned", self.camera, self.geometry.trocar, self.cfg.perception,
-                                                models_dir=self.models_dir)
+                                                models_dir=self.models_dir, T_tool_cam=spec.T_tool_cam_calib)
             self._learned.reset()
             return self._learned
         return make_perception(self.perception_kind, self.camera, self.geometry.trocar, self.cfg.perception,
@@ -194,6 +208,7 @@ class TrialRunner:
             prev_tip_tr = None
             finished_at = None
             last_stage = planner.stage
+            last_hand_eye = 0
             frame_index = 0
             next_t = t0
             while True:
@@ -212,6 +227,9 @@ class TrialRunner:
                     result.t_dock_s = float(t - dt * (1 - w))
                     result.lateral_mm = float(np.linalg.norm(cross[:2]))
                     result.axis_err_rad = float(angle_between_axes(T_base_tool[:3, 2], -T_bt[:3, 2]))
+                if result.t_dock_s is not None and tip_tr[2] <= 0.0:
+                    off = float(np.linalg.norm(tip_tr[:2]))
+                    result.inside_lateral_max_mm = max(result.inside_lateral_max_mm or 0.0, off)
                 prev_tip_tr = tip_tr
                 robot_fault = bool(st.fault or st.estop or st.watchdog)
                 # -- the camera frame and perception
@@ -219,7 +237,8 @@ class TrialRunner:
                 if faults.perception_active(t):
                     T_base_cam = T_base_tool @ spec.T_tool_cam_true
                     T_cam_trocar = invert_T(T_base_cam) @ T_bt
-                    truth = FrameTruth(now, T_cam_trocar, frame_index=frame_index)
+                    truth = FrameTruth(now, T_cam_trocar, frame_index=frame_index,
+                                       T_cam_tool=invert_T(spec.T_tool_cam_true))
                     if self.perception_kind == "render":
                         frame = self._renderer().render_frame(T_cam_trocar, spec, t, T_cam_tool=invert_T(
                             spec.T_tool_cam_true), timestamp=now, index=frame_index)
@@ -254,7 +273,11 @@ class TrialRunner:
                     logger.write(_cycle_record(t, now, frame_index, est, planner, step, cmd, q, st, tip, T_bt, tip_tr))
                     if planner.stage != last_stage:
                         logger.event(t, "stage", f"{last_stage.value} -> {planner.stage.value}")
+                    if planner.hand_eye_revision != last_hand_eye:
+                        logger.event(t, "hand_eye", "T_tool_cam corrected from the seen instrument tip",
+                                     **planner.hand_eye_event())
                 last_stage = planner.stage
+                last_hand_eye = planner.hand_eye_revision
                 result.cycles += 1
                 if planner.stage in (Stage.DONE, Stage.ABORTED):
                     if finished_at is None:
@@ -281,6 +304,7 @@ class TrialRunner:
             result.pauses = planner.pauses
             result.stage_times = {k: float(v) for k, v in planner.stage_times.items()}
             result.rejected_frames = planner.rejected_frames
+            result.tip = _tip_record(self.camera, planner, spec)
             est_pt = planner.tep_base
             if est_pt is not None:
                 true_tep = spec.T_base_trocar(clock.now() - t0)[:3, 3]
