@@ -58,7 +58,8 @@ class NoisyPerceptionConfig(StrictModel):
     occlusion_rate_hz: float = Field(0.05, ge=0)      # starts of longer occlusions
     occlusion_duration_s: tuple[float, float] = (0.2, 1.0)
     # the instrument tip (perception/tip.py on renders, benchmarks/results/dock_tip.md: found in ~90 % of
-    # start frames and ~20 % near the hub; ~1.2 px median error at 1280x720; a few 6-14 px wrong fits)
+    # start frames and ~20 % near the hub, modelled as a flat 60 %; ~1.2 px median error at 1280x720;
+    # a few 6-14 px wrong fits). Like the TEP, only on frames where the trocar is found.
     tip_detect_prob: float = Field(0.6, ge=0, le=1)   # the instrument tip is seen in this share of frames
     tip_sigma_px: float = Field(1.0, ge=0)            # its pixel noise per frame and axis
     tip_bias_sigma_px: float = Field(1.0, ge=0)       # ... a per-trial bias per axis (not averaged away)
@@ -82,6 +83,8 @@ class LearnedPerceptionConfig(StrictModel):
     flip_check: bool = False                         # pose net: second pass on the flipped crop (confidence)
     coarse_to_fine: bool | None = None               # whole-frame pass; None: as exported
     measure_tip: bool = True                         # find the instrument tip in the image (hand-eye check)
+    tip_search_px: float = Field(60.0, gt=0)         # ... this far (1280x720 px) around the calibrated prediction
+    #                                                  (must exceed planner.tip.max_correction_px)
     tip_every: int = Field(2, ge=1)                  # ... on every N-th frame (~30 ms per call at 1280x720)
     tip_frames: int = Field(40, ge=0)                # ... until it was found this often (the planner's
     #                                                  planner.tip.refine_frames); 0: on every N-th frame always
@@ -137,6 +140,8 @@ class TipCorrectionConfig(StrictModel):
     #                                                   the calibration alone
     max_spread_px: float = Field(3.0, gt=0)           # robust spread of the sightings above this: not used
     max_correction_px: float = Field(40.0, gt=0)      # seen this far from the calibrated tip: abort
+    required: bool = False                            # no usable sightings within wait_s: abort (else go on
+    #                                                   with the calibration alone)
 
 
 class PlannerConfig(StrictModel):
@@ -228,6 +233,18 @@ class DockConfig(StrictModel):
     success: SuccessConfig = SuccessConfig()
     sim: SimConfig = SimConfig()
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
+
+    @model_validator(mode="after")
+    def _tip_settings_agree(self) -> DockConfig:
+        tip, learned = self.planner.tip, self.perception.learned
+        if learned.measure_tip and learned.tip_search_px <= tip.max_correction_px:
+            raise ValueError(f"perception.learned.tip_search_px ({learned.tip_search_px:g}) must exceed "
+                             f"planner.tip.max_correction_px ({tip.max_correction_px:g}), or a far tip is never "
+                             f"found and never flagged")
+        if learned.tip_frames and learned.tip_frames < tip.refine_frames:
+            raise ValueError(f"perception.learned.tip_frames ({learned.tip_frames}) must be 0 or >= "
+                             f"planner.tip.refine_frames ({tip.refine_frames})")
+        return self
 
 
 def default_dock_config_path() -> Path:

@@ -8,7 +8,8 @@ frame, so the tip's projection stays on the TEP's projection and small trocar mo
 followed) -> ``insert`` (a pure tool-Z move to the configured depth) -> ``done``.
 
 Each perception estimate is placed in the robot base frame with the joint position *at the
-frame's capture time* (latency compensation) and the calibrated hand-eye ``T_tool_cam``; the
+frame's capture time* (latency compensation) and the hand-eye ``T_tool_cam`` (the calibrated one,
+corrected while aligning from the instrument tip seen in the images: ``planner.tip``); the
 TEP's 3D position comes from :class:`~colibri_dock.depth.TepPointEstimator` (ray
 triangulation and/or the monocular hub depth). The planner is pure computation: ``step``
 returns a :class:`Command` for the caller to send through the safety layer; it never touches
@@ -31,6 +32,8 @@ from colibri_dock.depth import TepPointEstimator, hub_depth
 from colibri_dock.perception.base import Estimate
 from colibri_dock.plan_types import MOTION_STAGES, Command, PlanStep, Stage, adaptive_gain, rotate_towards
 from colibri_dock.tip_correction import TipCorrector
+
+TIP_STAGES = (Stage.ACQUIRE, Stage.ALIGN_AXIS, Stage.ALIGN_XY)  # the tip may correct the hand-eye only here
 
 __all__ = ["MOTION_STAGES", "Command", "PlanStep", "Stage", "StagedPlanner", "adaptive_gain"]
 
@@ -84,8 +87,10 @@ class StagedPlanner:
         tc = self.pc.tip
         self.tip = (TipCorrector(self.camera, self.T_tool_cam_calibrated, tc.min_frames, tc.refine_frames,
                                  tc.max_spread_px, tc.max_correction_px) if tc.enabled else None)
-        self._placed: deque[tuple[float, np.ndarray, Estimate]] = deque(maxlen=4096)  # re-placed on a correction
+        self._placed: deque[list] = deque(maxlen=4096)  # [t, q_f, estimate, accepted]: re-placed on a correction
         self.hand_eye_revision = 0   # +1 per tip correction of T_tool_cam (logged by the callers)
+        self._hand_eye_stage: str | None = None  # the stage of the last correction
+        self._acquire_t0: float | None = None    # first ACQUIRE cycle not on operator hold
         self.stage = Stage.ACQUIRE
         self.paused = False
         self.reason = ""
@@ -114,7 +119,7 @@ class StagedPlanner:
         self.pauses = 0
         self.stage_times: dict[str, float] = {}
         self.rejected_frames = 0
-        self.hub_depths = 0   # monocular depths taken in (none: the depth is triangulated only)
+        self.hub_depths = 0   # monocular depths in use (0: triangulated only; recounted on a tip correction)
         self.t_start: float | None = None
 
     # ------------------------------------------------------------------ geometry
@@ -157,11 +162,13 @@ class StagedPlanner:
         if est is None:
             return
         self._last_perception_t = est.timestamp
-        if self.tip is not None and est.tip_px is not None:
+        if self.tip is not None and est.tip_px is not None and self.stage in TIP_STAGES:
+            # the hand-eye may change only while aligning: from the approach on it is frozen
             self.tip.add(est.tip_px)
             if self.tip.update() is not None:
                 self.T_tool_cam = self.tip.T_tool_cam
                 self.hand_eye_revision += 1
+                self._hand_eye_stage = self.stage.value
                 self._replace_rays()
         good = (est.found and est.tep_px is not None and est.axis_cam is not None
                 and est.confidence >= self.pc.min_confidence
@@ -169,7 +176,7 @@ class StagedPlanner:
         if good:
             q_f = self.q_at(est.timestamp)
             ok = self._place(est.timestamp, q_f, est)
-            self._placed.append((est.timestamp, q_f, est))
+            self._placed.append([est.timestamp, q_f, est, ok])
             good = ok and self.axis_base is not None
             if not ok:
                 self.rejected_frames += 1
@@ -179,14 +186,15 @@ class StagedPlanner:
         else:
             self._good_streak = 0
 
-    def _place(self, t: float, q_f: np.ndarray, est: Estimate) -> bool:
+    def _place(self, t: float, q_f: np.ndarray, est: Estimate, gate_axis: np.ndarray | None = None) -> bool:
         """Put a good estimate's TEP ray (and hub depth) and axis into the base frame with the joints
-        ``q_f`` at its capture time; False when the depth estimator rejects it."""
+        ``q_f`` at its capture time; False when the depth estimator rejects it. ``gate_axis``: the
+        reference axis for the outlier gate and the hub fit (default: the current window mean)."""
         T = self.T_base_cam(q_f)
         R, c = T[:3, :3], T[:3, 3]
         ray = R @ self.camera.unproject(np.asarray(est.tep_px, float)[None])[0]
         axis = R @ (np.asarray(est.axis_cam, float) / np.linalg.norm(est.axis_cam))
-        mean_axis = self.axis_base
+        mean_axis = self.axis_base if gate_axis is None else gate_axis
         if mean_axis is not None and len(self._axes) >= 3 and angle_between_axes(axis, mean_axis) > np.deg2rad(12):
             axis = None  # an axis outlier: keep the TEP, drop the axis
         dist = None
@@ -202,21 +210,40 @@ class StagedPlanner:
             self._axis_cache = None
         return ok
 
+    @property
+    def wants_tip(self) -> bool:
+        """Tip sightings still change something (the corrector is on, not frozen, and the stage
+        still allows a correction): the loop tells the perception (``Perception.want_tip``)."""
+        return self.tip is not None and self.stage in TIP_STAGES and not self.tip.frozen
+
+    @property
+    def hand_eye_stage(self) -> str | None:
+        """The stage in which the tip last corrected ``T_tool_cam`` (None: never)."""
+        return self._hand_eye_stage
+
     def hand_eye_event(self) -> dict:
         """What a log records when the tip correction changed ``T_tool_cam``."""
-        return {"T_tool_cam": self.T_tool_cam.tolist(), "tip": self.tip.status.to_json() if self.tip else None}
+        return {"T_tool_cam": self.T_tool_cam.tolist(), "stage": self.hand_eye_stage,
+                "tip": self.tip.status.to_json() if self.tip else None}
 
     def _replace_rays(self) -> None:
-        """The hand-eye changed: place the kept estimates again (same order, same joints)."""
+        """The hand-eye changed: place the kept estimates again (same order, same joints). The
+        axis outlier gate uses the window mean from before the change (a correction turns the
+        axes by well under a degree; the gate is 12 deg), so the replay costs no robust mean per
+        estimate; ``rejected_frames`` follows the new verdicts."""
         keep = max(self.cfg.depth.window_s, self.cfg.depth.depth_window_s)
         newest = self._placed[-1][0] if self._placed else 0.0
+        gate = self.axis_base if len(self._axes) >= 3 else None
         self.points = self._new_points()
         self._axes.clear()
         self._axis_cache = None
         self.hub_depths = 0
-        for t, q_f, est in list(self._placed):
+        for entry in self._placed:
+            t, q_f, est, was_ok = entry
             if t >= newest - keep:
-                self._place(t, q_f, est)
+                ok = self._place(t, q_f, est, gate_axis=gate)
+                self.rejected_frames += int(was_ok) - int(ok)
+                entry[3] = ok
 
     # ------------------------------------------------------------------ motion
     def _servo(self, q: np.ndarray, v_lin: np.ndarray, d_target: np.ndarray | None, w_cap: float) -> np.ndarray:
@@ -385,7 +412,7 @@ class StagedPlanner:
             tel["tep_base"] = [float(x) for x in tep_est.point]
             tel["depth_std_mm"] = float(tep_est.along_std_mm)
 
-        if self.tip is not None:
+        if self.tip is not None and self.stage in TIP_STAGES:
             if self.tip.status.state == "too_far":
                 corr = np.hypot(*self.tip.status.correction_px)
                 self.abort(f"instrument tip seen {corr:.1f} px from where the hand-eye calibration puts it "
@@ -394,8 +421,15 @@ class StagedPlanner:
             tel["tip"] = self.tip.status.state
 
         if self.stage == Stage.ACQUIRE:
+            if self._acquire_t0 is None:
+                self._acquire_t0 = now
             tip_wait = self.tip is not None and self.tip.status.state == "waiting"
-            if tip_wait and now - self.t_start > pc.tip.wait_s:
+            if tip_wait and now - self._acquire_t0 > pc.tip.wait_s:
+                if pc.tip.required:
+                    self.abort(f"instrument tip not seen in {pc.tip.wait_s:.1f} s ({self.tip.status.sightings} "
+                               f"sightings, need {pc.tip.min_frames}): check the camera's view of the tip "
+                               f"or set planner.tip.required false")
+                    return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
                 self.tip.give_up()
                 tip_wait = False
             if self._good_streak >= pc.acquire_frames and axis is not None and tep_est is not None and not tip_wait:

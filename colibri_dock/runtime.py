@@ -184,6 +184,7 @@ class RigRuntime:
                     log.event(t, "enable" if enabled else "disable")
                 last_enabled = enabled
                 step = self.planner.step(now, q, est, hold=not enabled)
+                self.perception.want_tip(self.planner.wants_tip)
                 try:
                     self.executor.execute(step.command)
                 except Violation as exc:

@@ -41,15 +41,16 @@ def corrected_T_tool_cam(camera: CameraModel, T_tool_cam: np.ndarray, tip_px: np
 
 @dataclass
 class TipStatus:
-    state: str = "waiting"          # waiting | corrected | not_seen | unreliable | too_far
+    state: str = "waiting"          # waiting | corrected | not_seen | unreliable | too_far (final)
     sightings: int = 0
-    correction_px: tuple[float, float] | None = None
+    correction_px: tuple[float, float] | None = None   # of the estimate in use (or the refused one)
     spread_px: float | None = None
+    refused: int = 0                # refinements refused (too scattered) after a correction
 
     def to_json(self) -> dict:
         return {"state": self.state, "sightings": self.sightings,
                 "correction_px": None if self.correction_px is None else [float(x) for x in self.correction_px],
-                "spread_px": self.spread_px}
+                "spread_px": self.spread_px, "refused": self.refused}
 
 
 class TipCorrector:
@@ -99,18 +100,23 @@ class TipCorrector:
         med = np.median(tips, axis=0)
         spread = float(np.max(1.4826 * np.median(np.abs(tips - med), axis=0)))
         corr = med - self.predicted_px
-        self.status.spread_px = spread
-        self.status.correction_px = (float(corr[0]), float(corr[1]))
+        if float(np.linalg.norm(corr)) > self.max_correction_px:  # far off: scatter does not make it safe
+            self._set(corr, spread, "too_far")
+            return None
         if spread > self.max_spread_px:
-            if self.status.state != "corrected":
-                self.status.state = "unreliable"
+            if self.status.state == "corrected":  # keep the applied estimate; count the refused one
+                self.status.refused += 1
+            else:
+                self._set(corr, spread, "unreliable")
             return None
-        if float(np.linalg.norm(corr)) > self.max_correction_px:
-            self.status.state = "too_far"
-            return None
-        self.status.state = "corrected"
+        self._set(corr, spread, "corrected")
         self.T_tool_cam = corrected_T_tool_cam(self.camera, self.T_calibrated, med)
         return self.T_tool_cam
+
+    def _set(self, corr: np.ndarray, spread: float, state: str) -> None:
+        self.status.state = state
+        self.status.correction_px = (float(corr[0]), float(corr[1]))
+        self.status.spread_px = spread
 
     def give_up(self) -> None:
         """No (usable) sightings in time: keep the calibration."""

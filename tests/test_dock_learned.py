@@ -118,6 +118,10 @@ def test_learned_perception_reports_the_tip_in_the_calibrated_cameras_pixels(mod
     assert [p.process(frame=f, now=f.timestamp).tip_px is not None for f in _frames(5)] == [True] * 3 + [False] * 2
     p.reset()
     assert p.process(frame=_frames(1)[0], now=0.0).tip_px is not None
+    # the planner no longer uses sightings (frozen / approaching): the detector is not called at all
+    p.want_tip(False)
+    calls = len(seen_sizes)
+    assert p.process(frame=_frames(1)[0], now=0.1).tip_px is None and len(seen_sizes) == calls
     cfg.learned.measure_tip = False
     assert make_perception("learned", camera, load_trocar_config().trocar, cfg, models_dir=str(models_dir),
                            T_tool_cam=T_tool_cam).tip_detector is None

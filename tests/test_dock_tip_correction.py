@@ -176,3 +176,86 @@ def test_closed_loop_with_a_large_hand_eye_error_docks_only_with_the_tip_correct
     else:
         assert not res.success and res.lateral_mm > 0.325
         assert res.tip["state"] == "off"
+
+
+def test_a_far_tip_is_flagged_even_when_its_sightings_scatter():
+    rng = np.random.default_rng(2)
+    far = TipCorrector(CAM, T_CAL, min_frames=10, max_spread_px=3.0, max_correction_px=40.0)
+    for _ in range(10):
+        far.add(calibrated_tip_px(CAM, T_CAL) + np.array([100.0, 0.0]) + rng.normal(0, 15.0, 2))
+    assert far.update() is None and far.status.state == "too_far"
+
+
+def _estimates_along_a_line(n, tip_px=None):
+    """A still robot's view: the TEP drifting slowly across the image (so the rays differ)."""
+    return [Estimate(found=True, timestamp=i / 30, tep_px=np.array([600.0 + i, 380.0 - 0.5 * i]),
+                     axis_cam=np.array([0.05, 0.3, -1.0]), confidence=1.0, hub_major_px=80.0, tip_px=tip_px)
+            for i in range(n)]
+
+
+def test_required_tip_aborts_acquire_and_the_wait_starts_after_the_operator_hold():
+    cfg = DockConfig()
+    cfg.planner.tip.wait_s, cfg.planner.tip.required = 0.3, True
+    p = _planner(cfg)
+    q = Kinematics().inverse(make_T(np.eye(3), [0.0, 0.0, 5.0]))
+    ests = _estimates_along_a_line(40)
+    for e in ests[:18]:  # 0.6 s on operator hold: the wait has not started
+        p.step(e.timestamp, q, e, hold=True)
+    assert p.stage == Stage.ACQUIRE
+    t_abort = None
+    for e in ests[18:]:
+        st = p.step(e.timestamp, q, e)
+        if p.stage == Stage.ABORTED:
+            t_abort = e.timestamp
+            break
+    assert t_abort is not None and t_abort >= 0.6 + 0.3 - 1e-9
+    assert p.reason.startswith("instrument tip not seen in 0.3 s (0 sightings, need 5)")
+    assert st.command.kind == "stop"
+
+
+def test_corrections_replay_to_the_same_estimate_as_the_final_hand_eye_from_the_start():
+    """Each correction re-places the kept rays: the result equals a planner that had the final
+    corrected hand-eye all along (the hub depths and rejections are recounted, not accumulated)."""
+    seen = calibrated_tip_px(CAM, _off(T_CAL))
+    cfg = DockConfig()
+    cfg.planner.tip.wait_s = 10.0   # stay in acquire: only the estimator is compared
+    cfg.planner.acquire_frames = 100
+    a = _planner(cfg)
+    q = Kinematics().inverse(make_T(np.eye(3), [0.0, 0.0, 5.0]))
+    rng = np.random.default_rng(4)
+    ests = _estimates_along_a_line(60)
+    for e in ests:
+        e.tip_px = seen + rng.normal(0, 0.3, 2)
+        a.step(e.timestamp, q, e)
+    assert a.hand_eye_revision == 4 and a.tip.frozen  # at 5, 10, 20, 40 sightings
+    cfg_b = DockConfig.model_validate(cfg.model_dump())
+    cfg_b.planner.tip.enabled = False
+    b = StagedPlanner(cfg_b, Kinematics(), CAM, a.T_tool_cam, GEO.trocar)
+    for e in ests:
+        b.step(e.timestamp, q, e)
+    np.testing.assert_allclose(a.tep_base, b.tep_base, atol=1e-9)
+    np.testing.assert_allclose(a.axis_base, b.axis_base, atol=1e-9)
+    assert (a.hub_depths, a.rejected_frames) == (b.hub_depths, b.rejected_frames)
+    assert a.hub_depths > 0 and a.hub_depths + a.rejected_frames == len(ests)  # each estimate counted once
+
+
+def test_the_hand_eye_is_frozen_from_the_approach_on():
+    """A tip first seen (or seen far off) once the approach has begun changes nothing: no late jump
+    of the TEP estimate, no abort halfway through the insertion."""
+    cfg = DockConfig()
+    cfg.planner.tip.wait_s = 0.1
+    p = _planner(cfg)
+    q = Kinematics().inverse(make_T(np.eye(3), [0.0, 0.0, 5.0]))
+    ests = _estimates_along_a_line(30)
+    for e in ests[:10]:
+        p.step(e.timestamp, q, e)
+    assert p.stage != Stage.ACQUIRE and p.tip.status.state == "not_seen"
+    far = calibrated_tip_px(CAM, T_CAL) + np.array([0.0, 60.0])
+    for stage in (Stage.APPROACH, Stage.INSERT):
+        p.stage = stage
+        for e in ests[10:20]:
+            e.tip_px = far
+            p._ingest(e, e.timestamp)
+        assert p.tip.status.sightings == 0 and p.hand_eye_revision == 0
+        assert p.tip.status.state == "not_seen" and p.stage == stage
+    np.testing.assert_array_equal(p.T_tool_cam, T_CAL)

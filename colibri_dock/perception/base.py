@@ -68,6 +68,10 @@ class Perception(ABC):
     def process(self, frame=None, truth: FrameTruth | None = None, now: float | None = None) -> Estimate | None:
         ...
 
+    def want_tip(self, wanted: bool) -> None:  # noqa: B027 - optional hook
+        """Whether the caller (the planner, via the loop) still uses instrument-tip sightings; a
+        perception that measures the tip at a cost may stop when not."""
+
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget temporal state (filters, queues) before a new run."""
 

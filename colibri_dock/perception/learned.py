@@ -60,6 +60,7 @@ class LearnedPerception(Perception):
         self.tip_frames = int(tip_frames)   # stop looking after this many sightings (0: never)
         self._tip_count = 0
         self.tip_sightings = 0
+        self._tip_wanted = True
 
     @classmethod
     def from_config(cls, camera: CameraModel, trocar: TrocarGeometry, config, models_dir: str | None = None,
@@ -87,9 +88,12 @@ class LearnedPerception(Perception):
         regressor = AxisRegressor.from_export(d, backend=backend, flip_check=config.flip_check)
         tip = None
         if config.measure_tip and T_tool_cam is not None:
+            from colibri_core.transforms import invert_T
             from colibri_dock.perception.tip import TipDetector
 
-            tip = TipDetector(camera, T_tool_cam)
+            # the window, given in the calibrated camera's pixels, as mm at the tip's depth (any frame size)
+            tip_depth_mm = float(invert_T(np.asarray(T_tool_cam, float))[2, 3])
+            tip = TipDetector(camera, T_tool_cam, search_radius_mm=config.tip_search_px * tip_depth_mm / camera.fx)
         return cls(camera, trocar, detector, regressor, config.filter_frames, config.axis_average,
                    config.min_confidence, config.measure_hub, config.tracking, config.tracking_roi_px,
                    config.tracking_full_every, config.hub_scale, config.hub_every, tip, config.tip_every,
@@ -103,11 +107,16 @@ class LearnedPerception(Perception):
         self._hub_count = 0
         self._tip_count = 0
         self.tip_sightings = 0
+        self._tip_wanted = True
+
+    def want_tip(self, wanted: bool) -> None:
+        self._tip_wanted = bool(wanted)
 
     def _tip_px(self, rgb: np.ndarray) -> np.ndarray | None:
         """The instrument tip on every ``tip_every``-th frame until it was found ``tip_frames`` times,
         in the calibrated camera's pixels."""
-        if self.tip_detector is None or (self.tip_frames and self.tip_sightings >= self.tip_frames):
+        if (self.tip_detector is None or not self._tip_wanted
+                or (self.tip_frames and self.tip_sightings >= self.tip_frames)):
             return None
         self._tip_count += 1
         if (self._tip_count - 1) % self.tip_every:

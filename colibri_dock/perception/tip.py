@@ -35,6 +35,7 @@ from blender_assets.instrument_dims import (
 )
 from colibri_core.camera import CameraModel
 from colibri_core.transforms import apply_T, invert_T
+from colibri_dock.tip_correction import calibrated_tip_px
 
 # silhouette part labels
 _SIDE, _TAPER, _FINE, _CAP, _ANTI, _ANTI_TIP = 0, 1, 2, 3, 4, 5
@@ -43,13 +44,13 @@ _SIDE, _TAPER, _FINE, _CAP, _ANTI, _ANTI_TIP = 0, 1, 2, 3, 4, 5
 def expected_tip(camera: CameraModel, T_tool_cam: np.ndarray, back_mm: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
     """The tip pixel predicted by ``T_tool_cam`` (tool origin, distorted projection) and the unit
     image direction from the tip back along the shaft (towards the tool point ``back_mm`` along -Z)."""
-    T_cam_tool = invert_T(np.asarray(T_tool_cam, float))
-    uv = camera.project(apply_T(T_cam_tool, np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -float(back_mm)]])))
-    d = uv[1] - uv[0]
+    tip = calibrated_tip_px(camera, T_tool_cam)
+    back = camera.project(apply_T(invert_T(np.asarray(T_tool_cam, float)), np.array([[0.0, 0.0, -float(back_mm)]])))[0]
+    d = back - tip
     n = float(np.linalg.norm(d))
     if n < 1e-9:
         raise ValueError("expected_tip: the shaft points straight at the camera (no image direction)")
-    return uv[0], d / n
+    return tip, d / n
 
 
 @dataclass

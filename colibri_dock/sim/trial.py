@@ -74,6 +74,7 @@ def _tip_record(camera, planner: StagedPlanner, spec: TrialSpec) -> dict:
     true one."""
     true_px = calibrated_tip_px(camera, spec.T_tool_cam_true)
     rec = planner.tip.status.to_json() if planner.tip is not None else {"state": "off"}
+    rec["corrected_in"] = planner.hand_eye_stage
     rec["calibration_error_px"] = float(np.linalg.norm(calibrated_tip_px(camera, spec.T_tool_cam_calib) - true_px))
     rec["residual_px"] = float(np.linalg.norm(calibrated_tip_px(camera, planner.T_tool_cam) - true_px))
     return rec
@@ -248,6 +249,7 @@ class TrialRunner:
                     frame_index += 1
                 est = faults.corrupt_estimate(est, t, now)
                 step = planner.step(now, q, est)
+                perception.want_tip(planner.wants_tip)
                 cmd = faults.corrupt_command(step.command, t, q)
                 try:
                     if robot_fault and cmd.kind in ("hold", "stop") and planner.stage not in (Stage.DONE,

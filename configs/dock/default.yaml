@@ -32,7 +32,7 @@ perception:
     dropout_prob: 0.03    # single-frame misses
     occlusion_rate_hz: 0.05   # starts of longer occlusions (instrument, blood, ...)
     occlusion_duration_s: [0.2, 1.0]
-    tip_detect_prob: 0.6  # the instrument tip is seen in this share of frames (renders: ~90 % at the start, ~20 % near the hub) ...
+    tip_detect_prob: 0.6  # the tip is seen in this share of the frames with a TEP (renders: ~90 % at the start, ~20 % near the hub) ...
     tip_sigma_px: 1.0     # ... with this noise per frame and axis (renders: ~1.2 px median error at 1280x720) ...
     tip_bias_sigma_px: 1.0  # ... and a per-trial bias per axis (what the detector's error leaves after averaging)
     tip_outlier_prob: 0.05  # wrong fits ...
@@ -51,7 +51,8 @@ perception:
     tracking_full_every: 30   # ... with a whole-frame pass at least every N frames (and whenever the ROI loses it)
     flip_check: false     # pose net: also the flipped crop (confidence from the disagreement; 2x the cost)
     coarse_to_fine: null  # whole-frame detector pass: true | false | null (as exported)
-    measure_tip: true     # find the instrument tip in the image (corrects the hand-eye; needs --hand-eye)
+    measure_tip: true     # find the instrument tip in the image (corrects the hand-eye; needs --hand-eye) ...
+    tip_search_px: 60.0   # ... this far (1280x720 px) around where the calibration puts it (> planner.tip.max_correction_px)
     tip_every: 2          # ... on every N-th frame (~30 ms per call at 1280x720) ...
     tip_frames: 40        # ... until found this often (= planner.tip.refine_frames); 0: always
 
@@ -113,6 +114,7 @@ planner:
     wait_s: 0.5           # acquire waits this long for min_frames sightings, then goes on with the calibration
     max_spread_px: 3.0    # robust spread of the sightings above this: not used
     max_correction_px: 40.0   # tip seen this far from where the calibration puts it: abort (recalibrate)
+    required: false       # true: no usable sightings within wait_s aborts (false: go on with the calibration)
 
 success:                  # simulation: tip crosses the entry plane within the lumen radius ...
   axis_tol_rad: 0.0873    # ... with the tool axis within 5 deg of the trocar axis
