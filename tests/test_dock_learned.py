@@ -262,3 +262,17 @@ def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
     hubs = [e.hub_major_px for e in ests]
     assert hubs[1] is None and hubs[3] is None
     assert hubs[0] == pytest.approx(40.0 * 0.985 * camera.width / 320)   # calibrated, full-resolution pixels
+    # a frame larger than the detector's input: the fit runs on the frame as captured, with the TEP
+    # and the camera in its pixels, and the result is scaled from there
+    calls.clear()
+    seen = []
+    monkeypatch.setattr(learned_mod, "_hub_major", lambda rgb, cam, tep, axis, trocar: (
+        seen.append((rgb.shape, cam.width, np.asarray(tep).copy())) or (80.0, 0.9)))
+    p.reset()
+    big = np.full((360, 640, 3), 40, np.uint8)
+    big[178:184, 298:304] = (255, 40, 40)   # the 320x180 spot at (150, 90) at twice the size
+    e = p.process(frame=Frame(big, 0.0, 0), now=0.0)
+    (shape, cam_w, tep_raw), = seen
+    assert shape == (360, 640, 3) and cam_w == 640
+    np.testing.assert_allclose(tep_raw, [300.5, 180.5], atol=1.5)
+    assert e.hub_major_px == pytest.approx(80.0 * 0.985 * camera.width / 640)

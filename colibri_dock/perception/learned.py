@@ -178,9 +178,13 @@ class LearnedPerception(Perception):
         hub = None
         self._hub_count += 1
         if self.measure_hub and (self._hub_count - 1) % self.hub_every == 0:
-            major, _score = _hub_major(rgb, cam, tep, axis, self.trocar)
+            # on the frame as captured (a detector exported for fewer pixels sees a resampled copy)
+            cam_raw = self.camera if (self.camera.width, self.camera.height) == (raw.shape[1], raw.shape[0]) \
+                else self.camera.scaled(raw.shape[1], raw.shape[0])
+            tep_raw = (tep + 0.5) * np.array([raw.shape[1] / rgb.shape[1], raw.shape[0] / rgb.shape[0]]) - 0.5
+            major, _score = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar)
             if major is not None:
-                hub = major * self.hub_scale * self.camera.width / rgb.shape[1]
+                hub = major * self.hub_scale * self.camera.width / raw.shape[1]
             self.timings["hub_s"] = time.perf_counter() - t2
         # report pixels in the calibrated camera's resolution
         s = np.array([self.camera.width / rgb.shape[1], self.camera.height / rgb.shape[0]])
