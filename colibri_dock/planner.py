@@ -7,35 +7,30 @@ ViSP's adaptive gain, speed capped, correcting the tip's offset from the ray and
 frame, so the tip's projection stays on the TEP's projection and small trocar motion is
 followed) -> ``insert`` (a pure tool-Z move to the configured depth) -> ``done``.
 
-Each perception estimate is placed in the robot base frame with the joint position *at the
-frame's capture time* (latency compensation) and the hand-eye ``T_tool_cam`` (the calibrated one,
-corrected while aligning from the instrument tip seen in the images: ``planner.tip``); the
-TEP's 3D position comes from :class:`~colibri_dock.depth.TepPointEstimator` (ray
-triangulation and/or the monocular hub depth). The planner is pure computation: ``step``
+Each perception estimate is placed in the robot base frame by
+:class:`~colibri_dock.plan_estimates.BaseFrameEstimates` (joints at the frame's capture time; the
+hand-eye ``T_tool_cam`` tip-corrected while aligning, ``planner.tip``); the TEP's 3D position
+comes from :class:`~colibri_dock.depth.TepPointEstimator` (ray triangulation and/or the
+monocular hub depth). The planner is pure computation: ``step``
 returns a :class:`Command` for the caller to send through the safety layer; it never touches
 the robot itself, so the same planner runs in the simulation and on the rig.
 """
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 
 from colibri_core.camera import CameraModel
 from colibri_core.kinematics import Kinematics
-from colibri_core.rotations import angle_between_axes, robust_axis_mean
+from colibri_core.rotations import angle_between_axes
 from colibri_core.schemas import TrocarGeometry
 from colibri_core.transforms import make_T
 from colibri_dock.config import DockConfig
-from colibri_dock.depth import TepPointEstimator, hub_depth
 from colibri_dock.perception.base import Estimate
+from colibri_dock.plan_estimates import TIP_STAGES, BaseFrameEstimates
 from colibri_dock.plan_types import MOTION_STAGES, Command, PlanStep, Stage, adaptive_gain, rotate_towards
-from colibri_dock.tip_correction import TipCorrector
 
-TIP_STAGES = (Stage.ACQUIRE, Stage.ALIGN_AXIS, Stage.ALIGN_XY)  # the tip may correct the hand-eye only here
-
-__all__ = ["MOTION_STAGES", "Command", "PlanStep", "Stage", "StagedPlanner", "adaptive_gain"]
+__all__ = ["MOTION_STAGES", "TIP_STAGES", "Command", "PlanStep", "Stage", "StagedPlanner", "adaptive_gain"]
 
 
 class StagedPlanner:
@@ -74,29 +69,12 @@ class StagedPlanner:
         self.reset()
 
     # ------------------------------------------------------------------ state
-    def _new_points(self) -> TepPointEstimator:
-        return TepPointEstimator(mode=self.cfg.depth.mode, window_s=self.cfg.depth.window_s,
-                                 ray_sigma_rad=self.cfg.depth.ray_sigma_px / self.camera.fx,
-                                 hub_rel_sigma=self.cfg.depth.hub_rel_sigma,
-                                 hub_bias_rel_sigma=self.cfg.depth.hub_bias_rel_sigma,
-                                 depth_window_s=self.cfg.depth.depth_window_s)
-
     def reset(self) -> None:
-        self.points = self._new_points()
-        self.T_tool_cam = self.T_tool_cam_calibrated.copy()
-        tc = self.pc.tip
-        self.tip = (TipCorrector(self.camera, self.T_tool_cam_calibrated, tc.min_frames, tc.refine_frames,
-                                 tc.max_spread_px, tc.max_correction_px) if tc.enabled else None)
-        self._placed: deque[list] = deque(maxlen=4096)  # [t, q_f, estimate, accepted]: re-placed on a correction
-        self.hand_eye_revision = 0   # +1 per tip correction of T_tool_cam (logged by the callers)
-        self._hand_eye_stage: str | None = None  # the stage of the last correction
+        self.estimates = BaseFrameEstimates(self.cfg, self.kin, self.camera, self.T_tool_cam_calibrated, self.trocar)
         self._acquire_t0: float | None = None    # first ACQUIRE cycle not on operator hold
         self.stage = Stage.ACQUIRE
         self.paused = False
         self.reason = ""
-        self._q_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=256)
-        self._axes: deque[tuple[float, np.ndarray]] = deque(maxlen=max(1, self.pc.axis_window))
-        self._axis_cache: np.ndarray | None = None
         self._good_streak = 0
         self._last_good_t: float | None = None
         self._last_perception_t: float | None = None
@@ -118,132 +96,75 @@ class StagedPlanner:
         self._stop_sent = False
         self.pauses = 0
         self.stage_times: dict[str, float] = {}
-        self.rejected_frames = 0
-        self.hub_depths = 0   # monocular depths in use (0: triangulated only; recounted on a tip correction)
         self.t_start: float | None = None
 
-    # ------------------------------------------------------------------ geometry
+    # ------------------------------------------------------------------ what the planner knows
+    # (BaseFrameEstimates: the estimates in the base frame, the hand-eye and its tip correction)
     def q_at(self, t: float) -> np.ndarray:
-        """Joint position at time ``t`` from the recorded history (linear interpolation)."""
-        h = self._q_hist
-        if not h:
-            raise RuntimeError("no joint history yet")
-        if t <= h[0][0]:
-            return h[0][1]
-        if t >= h[-1][0]:
-            return h[-1][1]
-        for (t0, q0), (t1, q1) in zip(reversed(list(h)[:-1]), reversed(list(h)[1:]), strict=True):
-            if t0 <= t <= t1:
-                w = (t - t0) / max(t1 - t0, 1e-12)
-                return q0 + w * (q1 - q0)
-        return h[-1][1]
+        return self.estimates.q_at(t)
 
     def T_base_cam(self, q: np.ndarray) -> np.ndarray:
-        return self.kin.forward(q) @ self.T_tool_cam
+        return self.estimates.T_base_cam(q)
+
+    @property
+    def T_tool_cam(self) -> np.ndarray:
+        """The hand-eye in use (the calibrated one, tip-corrected while aligning)."""
+        return self.estimates.T_tool_cam
+
+    @property
+    def tip(self):
+        """The :class:`~colibri_dock.tip_correction.TipCorrector` (None: ``planner.tip`` off)."""
+        return self.estimates.tip
+
+    @property
+    def points(self):
+        return self.estimates.points
 
     @property
     def axis_base(self) -> np.ndarray | None:
-        """The trocar axis (+Z, out of the eye) in the base frame: robust mean of the window."""
-        if not self._axes:
-            return None
-        if self._axis_cache is None:
-            A = np.stack([a for _, a in self._axes])
-            m = A.mean(axis=0)
-            self._axis_cache = robust_axis_mean(A)[0] if len(A) >= 3 else m / np.linalg.norm(m)
-        return self._axis_cache
+        return self.estimates.axis_base
 
     @property
     def tep_base(self) -> np.ndarray | None:
-        e = self.points.estimate
-        return None if e is None else e.point
+        return self.estimates.tep_base
 
-    # ------------------------------------------------------------------ perception intake
-    def _ingest(self, est: Estimate | None, now: float) -> None:
-        if est is None:
-            return
-        self._last_perception_t = est.timestamp
-        if self.tip is not None and est.tip_px is not None and self.stage in TIP_STAGES:
-            # the hand-eye may change only while aligning: from the approach on it is frozen
-            self.tip.add(est.tip_px)
-            if self.tip.update() is not None:
-                self.T_tool_cam = self.tip.T_tool_cam
-                self.hand_eye_revision += 1
-                self._hand_eye_stage = self.stage.value
-                self._replace_rays()
-        good = (est.found and est.tep_px is not None and est.axis_cam is not None
-                and est.confidence >= self.pc.min_confidence
-                and now - est.timestamp <= self.cfg.perception.stale_after_s)
-        if good:
-            q_f = self.q_at(est.timestamp)
-            ok = self._place(est.timestamp, q_f, est)
-            self._placed.append([est.timestamp, q_f, est, ok])
-            good = ok and self.axis_base is not None
-            if not ok:
-                self.rejected_frames += 1
-        if good:
-            self._good_streak += 1
-            self._last_good_t = est.timestamp
-        else:
-            self._good_streak = 0
+    @property
+    def hub_depths(self) -> int:
+        return self.estimates.hub_depths
 
-    def _place(self, t: float, q_f: np.ndarray, est: Estimate, gate_axis: np.ndarray | None = None) -> bool:
-        """Put a good estimate's TEP ray (and hub depth) and axis into the base frame with the joints
-        ``q_f`` at its capture time; False when the depth estimator rejects it. ``gate_axis``: the
-        reference axis for the outlier gate and the hub fit (default: the current window mean)."""
-        T = self.T_base_cam(q_f)
-        R, c = T[:3, :3], T[:3, 3]
-        ray = R @ self.camera.unproject(np.asarray(est.tep_px, float)[None])[0]
-        axis = R @ (np.asarray(est.axis_cam, float) / np.linalg.norm(est.axis_cam))
-        mean_axis = self.axis_base if gate_axis is None else gate_axis
-        if mean_axis is not None and len(self._axes) >= 3 and angle_between_axes(axis, mean_axis) > np.deg2rad(12):
-            axis = None  # an axis outlier: keep the TEP, drop the axis
-        dist = None
-        if est.hub_major_px is not None and self.cfg.depth.mode != "ray":
-            axis_cam_for_hub = R.T @ (mean_axis if mean_axis is not None else axis if axis is not None else ray)
-            dist = hub_depth(self.camera, est.tep_px, axis_cam_for_hub, est.hub_major_px,
-                             self.trocar.hub_diameter_mm, iterations=1)
-        ok = self.points.add(t, c, ray, dist)
-        if ok and dist is not None:
-            self.hub_depths += 1
-        if ok and axis is not None:
-            self._axes.append((t, axis))
-            self._axis_cache = None
-        return ok
+    @property
+    def rejected_frames(self) -> int:
+        return self.estimates.rejected_frames
+
+    @property
+    def hand_eye_revision(self) -> int:
+        return self.estimates.hand_eye_revision
+
+    @property
+    def hand_eye_stage(self) -> str | None:
+        """The stage in which the tip last corrected ``T_tool_cam`` (None: never)."""
+        return self.estimates.hand_eye_stage
+
+    def hand_eye_event(self) -> dict:
+        """What a log records when the tip correction changed ``T_tool_cam``."""
+        return self.estimates.hand_eye_event()
 
     @property
     def wants_tip(self) -> bool:
         """Tip sightings still change something (the corrector is on, not frozen, and the stage
         still allows a correction): the loop tells the perception (``Perception.want_tip``)."""
-        return self.tip is not None and self.stage in TIP_STAGES and not self.tip.frozen
+        return self.estimates.wants_tip(self.stage)
 
-    @property
-    def hand_eye_stage(self) -> str | None:
-        """The stage in which the tip last corrected ``T_tool_cam`` (None: never)."""
-        return self._hand_eye_stage
-
-    def hand_eye_event(self) -> dict:
-        """What a log records when the tip correction changed ``T_tool_cam``."""
-        return {"T_tool_cam": self.T_tool_cam.tolist(), "stage": self.hand_eye_stage,
-                "tip": self.tip.status.to_json() if self.tip else None}
-
-    def _replace_rays(self) -> None:
-        """The hand-eye changed: place the kept estimates again (same order, same joints). The
-        axis outlier gate uses the window mean from before the change (a correction turns the
-        axes by well under a degree; the gate is 12 deg), so the replay costs no robust mean per
-        estimate; ``rejected_frames`` follows the new verdicts."""
-        keep = max(self.cfg.depth.window_s, self.cfg.depth.depth_window_s)
-        newest = self._placed[-1][0] if self._placed else 0.0
-        gate = self.axis_base if len(self._axes) >= 3 else None
-        self.points = self._new_points()
-        self._axes.clear()
-        self._axis_cache = None
-        self.hub_depths = 0
-        for entry in self._placed:
-            t, q_f, est, was_ok = entry
-            if t >= newest - keep:
-                ok = self._place(t, q_f, est, gate_axis=gate)
-                self.rejected_frames += int(was_ok) - int(ok)
-                entry[3] = ok
+    def _ingest(self, est: Estimate | None, now: float) -> None:
+        if est is None:
+            return
+        self._last_perception_t = est.timestamp
+        good = self.estimates.ingest(est, now, self.stage)
+        if good:
+            self._good_streak += 1
+            self._last_good_t = est.timestamp
+        else:
+            self._good_streak = 0
 
     # ------------------------------------------------------------------ motion
     def _servo(self, q: np.ndarray, v_lin: np.ndarray, d_target: np.ndarray | None, w_cap: float) -> np.ndarray:
@@ -361,7 +282,7 @@ class StagedPlanner:
         dt_real = 0.0 if self._last_now is None else max(0.0, now - self._last_now)
         self._last_now = now
         self._dt_real = dt_real
-        self._q_hist.append((now, q.copy()))
+        self.estimates.record_joints(now, q)
         self._ingest(estimate, now)
         tel: dict = {}
         if hold and self.stage not in (Stage.DONE, Stage.ABORTED):

@@ -1,0 +1,173 @@
+"""What the docking planner knows: the perception estimates placed in the robot base frame.
+
+Each good estimate is placed with the joint position *at the frame's capture time* (latency
+compensation, from the recorded joint history) and the hand-eye ``T_tool_cam``: its TEP ray (and
+monocular hub depth) goes into :class:`~colibri_dock.depth.TepPointEstimator`, its axis into a
+window whose robust mean is the trocar axis. The hand-eye is the calibrated one, corrected while
+aligning from the instrument tip seen in the images (:mod:`colibri_dock.tip_correction`); each
+correction places the kept estimates again with the new transform.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from colibri_core.camera import CameraModel
+from colibri_core.kinematics import Kinematics
+from colibri_core.rotations import angle_between_axes, robust_axis_mean
+from colibri_core.schemas import TrocarGeometry
+from colibri_dock.config import DockConfig
+from colibri_dock.depth import TepPointEstimator, hub_depth
+from colibri_dock.perception.base import Estimate
+from colibri_dock.plan_types import Stage
+from colibri_dock.tip_correction import TipCorrector
+
+TIP_STAGES = (Stage.ACQUIRE, Stage.ALIGN_AXIS, Stage.ALIGN_XY)  # the tip may correct the hand-eye only here
+AXIS_GATE_RAD = float(np.deg2rad(12.0))  # an axis this far from the window mean is an outlier
+
+
+class BaseFrameEstimates:
+    """``record_joints(now, q)`` every cycle, ``ingest(est, now, stage) -> good`` per estimate;
+    ``tep_base`` / ``axis_base`` / ``points.estimate`` are what the planner steers by."""
+
+    def __init__(self, config: DockConfig, kinematics: Kinematics, camera: CameraModel, T_tool_cam: np.ndarray,
+                 trocar: TrocarGeometry) -> None:
+        self.cfg = config
+        self.kin = kinematics
+        self.camera = camera
+        self.trocar = trocar
+        self.T_tool_cam_calibrated = np.asarray(T_tool_cam, float)
+        self.T_tool_cam = self.T_tool_cam_calibrated.copy()
+        tc = config.planner.tip
+        self.tip = (TipCorrector(camera, self.T_tool_cam_calibrated, tc.min_frames, tc.refine_frames,
+                                 tc.max_spread_px, tc.max_correction_px) if tc.enabled else None)
+        self.points = self._new_points()
+        self._q_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=256)
+        self._axes: deque[tuple[float, np.ndarray]] = deque(maxlen=max(1, config.planner.axis_window))
+        self._axis_cache: np.ndarray | None = None
+        self._placed: deque[list] = deque(maxlen=4096)  # [t, q_f, estimate, accepted]: re-placed on a correction
+        self.hand_eye_revision = 0   # +1 per tip correction of T_tool_cam (logged by the callers)
+        self.hand_eye_stage: str | None = None  # the stage of the last correction
+        self.rejected_frames = 0     # estimates the depth estimator refused (recounted on a correction)
+        self.hub_depths = 0          # monocular depths in use (0: triangulated only; recounted on a correction)
+
+    def _new_points(self) -> TepPointEstimator:
+        d = self.cfg.depth
+        return TepPointEstimator(mode=d.mode, window_s=d.window_s, ray_sigma_rad=d.ray_sigma_px / self.camera.fx,
+                                 hub_rel_sigma=d.hub_rel_sigma, hub_bias_rel_sigma=d.hub_bias_rel_sigma,
+                                 depth_window_s=d.depth_window_s)
+
+    # ------------------------------------------------------------------ joints, frames
+    def record_joints(self, now: float, q: np.ndarray) -> None:
+        self._q_hist.append((float(now), np.asarray(q, float).copy()))
+
+    def q_at(self, t: float) -> np.ndarray:
+        """Joint position at time ``t`` from the recorded history (linear interpolation)."""
+        h = self._q_hist
+        if not h:
+            raise RuntimeError("no joint history yet")
+        if t <= h[0][0]:
+            return h[0][1]
+        if t >= h[-1][0]:
+            return h[-1][1]
+        for (t0, q0), (t1, q1) in zip(reversed(list(h)[:-1]), reversed(list(h)[1:]), strict=True):
+            if t0 <= t <= t1:
+                w = (t - t0) / max(t1 - t0, 1e-12)
+                return q0 + w * (q1 - q0)
+        return h[-1][1]
+
+    def T_base_cam(self, q: np.ndarray) -> np.ndarray:
+        return self.kin.forward(q) @ self.T_tool_cam
+
+    # ------------------------------------------------------------------ estimates
+    @property
+    def axis_base(self) -> np.ndarray | None:
+        """The trocar axis (+Z, out of the eye) in the base frame: robust mean of the window."""
+        if not self._axes:
+            return None
+        if self._axis_cache is None:
+            A = np.stack([a for _, a in self._axes])
+            m = A.mean(axis=0)
+            self._axis_cache = robust_axis_mean(A)[0] if len(A) >= 3 else m / np.linalg.norm(m)
+        return self._axis_cache
+
+    @property
+    def tep_base(self) -> np.ndarray | None:
+        e = self.points.estimate
+        return None if e is None else e.point
+
+    def ingest(self, est: Estimate, now: float, stage: Stage) -> bool:
+        """Take one estimate in: its tip sighting (while ``stage`` allows a correction), then its TEP
+        and axis when it is good (found, confident, fresh). True when it counts as a good frame."""
+        if self.tip is not None and est.tip_px is not None and stage in TIP_STAGES:
+            # the hand-eye may change only while aligning: from the approach on it is frozen
+            self.tip.add(est.tip_px)
+            if self.tip.update() is not None:
+                self.T_tool_cam = self.tip.T_tool_cam
+                self.hand_eye_revision += 1
+                self.hand_eye_stage = stage.value
+                self._replace_rays()
+        good = (est.found and est.tep_px is not None and est.axis_cam is not None
+                and est.confidence >= self.cfg.planner.min_confidence
+                and now - est.timestamp <= self.cfg.perception.stale_after_s)
+        if not good:
+            return False
+        q_f = self.q_at(est.timestamp)
+        ok = self._place(est.timestamp, q_f, est)
+        self._placed.append([est.timestamp, q_f, est, ok])
+        if not ok:
+            self.rejected_frames += 1
+        return ok and self.axis_base is not None
+
+    def _place(self, t: float, q_f: np.ndarray, est: Estimate, gate_axis: np.ndarray | None = None) -> bool:
+        """Put a good estimate's TEP ray (and hub depth) and axis into the base frame with the joints
+        ``q_f`` at its capture time; False when the depth estimator rejects it. ``gate_axis``: the
+        reference axis for the outlier gate and the hub fit (default: the current window mean)."""
+        T = self.T_base_cam(q_f)
+        R, c = T[:3, :3], T[:3, 3]
+        ray = R @ self.camera.unproject(np.asarray(est.tep_px, float)[None])[0]
+        axis = R @ (np.asarray(est.axis_cam, float) / np.linalg.norm(est.axis_cam))
+        mean_axis = self.axis_base if gate_axis is None else gate_axis
+        if mean_axis is not None and len(self._axes) >= 3 and angle_between_axes(axis, mean_axis) > AXIS_GATE_RAD:
+            axis = None  # an axis outlier: keep the TEP, drop the axis
+        dist = None
+        if est.hub_major_px is not None and self.cfg.depth.mode != "ray":
+            axis_cam_for_hub = R.T @ (mean_axis if mean_axis is not None else axis if axis is not None else ray)
+            dist = hub_depth(self.camera, est.tep_px, axis_cam_for_hub, est.hub_major_px,
+                             self.trocar.hub_diameter_mm, iterations=1)
+        ok = self.points.add(t, c, ray, dist)
+        if ok and dist is not None:
+            self.hub_depths += 1
+        if ok and axis is not None:
+            self._axes.append((t, axis))
+            self._axis_cache = None
+        return ok
+
+    def _replace_rays(self) -> None:
+        """The hand-eye changed: place the kept estimates again (same order, same joints). The
+        axis outlier gate uses the window mean from before the change (a correction turns the
+        axes by well under a degree; the gate is 12 deg), so the replay costs no robust mean per
+        estimate; ``rejected_frames`` follows the new verdicts."""
+        keep = max(self.cfg.depth.window_s, self.cfg.depth.depth_window_s)
+        newest = self._placed[-1][0] if self._placed else 0.0
+        gate = self.axis_base if len(self._axes) >= 3 else None
+        self.points = self._new_points()
+        self._axes.clear()
+        self._axis_cache = None
+        self.hub_depths = 0
+        for entry in self._placed:
+            t, q_f, est, was_ok = entry
+            if t >= newest - keep:
+                ok = self._place(t, q_f, est, gate_axis=gate)
+                self.rejected_frames += int(was_ok) - int(ok)
+                entry[3] = ok
+
+    # ------------------------------------------------------------------ hand-eye
+    def wants_tip(self, stage: Stage) -> bool:
+        return self.tip is not None and stage in TIP_STAGES and not self.tip.frozen
+
+    def hand_eye_event(self) -> dict:
+        return {"T_tool_cam": self.T_tool_cam.tolist(), "stage": self.hand_eye_stage,
+                "tip": self.tip.status.to_json() if self.tip else None}
