@@ -57,6 +57,8 @@ def _describe(err: dict) -> str:
         return f"key '{loc}': required key is missing"
     msg = err.get("msg", "invalid value")
     msg = msg.replace("Input should be", "expected").replace("Value error, ", "")
+    if isinstance(inp, dict):  # a check across keys of a section: its message names them
+        return f"key '{loc}': {msg}"
     shown = repr(inp)
     if len(shown) > 60:
         shown = shown[:57] + "..."

@@ -259,3 +259,22 @@ def test_the_hand_eye_is_frozen_from_the_approach_on():
         assert p.tip.status.sightings == 0 and p.hand_eye_revision == 0
         assert p.tip.status.state == "not_seen" and p.stage == stage
     np.testing.assert_array_equal(p.T_tool_cam, T_CAL)
+
+
+@pytest.mark.parametrize("override, words", [
+    ({"perception": {"learned": {"tip_search_px": 30.0}}},
+     "perception.learned.tip_search_px (30) must exceed planner.tip.max_correction_px (40)"),
+    ({"perception": {"learned": {"tip_frames": 10}}},
+     "perception.learned.tip_frames (10) must be 0 or >= planner.tip.refine_frames (40)"),
+])
+def test_tip_settings_that_disagree_are_one_clear_config_error(override, words):
+    from colibri_core.config import ConfigError
+    from colibri_dock.config import load_dock_config
+
+    with pytest.raises(ConfigError) as exc:
+        load_dock_config(overrides=override)
+    line = str(exc.value)
+    assert words in line and "\n" not in line and "got {" not in line
+    # consistent settings load
+    ok = {"perception": {"learned": {"tip_search_px": 80.0, "tip_frames": 0}}}
+    assert load_dock_config(overrides=ok).perception.learned.tip_search_px == 80.0
