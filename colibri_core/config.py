@@ -7,6 +7,7 @@ Every error is one line naming the file, the key and what was expected, e.g.::
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -45,6 +46,21 @@ def default_config_path(name: str) -> Path:
     if not p.is_file():
         raise ConfigError(f"{p}: bundled default config not found")
     return p
+
+
+MODELS_DIR_ENV = "COLIBRIDOC_MODELS"
+
+
+def default_models_dir() -> Path:
+    """Where the shipped models are looked for when no path is given: ``$COLIBRIDOC_MODELS`` if set,
+    else the checkout's ``models/``, else the installed package's copy (``colibri_core/models``, as
+    package data of a wheel). May not exist yet; :func:`colibri_train.model_files.shipped_models_dir`
+    checks and says so in one line."""
+    env = os.environ.get(MODELS_DIR_ENV, "").strip()
+    if env:
+        return Path(env).expanduser()
+    candidates = (repo_root() / "models", Path(__file__).resolve().parent / "models")
+    return next((d for d in candidates if (d / "models.json").is_file()), candidates[0])
 
 
 def _describe(err: dict) -> str:
