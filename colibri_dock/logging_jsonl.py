@@ -108,9 +108,10 @@ class LogFormatError(ValueError):
     pass
 
 
-def read_log(path: str | Path) -> list[dict]:
+def read_log(path: str | Path, line_numbers: bool = False) -> list:
     """All records of a log; a torn (unterminated, unparsable) last line is skipped, any other
-    bad line is a :class:`LogFormatError` naming the line."""
+    bad line is a :class:`LogFormatError` naming the line. ``line_numbers``: ``(line, record)``
+    pairs (1-based) instead, for readers that check the records' fields."""
     p = Path(path)
     if not p.is_file():
         raise LogFormatError(f"{p}: log file not found")
@@ -127,7 +128,7 @@ def read_log(path: str | Path) -> list[dict]:
             raise LogFormatError(f"{p}: line {i + 1} is not JSON") from None
         if not isinstance(rec, dict) or "type" not in rec:
             raise LogFormatError(f"{p}: line {i + 1} is not a log record (no 'type')")
-        out.append(rec)
+        out.append((i + 1, rec) if line_numbers else rec)
     if not out:
         raise LogFormatError(f"{p}: empty log")
     return out

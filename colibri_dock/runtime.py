@@ -134,7 +134,7 @@ class RigRuntime:
 
     def __init__(self, config, robot, safety, planner, perception, camera=None, scene=None, logger=None,
                  operator: OperatorEnable | None = None, status=None, max_time_s: float | None = None,
-                 clock=None) -> None:
+                 clock=None, observer=None) -> None:
         self.cfg = config
         self.robot = robot
         self.safety = safety
@@ -148,6 +148,7 @@ class RigRuntime:
         self.max_time_s = max_time_s
         self.clock = clock or safety.clock
         self.executor = CommandExecutor(safety, config.control.velocity_ttl_s)
+        self.observer = observer  # called once per cycle (colibri_dock.view: the live view, frame recording)
         self.outcome = "running"
         self.reason = ""
         self.cycles = 0
@@ -198,6 +199,9 @@ class RigRuntime:
                     if self.planner.hand_eye_revision != last_hand_eye:
                         log.event(t, "hand_eye", "T_tool_cam corrected from the seen instrument tip",
                                   **self.planner.hand_eye_event())
+                if self.observer is not None:
+                    self.observer(t=t, now=now, q=q, estimate=est, step=step, robot_state=st, planner=self.planner,
+                                  safety=self.safety, frame=frame, enabled=enabled)
                 last_stage = self.planner.stage
                 last_hand_eye = self.planner.hand_eye_revision
                 self.cycles += 1

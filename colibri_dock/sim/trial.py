@@ -23,6 +23,7 @@ from colibri_dock.config import DockConfig, PlannerConfig
 from colibri_dock.perception.base import FrameTruth, Perception
 from colibri_dock.planner import Command, Stage, StagedPlanner
 from colibri_dock.robot.base import RobotError
+from colibri_dock.sim.contact import ContactMonitor
 from colibri_dock.sim.faults import DockFaults
 from colibri_dock.sim.world import TrialSpec
 from colibri_dock.tip_correction import calibrated_tip_px
@@ -51,6 +52,7 @@ class TrialResult:
     rejected_frames: int = 0
     tip: dict = field(default_factory=dict)  # hand-eye correction from the seen tip: state, pixel errors
     inside_lateral_max_mm: float | None = None  # largest tip offset from the trocar axis below the entry plane
+    contact: dict = field(default_factory=dict)  # the instrument vs the globe / trocar (sim.contact.ContactRecord)
     safety_events: dict = field(default_factory=dict)
     spec: dict = field(default_factory=dict)
 
@@ -129,7 +131,7 @@ class TrialRunner:
                  robot_cfg: RobotConfig, perception: str = "noisy", robot: str = "inproc",
                  faults: DockFaults | None = None, models_dir: str | None = None,
                  log_dir: str | Path | None = None, render_options: dict | None = None,
-                 serial_url: str | None = None) -> None:
+                 serial_url: str | None = None, observer=None) -> None:
         self.cfg = config
         self.camera = camera
         self.geometry = geometry
@@ -142,6 +144,7 @@ class TrialRunner:
         self.log_dir = Path(log_dir) if log_dir else None
         self.render_options = render_options or {}
         self.serial_url = serial_url
+        self.observer = observer  # called once per cycle (colibri_dock.view: the live view, frame recording)
         self._learned: Perception | None = None
         self._render_camera = None
 
@@ -205,6 +208,7 @@ class TrialRunner:
                               robot=self.robot_kind, faults=faults.names,
                               calibration={"T_tool_cam": spec.T_tool_cam_calib,
                                            "T_tool_cam_true": spec.T_tool_cam_true})
+            contact = ContactMonitor(self.geometry, spec.T_eye_trocar, **cfg.sim.contact.model_dump())
             t0 = clock.now()
             prev_tip_tr = None
             finished_at = None
@@ -232,9 +236,13 @@ class TrialRunner:
                     off = float(np.linalg.norm(tip_tr[:2]))
                     result.inside_lateral_max_mm = max(result.inside_lateral_max_mm or 0.0, off)
                 prev_tip_tr = tip_tr
+                for check in contact.update(t, invert_T(T_bt) @ T_base_tool, planner.stage.value):
+                    if logger:
+                        logger.event(t, "contact", f"instrument contact: {check}", check=check,
+                                     depth_mm=dict(contact.record.by_body))
                 robot_fault = bool(st.fault or st.estop or st.watchdog)
                 # -- the camera frame and perception
-                est = None
+                est = frame = None
                 if faults.perception_active(t):
                     T_base_cam = T_base_tool @ spec.T_tool_cam_true
                     T_cam_trocar = invert_T(T_base_cam) @ T_bt
@@ -278,6 +286,9 @@ class TrialRunner:
                     if planner.hand_eye_revision != last_hand_eye:
                         logger.event(t, "hand_eye", "T_tool_cam corrected from the seen instrument tip",
                                      **planner.hand_eye_event())
+                if self.observer is not None:
+                    self.observer(t=t, now=now, q=q, estimate=est, step=step, robot_state=st, planner=planner,
+                                  safety=safety, frame=frame, world=(T_bt, spec.T_tool_cam_true), trial=spec.index)
                 last_stage = planner.stage
                 last_hand_eye = planner.hand_eye_revision
                 result.cycles += 1
@@ -299,7 +310,8 @@ class TrialRunner:
                 delay = next_t - clock.now()
                 if delay > 0:
                     clock.sleep(delay)
-            result.violations = [e.check for e in safety.violations] + result.violations
+            result.violations = [e.check for e in safety.violations] + result.violations + contact.record.checks
+            result.contact = contact.record.to_json()
             result.safety_events = safety.counts()
             result.stage = planner.stage.value
             result.reason = planner.reason
@@ -396,16 +408,18 @@ def load_sim_setup(config: DockConfig):
 
 def run_simulation(config: DockConfig, trials: int, seed: int, perception: str = "noisy", robot: str = "inproc",
                    faults: str | None = None, models_dir: str | None = None, log_dir: str | Path | None = None,
-                   render_options: dict | None = None, progress=None, first_index: int = 0) -> list[TrialResult]:
+                   render_options: dict | None = None, progress=None, first_index: int = 0,
+                   observer=None) -> list[TrialResult]:
     """Run ``trials`` randomized trials (indices ``first_index ..``) and return their results.
-    ``progress(i, result)`` is called after each trial."""
+    ``progress(i, result)`` is called after each trial, ``observer`` once per cycle
+    (:mod:`colibri_dock.view`)."""
     from colibri_dock.sim.world import sample_trial
 
     camera, geometry, robot_cfg, T_tool_cam = load_sim_setup(config)
     kin = Kinematics(robot_cfg)
     runner = TrialRunner(config, camera, geometry, robot_cfg, perception=perception, robot=robot,
                          faults=DockFaults.parse(faults), models_dir=models_dir, log_dir=log_dir,
-                         render_options=render_options)
+                         render_options=render_options, observer=observer)
     results = []
     try:
         for i in range(first_index, first_index + trials):
