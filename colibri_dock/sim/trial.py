@@ -23,7 +23,6 @@ from colibri_dock.config import DockConfig, PlannerConfig
 from colibri_dock.perception.base import FrameTruth, Perception
 from colibri_dock.planner import Command, Stage, StagedPlanner
 from colibri_dock.robot.base import RobotError
-from colibri_dock.sim.contact import ContactMonitor
 from colibri_dock.sim.faults import DockFaults
 from colibri_dock.sim.world import TrialSpec
 from colibri_dock.tip_correction import calibrated_tip_px
@@ -52,7 +51,6 @@ class TrialResult:
     rejected_frames: int = 0
     tip: dict = field(default_factory=dict)  # hand-eye correction from the seen tip: state, pixel errors
     inside_lateral_max_mm: float | None = None  # largest tip offset from the trocar axis below the entry plane
-    contact: dict = field(default_factory=dict)  # the instrument vs the globe / trocar (sim.contact.ContactRecord)
     safety_events: dict = field(default_factory=dict)
     spec: dict = field(default_factory=dict)
 
@@ -208,7 +206,6 @@ class TrialRunner:
                               robot=self.robot_kind, faults=faults.names,
                               calibration={"T_tool_cam": spec.T_tool_cam_calib,
                                            "T_tool_cam_true": spec.T_tool_cam_true})
-            contact = ContactMonitor(self.geometry, spec.T_eye_trocar, **cfg.sim.contact.model_dump())
             t0 = clock.now()
             prev_tip_tr = None
             finished_at = None
@@ -236,10 +233,6 @@ class TrialRunner:
                     off = float(np.linalg.norm(tip_tr[:2]))
                     result.inside_lateral_max_mm = max(result.inside_lateral_max_mm or 0.0, off)
                 prev_tip_tr = tip_tr
-                for check in contact.update(t, invert_T(T_bt) @ T_base_tool, planner.stage.value):
-                    if logger:
-                        logger.event(t, "contact", f"instrument contact: {check}", check=check,
-                                     depth_mm=dict(contact.record.by_body))
                 robot_fault = bool(st.fault or st.estop or st.watchdog)
                 # -- the camera frame and perception
                 est = frame = None
@@ -310,8 +303,7 @@ class TrialRunner:
                 delay = next_t - clock.now()
                 if delay > 0:
                     clock.sleep(delay)
-            result.violations = [e.check for e in safety.violations] + result.violations + contact.record.checks
-            result.contact = contact.record.to_json()
+            result.violations = [e.check for e in safety.violations] + result.violations
             result.safety_events = safety.counts()
             result.stage = planner.stage.value
             result.reason = planner.reason
