@@ -37,6 +37,36 @@ class BlenderCameraParams:
     sensor_fit: str = "HORIZONTAL"
 
 
+SKEW_TOLERANCE = 1e-6  # |K[0,1]| / fx below this is rounding, read as 0
+
+
+def check_intrinsics(K: np.ndarray, dist: np.ndarray, width: int, height: int) -> None:
+    """Refuse intrinsics the projection cannot honour, with one line saying which value is wrong.
+
+    Skew is refused, not supported: ``cv2.projectPoints`` and ``cv2.undistortPoints`` (the
+    reference projection) ignore ``K[0,1]``, ``cv2.calibrateCamera`` never estimates it and Blender
+    cannot render it, so a skewed K would be silently dropped everywhere. A skew below
+    ``SKEW_TOLERANCE * fx`` (what a file written by another tool may hold) is read as 0.
+    """
+    if not np.all(np.isfinite(K)):
+        raise CalibrationFileError(f"camera_matrix holds a non-finite value (NaN or inf): {K.reshape(-1).tolist()}")
+    if not np.all(np.isfinite(dist)):
+        raise CalibrationFileError(f"distortion_coefficients hold a non-finite value: {dist.tolist()}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise CalibrationFileError(f"camera_matrix must have fx, fy > 0 (a singular K otherwise), "
+                                   f"got fx {K[0, 0]:g}, fy {K[1, 1]:g}")
+    if abs(K[2, 2] - 1) > 1e-9 or np.any(K[[1, 2, 2], [0, 0, 1]] != 0):
+        raise CalibrationFileError("camera_matrix must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "
+                                   f"got {K.reshape(-1).tolist()}")
+    if abs(K[0, 1]) > SKEW_TOLERANCE * K[0, 0]:
+        raise CalibrationFileError(f"camera_matrix has skew K[0,1] = {K[0, 1]:g}: not supported (OpenCV's "
+                                   "projection ignores it); calibrate without skew (cv2.calibrateCamera has none)")
+    K[0, 1] = 0.0
+    if not (-0.5 <= K[0, 2] <= width - 0.5 and -0.5 <= K[1, 2] <= height - 0.5):
+        raise CalibrationFileError(f"principal point ({K[0, 2]:g}, {K[1, 2]:g}) is outside the "
+                                   f"{width}x{height} image")
+
+
 @dataclass
 class CameraModel:
     """Intrinsics ``K`` (3x3), distortion ``(k1, k2, p1, p2, k3)`` and image size in pixels."""
@@ -47,18 +77,21 @@ class CameraModel:
     dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
 
     def __post_init__(self) -> None:
-        self.K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
-        self.dist = np.asarray(self.dist, dtype=np.float64).reshape(-1)
+        try:
+            self.K = np.array(self.K, dtype=np.float64).reshape(3, 3)  # a copy: the skew rounding writes it
+            self.dist = np.asarray(self.dist, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise CalibrationFileError("camera_matrix must be 3x3 numbers and distortion 5 numbers") from None
         if self.dist.size == 4:
             self.dist = np.append(self.dist, 0.0)
         if self.dist.size != 5:
             raise CalibrationFileError(
                 f"distortion must have 5 coefficients (k1 k2 p1 p2 k3), got {self.dist.size}")
-        if self.width <= 0 or self.height <= 0:
-            raise CalibrationFileError(f"image size must be positive, got {self.width}x{self.height}")
-        if self.K[0, 0] <= 0 or self.K[1, 1] <= 0 or abs(self.K[2, 2] - 1) > 1e-9:
-            raise CalibrationFileError("camera_matrix must have fx, fy > 0 and K[2,2] = 1")
+        if isinstance(self.width, bool) or isinstance(self.height, bool) or int(self.width) != self.width \
+                or int(self.height) != self.height or self.width <= 0 or self.height <= 0:
+            raise CalibrationFileError(f"image size must be positive whole pixels, got {self.width}x{self.height}")
         self.width, self.height = int(self.width), int(self.height)
+        check_intrinsics(self.K, self.dist, self.width, self.height)
 
     # -- accessors
     @property
@@ -214,7 +247,16 @@ class CameraModel:
 
     @classmethod
     def from_dict(cls, d: dict) -> CameraModel:
-        return cls(np.array(d["K"]), int(d["width"]), int(d["height"]), np.array(d["dist"]))
+        """Inverse of :meth:`to_dict`; one-line :class:`CalibrationFileError` on a malformed dict."""
+        if not isinstance(d, dict) or not {"K", "width", "height"} <= set(d):
+            raise CalibrationFileError("camera: expected a mapping with 'K', 'dist', 'width', 'height'")
+        try:
+            return cls(np.array(d["K"], dtype=float), d["width"], d["height"], np.array(d.get("dist", np.zeros(5)),
+                                                                                           dtype=float))
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, CalibrationFileError):
+                raise
+            raise CalibrationFileError(f"camera: malformed intrinsics ({exc})") from None
 
 
 def _read_mat(fs, key: str, path: Path) -> np.ndarray:

@@ -8,11 +8,13 @@ Every error is one line naming the file, the key and what was expected, e.g.::
 from __future__ import annotations
 
 import os
+import types
+import typing
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, Any, Literal, TypeVar, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -21,10 +23,74 @@ class ConfigError(ValueError):
     """A config file is missing, not YAML, or does not match its schema."""
 
 
+def _admits_bool(annotation: Any) -> bool:
+    """True when a field of this type may hold ``true``/``false`` (bool, Any, a Literal of a bool, ...)."""
+    if annotation in (bool, Any, object) or isinstance(annotation, TypeVar):
+        return True
+    origin = typing.get_origin(annotation)
+    if origin is Annotated:
+        return _admits_bool(typing.get_args(annotation)[0])
+    if origin in (Union, types.UnionType):
+        return any(_admits_bool(a) for a in typing.get_args(annotation))
+    if origin is Literal:
+        return any(isinstance(a, bool) for a in typing.get_args(annotation))
+    return False
+
+
+def _expected(annotation: Any) -> str:
+    text = str(annotation)
+    if "float" in text:
+        return "a number (or numbers)"
+    if "int" in text:
+        return "an integer (or integers)"
+    return "no boolean here"
+
+
+def _item_types(annotation: Any, value: Any) -> list[Any]:
+    """The annotations of the items of a list/tuple (or the values of a mapping) ``value``."""
+    origin = typing.get_origin(annotation)
+    args = typing.get_args(annotation)
+    if origin is Annotated:
+        return _item_types(args[0], value)
+    if origin in (Union, types.UnionType):
+        return [t for a in args for t in _item_types(a, value)]
+    if isinstance(value, dict):
+        return [args[1]] if origin is dict and len(args) == 2 else []
+    if origin is tuple and args and args[-1] is not Ellipsis:
+        return list(args)
+    if origin in (list, tuple, set, frozenset) and args:
+        return [args[0]]
+    return []
+
+
+def bool_where_number(value: Any, annotation: Any) -> bool:
+    """True when ``value`` holds a boolean where ``annotation`` allows none (``count: true``:
+    pydantic would read it as 1). Nested models check their own fields."""
+    if isinstance(value, bool):
+        return not _admits_bool(annotation)
+    if isinstance(value, list | tuple | dict):
+        item_types = _item_types(annotation, value)
+        if not item_types or any(isinstance(t, type) and issubclass(t, BaseModel) for t in item_types):
+            return False
+        item_ann = Union[tuple(item_types)] if len(item_types) > 1 else item_types[0]  # noqa: UP007
+        items = value.values() if isinstance(value, dict) else value
+        return any(bool_where_number(v, item_ann) for v in items)
+    return False
+
+
 class StrictModel(BaseModel):
-    """Base of every config model: unknown keys are errors, values are validated on assignment."""
+    """Base of every config model: unknown keys are errors, values are validated on assignment,
+    and a boolean is not a number (``count: true`` is an error, not 1)."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_as_number(cls, value: Any, info) -> Any:
+        field = cls.model_fields.get(info.field_name) if info.field_name else None
+        if field is not None and bool_where_number(value, field.annotation):
+            raise ValueError(f"expected {_expected(field.annotation)}, not true/false")
+        return value
 
 
 def repo_root() -> Path:
@@ -33,10 +99,14 @@ def repo_root() -> Path:
 
 
 def config_dir() -> Path:
-    """The bundled ``configs/`` folder with the commented defaults."""
-    d = repo_root() / "configs"
+    """The bundled defaults: ``colibri_core/configs`` (package data in a wheel; in the checkout a
+    link to the top-level ``configs/``, so both paths name the same files)."""
+    d = Path(__file__).resolve().parent / "configs"
     if not d.is_dir():
-        raise ConfigError(f"{d}: the bundled configs folder is missing (install from a checkout)")
+        d = repo_root() / "configs"
+    if not d.is_dir():
+        raise ConfigError(f"{Path(__file__).parent / 'configs'}: the bundled configs folder is missing "
+                          "(a broken install: reinstall colibridoc)")
     return d
 
 

@@ -52,25 +52,39 @@ class FrameLabel:
 
     @classmethod
     def from_dict(cls, d: dict, source: str = "<label>") -> FrameLabel:
-        try:
-            lab = cls(
-                frame_id=int(d["frame_id"]),
-                files={str(k): str(v) for k, v in d["files"].items()},
-                tep_px=None if d.get("tep_px") is None else [float(x) for x in d["tep_px"]],
-                tep_visible=bool(d["tep_visible"]),
-                R_cam_trocar=d.get("R_cam_trocar"),
-                t_cam_trocar_mm=d.get("t_cam_trocar_mm"),
-                axis_cam=d.get("axis_cam"),
-                seed=d.get("seed"),
-                params=d.get("params") or {},
-            )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise DatasetError(f"{source}: malformed label ({exc!r})") from None
-        if lab.tep_px is not None and len(lab.tep_px) != 2:
-            raise DatasetError(f"{source}: tep_px must be [u, v]")
-        if lab.R_cam_trocar is not None and np.asarray(lab.R_cam_trocar).shape != (3, 3):
-            raise DatasetError(f"{source}: R_cam_trocar must be 3x3 (row-major nested lists)")
-        return lab
+        """A parsed label line; one-line :class:`DatasetError` naming the field on a malformed one.
+
+        Types are checked, never coerced (``"tep_visible": "false"`` is an error, not true); a
+        non-finite number is kept, so :func:`label_problems` can name the frame and field."""
+        if not isinstance(d, dict):
+            raise DatasetError(f"{source}: not a JSON object")
+        for key in ("frame_id", "files", "tep_visible"):
+            if key not in d:
+                raise DatasetError(f"{source}: '{key}' is required")
+        fid = d["frame_id"]
+        if isinstance(fid, bool) or not isinstance(fid, int | float) or not float(fid).is_integer() or fid < 0:
+            raise DatasetError(f"{source}: 'frame_id' must be a whole number >= 0, got {fid!r}")
+        where = f"{source} (frame {int(fid)})"
+        files = d["files"]
+        if not isinstance(files, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
+            raise DatasetError(f"{where}: 'files' must map kinds to relative paths (strings)")
+        if not isinstance(d["tep_visible"], bool):
+            raise DatasetError(f"{where}: 'tep_visible' must be true or false, got {d['tep_visible']!r}")
+        seed = d.get("seed")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+            raise DatasetError(f"{where}: 'seed' must be an integer, got {seed!r}")
+        params = {} if d.get("params") is None else d["params"]
+        if not isinstance(params, dict):
+            raise DatasetError(f"{where}: 'params' must be a JSON object")
+        return cls(
+            frame_id=int(fid), files=dict(files),
+            tep_px=_numbers(d.get("tep_px"), (2,), "tep_px", where),
+            tep_visible=d["tep_visible"],
+            R_cam_trocar=_numbers(d.get("R_cam_trocar"), (3, 3), "R_cam_trocar", where),
+            t_cam_trocar_mm=_numbers(d.get("t_cam_trocar_mm"), (3,), "t_cam_trocar_mm", where),
+            axis_cam=_numbers(d.get("axis_cam"), (3,), "axis_cam", where),
+            seed=seed, params=params,
+        )
 
     @property
     def R(self) -> np.ndarray | None:
@@ -79,6 +93,41 @@ class FrameLabel:
     @property
     def axis(self) -> np.ndarray | None:
         return None if self.axis_cam is None else np.asarray(self.axis_cam, dtype=float)
+
+
+def _numbers(value: Any, shape: tuple[int, ...], name: str, where: str) -> Any:
+    """``value`` as nested lists of floats of ``shape`` (None stays None); NaN/inf are kept."""
+    if value is None:
+        return None
+    what = {(2,): "[u, v]", (3,): "3 numbers", (3, 3): "3x3 numbers (row-major nested lists)"}[shape]
+
+    def convert(v: Any, dims: tuple[int, ...]):
+        if not dims:
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise DatasetError(f"{where}: '{name}' must be {what}, got {value!r}"[:300])
+            return float(v)
+        if not isinstance(v, list) or len(v) != dims[0]:
+            raise DatasetError(f"{where}: '{name}' must be {what}, got {value!r}"[:300])
+        return [convert(x, dims[1:]) for x in v]
+
+    return convert(value, shape)
+
+
+def label_problems(label: FrameLabel, camera: CameraModel | None = None) -> list[str]:
+    """What is wrong with one label's values, each naming the field: non-finite ``tep_px``,
+    ``R_cam_trocar``, ``t_cam_trocar_mm`` or ``axis_cam``, and a visible TEP outside the image
+    (``camera`` given). Empty for a sound label."""
+    out = []
+    for name in ("tep_px", "R_cam_trocar", "t_cam_trocar_mm", "axis_cam"):
+        value = getattr(label, name)
+        if value is not None and not np.all(np.isfinite(np.asarray(value, dtype=float))):
+            out.append(f"'{name}' is not finite ({value})")
+    if label.tep_visible and label.tep_px is not None and camera is not None:
+        tep = np.asarray(label.tep_px, dtype=float)
+        if np.all(np.isfinite(tep)) and not camera.in_image(tep)[0]:
+            out.append(f"'tep_px' ({tep[0]:g}, {tep[1]:g}) is outside the {camera.width}x{camera.height} image "
+                       "although 'tep_visible' is true")
+    return out
 
 
 def frame_stem(frame_id: int) -> str:
@@ -274,7 +323,10 @@ class Dataset:
         if not self.root.is_dir():
             raise DatasetError(f"{self.root}: dataset folder not found")
         self.meta = load_meta(self.root)
-        self.camera = CameraModel.from_dict(self.meta["camera"])
+        try:
+            self.camera = CameraModel.from_dict(self.meta["camera"])
+        except ValueError as exc:
+            raise DatasetError(f"{self.root / 'dataset.json'}: 'camera': {exc}") from None
         self.labels = read_labels(self.root)
 
     def __len__(self) -> int:

@@ -89,7 +89,7 @@ def look_at_R(forward: np.ndarray, up_hint: np.ndarray = (0.0, 0.0, 1.0)) -> np.
 def is_rigid(T: np.ndarray, atol: float = 1e-6) -> bool:
     """True if ``T`` is a proper rigid transform (orthonormal, det +1, last row 0 0 0 1)."""
     T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4):
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         return False
     R = T[:3, :3]
     return bool(
@@ -136,6 +136,10 @@ def load_transform_yaml(path: str | Path, name: str = "T_tool_cam") -> np.ndarra
     fs.release()
     if T is None or T.shape != (4, 4):
         raise ValueError(f"{path}: key '{name}' missing or not a 4x4 matrix")
+    T = T.astype(float)
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{path}: '{name}' holds a non-finite value (NaN or inf)")
     if not is_rigid(T, atol=1e-4):
-        raise ValueError(f"{path}: '{name}' is not a rigid transform (R must be orthonormal)")
-    return T.astype(float)
+        raise ValueError(f"{path}: '{name}' is not a rigid transform (R orthonormal with det +1, "
+                         "last row 0 0 0 1)")
+    return T

@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from colibri_core.config import ConfigError, StrictModel, default_config_path, load_config, repo_root
+from colibri_core.config import ConfigError, StrictModel, config_dir, default_config_path, load_config, repo_root
 
 Range = tuple[float, float]
 Prob = Annotated[float, Field(ge=0.0, le=1.0)]
@@ -197,12 +197,19 @@ def load_gen_config(path: str | Path | None = None, overrides: dict | None = Non
 
 
 def resolve_path(p: str) -> Path:
-    """A config path: absolute, relative to the working directory, or to the checkout."""
+    """A config path: absolute, relative to the working directory, to the checkout, or a bundled
+    default named ``configs/...`` (found in the installed package without a checkout)."""
     path = Path(p).expanduser()
     if path.is_absolute() or path.exists():
         return path
     alt = repo_root() / path
-    return alt if alt.exists() else path
+    if alt.exists():
+        return alt
+    if path.parts[:1] == ("configs",):
+        bundled = config_dir().joinpath(*path.parts[1:])
+        if bundled.exists():
+            return bundled
+    return path
 
 
 def identity_config(cfg: GenConfig) -> dict:

@@ -154,3 +154,51 @@ def test_invalid_intrinsics_rejected():
         CameraModel(np.eye(3), 10, 10, np.zeros(3))
     with pytest.raises(CalibrationFileError):
         CameraModel(np.array([[100.0, 1.0, 5], [0, 100, 5], [0, 0, 1]]), 10, 10).to_blender()
+
+
+def _K(fx=800.0, fy=800.0, cx=319.5, cy=239.5, skew=0.0):
+    return np.array([[fx, skew, cx], [0, fy, cy], [0, 0, 1]])
+
+
+@pytest.mark.parametrize(
+    "K, dist, message",
+    [
+        (_K(fx=np.nan), np.zeros(5), "non-finite"),
+        (_K(cy=np.inf), np.zeros(5), "non-finite"),
+        (_K(fy=0.0), np.zeros(5), "fx, fy > 0 (a singular K"),
+        (_K(fx=-800.0), np.zeros(5), "fx, fy > 0"),
+        (_K(skew=2.5), np.zeros(5), "skew K[0,1] = 2.5: not supported"),
+        (np.array([[800.0, 0, 319.5], [0.3, 800, 239.5], [0, 0, 1]]), np.zeros(5), "must be [[fx, 0, cx]"),
+        (_K(cx=900.0), np.zeros(5), "principal point (900, 239.5) is outside the 640x480 image"),
+        (_K(), np.array([0.1, np.nan, 0, 0, 0]), "distortion_coefficients hold a non-finite value"),
+    ],
+)
+def test_intrinsics_the_projection_cannot_honour_are_refused(K, dist, message):
+    with pytest.raises(CalibrationFileError) as exc:
+        CameraModel(K, 640, 480, dist)
+    assert message in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_rounding_skew_is_read_as_zero_without_touching_the_callers_K():
+    K = _K(skew=1e-5)  # below 1e-6 * fx = 8e-4
+    cam = CameraModel(K, 640, 480)
+    assert cam.K[0, 1] == 0.0 and K[0, 1] == 1e-5
+    cam.to_blender()  # renderable
+
+
+def test_a_nan_focal_in_a_calibration_file_names_the_file_and_the_value(tmp_path):
+    path = tmp_path / "camera.yaml"
+    CameraModel(_K(), 640, 480).to_yaml(path)
+    path.write_text(path.read_text().replace("800.", ".nan", 1))
+    with pytest.raises(CalibrationFileError) as exc:
+        CameraModel.from_yaml(path)
+    assert str(exc.value).startswith(f"{path}: camera_matrix holds a non-finite value")
+
+
+@pytest.mark.parametrize("d", [None, [], {"K": [[1, 0], [0, 1]], "width": 4, "height": 4},
+                               {"K": "x", "width": 4, "height": 4, "dist": [0] * 5},
+                               {"K": _K().tolist(), "width": "wide", "height": 480, "dist": [0] * 5},
+                               {"K": _K().tolist(), "width": True, "height": 480, "dist": [0] * 5}])
+def test_malformed_camera_dicts_are_one_line_errors(d):
+    with pytest.raises(CalibrationFileError):
+        CameraModel.from_dict(d)

@@ -1,6 +1,7 @@
 """Config loading: every error path gives one line naming the file, the key, the expectation."""
 
 import pytest
+from pydantic import ValidationError
 
 from colibri_core.config import ConfigError, config_dir, load_config, save_config
 from colibri_core.schemas import RobotConfig, TrocarEyeConfig, load_robot_config, load_trocar_config
@@ -73,3 +74,73 @@ def test_overrides_and_round_trip(tmp_path):
     assert load_config(out, RobotConfig) == cfg
     with pytest.raises(ConfigError, match="key 'max_velocity.tilt'"):
         load_config(path, RobotConfig, overrides={"max_velocity": {"tilt": "x"}})
+
+
+# --- booleans are not numbers; every bundled default loads through its schema
+
+
+@pytest.mark.parametrize(
+    "text, needle",
+    [
+        ("max_velocity: {translation: true, tilt: 1}\n", "key 'max_velocity.translation': expected a number"),
+        ("settling_time_s: false\n", "key 'settling_time_s': expected a number"),
+        ("limits: {x_mm: [true, 5]}\n", "key 'limits.x_mm': expected a number"),
+        ("home_position: [0, 0, 0, 0, yes]\n", "key 'home_position': expected a number"),
+    ],
+)
+def test_a_boolean_is_not_a_number(tmp_path, text, needle):
+    path = tmp_path / "robot.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        load_config(path, RobotConfig)
+    assert needle in _one_line(exc) and "not true/false" in _one_line(exc)
+
+
+def test_a_boolean_is_not_a_count_and_booleans_stay_booleans(tmp_path):
+    from colibri_core.config import config_from_dict
+    from colibri_gen.config import GenConfig
+
+    with pytest.raises(ConfigError, match="key 'count': expected an integer"):
+        config_from_dict({"count": True}, GenConfig, "gen.yaml")
+    with pytest.raises(ConfigError, match="key 'workers.count': expected an integer"):
+        config_from_dict({"workers": {"count": False}}, GenConfig, "gen.yaml")
+    cfg = config_from_dict({"count": 3, "distortion": {"apply": False}}, GenConfig, "gen.yaml")
+    assert cfg.count == 3 and cfg.distortion.apply is False
+    with pytest.raises(ValidationError, match="expected an integer"):  # assignment is validated too
+        cfg.count = True
+    assert cfg.count == 3
+
+
+def _bundled_schemas():
+    """Every bundled default YAML with the loader of its schema."""
+    from colibri_core.camera import CameraModel
+    from colibri_core.transforms import load_transform_yaml
+    from colibri_dock.config import DockConfig
+    from colibri_gen.config import GenConfig
+
+    def schema(model):
+        return lambda p: load_config(p, model)
+
+    out = {"camera.yaml": CameraModel.from_yaml, "hand_eye.yaml": load_transform_yaml,
+           "robot.yaml": schema(RobotConfig), "trocar_23g.yaml": schema(TrocarEyeConfig),
+           "gen/": schema(GenConfig), "dock/": schema(DockConfig)}
+    try:
+        from colibri_train.pose_task import PoseConfig
+        from colibri_train.tep_task import TepConfig
+
+        out.update({"train/pose": schema(PoseConfig), "train/tep": schema(TepConfig),
+                    "train/shipped/tep": schema(TepConfig), "train/shipped/pose": schema(PoseConfig)})
+    except ImportError:  # a slim install without torch has no training schemas
+        pass
+    return out
+
+
+def test_every_bundled_config_loads_through_its_schema():
+    loaders = _bundled_schemas()
+    files = sorted(config_dir().rglob("*.yaml"))
+    assert len(files) >= 8
+    for path in files:
+        rel = path.relative_to(config_dir()).as_posix()
+        key = max((k for k in loaders if rel.startswith(k)), key=len, default=None)
+        assert key is not None, f"{rel}: no schema known for this bundled config"
+        loaders[key](path)  # raises on any problem

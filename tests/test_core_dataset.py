@@ -96,7 +96,7 @@ def test_reader_errors(tmp_path):
     (tmp_path / "x" / "dataset.json").write_text("{broken")
     with pytest.raises(DatasetError, match="not valid JSON"):
         Dataset(tmp_path / "x")
-    with pytest.raises(DatasetError, match="malformed label"):
+    with pytest.raises(DatasetError, match="src: 'files' is required"):
         FrameLabel.from_dict({"frame_id": 1}, "src")
     (tmp_path / "bad.exr").write_bytes(b"not exr")
     with pytest.raises(DatasetError, match="not a readable EXR"):
@@ -145,3 +145,57 @@ def test_read_rgb_is_rgb_and_errors_name_the_file(tmp_path):
         read_rgb(tmp_path / "bad.jpg", MyError, "photo")
     with pytest.raises(DatasetError, match="missing or not readable"):
         read_rgb(tmp_path / "absent.png")
+
+
+# --- label lines are typed, never coerced; bad values name the frame and the field
+
+
+def _good_line(**kw):
+    d = json.loads(_label(4).to_json())
+    d.update(kw)
+    return d
+
+
+@pytest.mark.parametrize(
+    "kw, message",
+    [
+        ({"tep_visible": "false"}, "(frame 4): 'tep_visible' must be true or false"),
+        ({"frame_id": 3.5}, "'frame_id' must be a whole number"),
+        ({"frame_id": True}, "'frame_id' must be a whole number"),
+        ({"tep_px": [1.0]}, "(frame 4): 'tep_px' must be [u, v]"),
+        ({"tep_px": ["1", 2]}, "'tep_px' must be [u, v]"),
+        ({"R_cam_trocar": [[1, 0, 0], [0, 1]]}, "'R_cam_trocar' must be 3x3"),
+        ({"t_cam_trocar_mm": {"x": 1}}, "'t_cam_trocar_mm' must be 3 numbers"),
+        ({"files": {"image": 3}}, "'files' must map kinds"),
+        ({"params": []}, "'params' must be a JSON object"),
+        ({"seed": "7"}, "'seed' must be an integer"),
+    ],
+)
+def test_malformed_label_fields_are_named(kw, message):
+    with pytest.raises(DatasetError) as exc:
+        FrameLabel.from_dict(_good_line(**kw), "labels.jsonl:5")
+    assert str(exc.value).startswith("labels.jsonl:5") and message in str(exc.value)
+
+
+def test_label_problems_name_non_finite_and_out_of_image_fields():
+    from colibri_core.dataset import label_problems
+
+    assert label_problems(FrameLabel.from_dict(_good_line()), CAM) == []
+    nan_tep = FrameLabel.from_dict(json.loads('{"frame_id": 4, "files": {}, "tep_visible": true, '
+                                              '"tep_px": [NaN, 3.0]}'))
+    assert [p.split(" ")[0] for p in label_problems(nan_tep, CAM)] == ["'tep_px'"]
+    outside = FrameLabel.from_dict(_good_line(tep_px=[40.0, 3.0]))
+    assert "outside the 32x24 image although 'tep_visible' is true" in label_problems(outside, CAM)[0]
+    hidden = FrameLabel.from_dict(_good_line(tep_px=[40.0, 3.0], tep_visible=False))
+    assert label_problems(hidden, CAM) == []  # a TEP out of view is a fine negative
+    bad_pose = FrameLabel.from_dict(_good_line(t_cam_trocar_mm=[0, float("inf"), 40], axis_cam=[0, 0, float("nan")]))
+    assert [p.split(" ")[0] for p in label_problems(bad_pose, CAM)] == ["'t_cam_trocar_mm'", "'axis_cam'"]
+
+
+def test_a_malformed_camera_in_dataset_json_is_one_line(tmp_path):
+    DatasetWriter(tmp_path / "d", _meta())
+    meta = json.loads((tmp_path / "d" / "dataset.json").read_text())
+    meta["camera"]["K"][0][0] = -5
+    (tmp_path / "d" / "dataset.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match=r"dataset.json: 'camera': camera_matrix must have fx, fy > 0"):
+        Dataset(tmp_path / "d")

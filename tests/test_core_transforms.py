@@ -73,3 +73,28 @@ def test_transform_yaml_round_trip_and_errors(tmp_path):
     (tmp_path / "garbage.yaml").write_text("::: [")
     with pytest.raises(ValueError, match="not an OpenCV FileStorage"):
         load_transform_yaml(tmp_path / "garbage.yaml")
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda T: T.__setitem__((0, 3), np.nan), "holds a non-finite value"),
+        (lambda T: T.__setitem__((1, 1), np.inf), "holds a non-finite value"),
+        (lambda T: T.__setitem__((0, 0), 1.5), "is not a rigid transform"),
+        (lambda T: T.__setitem__((3, 0), 0.5), "is not a rigid transform"),
+        (lambda T: T[:3, 0].__imul__(-1), "is not a rigid transform"),  # a reflection, det -1
+    ],
+)
+def test_a_broken_hand_eye_file_is_one_line_naming_the_file(tmp_path, edit, message):
+    import cv2
+
+    T = _random_T(np.random.default_rng(2))
+    edit(T)
+    path = tmp_path / "hand_eye.yaml"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
+    fs.write("T_tool_cam", T)
+    fs.release()
+    with pytest.raises(ValueError) as exc:
+        load_transform_yaml(path, "T_tool_cam")
+    text = str(exc.value)
+    assert text.startswith(f"{path}: 'T_tool_cam' ") and message in text and "\n" not in text
