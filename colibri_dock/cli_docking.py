@@ -52,6 +52,12 @@ def sim(
     render_size: str = typer.Option("320x180", "--render-size", help="WxH of rendered frames (render perception)."),
     render_samples: int = typer.Option(2, "--render-samples", min=1, help="Render samples (render perception)."),
     render_engine: str = typer.Option("cycles", "--render-engine", help="cycles | eevee | workbench"),
+    view: str | None = typer.Option(None, "--view", help="Serve the read-only live view at [HOST:]PORT "
+                                                         "(host 127.0.0.1 unless given; docs/view.md)."),
+    view_speed: float = typer.Option(1.0, "--view-speed", min=0.0,
+                                     help="With --view: run at this x real time (0: as fast as it goes)."),
+    record_frames: bool = typer.Option(False, "--record-frames",
+                                       help="With --log-dir: save rendered frames beside each trial log."),
 ) -> None:
     """Closed-loop docking simulation over randomized trials; prints a markdown summary."""
     from rich.console import Console
@@ -83,6 +89,15 @@ def sim(
         except ValueError:
             _fail(f"--render-size {render_size!r}: expected WxH, e.g. 320x180")
         render_options = {"width": w, "height": h, "samples": render_samples, "engine": render_engine}
+    if record_frames and log_dir is None:
+        _fail("--record-frames needs --log-dir (the frames go beside the trial logs)")
+    from colibri_dock.view.cli import LoopExtras, sim_frames_folder
+
+    try:
+        extras = LoopExtras(view, pace=view_speed, label=f"sim seed {seed}",
+                            record_to=sim_frames_folder(log_dir) if record_frames else None)
+    except ValueError as exc:
+        _fail(str(exc))
     console = Console(stderr=True)
     ok = 0
     from colibri_core.progress import progress_bar
@@ -98,9 +113,12 @@ def sim(
         try:
             results = run_simulation(cfg, trials, seed, perception=perception, robot=robot, faults=faults,
                                      models_dir=str(models) if models else None, log_dir=log_dir,
-                                     render_options=render_options, progress=progress, first_index=first)
+                                     render_options=render_options, progress=progress, first_index=first,
+                                     observer=extras.observer)
         except (FileNotFoundError, ValueError, RuntimeError, ImportError) as exc:
             _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        finally:
+            extras.close()
     summary = summarize(results)
     title = f"Docking simulation: {trials} trials, perception {perception}, robot {robot}, depth {cfg.depth.mode}"
     if faults:
@@ -120,8 +138,14 @@ def sim(
 def replay(
     log: Path = typer.Argument(..., help="A JSON-lines log of `colibri-dock run` or `sim --log-dir`."),
     plots: Path | None = typer.Option(None, "--plots", help="Write trajectory / errors / speed plots here."),
+    video: Path | None = typer.Option(None, "--video", help="Write the annotated video (mp4) of the run here, "
+                                                            "and its summary sheet beside it (docs/view.md)."),
+    frames: Path | None = typer.Option(None, "--frames", help="Recorded frames (default: LOG's .frames folder)."),
+    sheet: Path | None = typer.Option(None, "--sheet", help="Write the summary sheet (PNG) here."),
+    video_width: int = typer.Option(960, "--video-width", min=64, help="Video width (px) at most."),
 ) -> None:
-    """Summarize a run log and plot it (trajectory, errors per stage, speed)."""
+    """Summarize a run log and plot it (trajectory, errors per stage, speed); optionally its
+    annotated video and a one-page summary sheet."""
     from colibri_dock.logging_jsonl import LogFormatError
     from colibri_dock.replay import load_run, plot_run, summary_text
 
@@ -129,10 +153,21 @@ def replay(
         run = load_run(log)
     except LogFormatError as exc:
         _fail(str(exc))
+    for line in run["skipped"][:5]:
+        typer.echo(f"warning: {line}", err=True)
+    if len(run["skipped"]) > 5:
+        typer.echo(f"warning: {len(run['skipped']) - 5} more records left out", err=True)
     typer.echo(summary_text(run))
     if plots is not None:
         for p in plot_run(run, plots):
             typer.echo(f"wrote {p}")
+    from colibri_dock.view.cli import replay_outputs
+
+    try:
+        for line in replay_outputs(run, video, frames, sheet, video_width):
+            typer.echo(line)
+    except (LogFormatError, RuntimeError, OSError, ValueError) as exc:
+        _fail(str(exc).splitlines()[0], 1)
 
 
 def run(
@@ -151,6 +186,10 @@ def run(
                                         help="No terminal: allow motion without the operator's SPACE enable."),
     home: bool = typer.Option(False, "--home", help="Home the robot first if it is not homed."),
     max_time: float | None = typer.Option(None, "--max-time", min=0.1, help="Stop after this many seconds."),
+    view: str | None = typer.Option(None, "--view", help="Serve the read-only live view at [HOST:]PORT "
+                                                         "(host 127.0.0.1 unless given; docs/view.md)."),
+    record_frames: bool = typer.Option(False, "--record-frames",
+                                       help="Save the camera frames beside the log (LOG.frames/, for replay --video)."),
 ) -> None:
     """Dock on the bench rig: camera -> perception -> staged planner -> safety layer -> robot.
 
@@ -200,6 +239,13 @@ def run(
         log = Path("runs") / f"dock_{dt.datetime.now():%Y%m%d_%H%M%S}.jsonl"
     if log.exists():
         _fail(f"--log {log}: exists (logs are never overwritten)")
+    from colibri_dock.view.cli import LoopExtras
+    from colibri_dock.view.recorder import frames_dir_for
+
+    try:  # before the robot is touched: a bad --view is a usage error
+        extras = LoopExtras(view, label=f"run {camera}", record_to=frames_dir_for(log) if record_frames else None)
+    except ValueError as exc:
+        _fail(str(exc))
     console = Console(stderr=True)
     kin = Kinematics(robot_cfg)
     from colibri_dock.robot.serial_robot import SerialRobot
@@ -264,8 +310,10 @@ def run(
         if operator.tty:
             def live_status(line: str) -> None:
                 console.print(line.ljust(console.width - 1)[: console.width - 1], end="\r", highlight=False)
+        if extras.view is not None:
+            extras.view.publisher.scene = scene
         runtime = RigRuntime(cfg, robot, safety, planner, percept, camera=source, scene=scene, logger=logger,
-                             operator=operator, status=live_status, max_time_s=max_time)
+                             operator=operator, status=live_status, max_time_s=max_time, observer=extras.observer)
         outcome = runtime.run()
     except RobotError as exc:
         _fail(f"robot: {exc}", 1)
@@ -278,6 +326,7 @@ def run(
             robot.stop()
         with contextlib.suppress(Exception):
             robot.close()
+        extras.close()
     console.print("")
     typer.echo(f"{outcome}: {runtime.reason} ({runtime.cycles} cycles, log {log})")
     if outcome != "docked":

@@ -26,31 +26,19 @@ from colibri_core.dataset import (
 
 
 def draw_label(img: np.ndarray, label: FrameLabel, camera, axis_len_mm: float = 3.0) -> np.ndarray:
-    """The TEP cross (green visible / red not) and the projected trocar axis (yellow)."""
-    import cv2
+    """The TEP cross (green visible / red not) and the projected trocar axis (yellow), drawn by
+    :mod:`colibri_core.overlay` (the same markers as the docking view and the eval plots)."""
+    from colibri_core import overlay
 
     out = np.ascontiguousarray(img.copy())
-    shift = 4
-    scale = 1 << shift
-
-    def pt(p):
-        return int(round(p[0] * scale)), int(round(p[1] * scale))
-
     if label.R_cam_trocar is not None and label.t_cam_trocar_mm is not None:
         T = np.eye(4)
         T[:3, :3] = np.asarray(label.R_cam_trocar)
         T[:3, 3] = label.t_cam_trocar_mm
-        s = np.linspace(0.0, axis_len_mm, 12)
-        pts_trocar = np.stack([np.zeros_like(s), np.zeros_like(s), s], axis=1)
-        if np.all((T[:3, :3] @ pts_trocar.T).T[:, 2] + T[2, 3] > 1.0):
-            uv = camera.project_T(T, pts_trocar)
-            cv2.polylines(out, [np.array([pt(p) for p in uv], np.int32)], False, (255, 220, 0), 1, cv2.LINE_AA, shift)
+        overlay.draw_axis(out, overlay.axis_polyline(camera, T, axis_len_mm), thickness=1, arrow=False)
     if label.tep_px is not None:
-        c = (0, 255, 0) if label.tep_visible else (255, 40, 40)
-        u, v = label.tep_px
-        r = 6
-        cv2.line(out, pt((u - r, v)), pt((u + r, v)), c, 1, cv2.LINE_AA, shift)
-        cv2.line(out, pt((u, v - r)), pt((u, v + r)), c, 1, cv2.LINE_AA, shift)
+        overlay.draw_tep(out, label.tep_px, overlay.TEP_SEEN if label.tep_visible else overlay.TEP_HIDDEN,
+                         thickness=1)
     return out
 
 

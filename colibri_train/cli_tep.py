@@ -305,12 +305,13 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
             if json_out is not None:
                 atomic_write_json(json_out, res)
             if plots is not None:
-                from colibri_train.plots import plot_error_hist, plot_offsets_2d
+                from colibri_train.plots import plot_error_hist, plot_offsets_2d, plot_worst_frames
 
                 for d in names:
                     offs, err = offsets_and_errors(res, d)
                     plot_offsets_2d(offs, plots / f"tep_offsets_{d}.png", title=f"TEP offset ({d})")
                     plot_error_hist(err, plots / f"tep_error_hist_{d}.png", title=f"TEP error ({d})")
+                    plot_worst_frames(res, d, plots / f"tep_worst_{d}.png")
         except errs as exc:
             _fail(_one_line(exc))
         _print_table(res)

@@ -1,5 +1,6 @@
 """Evaluation plots (matplotlib, Agg backend): the paper's Fig. 5 (2-D histogram of the TEP
-offsets in x and y) and Fig. 6 (histogram of the Euclidean errors), one pair per decoder."""
+offsets in x and y) and Fig. 6 (histogram of the Euclidean errors), one pair per decoder, and a
+sheet of the worst frames drawn with :mod:`colibri_core.overlay`."""
 
 from __future__ import annotations
 
@@ -60,4 +61,52 @@ def plot_error_hist(errors_px: np.ndarray, path: str | Path, title: str = "TEP e
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+    return path
+
+
+def plot_worst_frames(result: dict, decoder: str, path: str | Path, count: int = 8, cols: int = 4,
+                      tile_width: int = 320) -> Path | None:
+    """The ``count`` frames with the largest error of ``decoder`` (misses first), the ground
+    truth (green cross) and the detection (red cross, linked to the truth) drawn by
+    :mod:`colibri_core.overlay`; a PNG grid. None when no frame has a ground truth."""
+    import cv2
+
+    from colibri_core import overlay
+    from colibri_core.dataset import Dataset, write_png
+
+    rows = [r for r in result["frames"] if r.get("gt_px") is not None]
+    if not rows:
+        return None
+
+    def error(r) -> float:
+        p = r.get(f"{decoder}_px")
+        return np.inf if p is None else float(np.hypot(p[0] - r["gt_px"][0], p[1] - r["gt_px"][1]))
+
+    rows = sorted(rows, key=error, reverse=True)[:count]
+    datasets: dict[str, Dataset] = {}
+    tiles = []
+    for r in rows:
+        ds = datasets.setdefault(r["dataset"], Dataset(r["dataset"]))
+        label = next(lab for lab in ds.labels if lab.frame_id == r["frame_id"])
+        img = np.ascontiguousarray(ds.image(label).copy())
+        s = tile_width / img.shape[1]
+        img = cv2.resize(img, (tile_width, int(round(img.shape[0] * s))), interpolation=cv2.INTER_AREA)
+        gt = (np.asarray(r["gt_px"], float) + 0.5) * s - 0.5  # OpenCV pixel centres under a resize
+        pred = r.get(f"{decoder}_px")
+        overlay.draw_tep(img, gt, overlay.GROUND_TRUTH, thickness=1)
+        if pred is not None:
+            pred = (np.asarray(pred, float) + 0.5) * s - 0.5
+            overlay.draw_link(img, gt, pred, overlay.PREDICTION, thickness=1)
+            overlay.draw_tep(img, pred, overlay.PREDICTION, thickness=1)
+        err = error(r)
+        overlay.draw_text(img, f"{r['frame_id']:06d} {'miss' if np.isinf(err) else f'{err:.1f} px'}",
+                          (0, img.shape[0] - 17), scale=0.4)
+        tiles.append(img)
+    grid = []
+    for i in range(0, len(tiles), cols):
+        row = tiles[i:i + cols] + [np.zeros_like(tiles[0])] * (cols - len(tiles[i:i + cols]))
+        grid.append(np.hstack(row))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_png(path, np.vstack(grid))
     return path
