@@ -7,6 +7,7 @@ parameters (``FrameParams.background``) fully determine the pixels.
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,45 @@ def list_images(folder: str | Path) -> list[Path]:
     if not files:
         raise BackgroundError(f"{folder}: background folder holds no image ({', '.join(sorted(IMAGE_EXTS))})")
     return files
+
+
+def unreadable_images(files: list[Path]) -> list[Path]:
+    """The files OpenCV cannot decode. A reduced-size decode reads all of a file's data (JPEG's
+    scaled decode still decodes every block) at a fraction of the cost; threads, as OpenCV
+    releases the GIL."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    import cv2
+
+    def readable(p: Path) -> bool:
+        try:
+            return cv2.imread(str(p), cv2.IMREAD_REDUCED_GRAYSCALE_8) is not None
+        except cv2.error:
+            return False
+
+    with _libjpeg_quiet(), ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1))) as ex:
+        ok = list(ex.map(readable, files))
+    return [p for p, good in zip(files, ok, strict=True) if not good]
+
+
+@contextlib.contextmanager
+def _libjpeg_quiet():
+    """libjpeg prints its warnings ("Premature end of JPEG file") to the process's stderr, past
+    Python; the check's verdict is its own one line, so fd 2 points at /dev/null meanwhile."""
+    import os
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
 
 
 def _available_skimage() -> list[str]:
@@ -74,6 +114,19 @@ class BackgroundPool:
 
     def __len__(self) -> int:
         return len(self.names)
+
+    def check_all(self) -> None:
+        """Decode every image of the folder before a render starts; refuse the folder with one line
+        listing the unreadable files (a frame drawing one would fail, and fail again on --resume).
+        Refused, not skipped: the dataset then holds exactly the folder it names."""
+        if self.folder is None:
+            return
+        bad = unreadable_images(self.files)
+        if bad:
+            names = [str(p.relative_to(self.folder)) for p in bad]
+            shown = ", ".join(names[:10]) + (f" and {len(names) - 10} more" if len(names) > 10 else "")
+            raise BackgroundError(f"{self.folder}: {len(bad)} of {len(self.files)} background images cannot be "
+                                  f"read: {shown} (remove or replace them; nothing was rendered)")
 
     def describe(self) -> dict:
         return {"source": str(self.folder) if self.folder else "embedded", "count": len(self), "names": self.names}

@@ -138,9 +138,12 @@ def run_render(cfg: GenConfig, out: str | Path, frame_ids: list[int], resume: bo
                progress: bool = True, on_event=None) -> RunSummary:
     """Render ``frame_ids`` of ``cfg`` into ``out``. Raises :class:`RenderError` /
     ``DatasetError`` / ``ConfigError`` / ``BackgroundError`` before anything is written."""
+    from colibri_core.paths import check_output_dir
     from colibri_gen.backgrounds import BackgroundPool
 
+    check_output_dir(out, "--out")
     pool = BackgroundPool(cfg.background.folder)
+    pool.check_all()
     gctx = GenContext.from_config(cfg, n_photos=len(pool))
     meta = dataset_meta(cfg, gctx, pool.describe())
     old_ids: list[int] = []

@@ -15,6 +15,7 @@ from colibri_core.dataset import (
     append_label,
     atomic_write_json,
     iter_label_lines,
+    label_problems,
     load_meta,
     read_exr,
     read_labels,
@@ -50,6 +51,10 @@ def contact_sheet(root: str | Path, out: str | Path, count: int = 16, cols: int 
     labels = ds.labels[:count]
     if not labels:
         raise DatasetError(f"{root}: the dataset has no frame")
+    for lab in labels:  # every frame checked before anything is drawn or written
+        problems = label_problems(lab, ds.camera)
+        if problems:
+            raise DatasetError(f"{ds.root / 'labels.jsonl'}: frame {lab.frame_id}: {problems[0]}")
     tiles = []
     for lab in labels:
         img = draw_label(ds.image(lab), lab, ds.camera)
@@ -101,7 +106,10 @@ def verify_dataset(root: str | Path, tol_px: float = 1e-3) -> dict[int | str, li
     seen: dict[int, int] = {}
     for _, obj, _ in iter_label_lines(root / "labels.jsonl"):
         if isinstance(obj, dict) and "frame_id" in obj:
-            with_id = int(obj["frame_id"]) if isinstance(obj["frame_id"], int | float) else -1
+            fid_raw = obj["frame_id"]
+            whole = isinstance(fid_raw, int | float) and not isinstance(fid_raw, bool) and np.isfinite(fid_raw) \
+                and float(fid_raw).is_integer()
+            with_id = int(fid_raw) if whole else -1
             seen[with_id] = seen.get(with_id, 0) + 1
     for fid, n in seen.items():
         if n > 1:
@@ -113,6 +121,9 @@ def verify_dataset(root: str | Path, tol_px: float = 1e-3) -> dict[int | str, li
             bad(fid, "frame missing (no label)")
     for lab in ds.labels:
         fid = lab.frame_id
+        value_problems = label_problems(lab, cam)  # non-finite / out-of-image values: reported, not checked further
+        for msg in value_problems:
+            bad(fid, msg)
         for kind, rel in lab.files.items():
             p = root / rel
             try:
@@ -123,11 +134,11 @@ def verify_dataset(root: str | Path, tol_px: float = 1e-3) -> dict[int | str, li
             if arr.shape[:2] != (cam.height, cam.width):
                 bad(fid, f"{kind}: size {arr.shape[1]}x{arr.shape[0]} != camera {cam.width}x{cam.height}")
                 continue
-            if kind == "heatmap":
+            if kind == "heatmap" and not value_problems:
                 _check_heatmap(arr, lab, sigma, lambda m, f=fid: bad(f, m))
             if kind == "depth" and (not np.all(np.isfinite(arr)) or arr.min() < 0):
                 bad(fid, "depth: values must be finite and >= 0")
-            if kind == "mask" and lab.tep_visible and lab.tep_px is not None:
+            if kind == "mask" and lab.tep_visible and lab.tep_px is not None and not value_problems:
                 u, v = (int(np.clip(np.rint(x), 0, n - 1)) for x, n in zip(lab.tep_px, (cam.width, cam.height),
                                                                              strict=True))
                 if arr[max(0, v - 1):v + 2, max(0, u - 1):u + 2].max() == 0:
@@ -136,6 +147,8 @@ def verify_dataset(root: str | Path, tol_px: float = 1e-3) -> dict[int | str, li
             bad(fid, "no image file in the label")
         if lab.R_cam_trocar is None or lab.t_cam_trocar_mm is None or lab.axis_cam is None or lab.tep_px is None:
             bad(fid, "pose fields missing")
+            continue
+        if value_problems:
             continue
         R = np.asarray(lab.R_cam_trocar, float)
         if not (np.allclose(R.T @ R, np.eye(3), atol=1e-6) and abs(np.linalg.det(R) - 1) < 1e-6):
@@ -150,8 +163,6 @@ def verify_dataset(root: str | Path, tol_px: float = 1e-3) -> dict[int | str, li
         err = float(np.hypot(*(uv - np.asarray(lab.tep_px))))
         if not err <= tol_px:
             bad(fid, f"tep_px is {err:.4f} px from the projection of t_cam_trocar_mm")
-        if lab.tep_visible and not cam.in_image(np.asarray(lab.tep_px))[0]:
-            bad(fid, "tep_visible but tep_px is outside the image")
     return problems
 
 
