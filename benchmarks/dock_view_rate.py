@@ -31,7 +31,7 @@ from colibri_dock.view import LiveView
 
 
 def _viewer(url: str, stop, counts, slot: int) -> None:
-    """A page's traffic: frames and states, each as soon as the server has a newer one."""
+    """A page's traffic: frames as soon as the server has a newer one, states at 10 Hz."""
     import threading
 
     def loop(path: str, index: int) -> None:
@@ -45,6 +45,8 @@ def _viewer(url: str, stop, counts, slot: int) -> None:
                     else:
                         seq = json.loads(body).get("seq", seq)
                 counts[2 * slot + index] += 1
+                if path == "state.json":
+                    time.sleep(0.1)  # the page reads the numbers at 10 Hz
             except OSError:
                 time.sleep(0.1)
 
@@ -173,8 +175,8 @@ def main() -> None:
     lines = ["# Live view vs the control loop (issue 16)", "",
              f"`python benchmarks/dock_view_rate.py --rounds {a.rounds} --trials {a.trials}`, "
              f"{time.strftime('%Y-%m-%d')}, {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-             "noisy perception, in-process robot, seed 7; viewers are separate processes fetching frames and "
-             "states as fast as the server gives them (the page's traffic); the server encodes at most 15 "
+             "noisy perception, in-process robot, seed 7; viewers are separate processes fetching frames as "
+             "fast as the server gives them and states at 10 Hz (the page's traffic); the server encodes at most 15 "
              "JPEGs/s whatever the number of viewers.", ""]
     lines += _table(unpaced, f"Unpaced loop ({a.trials} trials per round)", paced=False)
     lines += _table(paced, "Real-time loop (1 trial per round, 30 Hz)", paced=True)

@@ -207,3 +207,50 @@ def test_cli_view_flags(tmp_path):
     r = CliRunner().invoke(app, ["run", "--port", "/dev/null", "--camera", "sim", "--assume-enabled",
                                  "--log", str(tmp_path / "x.jsonl"), "--view", "1.2.3:x"])
     assert r.exit_code == 2 and "--view" in r.output and "Traceback" not in r.output
+
+
+def test_rig_runtime_calls_its_observer_once_per_cycle_with_the_operator_enable():
+    from colibri_core.kinematics import Kinematics
+    from colibri_dock.clock import SimClock
+    from colibri_dock.perception.oracle import OraclePerception
+    from colibri_dock.planner import StagedPlanner
+    from colibri_dock.robot.sim_robot import SimRobot
+    from colibri_dock.runtime import OperatorEnable, RigRuntime
+    from colibri_dock.safety import SafetyLayer
+    from colibri_dock.sim.scene import SimScene
+    from colibri_dock.sim.trial import load_sim_setup, planner_limits
+    from colibri_dock.sim.world import sample_trial
+    from colibri_dock.view.server import view_state
+
+    cfg = DockConfig()
+    camera, geometry, robot_cfg, T = load_sim_setup(cfg)
+    kin = Kinematics(robot_cfg)
+    spec = sample_trial(cfg.sim, kin, camera, geometry, T, seed=2, index=0)
+    clock = SimClock()
+    robot = SimRobot(config=robot_cfg, clock=clock)
+    robot.connect()
+    robot.enable(True)
+    robot.home()
+    robot.move_to(spec.q_start)
+    robot.wait_idle()
+    safety = SafetyLayer(robot, cfg.safety, clock)
+    planner = StagedPlanner(cfg, kin, camera, T, geometry.trocar, **planner_limits(safety, kin, 0.07))
+    scene = SimScene(spec, kin, t0=clock.now())
+    operator = OperatorEnable(assume_enabled=True)
+    pub = ViewPublisher(max_rate_hz=0, scene=scene)
+    banners = []
+
+    def observer(**cycle):
+        pub(**cycle)
+        banners.append(view_state(pub.slot.get()[1], 1)["banner"])
+        if len(banners) == 15:
+            operator.enabled = False  # the operator releases the enable (SPACE)
+
+    rt = RigRuntime(cfg, robot, safety, planner, OraclePerception(camera, geometry.trocar), scene=scene,
+                    operator=operator, max_time_s=1.0, observer=observer)
+    assert rt.run() == "stopped"
+    assert pub.error is None and pub.calls == rt.cycles == len(banners) > 20
+    assert set(banners[:15]) == {"ENABLED"} and set(banners[16:]) == {"DISABLED"}
+    state = view_state(pub.slot.get()[1], 1)
+    assert not state["enabled"] and state["geometry"]["tep_seen_px"] is not None
+    assert pub.slot.get()[1].world is not None  # the sim scene's world: a drawn picture

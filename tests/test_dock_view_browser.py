@@ -61,6 +61,9 @@ def test_page_loads_updates_and_follows_the_state():
     with ViewServer(slot, "127.0.0.1", 0) as server, HeadlessChromium(1200, 700) as browser:
         browser.goto(server.url)
         browser.wait_for("document.body.dataset.stage === 'align_axis' && document.body.dataset.frames >= 1")
+        zoom_a = browser.wait_for("document.getElementById('zoom').style.backgroundPosition")
+        browser.evaluate("document.head.insertAdjacentHTML('beforeend', "
+                         "'<style>#zoom, #zoomlabel { visibility: hidden; }</style>')")  # the x4 inset is cyan-framed
         assert browser.evaluate("document.getElementById('banner').textContent") == "ENABLED"
         assert browser.evaluate("document.getElementById('stage').textContent") == "ALIGN AXIS"
         assert browser.evaluate("document.getElementById('dist').textContent") == "12.50 mm"
@@ -74,6 +77,7 @@ def test_page_loads_updates_and_follows_the_state():
         assert browser.evaluate("document.getElementById('banner').textContent") == "FAULT"
         assert "velocity" in browser.evaluate("document.getElementById('refusal').textContent")
         assert browser.evaluate("document.getElementById('st_approach').className") == "now"
+        assert browser.evaluate("document.getElementById('zoom').style.backgroundPosition") != zoom_a
         marker = _marker_in_page(browser, browser.screenshot())
         np.testing.assert_allclose(marker, b_px, atol=2.5)
         assert np.hypot(*(marker - a_px)) > 100

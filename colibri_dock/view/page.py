@@ -20,6 +20,11 @@ body { margin:0; background:var(--bg); color:var(--fg); font:16px/1.3 system-ui,
 #left { flex:1 1 auto; display:flex; flex-direction:column; min-width:0; }
 #cam { width:100%; height:auto; max-height:calc(100vh - 70px); object-fit:contain; background:#000;
        border:1px solid #333; }
+#camwrap { position:relative; }
+#zoom { position:absolute; top:8px; right:8px; width:240px; height:240px; border:2px solid #00c8ff;
+        background-color:#000; background-repeat:no-repeat; display:none; }
+#zoomlabel { position:absolute; top:8px; right:8px; width:240px; font-size:12px; color:#00c8ff; text-align:right;
+             padding:2px 6px; display:none; }
 #legend { font-size:14px; color:#ccc; margin-top:6px; }
 #legend span { margin-right:14px; white-space:nowrap; }
 .sw { display:inline-block; width:12px; height:12px; margin-right:4px; vertical-align:-1px; border-radius:2px; }
@@ -49,7 +54,8 @@ body { margin:0; background:var(--bg); color:var(--fg); font:16px/1.3 system-ui,
 <body data-frames="0" data-frame-seq="0" data-state-seq="0">
 <div id="wrap">
  <div id="left">
-  <img id="cam" alt="camera image with the docking overlay">
+  <div id="camwrap"><img id="cam" alt="camera image with the docking overlay">
+   <div id="zoom"></div><div id="zoomlabel">x4 around the TEP</div></div>
   <div id="legend">
    <span><i class="sw" style="background:#00ff00"></i>TEP seen</span>
    <span><i class="sw" style="background:#00c8ff"></i>TEP estimate (ray target) &amp; 2&sigma;</span>
@@ -126,8 +132,20 @@ function render(s) {
     + sf.last_refusal.message) : "no refusal";
   const r = s.robot;
   $("robot").textContent = `drives ${r.enabled ? "on" : "off"}, ${r.homed ? "homed" : "NOT homed"}, `
-    + `${r.moving ? "moving" : "at rest"}` + (s.label ? "   " + s.label : "")
-    + (s.trial !== null ? "  trial " + s.trial : "");
+    + `${r.moving ? "moving" : "at rest"}` + (s.label ? "  \u00b7  " + s.label : "")
+    + (s.trial !== null ? ", trial " + s.trial : "");
+}
+
+const ZOOM = 4, ZOOM_PX = 240;
+function zoomTo(url) {
+  const z = $("zoom"), g = lastState && lastState.geometry, img = $("cam");
+  const c = g && (g.tep_target_px || g.tep_seen_px);
+  if (!c || !img.naturalWidth) { z.style.display = "none"; $("zoomlabel").style.display = "none"; return; }
+  const s = img.naturalWidth / g.width * ZOOM;
+  z.style.backgroundImage = `url(${url})`;
+  z.style.backgroundSize = `${img.naturalWidth * ZOOM}px auto`;
+  z.style.backgroundPosition = `${ZOOM_PX / 2 - (c[0] + 0.5) * s}px ${ZOOM_PX / 2 - (c[1] + 0.5) * s}px`;
+  z.style.display = "block"; $("zoomlabel").style.display = "block";
 }
 
 async function pollState() {
@@ -136,9 +154,13 @@ async function pollState() {
       const r = await fetch("/state.json?after=" + stateSeq, {cache: "no-store"});
       const s = await r.json();
       lastOk = Date.now();
-      if (!s.waiting && s.seq !== stateSeq) { stateSeq = s.seq; lastNew = Date.now(); render(s); }
+      if (s.waiting) {
+        $("banner").textContent = "WAITING"; $("banner").className = "";
+        alertBox("no docking cycle yet: enable at the runtime's terminal (SPACE)", "warn");
+        lastNew = Date.now();
+      } else if (s.seq !== stateSeq) { stateSeq = s.seq; lastNew = Date.now(); render(s); }
     } catch (err) { await sleep(500); }
-    await sleep(40);
+    await sleep(100);  // the numbers at 10 Hz: enough to read, little work for the runtime
   }
 }
 
@@ -153,7 +175,7 @@ async function pollFrame() {
         const url = URL.createObjectURL(blob), old = img.src;
         await new Promise((ok) => { img.onload = ok; img.onerror = ok; img.src = url; });
         if (old.startsWith("blob:")) URL.revokeObjectURL(old);
-        frameSeq = seq; frames += 1;
+        frameSeq = seq; frames += 1; zoomTo(url);
         document.body.dataset.frames = frames; document.body.dataset.frameSeq = seq;
       }
     } catch (err) { await sleep(500); }

@@ -82,10 +82,10 @@ def annotate(rgb: np.ndarray, geometry: dict, header: list[str] | None = None, b
         cov = np.diag([sx, sy]) @ np.asarray(cov, float) @ np.diag([sx, sy])
     tip_pred = sc(geometry.get("tip_predicted_px"))
     overlay.draw_link(img, tip_pred, target, overlay.TIP_PREDICTED, thickness=1)
-    overlay.draw_tep(img, target, overlay.TEP_ESTIMATE, radius=1.6 * r, cov_px=cov)
-    overlay.draw_tep(img, sc(geometry.get("tep_seen_px")), overlay.TEP_SEEN, radius=r)
     overlay.draw_tip(img, tip_pred, overlay.TIP_PREDICTED, predicted=True, radius=r)
-    overlay.draw_tip(img, sc(geometry.get("tip_seen_px")), overlay.TIP_SEEN, radius=r)
+    overlay.draw_tip(img, sc(geometry.get("tip_seen_px")), overlay.TIP_SEEN, radius=0.6 * r)
+    overlay.draw_tep(img, target, overlay.TEP_ESTIMATE, radius=1.6 * r, cov_px=cov)  # the crosses on top
+    overlay.draw_tep(img, sc(geometry.get("tep_seen_px")), overlay.TEP_SEEN, radius=r)
     scale = max(0.4, img.shape[0] / 900)
     y = 2
     if banner is not None:

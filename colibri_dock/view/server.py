@@ -148,11 +148,16 @@ class ViewCache:
                 self._state = (seq, json.dumps(_clean(body), allow_nan=False).encode())
             return self._state[1]
 
-    def jpeg(self) -> tuple[int, bytes]:
+    def jpeg(self, after: int = -1) -> tuple[int, bytes]:
+        """The newest JPEG for a viewer that has frame ``after``: the one made last when it is
+        newer than that and younger than the frame interval (so viewers share each encode),
+        else a new one once the interval has passed."""
         import cv2
 
         with self._jpeg_lock:
             wait = self._last_encode + self.interval_s - time.monotonic()
+            if self._jpeg[0] > after and wait > 0:
+                return self._jpeg
             if wait > 0:
                 time.sleep(wait)  # this handler thread only: the loop never waits on a viewer
             seq, snap = self.slot.get()
@@ -221,7 +226,7 @@ class _Handler(BaseHTTPRequestHandler):
             seq, snap = view.slot.get()
             self._send(200, view.cache.state(seq, snap), "application/json", head=head)
         elif url.path == "/frame.jpg":
-            seq, body = view.cache.jpeg()
+            seq, body = view.cache.jpeg(int(after) if after is not None and after.lstrip("-").isdigit() else -1)
             self._send(200, body, "image/jpeg", {"X-Seq": str(seq)}, head=head)
         else:
             self._send(404, b"not found\n", "text/plain", head=head)
