@@ -19,7 +19,8 @@ from colibri_core.dataset import Dataset, DatasetError, FrameLabel, open_dataset
 from colibri_core.heatmap import gaussian_heatmap
 
 __all__ = ["DatasetError", "FrameRecord", "collect_frames", "split_frames", "read_rgb", "has_tep_label",
-           "has_axis_label", "tep_target_px", "TepHeatmapDataset", "image_to_tensor"]
+           "has_axis_label", "tep_target_px", "TepHeatmapDataset", "image_to_tensor", "check_label_values",
+           "require_visible_tep"]
 
 
 @dataclass(frozen=True)
@@ -83,11 +84,33 @@ def collect_frames(roots: Iterable[str | Path] | Sequence[Dataset], require: str
     out: list[FrameRecord] = []
     for ds in datasets:
         out.extend(FrameRecord(ds, lab) for lab in ds.labels if test(lab) and "image" in lab.files)
+    check_label_values(out)
     if not out:
         names = ", ".join(str(d.root) for d in datasets)
         what = {"tep": "TEP labels", "axis": "axis labels", None: "frames"}[require]
         raise DatasetError(f"{names}: no frames with {what} (labels.jsonl empty or unlabelled)")
     return out
+
+
+def check_label_values(records: Sequence[FrameRecord]) -> None:
+    """Refuse (one line naming the folder, frame and field) a frame whose label holds a non-finite
+    value or a visible TEP outside the image: training would silently turn it into a negative."""
+    from colibri_core.dataset import label_problems
+
+    for r in records:
+        problems = label_problems(r.label, r.dataset.camera)
+        if problems:
+            raise DatasetError(f"{r.dataset.root / 'labels.jsonl'}: frame {r.frame_id}: {problems[0]} "
+                               "(fix or remove the line; colibri-gen verify lists every bad frame)")
+
+
+def require_visible_tep(records: Sequence[FrameRecord]) -> None:
+    """Refuse a TEP training set without a single visible TEP (it would train a detector that
+    finds nothing, and save it as best.pt)."""
+    if records and not any(tep_target_px(r.label, *r.size) is not None for r in records):
+        names = ", ".join(sorted({str(r.dataset.root) for r in records}))
+        raise DatasetError(f"{names}: no frame with a visible TEP among {len(records)} training frame(s) "
+                           "(all negatives); add labelled frames")
 
 
 def _unit_hash(seed: int, value: int) -> float:

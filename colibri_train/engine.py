@@ -325,6 +325,13 @@ def _train(task: Task, opts: TrainOptions, out: Path, device: str, rank: int, wo
 
     if out.exists() and not out.is_dir():
         raise TrainError(f"{out}: run path exists and is not a folder")
+    if opts.resume and not run_is_started(out):
+        raise TrainError(f"{out}: --resume, but the folder holds no training run (no config.yaml, last.pt or "
+                         "best.pt); drop --resume to start a new run there")
+    if is_main:
+        from colibri_core.paths import check_output_dir
+
+        check_output_dir(out, "--out")  # before any work: a read-only or impossible run folder is one line
     last_path, best_path, metrics_path, cfg_path = (out / "last.pt", out / "best.pt", out / "metrics.jsonl",
                                                      out / "config.yaml")
     task_cfg = plain(task.config())

@@ -12,7 +12,7 @@ from pydantic import Field, field_validator
 from colibri_core.config import StrictModel, dump_config
 from colibri_core.dataset import DatasetError
 from colibri_train.augment import AugmentConfig, TepAugment
-from colibri_train.data import FrameRecord, TepHeatmapDataset, collect_frames, split_frames
+from colibri_train.data import FrameRecord, TepHeatmapDataset, collect_frames, require_visible_tep, split_frames
 from colibri_train.decode import DEFAULT_MIN_PEAK, DecoderSettings, decode
 from colibri_train.engine import Task
 from colibri_train.losses import heatmap_loss
@@ -121,6 +121,7 @@ class TepTask(Task):
         if not d.train:
             raise DatasetError("no training dataset given (--data DIR)")
         records = collect_frames(d.train, require="tep")
+        require_visible_tep(records)
         if d.val:
             self.train_records = records
             self.val_records = collect_frames(d.val, require="tep")

@@ -190,3 +190,53 @@ def test_extract_frames_every_n_and_resume(tmp_path):
     assert again["written"] == 0 and again["kept"] == 5
     r = CliRunner().invoke(app, ["extract-frames", str(tmp_path / "none.mp4"), str(tmp_path / "o")])
     assert r.exit_code == 2 and "video file not found" in r.output
+
+
+# --- bad labels and run folders are refused with one line, before training, losing nothing
+
+
+def _append_label(root: Path, line: str) -> None:
+    with (root / "labels.jsonl").open("a") as fh:
+        fh.write(line + "\n")
+
+
+def _tep(*args):
+    return CliRunner().invoke(app, ["tep", *map(str, args), "--steps", "1", "--batch", "1", "--no-progress",
+                                    "--encoder", "resnet18"])
+
+
+@pytest.mark.parametrize("tep, field", [("[NaN, 10.0]", "'tep_px' is not finite"),
+                                        ("[1000.0, 10.0]", "'tep_px' (1000, 10) is outside the 96x64 image")])
+def test_a_bad_visible_tep_is_named_not_turned_into_a_negative(tmp_path, tep, field):
+    root = make_tep_dataset(tmp_path / "ds", n=3)
+    _append_label(root, '{"frame_id": 7, "files": {"image": "images/000000.png"}, "tep_visible": true, '
+                        f'"tep_px": {tep}}}')
+    with pytest.raises(DatasetError) as exc:
+        collect_frames([root], require="tep")
+    assert str(exc.value).startswith(f"{root / 'labels.jsonl'}: frame 7: {field}")
+    r = _tep("--data", root, "--out", tmp_path / "run")
+    assert r.exit_code == 2 and f"frame 7: {field}" in r.output and not (tmp_path / "run").exists()
+
+
+def test_a_training_set_without_a_visible_tep_is_refused(tmp_path):
+    root = make_tep_dataset(tmp_path / "neg", n=0, negatives=3)
+    assert len(collect_frames([root], require="tep")) == 3  # an eval set of negatives is fine
+    r = _tep("--data", root, "--out", tmp_path / "run")
+    assert r.exit_code == 2 and "no frame with a visible TEP among 3 training frame(s)" in r.output
+    assert not (tmp_path / "run").exists()
+
+
+def test_resume_on_an_empty_folder_says_so_and_bad_out_folders_are_one_line(tmp_path):
+    root = make_tep_dataset(tmp_path / "ds", n=4)
+    for out in (tmp_path / "empty", tmp_path / "missing"):
+        if out.name == "empty":
+            out.mkdir()
+        r = _tep("--data", root, "--out", out, "--resume")
+        assert r.exit_code == 2 and "--resume, but the folder holds no training run" in r.output
+        assert not (out / "config.yaml").exists()
+    afile = tmp_path / "afile"
+    afile.write_text("keep")
+    r = _tep("--data", root, "--out", afile / "run")
+    assert r.exit_code == 2 and f"{afile} is a file, not a folder" in r.output and afile.read_text() == "keep"
+    r = _tep("--data", root, "--out", "/proc/colibri-run")
+    assert r.exit_code == 2 and "cannot write in /proc" in r.output
