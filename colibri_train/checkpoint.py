@@ -9,6 +9,10 @@ A checkpoint is a ``torch.save`` of plain containers and tensors only, so that
      "extra": {...}}
 
 Writes are atomic (temp file, fsync, rename): a run killed while saving keeps the previous file.
+
+An export folder (``colibri-train export`` output, e.g. the shipped ``models/``) also loads as a
+checkpoint for fine-tuning (``--init``): :func:`checkpoint_from_export` rebuilds the weights from
+the ONNX file (after its sha256 check; fp16-stored weights come back rounded to fp16).
 """
 
 from __future__ import annotations
@@ -75,10 +79,13 @@ def save_checkpoint(path: str | Path, *, task_name: str, model, optimizer=None, 
 
 def load_checkpoint(path: str | Path, expected_task: str | None = None, map_location: str = "cpu") -> dict:
     """Load a checkpoint with ``weights_only=True``; one-line :class:`CheckpointError` on a
-    missing/corrupt file, a file that is not a ColibriDoc checkpoint, or one of another task."""
+    missing/corrupt file, a file that is not a ColibriDoc checkpoint, or one of another task.
+    A folder is read as an export (:func:`checkpoint_from_export`)."""
     import torch
 
     path = Path(path)
+    if path.is_dir():
+        return checkpoint_from_export(path, expected_task)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint file not found")
     try:
@@ -97,6 +104,33 @@ def load_checkpoint(path: str | Path, expected_task: str | None = None, map_loca
         if key not in ckpt:
             raise CheckpointError(f"{path}: checkpoint lacks '{key}'")
     return ckpt
+
+
+def checkpoint_from_export(export_dir: str | Path, task: str | None) -> dict:
+    """The ``task`` model of an export folder as a checkpoint dict (``model``, ``config``, ``step``;
+    no optimizer): the weights are read back from the verified ONNX file."""
+    import torch
+
+    from colibri_train.model_files import MODELS_JSON, ModelFilesError, model_section, read_models_json, read_verified
+    from colibri_train.onnx_weights import OnnxWeightsError, state_dict_from_onnx
+
+    d = Path(export_dir)
+    if task is None:
+        raise CheckpointError(f"{d}: an export folder holds several models; say which task (tep | pose)")
+    try:
+        meta = read_models_json(d)
+        sec = model_section(meta, task, d / MODELS_JSON)
+        arrays, _ = state_dict_from_onnx(read_verified(d, sec["file"], meta), str(d / sec["file"]))
+    except (ModelFilesError, OnnxWeightsError) as exc:
+        raise CheckpointError(str(exc)) from None
+    config = (sec.get("training") or {}).get("config")
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{d / MODELS_JSON}: the '{task}' section has no training config "
+                              "(exported before format version 2); re-export it to use it for --init")
+    return {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, "task": task,
+            "model": {k: torch.from_numpy(v) for k, v in arrays.items()}, "optimizer": None,
+            "step": int(sec.get("step", 0)), "epoch": 0, "config": config, "metrics": {}, "rng": None,
+            "extra": {"export_dir": str(d), "weights_dtype": (sec.get("weights") or {}).get("dtype", "fp32")}}
 
 
 def load_model_weights(model, state_dict: dict, source: str | Path) -> None:

@@ -66,7 +66,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         val: list[Path] = typer.Option(None, "--val", help="Validation folder (repeatable); default: split."),
         out: Path = typer.Option(..., "--out", help="Run folder (checkpoints, metrics.jsonl, config.yaml)."),
         config: Path = typer.Option(None, "--config", help="Task config YAML (default configs/train/pose.yaml)."),
-        init: Path = typer.Option(None, "--init", help="Fine-tune: start from this pose checkpoint's weights."),
+        init: Path = typer.Option(None, "--init", help="Fine-tune: start from this pose checkpoint's weights, an "
+                                  "export folder's, or 'shipped' (the shipped models)."),
         epochs: int = typer.Option(None, "--epochs", min=1),
         steps: int = typer.Option(None, "--steps", min=1, help="Optimizer steps (wins over --epochs)."),
         batch: int = typer.Option(16, "--batch", min=1),
@@ -134,6 +135,10 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
             cfg = _run(load_pose_config, config, overrides)
         if not cfg.data:
             _fail("no training data: pass --data DIR")
+        if init is not None:
+            from colibri_train.model_files import resolve_models_dir
+
+            init = _run(resolve_models_dir, init)   # 'shipped' -> the shipped models
         task = PoseTask(cfg, seed=seed)
         opts = TrainOptions(out=Path(out), steps=steps, epochs=epochs, batch=batch, lr=lr, device=device,
                             resume=resume, init=init, workers=workers, seed=seed, val_every=val_every,
@@ -186,7 +191,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
 
     @eval_app.command("pose")
     def eval_pose_cmd(
-        ckpt: Path = typer.Option(..., "--ckpt", help="Pose checkpoint (or an export folder with pose.onnx)."),
+        ckpt: Path = typer.Option(None, "--ckpt", help="Pose checkpoint or export folder (default: the shipped "
+                                  "models)."),
         data: list[Path] = typer.Option(..., "--data", help="Dataset folder with axis labels (repeatable)."),
         json_out: Path = typer.Option(None, "--json", help="Write the metrics (and per-frame errors) here."),
         plots: Path = typer.Option(None, "--plots", help="Write the plots (PNG) into this folder."),
@@ -195,8 +201,10 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
                                         help="Score each estimate with the mirrored crop (the confidence)."),
     ) -> None:
         """Axis error of the regressor on crops at the ground-truth TEP: median, % under 5/10/15 deg."""
+        from colibri_train.model_files import resolve_models_dir
         from colibri_train.pose_eval import evaluate_pose_checkpoint, write_pose_plots
 
+        ckpt = _run(resolve_models_dir, ckpt)   # None / 'shipped': the shipped models
         result = _run(evaluate_pose_checkpoint, ckpt, [str(d) for d in data], device=device, flip_check=flip_check)
         print_summary_table(f"pose on {', '.join(map(str, data))} (crops at the ground-truth TEP)",
                             {"regressor": result["summary"]})
@@ -212,9 +220,12 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
     def pipeline(tep: Path | None, pose: Path | None, data: list[Path] | None, json_out: Path | None,
                  plots: Path | None, device: str, window: int, sequence_key: str | None,
                  consecutive: bool = False) -> None:
-        if tep is None or pose is None or not data:
-            _fail("the two-stage evaluation needs --tep CKPT --pose CKPT --data DIR")
+        if not data:
+            _fail("the two-stage evaluation needs --data DIR (and --tep / --pose; default: the shipped models)")
+        from colibri_train.model_files import resolve_models_dir
         from colibri_train.pipeline_eval import evaluate_pipeline, write_pipeline_plots
+
+        tep, pose = _run(resolve_models_dir, tep), _run(resolve_models_dir, pose)   # None: the shipped models
 
         result = _run(evaluate_pipeline, tep, pose, [str(d) for d in data], device=device, window=window,
                       sequence_key=sequence_key, consecutive=consecutive)
@@ -237,8 +248,10 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
     @eval_app.callback(invoke_without_command=True)
     def eval_callback(
         ctx: typer.Context,
-        tep: Path = typer.Option(None, "--tep", help="Two-stage evaluation: the TEP detector checkpoint."),
-        pose: Path = typer.Option(None, "--pose", help="Two-stage evaluation: the pose checkpoint."),
+        tep: Path = typer.Option(None, "--tep", help="Two-stage evaluation: the TEP detector checkpoint or export "
+                                 "folder (default: the shipped models)."),
+        pose: Path = typer.Option(None, "--pose", help="Two-stage evaluation: the pose checkpoint or export folder "
+                                  "(default: the shipped models)."),
         data: list[Path] = typer.Option(None, "--data", help="Dataset folder(s) with TEP and axis labels."),
         json_out: Path = typer.Option(None, "--json", help="Write the metrics here."),
         plots: Path = typer.Option(None, "--plots", help="Write the plots into this folder."),
@@ -252,7 +265,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
     ) -> None:
         """Evaluate checkpoints: `eval tep`, `eval pose`, or the full two-stage pipeline with
         `eval --tep CKPT --pose CKPT --data DIR` (detector -> crop -> regressor, single frames and
-        with the 7-frame filters)."""
+        with the 7-frame filters). Without --tep / --pose / --ckpt: the shipped models."""
         if ctx.invoked_subcommand is not None:
             if tep is not None or pose is not None:
                 _fail(f"--tep/--pose belong to the two-stage evaluation, not to 'eval {ctx.invoked_subcommand}'")
@@ -264,8 +277,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
 
     @eval_app.command("pipeline")
     def eval_pipeline_cmd(
-        tep: Path = typer.Option(..., "--tep", help="TEP detector checkpoint."),
-        pose: Path = typer.Option(..., "--pose", help="Pose checkpoint."),
+        tep: Path = typer.Option(None, "--tep", help="TEP detector checkpoint or export folder (default: shipped)."),
+        pose: Path = typer.Option(None, "--pose", help="Pose checkpoint or export folder (default: shipped)."),
         data: list[Path] = typer.Option(..., "--data", help="Dataset folder(s) with TEP and axis labels."),
         json_out: Path = typer.Option(None, "--json"),
         plots: Path = typer.Option(None, "--plots"),
@@ -274,7 +287,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         sequence_key: str = typer.Option(None, "--sequence-key"),
         consecutive: bool = typer.Option(False, "--consecutive"),
     ) -> None:
-        """The two-stage evaluation (same as `eval --tep CKPT --pose CKPT --data DIR`)."""
+        """The two-stage evaluation (same as `eval --tep CKPT --pose CKPT --data DIR`; default: the shipped models)."""
         pipeline(tep, pose, data, json_out, plots, device, window, sequence_key, consecutive)
 
 

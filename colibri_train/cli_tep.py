@@ -90,7 +90,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
                                        "of --data by frame id."),
         out: Path = typer.Option(..., "--out", help="Run folder (config.yaml, metrics.jsonl, last.pt, best.pt)."),
         config: Path = typer.Option(None, "--config", help="Config YAML (default configs/train/tep.yaml)."),
-        init: Path = typer.Option(None, "--init", help="Fine-tune: start from this checkpoint's weights."),
+        init: Path = typer.Option(None, "--init", help="Fine-tune: start from this checkpoint's weights, an export "
+                                  "folder's, or 'shipped' (the shipped models)."),
         epochs: int = typer.Option(None, "--epochs", min=1),
         steps: int = typer.Option(None, "--steps", min=1, help="Total optimizer steps (wins over --epochs)."),
         batch: int = typer.Option(None, "--batch", min=1),
@@ -125,8 +126,10 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
 
             from colibri_core.config import config_from_dict, default_config_path, load_config, read_yaml
             from colibri_train.engine import TrainInterrupted, TrainOptions, train
+            from colibri_train.model_files import resolve_models_dir
             from colibri_train.tep_task import TepConfig, TepTask, resolve_paths
 
+            init = resolve_models_dir(init) if init is not None else None   # 'shipped' -> the shipped models
             cfg_file = out / "config.yaml"
             if resume and cfg_file.is_file():
                 saved = read_yaml(cfg_file) or {}
@@ -241,49 +244,74 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
     def export_cmd(
         tep: Path = typer.Option(None, "--tep", help="TEP detector checkpoint."),
         pose: Path = typer.Option(None, "--pose", help="Axis regressor checkpoint."),
-        out: Path = typer.Option(..., "--out", help="Export folder (tep.onnx, models.json, ...)."),
+        out: Path = typer.Option(..., "--out", help="Export folder (models.json, tep.onnx, pose.onnx, MODEL_CARD.md); "
+                                 "replaced atomically. The shipped models: --out models (in the checkout)."),
         opset: int = typer.Option(17, "--opset"),
         coarse_to_fine: bool = typer.Option(False, "--coarse-to-fine/--naive", help="Runtime default mode."),
         crop: str = typer.Option("256x256", "--crop", help="Coarse-to-fine full-resolution window WxH."),
         coarse_fallback: bool = typer.Option(False, "--coarse-fallback",
                                              help="Coarse-to-fine: whole-frame pass when the coarse pass misses."),
+        weights_dtype: str = typer.Option("fp32", "--weights-dtype",
+                                          help="fp32 | fp16 (fp16 storage, fp32 compute: half the size; needs "
+                                               "--check-data, refused when it moves the results)."),
+        check_data: list[Path] = typer.Option(None, "--check-data", help="Dataset folder(s) whose frames measure "
+                                              "fp16 against fp32 (repeatable)."),
+        check_frames: int = typer.Option(8, "--check-frames", min=1, help="Frames used from --check-data."),
+        fp16_max_tep_px: float = typer.Option(0.25, "--fp16-max-tep-px", min=0.0,
+                                              help="Refuse fp16 when the TEP moves more than this [px]."),
+        fp16_max_axis_deg: float = typer.Option(0.25, "--fp16-max-axis-deg", min=0.0,
+                                                help="Refuse fp16 when the axis moves more than this [deg]."),
+        card_extra: Path = typer.Option(None, "--card-extra", help="Markdown or JSON with the data / training "
+                                        "commands and accuracy tables for MODEL_CARD.md (docs/training_tep.md)."),
+        max_total_mb: float = typer.Option(None, "--max-total-mb", min=0.0, help="Refuse a larger export "
+                                           "(default: 120 MB for the shipped models folder, else no limit)."),
     ) -> None:
-        """Export ONNX models and models.json for the docking runtime."""
+        """Export ONNX models, models.json (hashes, provenance) and MODEL_CARD.md for the runtime."""
         if tep is None and pose is None:
             _fail("nothing to export: pass --tep CKPT and/or --pose CKPT")
+        crop_wh = _parse_size(crop, "--crop")
         errs = _expected_errors()
-        sections = {}
         try:
-            from colibri_train.export import export_tep, write_models_json
+            from colibri_train.export import ExportOptions, PrecisionTolerance, export_models
 
-            if tep is not None:
-                crop_wh = _parse_size(crop, "--crop")
-                sections["tep"] = export_tep(tep, out, opset=opset, coarse_to_fine=coarse_to_fine,
-                                             crop_size=(crop_wh[0], crop_wh[1]), coarse_fallback=coarse_fallback)
-            if pose is not None:
-                try:
-                    from colibri_train.pose_export import export_pose
-                except ImportError:
-                    _fail("pose export is not available (colibri_train.pose_export missing)")
-                sections["pose"] = export_pose(pose, out)
-            path = write_models_json(out, sections)
-        except typer.Exit:
-            raise
+            opts = ExportOptions(out=out, tep=tep, pose=pose, opset=opset, coarse_to_fine=coarse_to_fine,
+                                 crop_size=(crop_wh[0], crop_wh[1]), coarse_fallback=coarse_fallback,
+                                 weights_dtype=weights_dtype, check_data=list(check_data or []),
+                                 check_frames=check_frames, card_extra=card_extra, max_total_mb=max_total_mb,
+                                 tolerance=PrecisionTolerance(tep_px=fp16_max_tep_px, axis_deg=fp16_max_axis_deg))
+            meta = export_models(opts, say=lambda msg: typer.echo(msg, err=True))
         except errs as exc:
             _fail(_one_line(exc))
-        except RuntimeError as exc:
-            _fail(_one_line(exc))
-        typer.echo(f"wrote {path} ({', '.join(sections)})")
+        except (RuntimeError, OSError) as exc:
+            _fail(_one_line(exc), 1)
+        _print_export(out, meta)
+
+    @app.command("verify-models")
+    def verify_models_cmd(
+        models: Path = typer.Argument(None, help="Export folder (default: the shipped models)."),
+    ) -> None:
+        """Check every file of an export folder against the sha256 in its models.json."""
+        from colibri_train.model_files import ModelFilesError, resolve_models_dir, verify_models_dir
+
+        try:
+            d = resolve_models_dir(models)
+            hashes = verify_models_dir(d)
+        except ModelFilesError as exc:
+            _fail(_one_line(exc), 1)
+        for name, sha in hashes.items():
+            typer.echo(f"ok  {d / name}  {sha}")
 
     @eval_app.command("tep")
     def eval_tep_cmd(
-        ckpt: Path = typer.Option(..., "--ckpt", help="TEP checkpoint."),
+        ckpt: Path = typer.Option(None, "--ckpt", help="TEP checkpoint or export folder (default: the shipped "
+                                  "models)."),
         data: list[Path] = typer.Option(..., "--data", help="Labelled dataset folder(s)."),
         json_out: Path = typer.Option(None, "--json", help="Write all metrics and per-frame results here."),
         plots: Path = typer.Option(None, "--plots", help="Folder for the Fig. 5 / Fig. 6 style plots."),
         decoders: str = typer.Option("subpixel,paper", "--decoders", help="Comma list: subpixel, centroid, paper."),
         device: str = typer.Option("cpu", "--device"),
-        coarse_to_fine: bool = typer.Option(False, "--coarse-to-fine", help="Evaluate the coarse-to-fine mode."),
+        coarse_to_fine: bool = typer.Option(None, "--coarse-to-fine/--naive", help="Evaluate the coarse-to-fine "
+                                            "mode (default: naive for a checkpoint, the export's mode for a folder)."),
         crop_size: str = typer.Option(None, "--crop-size",
                                       help="Coarse-to-fine: full-resolution crop WxH (default 256x256)."),
         coarse_fallback: bool = typer.Option(False, "--coarse-fallback",
@@ -296,8 +324,10 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         crop = _parse_size(crop_size, "--crop-size") if crop_size else None
         try:
             from colibri_core.dataset import atomic_write_json
+            from colibri_train.model_files import resolve_models_dir
             from colibri_train.tep_eval import evaluate_tep, offsets_and_errors
 
+            ckpt = resolve_models_dir(ckpt)   # None / 'shipped': the shipped models
             names = [d.strip() for d in decoders.split(",") if d.strip()]
             res = evaluate_tep(ckpt, data, names, device=device, coarse_to_fine=coarse_to_fine, temporal=temporal,
                                max_frames=max_frames, progress=sys.stderr.isatty(), crop_size=crop,
@@ -315,6 +345,26 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         except errs as exc:
             _fail(_one_line(exc))
         _print_table(res)
+
+
+def _print_export(out: Path, meta: dict) -> None:
+    """One line per model (file, weights, size, fp16 measurement) and the total."""
+    files = meta.get("files") or {}
+    for key in ("tep", "pose"):
+        sec = meta.get(key)
+        if not isinstance(sec, dict):
+            continue
+        w = sec.get("weights") or {}
+        size = (files.get(sec["file"]) or {}).get("size_bytes", 0) / 1e6
+        line = f"{key}: {out / sec['file']} ({w.get('dtype', 'fp32')} weights, {size:.1f} MB)"
+        m = w.get("fp16_vs_fp32") or {}
+        if "tep_px_diff_max" in m:
+            line += (f"; fp16 vs fp32 on {m['frames']} frames: TEP up to {m['tep_px_diff_max']:.4f} px, "
+                     f"heatmap up to {m['max_abs_heatmap_diff']:.2g}")
+        if "axis_deg_diff_max" in m:
+            line += f"; fp16 vs fp32 on {m['frames']} frames: axis up to {m['axis_deg_diff_max']:.4f} deg"
+        typer.echo(line)
+    typer.echo(f"wrote {out} (models.json, MODEL_CARD.md; models total {meta.get('total_size_bytes', 0) / 1e6:.1f} MB)")
 
 
 def _print_table(res: dict) -> None:

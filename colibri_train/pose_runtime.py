@@ -19,7 +19,6 @@ error (see docs/training_pose.md); it is a relative score, not a calibrated prob
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +28,14 @@ import numpy as np
 from colibri_core.camera import CameraModel
 from colibri_core.rotations import angle_between_axes, matrix_from_rot6d, rotation_from_axis
 from colibri_train.crops import crop_to_input, extract_crop, view_rotation
+from colibri_train.model_files import (
+    MODELS_JSON,
+    ModelFilesError,
+    check_file_name,
+    read_models_json,
+    read_verified,
+    verify_file,
+)
 
 CONFIDENCE_SCALE_RAD = np.deg2rad(10.0)
 POSE_JSON = "pose.json"
@@ -117,34 +124,50 @@ class AxisRegressor:
     def from_export(cls, export_dir: str | Path, backend: str = "onnx", flip_check: bool = True,
                     threads: int | None = None) -> AxisRegressor:
         """From an export folder: ``models.json``'s ``pose`` section (the combined export) or
-        ``pose.json`` (:func:`colibri_train.pose_export.export_pose`), with ``pose.onnx``.
-        ``backend``: ``onnx`` (onnxruntime, no torch) or ``torch`` (the checkpoint the export
-        came from, re-loaded with torch)."""
+        ``pose.json`` (:func:`colibri_train.pose_export.export_pose`), with ``pose.onnx``, whose
+        sha256 is checked against the JSON (a mismatch is refused, one line). ``backend``: ``onnx``
+        (onnxruntime, no torch) or ``torch`` (the checkpoint the export came from, re-loaded with
+        torch; its sha256 checked where recorded)."""
         d = Path(export_dir)
-        section = read_pose_section(d)
-        spec = PoseSpec.from_json(section)
+        if backend not in ("onnx", "torch"):
+            raise PoseModelError(f"backend '{backend}': expected 'onnx' or 'torch'")
+        meta, section, source = _read_pose_meta(d)
+        spec = _spec(section, source)
         if backend == "torch":
             ckpt = section.get("checkpoint")
             if not ckpt or not Path(ckpt).is_file():
                 raise PoseModelError(f"{d}: the torch backend needs the checkpoint the export names "
                                      f"({ckpt!r}), which is not there; use backend='onnx'")
+            if section.get("source_checkpoint_sha256"):
+                try:
+                    verify_file(ckpt, section["source_checkpoint_sha256"])
+                except ModelFilesError as exc:
+                    raise PoseModelError(str(exc)) from None
             reg = cls.from_checkpoint(ckpt, flip_check=flip_check)
             reg.spec = spec
             return reg
-        if backend != "onnx":
-            raise PoseModelError(f"backend '{backend}': expected 'onnx' or 'torch'")
-        onnx_path = d / section.get("file", "pose.onnx")
-        if not onnx_path.is_file():
-            raise PoseModelError(f"{onnx_path}: ONNX model not found")
+        try:
+            name = check_file_name(section.get("file", "pose.onnx"), f"{source}: 'file'")
+            model = read_verified(d, name, meta, source)
+        except ModelFilesError as exc:
+            raise PoseModelError(str(exc)) from None
+        return cls.from_onnx(model, spec, flip_check, threads, source=d / name)
+
+    @classmethod
+    def from_onnx(cls, model: bytes | Path, spec: PoseSpec, flip_check: bool = True, threads: int | None = None,
+                  source: str | Path | None = None) -> AxisRegressor:
+        """An ONNX Runtime regressor on ``model`` (a file or its bytes) with ``spec``."""
         import onnxruntime as ort
 
         from colibri_train.runtime_tep import _session_options
 
         opts = _session_options(ort, threads)  # no spinning: shares the cores with the detector
+        source = source or (model if isinstance(model, Path) else "<ONNX bytes>")
         try:
-            sess = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+            sess = ort.InferenceSession(model if isinstance(model, bytes) else str(model), opts,
+                                        providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own exception types
-            raise PoseModelError(f"{onnx_path}: not a loadable ONNX model ({str(exc).splitlines()[0][:120]})") from None
+            raise PoseModelError(f"{source}: not a loadable ONNX model ({str(exc).splitlines()[0][:120]})") from None
         in_name = sess.get_inputs()[0].name
         out_name = sess.get_outputs()[0].name
 
@@ -189,18 +212,41 @@ class AxisRegressor:
 
 def read_pose_section(export_dir: str | Path) -> dict:
     """The ``pose`` section of ``models.json`` or, failing that, ``pose.json``."""
-    d = Path(export_dir)
+    return _read_pose_meta(Path(export_dir))[1]
+
+
+def _read_pose_meta(d: Path) -> tuple[dict, dict, Path]:
+    """``(the JSON holding the hashes, the pose section, its file)``: ``models.json``'s ``pose``
+    section, or ``pose.json`` (a lone :func:`colibri_train.pose_export.export_pose`)."""
     if not d.is_dir():
         raise PoseModelError(f"{d}: export folder not found")
-    for name, key in (("models.json", "pose"), (POSE_JSON, None)):
-        p = d / name
-        if not p.is_file():
+    for path, key in ((d / MODELS_JSON, "pose"), (d / POSE_JSON, None)):
+        if not path.is_file():
             continue
         try:
-            obj = json.loads(p.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise PoseModelError(f"{p}: not valid JSON ({exc})") from None
+            obj = read_models_json(d) if key else _read_json(path)
+        except ModelFilesError as exc:
+            raise PoseModelError(str(exc)) from None
         section = obj.get(key) if key else obj
         if isinstance(section, dict) and "crop" in section and "allocentric" in section:
-            return section
-    raise PoseModelError(f"{d}: no pose model described (models.json without a 'pose' section and no {POSE_JSON})")
+            return obj, section, path
+    raise PoseModelError(f"{d}: no pose model described ({MODELS_JSON} without a 'pose' section and no {POSE_JSON})")
+
+
+def _read_json(path: Path) -> dict:
+    import json
+
+    try:
+        obj = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise PoseModelError(f"{path}: not valid JSON ({str(exc).splitlines()[0][:120]})") from None
+    if not isinstance(obj, dict):
+        raise PoseModelError(f"{path}: expected a JSON object")
+    return obj
+
+
+def _spec(section: dict, source: Path) -> PoseSpec:
+    try:
+        return PoseSpec.from_json(section)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise PoseModelError(f"{source}: bad 'pose' section ({type(exc).__name__}: {exc})") from None

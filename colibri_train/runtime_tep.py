@@ -16,16 +16,23 @@ the window and zero elsewhere.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from colibri_train.decode import DecoderSettings, decode
+from colibri_train.model_files import (
+    MODELS_JSON,
+    ModelFilesError,
+    model_section,
+    read_models_json,
+    read_verified,
+    verify_file,
+)
 
 STRIDE = 32
-EXPORT_JSON = "models.json"
+EXPORT_JSON = MODELS_JSON
 
 
 class DetectorError(ValueError):
@@ -71,17 +78,21 @@ def _session_options(ort, threads: int | None = None):
 class _OnnxBackend:
     name = "onnx"
 
-    def __init__(self, path: Path, providers: list[str] | None = None, threads: int | None = None) -> None:
+    def __init__(self, model: Path | bytes, providers: list[str] | None = None, threads: int | None = None,
+                 source: str | Path | None = None) -> None:
+        """``model``: the ONNX file, or its bytes (as read and verified by ``from_export``)."""
         import onnxruntime as ort
 
-        if not path.is_file():
-            raise DetectorError(f"{path}: ONNX model file not found")
+        if source is None:
+            source = model if isinstance(model, Path) else "<ONNX bytes>"
+        if isinstance(model, Path) and not model.is_file():
+            raise DetectorError(f"{model}: ONNX model file not found")
         opts = _session_options(ort, threads)
         try:
-            self.session = ort.InferenceSession(str(path), sess_options=opts,
+            self.session = ort.InferenceSession(model if isinstance(model, bytes) else str(model), sess_options=opts,
                                                 providers=providers or ["CPUExecutionProvider"])
         except Exception as exc:
-            raise DetectorError(f"{path}: not a loadable ONNX model ({str(exc).splitlines()[0][:120]})") from None
+            raise DetectorError(f"{source}: not a loadable ONNX model ({str(exc).splitlines()[0][:120]})") from None
         self.input_name = self.session.get_inputs()[0].name
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
@@ -151,36 +162,38 @@ class TepDetector:
     def from_export(cls, export_dir: str | Path, backend: str = "onnx", decoder: str | None = None,
                     coarse_to_fine: bool | None = None, device: str = "cpu", providers: list[str] | None = None,
                     threads: int | None = None, **kwargs) -> TepDetector:
-        """From ``colibri-train export`` output (``models.json`` + ``tep.onnx``). ``backend="torch"``
-        loads the source checkpoint named in the JSON instead (for comparison)."""
+        """From ``colibri-train export`` output (``models.json`` + ``tep.onnx``); the file's sha256
+        is checked against ``models.json`` and a mismatch refused (one line). ``backend="torch"``
+        loads the source checkpoint named in the JSON instead (for comparison; its sha256 checked
+        where recorded)."""
         export_dir = Path(export_dir)
-        meta_path = export_dir / EXPORT_JSON
-        if not meta_path.is_file():
-            raise DetectorError(f"{meta_path}: export description not found (run colibri-train export)")
-        try:
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
-            sec = meta["tep"]
-        except (json.JSONDecodeError, KeyError, TypeError):
-            raise DetectorError(f"{meta_path}: no valid 'tep' section") from None
-        settings = DecoderSettings.from_dict(sec.get("decoder"))
-        if decoder is not None:
-            settings = DecoderSettings.from_dict({**settings.to_dict(), "decoder": decoder})
-        policy = sec.get("input_size_policy", {})
-        size = policy.get("expected_image_size")
-        c2f = sec.get("coarse_to_fine", {})
-        kwargs.setdefault("coarse_scale", float(c2f.get("coarse_scale", 0.25)))
-        kwargs.setdefault("crop_size", tuple(c2f.get("crop_size", (256, 256))))
-        kwargs.setdefault("coarse_fallback", bool(c2f.get("fallback", False)))
-        use_c2f = bool(c2f.get("enabled", False)) if coarse_to_fine is None else coarse_to_fine
-        if backend == "onnx":
-            be = _OnnxBackend(export_dir / sec.get("file", "tep.onnx"), providers, threads)
-        elif backend == "torch":
-            det = cls.from_checkpoint(sec["source_checkpoint"], device=device, decoder=None,
-                                      decoder_settings=settings, coarse_to_fine=use_c2f, **kwargs)
-            return det
-        else:
+        if backend not in ("onnx", "torch"):
             raise DetectorError(f"backend '{backend}': expected 'onnx' or 'torch'")
-        return cls(be, settings, tuple(size) if size else None, use_c2f, **kwargs)
+        try:
+            meta = read_models_json(export_dir)
+            sec = model_section(meta, "tep", export_dir / EXPORT_JSON)
+            if backend == "onnx":
+                model = read_verified(export_dir, sec["file"], meta)
+            elif sec.get("source_checkpoint_sha256"):
+                verify_file(sec.get("source_checkpoint", ""), sec["source_checkpoint_sha256"])
+        except ModelFilesError as exc:
+            raise DetectorError(str(exc)) from None
+        if backend == "torch":
+            if not sec.get("source_checkpoint"):
+                raise DetectorError(f"{export_dir / EXPORT_JSON}: names no source checkpoint (use backend='onnx')")
+            settings, _, use_c2f = _section_settings(sec, decoder, coarse_to_fine, kwargs)
+            return cls.from_checkpoint(sec["source_checkpoint"], device=device, decoder=None,
+                                       decoder_settings=settings, coarse_to_fine=use_c2f, **kwargs)
+        be = _OnnxBackend(model, providers, threads, source=export_dir / sec["file"])
+        return cls.from_section(sec, be, decoder=decoder, coarse_to_fine=coarse_to_fine, **kwargs)
+
+    @classmethod
+    def from_section(cls, section: dict, backend, decoder: str | None = None, coarse_to_fine: bool | None = None,
+                     **kwargs) -> TepDetector:
+        """A detector on ``backend`` (e.g. an ONNX session) with the settings of a ``models.json``
+        ``tep`` section: decoder, expected frame size, coarse-to-fine parameters."""
+        settings, size, use_c2f = _section_settings(section, decoder, coarse_to_fine, kwargs)
+        return cls(backend, settings, size, use_c2f, **kwargs)
 
     # -- inference
     def _check(self, rgb: np.ndarray) -> np.ndarray:
@@ -260,6 +273,24 @@ class TepDetector:
         tep, conf, full = self._window(img, np.asarray(centre_px, float).reshape(2), size)
         return TepResult(tep, conf, full, tep is not None, None, {"roi": time.perf_counter() - t0,
                                                                   "total": time.perf_counter() - t0})
+
+
+def _section_settings(sec: dict, decoder: str | None, coarse_to_fine: bool | None, kwargs: dict):
+    """``(decoder settings, expected (W, H) | None, coarse-to-fine on?)`` of a ``tep`` section; fills
+    the coarse-to-fine defaults into ``kwargs``. A malformed section is one :class:`DetectorError` line."""
+    try:
+        settings = DecoderSettings.from_dict(sec.get("decoder"))
+        if decoder is not None:
+            settings = DecoderSettings.from_dict({**settings.to_dict(), "decoder": decoder})
+        size = (sec.get("input_size_policy") or {}).get("expected_image_size")
+        c2f = sec.get("coarse_to_fine") or {}
+        kwargs.setdefault("coarse_scale", float(c2f.get("coarse_scale", 0.25)))
+        kwargs.setdefault("crop_size", tuple(int(x) for x in c2f.get("crop_size", (256, 256))))
+        kwargs.setdefault("coarse_fallback", bool(c2f.get("fallback", False)))
+        use_c2f = bool(c2f.get("enabled", False)) if coarse_to_fine is None else coarse_to_fine
+        return settings, (int(size[0]), int(size[1])) if size else None, use_c2f
+    except (TypeError, ValueError, AttributeError, IndexError) as exc:
+        raise DetectorError(f"models.json 'tep' section: {str(exc).splitlines()[0][:120]}") from None
 
 
 def _coarse_scale_from_cfg(cfg: dict) -> float:

@@ -21,7 +21,7 @@ DECODER_VARIANTS = {
 
 
 def evaluate_tep(ckpt: str | Path, data: Sequence[str | Path], decoders: Sequence[str] = ("subpixel", "paper"),
-                 device: str = "cpu", coarse_to_fine: bool = False, temporal: bool = False,
+                 device: str = "cpu", coarse_to_fine: bool | None = False, temporal: bool = False,
                  max_frames: int | None = None, progress: bool = False,
                  crop_size: tuple[int, int] | None = None, coarse_fallback: bool = False) -> dict:
     """Metrics per decoder (``{"decoders": {name: metrics}, "frames": [...]}``); with ``temporal``
@@ -32,7 +32,10 @@ def evaluate_tep(ckpt: str | Path, data: Sequence[str | Path], decoders: Sequenc
     kw: dict = {"crop_size": tuple(crop_size)} if crop_size else {}
     if coarse_fallback:
         kw["coarse_fallback"] = True
-    det = TepDetector.from_checkpoint(ckpt, device=device, decoder=None, coarse_to_fine=coarse_to_fine, **kw)
+    if Path(ckpt).is_dir():   # an export folder (e.g. the shipped models): its ONNX model and settings
+        det = TepDetector.from_export(ckpt, decoder=None, coarse_to_fine=coarse_to_fine, **kw)
+    else:
+        det = TepDetector.from_checkpoint(ckpt, device=device, decoder=None, coarse_to_fine=coarse_to_fine, **kw)
     records = collect_frames(data, require="tep")
     if max_frames:
         records = records[:max_frames]

@@ -109,11 +109,15 @@ def test_onnx_export_matches_torch_and_runs_without_torch(trained, tmp_path):
     assert done.returncode == 0, done.stderr
     found, u, v = done.stdout.split()
     assert found == "True" and np.allclose([float(u), float(v)], a.tep_px, atol=1e-3)
-    # keeps other sections of models.json
-    meta["pose"] = {"file": "pose.onnx"}
+    # keeps other sections of models.json, with their (verified) files
+    import hashlib
+
+    (out / "pose.onnx").write_bytes(b"stand-in pose model")
+    meta["pose"] = {"file": "pose.onnx", "sha256": hashlib.sha256(b"stand-in pose model").hexdigest()}
     (out / "models.json").write_text(json.dumps(meta))
     assert _cli("export", "--tep", run / "best.pt", "--out", out).exit_code == 0
-    assert json.loads((out / "models.json").read_text())["pose"] == {"file": "pose.onnx"}
+    assert json.loads((out / "models.json").read_text())["pose"]["sha256"] == meta["pose"]["sha256"]
+    assert (out / "pose.onnx").read_bytes() == b"stand-in pose model"
 
 
 def test_detector_rejects_wrong_image_size_and_type(trained):
