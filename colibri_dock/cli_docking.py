@@ -32,6 +32,16 @@ def _load_config(path: Path | None, depth: str | None = None, depth_speed: bool 
         _fail(str(exc))
 
 
+def _shipped_models() -> Path:
+    """The shipped models folder (colibri_train.model_files), or one error line and exit 2."""
+    from colibri_train.model_files import ModelFilesError, shipped_models_dir
+
+    try:
+        return shipped_models_dir()
+    except ModelFilesError as exc:
+        _fail(str(exc))
+
+
 def sim(
     trials: int = typer.Option(20, "--trials", "-n", min=1, help="Number of randomized trials."),
     seed: int = typer.Option(0, "--seed", "-s", help="Master seed; trial i depends only on (seed, i)."),
@@ -44,7 +54,8 @@ def sim(
     depth: str | None = typer.Option(None, "--depth", help="Override depth.mode: ray | hub | fused."),
     depth_speed: bool | None = typer.Option(None, "--depth-speed/--no-depth-speed",
                                             help="Override planner.use_depth_speed."),
-    models: Path | None = typer.Option(None, "--models", help="Exported models (for --perception render)."),
+    models: Path | None = typer.Option(None, "--models", help="Exported models for --perception render "
+                                                             "(default: the config's, else the shipped models)."),
     json_out: Path | None = typer.Option(None, "--json", help="Write the summary and every trial as JSON."),
     plots: Path | None = typer.Option(None, "--plots", help="Write summary plots to this folder."),
     log_dir: Path | None = typer.Option(None, "--log-dir", help="Write one JSON-lines log per trial (for replay)."),
@@ -81,7 +92,7 @@ def sim(
     render_options = {}
     if perception == "render":
         if models is None and cfg.perception.learned.models_dir is None:
-            _fail("--perception render needs --models DIR (the output of colibri-train export)")
+            models = _shipped_models()
         if models is not None and not models.is_dir():
             _fail(f"--models {models}: not a folder")
         try:
@@ -175,7 +186,8 @@ def run(
     camera: str = typer.Option(..., "--camera", help="Device index (0), video/folder path or replay:PATH, "
                                                      "or sim[:SEED[:INDEX]] (a simulated scene on the live robot)."),
     config: Path | None = typer.Option(None, "--config", "-c", help="Docking config (configs/dock/default.yaml)."),
-    models: Path | None = typer.Option(None, "--models", help="Exported models (colibri-train export)."),
+    models: Path | None = typer.Option(None, "--models", help="Exported models (colibri-train export; default: "
+                                                             "the config's, else the shipped models)."),
     calib: Path | None = typer.Option(None, "--calib", help="Camera intrinsics (OpenCV FileStorage YAML)."),
     hand_eye: Path | None = typer.Option(None, "--hand-eye", help="T_tool_cam (FileStorage YAML)."),
     perception: str = typer.Option("auto", "--perception", help="auto | learned | oracle | noisy (oracle/noisy "
@@ -217,6 +229,8 @@ def run(
     if perception not in ("auto", "learned", "oracle", "noisy"):
         _fail(f"--perception {perception!r}: expected auto, learned, oracle or noisy")
     models_dir = models or (Path(cfg.perception.learned.models_dir) if cfg.perception.learned.models_dir else None)
+    if models_dir is None and (perception == "learned" or (perception == "auto" and not sim_camera)):
+        models_dir = _shipped_models()   # (the simulated camera keeps its modelled perception unless asked)
     if perception == "auto":
         perception = "learned" if models_dir is not None else ("noisy" if sim_camera else "")
         if not perception:

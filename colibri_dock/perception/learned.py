@@ -65,10 +65,11 @@ class LearnedPerception(Perception):
     @classmethod
     def from_config(cls, camera: CameraModel, trocar: TrocarGeometry, config, models_dir: str | None = None,
                     T_tool_cam: np.ndarray | None = None):
+        from colibri_train.model_files import resolve_models_dir
         from colibri_train.pose_runtime import AxisRegressor
         from colibri_train.runtime_tep import TepDetector
 
-        d = models_dir or config.models_dir
+        d = resolve_models_dir(models_dir or config.models_dir)   # none given: the shipped models (one line if none)
         if d is None:
             raise ValueError("learned perception needs a models folder (--models, colibri-train export output)")
         d = Path(d)

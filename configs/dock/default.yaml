@@ -15,7 +15,7 @@ control:
   brake_fraction: 0.8
 
 perception:
-  kind: noisy             # oracle | noisy | learned (run uses learned with --models, else this)
+  kind: noisy             # oracle | noisy | learned (run: learned on a real camera, with --models or the shipped models)
   stale_after_s: 0.2      # an estimate older than this does not count as "seeing the trocar"
   noisy:                  # oracle + error model; set from `colibri-train eval` numbers
     tep_sigma_px: 1.0     # per-axis TEP noise
@@ -38,7 +38,7 @@ perception:
     tip_outlier_prob: 0.05  # wrong fits ...
     tip_outlier_sigma_px: 10.0  # ... of 6-14 px on renders
   learned:
-    models_dir: null      # output of `colibri-train export` (run --models overrides)
+    models_dir: null      # output of `colibri-train export` (--models overrides); null: the shipped models/
     backend: auto         # auto | onnx | torch
     filter_frames: 7      # the paper's 7-frame TEP filter and axis average
     axis_average: robust  # markley (the paper) | robust (outlier-rejecting axis mean)
