@@ -254,3 +254,19 @@ def test_rig_runtime_calls_its_observer_once_per_cycle_with_the_operator_enable(
     state = view_state(pub.slot.get()[1], 1)
     assert not state["enabled"] and state["geometry"]["tep_seen_px"] is not None
     assert pub.slot.get()[1].world is not None  # the sim scene's world: a drawn picture
+
+
+def test_run_cli_serves_the_view_against_the_sim_robot(tmp_path):
+    from colibri_dock.robot.sim_server import start_sim_robot
+
+    h = start_sim_robot("pty", in_thread=True)
+    try:
+        log = tmp_path / "run.jsonl"
+        r = CliRunner().invoke(app, ["run", "--port", h.url, "--camera", "sim:3:1", "--perception", "oracle",
+                                     "--assume-enabled", "--home", "--log", str(log), "--max-time", "3",
+                                     "--view", "127.0.0.1:0", "--record-frames"])
+    finally:
+        h.stop()
+    assert r.exit_code == 1 and "stopped: time limit" in r.output, r.output  # the time limit, not a failure
+    assert "view: http://127.0.0.1:" in r.output and "warning" not in r.output
+    assert "recorded 0 frames" in r.output  # oracle perception: no camera frames to record

@@ -60,6 +60,15 @@ def replay_setup(run: dict) -> ReplaySetup:
     hand_eye = [(float(e["t"]), np.asarray(e["T_tool_cam"], float)) for e in run["events"]
                 if e.get("kind") == "hand_eye" and e.get("T_tool_cam") is not None]
     true = calib.get("T_tool_cam_true")
+    cam_arg = str(header.get("camera") or "")
+    if true is None and (cam_arg == "sim" or cam_arg.startswith("sim:")):  # run --camera sim[:SEED[:INDEX]]
+        from colibri_dock.sim.world import sample_trial
+
+        parts = cam_arg.split(":")
+        seed, index = (int(p) if p.isdigit() else 0 for p in (parts + ["0", "0"])[1:3])
+        geometry = load_sim_setup(cfg)[1]
+        true = sample_trial(cfg.sim, Kinematics(robot_cfg), camera, geometry, np.asarray(T, float),
+                            seed=seed, index=index).T_tool_cam_true
     return ReplaySetup(camera, Kinematics(robot_cfg), np.asarray(T, float), hand_eye,
                        None if true is None else np.asarray(true, float), float(trocar.hub_diameter_mm),
                        float(trocar.lumen_diameter_mm))
