@@ -100,6 +100,7 @@ def main() -> None:
     from colibri_core.config import default_config_path
     from colibri_core.schemas import load_trocar_config
     from colibri_dock.cameras.base import Frame
+    from colibri_dock.config import LearnedPerceptionConfig
     from colibri_dock.perception.learned import LearnedPerception
     from colibri_train.pose_runtime import AxisRegressor
     from colibri_train.runtime_tep import TepDetector
@@ -153,12 +154,12 @@ def main() -> None:
                 det = TepDetector.from_export(d, backend="onnx", coarse_to_fine=True, threads=args.threads,
                                               return_heatmap=False)  # as LearnedPerception.from_config
                 reg = AxisRegressor.from_export(d, backend="onnx", flip_check=False)
-                p = LearnedPerception(camera, trocar, det, reg, min_confidence=0.0, measure_hub=hub > 0,
-                                      hub_every=max(1, hub),
-                                      tracking=tracking, tracking_roi_px=args.roi,
-                                      tracking_full_every=args.full_every,
-                                      tip_detector=TipDetector(camera, T_tool_cam) if tip else None,
-                                      tip_every=max(1, tip))
+                cfg = LearnedPerceptionConfig(min_confidence=0.0, measure_hub=hub > 0, hub_every=max(1, hub),
+                                              tracking=tracking, tracking_roi_px=args.roi,
+                                              tracking_full_every=args.full_every, tip_every=max(1, tip),
+                                              fit={"enabled": False})
+                p = LearnedPerception(camera, trocar, det, reg, cfg,
+                                      tip_detector=TipDetector(camera, T_tool_cam) if tip else None)
                 i = [0]
 
                 def step(p=p, i=i):

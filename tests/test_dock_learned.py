@@ -216,6 +216,7 @@ def test_detect_roi_reports_full_frame_pixels_and_matches_the_whole_frame_pass()
 
 
 def test_tracking_uses_the_roi_then_falls_back_to_the_whole_frame(models_dir):
+    from colibri_dock.config import LearnedPerceptionConfig
     from colibri_dock.perception.learned import LearnedPerception
     from colibri_train.pose_runtime import AxisRegressor
     from colibri_train.runtime_tep import TepDetector
@@ -223,8 +224,9 @@ def test_tracking_uses_the_roi_then_falls_back_to_the_whole_frame(models_dir):
     camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
     det = TepDetector(_BlobNet(), expected_size=(320, 180), coarse_to_fine=False)
     reg = AxisRegressor.from_export(models_dir, backend="onnx", flip_check=False)
-    p = LearnedPerception(camera, load_trocar_config().trocar, det, reg, filter_frames=1, min_confidence=0.3,
-                          measure_hub=False, tracking=True, tracking_roi_px=64, tracking_full_every=4)
+    cfg = LearnedPerceptionConfig(filter_frames=1, min_confidence=0.3, measure_hub=False, tracking=True,
+                                  tracking_roi_px=64, tracking_full_every=4, fit={"enabled": False})
+    p = LearnedPerception(camera, load_trocar_config().trocar, det, reg, cfg)
     tep = []
     for i in range(6):  # the spot drifts 2 px per frame: the ROI follows it
         e = p.process(frame=Frame(_spot_frame(150 + 2 * i, 90), i / 30, i), now=i / 30)
@@ -241,6 +243,7 @@ def test_tracking_uses_the_roi_then_falls_back_to_the_whole_frame(models_dir):
 
 def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
     import colibri_dock.perception.learned as learned_mod
+    from colibri_dock.config import LearnedPerceptionConfig
     from colibri_dock.perception.learned import LearnedPerception
     from colibri_train.pose_runtime import AxisRegressor
     from colibri_train.runtime_tep import TepDetector
@@ -255,8 +258,9 @@ def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
     camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
     det = TepDetector(_BlobNet(), expected_size=(320, 180), coarse_to_fine=False)
     reg = AxisRegressor.from_export(models_dir, backend="onnx", flip_check=False)
-    p = LearnedPerception(camera, load_trocar_config().trocar, det, reg, filter_frames=1, min_confidence=0.3,
-                          measure_hub=True, tracking=False, hub_every=2, hub_scale=0.985)
+    cfg = LearnedPerceptionConfig(filter_frames=1, min_confidence=0.3, measure_hub=True, tracking=False,
+                                  hub_every=2, hub_scale=0.985, fit={"enabled": False})
+    p = LearnedPerception(camera, load_trocar_config().trocar, det, reg, cfg)
     ests = [p.process(frame=Frame(_spot_frame(150, 90), i / 30, i), now=i / 30) for i in range(5)]
     assert len(calls) == 3                                   # frames 0, 2, 4
     hubs = [e.hub_major_px for e in ests]

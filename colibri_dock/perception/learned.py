@@ -1,10 +1,13 @@
-"""Learned perception: the exported networks (issues 4/5) with the paper's 7-frame filters.
+"""Learned perception: the exported networks (issues 4/5), the trocar model fit and the paper's
+7-frame filters.
 
 detector (``colibri_train.runtime_tep.TepDetector``) -> crop around the TEP -> axis regressor
-(``colibri_train.pose_runtime.AxisRegressor``) -> temporal filters
+(``colibri_train.pose_runtime.AxisRegressor``) -> the trocar model fitted to the frame as captured,
+seeded by the network (:mod:`colibri_dock.perception.trocar_fit`: TEP, axis and hub size; the fit
+decides where the pixels allow it, else the networks' TEP and axis stand and the hub's apparent
+size comes from :func:`colibri_dock.depth.hub_major_from_image`) -> temporal filters
 (``colibri_train.temporal.TepTemporalFilter``, ``colibri_train.averaging.make_axis_filter``) ->
-optionally the hub's apparent size measured in the image (:func:`colibri_dock.depth.hub_major_from_image`)
-and the instrument tip's pixel (:class:`colibri_dock.perception.tip.TipDetector`, for the planner's
+the instrument tip's pixel (:class:`colibri_dock.perception.tip.TipDetector`, for the planner's
 hand-eye correction; on frames with or without a TEP).
 Backends (onnxruntime or torch) are imported when the models are loaded, never at import time.
 
@@ -26,41 +29,34 @@ from colibri_dock.perception.base import Estimate, Perception
 
 
 class LearnedPerception(Perception):
+    """The networks, the trocar model fit and the filters on one camera frame at a time.
+
+    ``cfg`` is the ``perception.learned`` section (:class:`colibri_dock.config.LearnedPerceptionConfig`);
+    ``detector`` / ``regressor`` the loaded networks, ``tip_detector`` the optional instrument-tip finder."""
+
     name = "learned"
 
-    def __init__(self, camera: CameraModel, trocar: TrocarGeometry, detector, regressor, filter_frames: int = 7,
-                 axis_average: str = "robust", min_confidence: float = 0.3, measure_hub: bool = True,
-                 tracking: bool = False, tracking_roi_px: int = 256, tracking_full_every: int = 30,
-                 hub_scale: float = 1.0, hub_every: int = 1, tip_detector=None, tip_every: int = 1,
-                 tip_frames: int = 0) -> None:
+    def __init__(self, camera: CameraModel, trocar: TrocarGeometry, detector, regressor, cfg=None,
+                 tip_detector=None) -> None:
+        from colibri_dock.config import LearnedPerceptionConfig
         from colibri_train.averaging import make_axis_filter
         from colibri_train.temporal import TepTemporalFilter
 
+        cfg = cfg if cfg is not None else LearnedPerceptionConfig()
+        self.cfg = cfg
         self.camera = camera
         self.trocar = trocar
         self.detector = detector
         self.regressor = regressor
-        self.min_confidence = min_confidence
-        self.measure_hub = measure_hub
-        self.hub_scale = float(hub_scale)   # calibration of the hub fit (x the measured major axis)
-        self.hub_every = max(1, int(hub_every))  # fit the hub on every N-th frame with a TEP (cost)
-        self._hub_count = 0
-        self.filter_frames = filter_frames
-        self._tep_filter = TepTemporalFilter(window=filter_frames)
-        self._axis_filter = make_axis_filter("markley" if axis_average == "markley" else "robust", window=filter_frames)
+        self._tep_filter = TepTemporalFilter(window=cfg.filter_frames)
+        self._axis_filter = make_axis_filter("markley" if cfg.axis_average == "markley" else "robust",
+                                             window=cfg.filter_frames)
         self.timings: dict[str, float] = {}
-        self.tracking = bool(tracking) and hasattr(detector, "detect_roi")
-        self.tracking_roi_px = int(tracking_roi_px)
-        self.tracking_full_every = int(tracking_full_every)
-        self._track_px: np.ndarray | None = None   # last filtered TEP (detector-image pixels)
-        self._since_full = 0
+        self.tracking = bool(cfg.tracking) and hasattr(detector, "detect_roi")
         self.passes = {"full": 0, "roi": 0}
         self.tip_detector = tip_detector
-        self.tip_every = max(1, int(tip_every))
-        self.tip_frames = int(tip_frames)   # stop looking after this many sightings (0: never)
-        self._tip_count = 0
-        self.tip_sightings = 0
-        self._tip_wanted = True
+        self.fit_counts = {"fit": 0, "net": 0}   # which one gave the axis, per frame with a TEP
+        self.reset()
 
     @classmethod
     def from_config(cls, camera: CameraModel, trocar: TrocarGeometry, config, models_dir: str | None = None,
@@ -95,20 +91,19 @@ class LearnedPerception(Perception):
             # the window, given in the calibrated camera's pixels, as mm at the tip's depth (any frame size)
             tip_depth_mm = float(invert_T(np.asarray(T_tool_cam, float))[2, 3])
             tip = TipDetector(camera, T_tool_cam, search_radius_mm=config.tip_search_px * tip_depth_mm / camera.fx)
-        return cls(camera, trocar, detector, regressor, config.filter_frames, config.axis_average,
-                   config.min_confidence, config.measure_hub, config.tracking, config.tracking_roi_px,
-                   config.tracking_full_every, config.hub_scale, config.hub_every, tip, config.tip_every,
-                   config.tip_frames)
+        return cls(camera, trocar, detector, regressor, config, tip)
 
     def reset(self) -> None:
         self._tep_filter.reset()
         self._axis_filter.reset()
-        self._track_px = None
+        self._track_px: np.ndarray | None = None   # last filtered TEP (detector-image pixels)
         self._since_full = 0
         self._hub_count = 0
         self._tip_count = 0
         self.tip_sightings = 0
         self._tip_wanted = True
+        self._fit_lock = None     # the last accepted model fit (seeds the next frame's)
+        self._fit_count = 0
 
     def want_tip(self, wanted: bool) -> None:
         self._tip_wanted = bool(wanted)
@@ -116,11 +111,12 @@ class LearnedPerception(Perception):
     def _tip_px(self, rgb: np.ndarray) -> np.ndarray | None:
         """The instrument tip on every ``tip_every``-th frame until it was found ``tip_frames`` times,
         in the calibrated camera's pixels."""
+        c = self.cfg
         if (self.tip_detector is None or not self._tip_wanted
-                or (self.tip_frames and self.tip_sightings >= self.tip_frames)):
+                or (c.tip_frames and self.tip_sightings >= c.tip_frames)):
             return None
         self._tip_count += 1
-        if (self._tip_count - 1) % self.tip_every:
+        if (self._tip_count - 1) % c.tip_every:
             return None
         t0 = time.perf_counter()
         obs = self.tip_detector.detect(rgb)
@@ -135,9 +131,10 @@ class LearnedPerception(Perception):
         """Tracking: the ROI around the last filtered TEP; the whole frame (as exported: naive or
         coarse-to-fine) when nothing is tracked, every ``tracking_full_every`` frames, or when the
         ROI finds nothing confident."""
-        if self.tracking and self._track_px is not None and self._since_full < self.tracking_full_every:
-            det = self.detector.detect_roi(rgb, self._track_px, self.tracking_roi_px)
-            if det.found and det.tep_px is not None and det.confidence >= self.min_confidence:
+        c = self.cfg
+        if self.tracking and self._track_px is not None and self._since_full < c.tracking_full_every:
+            det = self.detector.detect_roi(rgb, self._track_px, c.tracking_roi_px)
+            if det.found and det.tep_px is not None and det.confidence >= c.min_confidence:
                 self._since_full += 1
                 self.passes["roi"] += 1
                 return det, "roi"
@@ -148,52 +145,117 @@ class LearnedPerception(Perception):
     def process(self, frame=None, truth=None, now: float | None = None) -> Estimate | None:
         if frame is None:
             raise ValueError("learned perception needs a camera frame")
-        rgb = raw = frame.rgb
-        want = getattr(self.detector, "expected_size", None)
-        if want is not None and (rgb.shape[1], rgb.shape[0]) != tuple(want):
-            # e.g. small simulated renders for a detector exported at the camera size: resample
-            import cv2
-
-            rgb = cv2.resize(rgb, (int(want[0]), int(want[1])), interpolation=cv2.INTER_LINEAR)
-        cam = self.camera if (self.camera.width, self.camera.height) == (rgb.shape[1], rgb.shape[0]) \
-            else self.camera.scaled(rgb.shape[1], rgb.shape[0])
+        raw = frame.rgb
+        rgb = self._detector_input(raw)
         t0 = time.perf_counter()
         det, mode = self._detect(rgb)
-        t1 = time.perf_counter()
-        self.timings = {"detector_s": t1 - t0, "detector_" + mode: 1.0}
-        if not det.found or det.tep_px is None or det.confidence < self.min_confidence:
-            self._track_px = None
+        self.timings = {"detector_s": time.perf_counter() - t0, "detector_" + mode: 1.0}
+        if not det.found or det.tep_px is None or det.confidence < self.cfg.min_confidence:
+            self._track_px, self._fit_lock = None, None
             self._tep_filter.update(None)
             self._axis_filter.update(None)
             miss = Estimate.missing(frame.timestamp, frame.index, reason="not_found", confidence=det.confidence)
             miss.tip_px = self._tip_px(raw)  # at the frame's own resolution (a 2 px wide fine tip)
             return miss
-        ax = self.regressor(rgb, np.asarray(det.tep_px, float), cam)
-        t2 = time.perf_counter()
-        self.timings["regressor_s"] = t2 - t1
-        tep = self._tep_filter.update(np.asarray(det.tep_px, float))
-        axis = self._axis_filter.update(np.asarray(ax.axis_cam, float), float(ax.confidence))
-        tep = np.asarray(det.tep_px, float) if tep is None else np.asarray(tep, float)
-        axis = np.asarray(ax.axis_cam, float) if axis is None else np.asarray(axis, float)
-        self._track_px = tep.copy()
-        hub = None
-        self._hub_count += 1
-        if self.measure_hub and (self._hub_count - 1) % self.hub_every == 0:
-            # on the frame as captured (a detector exported for fewer pixels sees a resampled copy)
-            cam_raw = self.camera if (self.camera.width, self.camera.height) == (raw.shape[1], raw.shape[0]) \
-                else self.camera.scaled(raw.shape[1], raw.shape[0])
-            tep_raw = (tep + 0.5) * np.array([raw.shape[1] / rgb.shape[1], raw.shape[0] / rgb.shape[0]]) - 0.5
-            major, _score = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar)
-            if major is not None:
-                hub = major * self.hub_scale * self.camera.width / raw.shape[1]
-            self.timings["hub_s"] = time.perf_counter() - t2
+        # the measurement of this frame, in the pixels of the frame as captured
+        scale = np.array([raw.shape[1] / rgb.shape[1], raw.shape[0] / rgb.shape[0]])
+        cam_raw = self._camera_for(raw)
+        meas = self._measure(raw, rgb, cam_raw, (np.asarray(det.tep_px, float) + 0.5) * scale - 0.5)
+        tep = self._tep_filter.update(meas["tep_px"])
+        axis = self._axis_filter.update(meas["axis_cam"], meas["axis_conf"])
+        tep = meas["tep_px"] if tep is None else np.asarray(tep, float)
+        axis = meas["axis_cam"] if axis is None else np.asarray(axis, float)
+        self._track_px = (tep + 0.5) / scale - 0.5
         # report pixels in the calibrated camera's resolution
-        s = np.array([self.camera.width / rgb.shape[1], self.camera.height / rgb.shape[0]])
-        tep_full = (tep + 0.5) * s - 0.5
-        tip = self._tip_px(raw)
-        return Estimate(found=True, timestamp=frame.timestamp, tep_px=tep_full, axis_cam=axis / np.linalg.norm(axis),
-                        confidence=float(min(det.confidence, ax.confidence)), hub_major_px=hub,
-                        frame_index=frame.index, tip_px=tip, extra={"timings": dict(self.timings)})
+        s = np.array([self.camera.width / raw.shape[1], self.camera.height / raw.shape[0]])
+        hub = None if meas["hub_major_px"] is None else meas["hub_major_px"] * s[0]
+        extra = {"timings": dict(self.timings), "axis_source": meas["source"],
+                 "detector_tep_px": (meas["detector_tep_px"] + 0.5) * s - 0.5,
+                 "net_axis_cam": None if meas["net"] is None else np.asarray(meas["net"].axis_cam, float)}
+        if meas["fit"] is not None:
+            f = meas["fit"]
+            extra["fit"] = {"ok": f.ok, "reason": f.reason, "axis_std_deg": f.axis_std_deg, "support": f.support}
+        return Estimate(found=True, timestamp=frame.timestamp, tep_px=(tep + 0.5) * s - 0.5,
+                        axis_cam=axis / np.linalg.norm(axis), confidence=float(min(det.confidence, meas["axis_conf"])),
+                        hub_major_px=hub, frame_index=frame.index, tip_px=self._tip_px(raw), extra=extra)
+
+    # -- the parts of a frame's measurement
+    def _detector_input(self, raw: np.ndarray) -> np.ndarray:
+        """The frame resampled to the detector's export size (e.g. small simulated renders)."""
+        want = getattr(self.detector, "expected_size", None)
+        if want is None or (raw.shape[1], raw.shape[0]) == tuple(want):
+            return raw
+        import cv2
+
+        return cv2.resize(raw, (int(want[0]), int(want[1])), interpolation=cv2.INTER_LINEAR)
+
+    def _camera_for(self, img: np.ndarray) -> CameraModel:
+        size = (img.shape[1], img.shape[0])
+        return self.camera if (self.camera.width, self.camera.height) == size else self.camera.scaled(*size)
+
+    def _measure(self, raw, rgb, cam_raw: CameraModel, tep_raw: np.ndarray) -> dict:
+        """TEP, axis and hub size of one frame (pixels of ``raw``): the network's axis seeds the model
+        fit, the fit decides when the pixels allow it (:mod:`colibri_dock.perception.trocar_fit`),
+        else the networks' TEP and axis stand and the hub fit measures the size."""
+        fc = self.cfg.fit
+        self._fit_count += 1
+        lock = self._fit_lock
+        net = None
+        if lock is None or not fc.enabled or (self._fit_count - 1) % fc.net_every == 0:
+            net = self._net_axis(raw, rgb, tep_raw)
+        fit = self._fit(raw, cam_raw, tep_raw, net, lock) if fc.enabled else None
+        if fit is not None and fit.ok:
+            self._fit_lock = fit
+            self.fit_counts["fit"] += 1
+            return {"tep_px": np.asarray(fit.tep_px, float), "axis_cam": np.asarray(fit.axis_cam, float),
+                    "axis_conf": float(max(fit.confidence, 0.5)), "hub_major_px": fit.hub_major_px,
+                    "source": "fit", "fit": fit, "net": net, "detector_tep_px": tep_raw}
+        self._fit_lock = None
+        if net is None:   # the fit was seeded by the last one and failed: the network after all
+            net = self._net_axis(raw, rgb, tep_raw)
+        self.fit_counts["net"] += 1
+        axis = np.asarray(net.axis_cam, float)
+        return {"tep_px": tep_raw, "axis_cam": axis, "axis_conf": float(net.confidence),
+                "hub_major_px": self._hub_size(raw, cam_raw, tep_raw, axis), "source": "net", "fit": fit, "net": net,
+                "detector_tep_px": tep_raw}
+
+    def _net_axis(self, raw, rgb, tep_raw: np.ndarray):
+        """The axis regressor on the detector's input (``rgb``), the TEP given in ``raw``'s pixels."""
+        t0 = time.perf_counter()
+        tep_rgb = (tep_raw + 0.5) * np.array([rgb.shape[1] / raw.shape[1], rgb.shape[0] / raw.shape[0]]) - 0.5
+        net = self.regressor(rgb, tep_rgb, self._camera_for(rgb))
+        self.timings["regressor_s"] = time.perf_counter() - t0
+        return net
+
+    def _fit(self, raw, cam_raw: CameraModel, tep_raw: np.ndarray, net, lock):
+        """The model fit seeded by the network's axis (or the last fit's) and a distance (the last
+        fit's, else the hub-size fit's)."""
+        from colibri_dock.depth import hub_depth
+        from colibri_dock.perception.trocar_fit import fit_trocar
+
+        t0 = time.perf_counter()
+        axis = np.asarray(net.axis_cam if net is not None else lock.axis_cam, float)
+        if lock is not None:
+            dist = float(np.linalg.norm(lock.tep_cam_mm))
+        else:
+            major, _ = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar)
+            if major is None:
+                return None
+            dist = hub_depth(cam_raw, tep_raw, axis, major, self.trocar.hub_diameter_mm)
+        fit = fit_trocar(raw, cam_raw, tep_raw, axis, dist, trocar=self.trocar, cfg=self.cfg.fit)
+        self.timings["fit_s"] = time.perf_counter() - t0
+        return fit
+
+    def _hub_size(self, raw, cam_raw: CameraModel, tep_raw: np.ndarray, axis: np.ndarray) -> float | None:
+        """The hub's apparent diameter (pixels of ``raw``) by the hub fit, on every ``hub_every``-th frame."""
+        c = self.cfg
+        self._hub_count += 1
+        if not c.measure_hub or (self._hub_count - 1) % c.hub_every:
+            return None
+        t0 = time.perf_counter()
+        major, _score = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar)
+        self.timings["hub_s"] = time.perf_counter() - t0
+        return None if major is None else major * c.hub_scale
 
 
 def _hub_major(rgb, cam, tep, axis, trocar):

@@ -1,0 +1,115 @@
+"""Per-frame accuracy of the whole learned perception (the runtime's own code path) on a dataset.
+
+Each frame goes through ``LearnedPerception`` alone (no tracking, no temporal filter, reset per
+frame): the TEP detector (as exported: coarse-to-fine), the axis network, the trocar model fit
+seeded by them, and the choice between the two. Against the labels it reports, on frames with a
+visible TEP: the detector's TEP error, the final TEP error (the fit's where it holds), median /
+mean / PCK@2/5 / failure (> 20 px or missed); on frames without one: the share detected; the axis
+error of the network (crop at the detected TEP), of the fit where it holds, and of what the
+perception reports. Pixels are those of the dataset's camera.
+
+    python benchmarks/perception_accuracy.py --data data/test720 [--models models] [--json out.json]
+        [--label NAME] [--no-fit] [--max-frames N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _summary_px(err: list[float | None]) -> dict:
+    e = np.array([np.inf if x is None else x for x in err], float)
+    fin = e[np.isfinite(e)]
+    return {"n": int(len(e)), "median_px": float(np.median(e)) if len(e) else None,
+            "mean_px": float(np.mean(fin[fin <= 20])) if np.any(fin <= 20) else None,
+            "pck2": float(np.mean(e <= 2)), "pck5": float(np.mean(e <= 5)),
+            "failure": float(np.mean(e > 20))}
+
+
+def _summary_deg(err: list[float]) -> dict:
+    e = np.array(err, float)
+    if not len(e):
+        return {"n": 0}
+    return {"n": int(len(e)), "median_deg": float(np.median(e)), "mean_deg": float(np.mean(e)),
+            "p90_deg": float(np.percentile(e, 90)), "under5": float(np.mean(e < 5)),
+            "under10": float(np.mean(e < 10)), "under15": float(np.mean(e < 15))}
+
+
+def _angle_deg(a, b) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1, 1))))
+
+
+def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | None, threads: int = 2) -> dict:
+    from colibri_core.camera import CameraModel
+    from colibri_core.dataset import read_labels, read_rgb
+    from colibri_core.schemas import load_trocar_config
+    from colibri_dock.cameras.base import Frame
+    from colibri_dock.config import LearnedPerceptionConfig
+    from colibri_dock.perception.learned import LearnedPerception
+
+    meta = json.loads((data / "dataset.json").read_text())
+    camera = CameraModel.from_dict(meta["camera"])
+    trocar = load_trocar_config().trocar
+    cfg = LearnedPerceptionConfig(models_dir=str(models) if models else None, filter_frames=1, tracking=False,
+                                  measure_tip=False, hub_every=1, min_confidence=0.3, fit={"enabled": use_fit})
+    p = LearnedPerception.from_config(camera, trocar, cfg)
+    labels = read_labels(data)[: max_frames or None]
+    det_err, fin_err, fp, net_ax, fit_ax, out_ax, fit_ok, times = [], [], [], [], [], [], [], []
+    for i, lab in enumerate(labels):
+        rgb = read_rgb(data / lab.files["image"])
+        p.reset()
+        t0 = time.perf_counter()
+        est = p.process(frame=Frame(rgb, 0.0, i), now=0.0)
+        times.append(time.perf_counter() - t0)
+        if not lab.tep_visible:
+            fp.append(bool(est.found))
+            continue
+        gt = np.asarray(lab.tep_px, float)
+        if not est.found:
+            det_err.append(None)
+            fin_err.append(None)
+            continue
+        axis_gt = np.asarray(lab.axis_cam, float)
+        fin_err.append(float(np.linalg.norm(est.tep_px - gt)))
+        d = est.extra.get("detector_tep_px")
+        det_err.append(float(np.linalg.norm(np.asarray(d) - gt)) if d is not None else fin_err[-1])
+        out_ax.append(_angle_deg(est.axis_cam, axis_gt))
+        if est.extra.get("net_axis_cam") is not None:
+            net_ax.append(_angle_deg(est.extra["net_axis_cam"], axis_gt))
+        ok = est.extra.get("axis_source") == "fit"
+        fit_ok.append(ok)
+        if ok:
+            fit_ax.append(out_ax[-1])
+    return {"data": str(data), "models": str(models or "shipped"), "fit": use_fit, "frames": len(labels),
+            "tep_detector": _summary_px(det_err), "tep_final": _summary_px(fin_err),
+            "no_tep_frames": len(fp), "no_tep_detected": float(np.mean(fp)) if fp else None,
+            "axis_net": _summary_deg(net_ax), "axis_fit": _summary_deg(fit_ax), "axis_out": _summary_deg(out_ax),
+            "fit_share": float(np.mean(fit_ok)) if fit_ok else None,
+            "ms_per_frame_median": 1000 * float(np.median(times))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--models", type=Path, default=None, help="models folder (default: the shipped models/)")
+    ap.add_argument("--no-fit", action="store_true", help="the networks alone (no model fit)")
+    ap.add_argument("--max-frames", type=int, default=None)
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--label", default="")
+    a = ap.parse_args()
+    r = evaluate(a.data, a.models, not a.no_fit, a.max_frames)
+    r["label"] = a.label
+    print(json.dumps(r, indent=1))
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(json.dumps(r, indent=1))
+
+
+if __name__ == "__main__":
+    main()

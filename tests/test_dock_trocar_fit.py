@@ -1,0 +1,118 @@
+"""The trocar model fit (colibri_dock/perception/trocar_fit.py): recovers the pose from a seed on
+images whose truth is known, refuses what it cannot see, and is what the learned perception
+reports when it holds."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from colibri_core.camera import CameraModel
+from colibri_core.rotations import rotation_from_axis
+from colibri_core.schemas import TrocarGeometry
+from colibri_dock.perception.trocar_fit import TrocarFitConfig, fit_trocar, mirror_axis
+
+K = np.array([[1812.4, 0.0, 646.2], [0.0, 1809.7, 357.9], [0.0, 0.0, 1.0]])
+CAMERA = CameraModel(K, 1280, 720, np.array([-0.085, 0.21, 0.0004, -0.0006, 0.0]))
+
+
+def _tilted(axis: np.ndarray, deg: float, towards: np.ndarray) -> np.ndarray:
+    """``axis`` tilted by ``deg`` in the plane spanned with ``towards``."""
+    t = towards - (towards @ axis) * axis
+    t /= np.linalg.norm(t)
+    a = np.cos(np.radians(deg)) * axis + np.sin(np.radians(deg)) * t
+    return a / np.linalg.norm(a)
+
+
+def _circle(R, t, r, z, n=180):
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    p = np.stack([r * np.cos(phi), r * np.sin(phi), np.full(n, z)], 1)
+    return CAMERA.project(p @ R.T + t)
+
+
+def _draw_trocar(R: np.ndarray, t: np.ndarray, seed: int = 0) -> np.ndarray:
+    """A synthetic frame: sclera-like background, the collar, the hub wall, the top face and the dark
+    lumen painted back to front (exact projections, 4x supersampled), plus sensor noise."""
+    S = 4
+    img = np.full((720 * S, 1280 * S), 150, np.uint8)
+
+    def poly(uv, value):
+        pts = np.round((uv + 0.5) * S - 0.5).astype(np.int32)
+        cv2.fillPoly(img, [cv2.convexHull(pts)], int(value))
+
+    poly(_circle(R, t, 1.3, -1.1), 95)                                       # collar top
+    wall = np.concatenate([_circle(R, t, 1.0, -1.1), _circle(R, t, 1.0, -0.08)])
+    poly(wall, 60)                                                          # the hub wall (its hull)
+    poly(_circle(R, t, 0.96, -0.04), 215)                                   # the top face
+    poly(_circle(R, t, 0.325, 0.0), 20)                                     # the dark lumen
+    small = cv2.resize(img, (1280, 720), interpolation=cv2.INTER_AREA).astype(np.float32)
+    small += np.random.default_rng(seed).normal(0, 3.0, small.shape)
+    g = np.clip(small, 0, 255).astype(np.uint8)
+    return np.repeat(g[..., None], 3, axis=2)
+
+
+def _pose(view_deg: float, azimuth: float, distance: float = 48.0, tep_px=(700.0, 330.0)):
+    ray = CAMERA.unproject(np.array([tep_px]))[0]
+    t = ray * distance
+    # the axis makes view_deg with the line of sight (towards the camera)
+    up = -ray
+    side = np.cross(up, [0.0, 1.0, 0.0])
+    side = np.cos(azimuth) * side + np.sin(azimuth) * np.cross(up, side)
+    axis = _tilted(up, view_deg, side)
+    return rotation_from_axis(axis), t
+
+
+@pytest.mark.parametrize("view_deg,azimuth", [(25.0, 0.3), (15.0, 2.0), (35.0, 4.0)])
+def test_fit_recovers_the_pose_from_a_seed_10_deg_and_2_px_off(view_deg, azimuth):
+    R, t = _pose(view_deg, azimuth)
+    rgb = _draw_trocar(R, t)
+    axis = R[:, 2]
+    seed_axis = _tilted(axis, 10.0, np.cross(axis, [0.3, 0.5, 0.8]))
+    tep_px = CAMERA.project(t[None])[0]
+    r = fit_trocar(rgb, CAMERA, tep_px + [1.5, -1.2], seed_axis, float(np.linalg.norm(t)) * 1.03)
+    assert r.ok, r.reason
+    err = np.degrees(np.arccos(np.clip(r.axis_cam @ axis, -1, 1)))
+    assert err < 1.0
+    assert np.linalg.norm(r.tep_px - tep_px) < 0.3
+    assert abs(np.linalg.norm(r.tep_cam_mm) - np.linalg.norm(t)) < 0.02 * np.linalg.norm(t)
+    assert r.axis_std_deg < 0.4 and r.confidence > 0.3
+    assert r.hub_major_px == pytest.approx(2.0 * CAMERA.fx / np.linalg.norm(t), rel=0.05)
+
+
+def test_fit_refuses_an_image_without_a_trocar():
+    R, t = _pose(25.0, 0.3)
+    rgb = np.random.default_rng(1).integers(100, 160, (720, 1280, 3), dtype=np.uint8)
+    r = fit_trocar(rgb, CAMERA, CAMERA.project(t[None])[0], R[:, 2], float(np.linalg.norm(t)))
+    assert not r.ok and r.reason
+
+
+def test_fit_refuses_degenerate_seeds():
+    R, t = _pose(25.0, 0.3)
+    rgb = _draw_trocar(R, t)
+    tep = CAMERA.project(t[None])[0]
+    assert not fit_trocar(rgb, CAMERA, tep, R[:, 2], float("nan")).ok
+    assert not fit_trocar(rgb, CAMERA, tep, np.array([np.nan, 0, 1.0]), 48.0).ok
+    # a hub too small to trust (far away in a quarter-size image)
+    small = cv2.resize(rgb, (320, 180), interpolation=cv2.INTER_AREA)
+    r = fit_trocar(small, CAMERA, (tep + 0.5) / 4 - 0.5, R[:, 2], float(np.linalg.norm(t)),
+                   cfg=TrocarFitConfig(min_major_px=30.0))
+    assert not r.ok
+
+
+def test_mirror_axis_is_the_reflection_about_the_line_of_sight():
+    t = np.array([1.0, -2.0, 50.0])
+    a = _tilted(-t / np.linalg.norm(t), 20.0, np.array([1.0, 0.0, 0.0]))
+    m = mirror_axis(a, t)
+    v = t / np.linalg.norm(t)
+    assert m @ v == pytest.approx(a @ v)           # same angle to the line of sight
+    assert np.linalg.norm(m) == pytest.approx(1.0)
+    assert np.degrees(np.arccos(m @ a)) == pytest.approx(40.0, abs=1e-6)
+
+
+def test_fit_handles_another_trocar_geometry():
+    g = TrocarGeometry().model_copy(update={"hub_diameter_mm": 2.0})
+    R, t = _pose(25.0, 1.0)
+    rgb = _draw_trocar(R, t)
+    r = fit_trocar(rgb, CAMERA, CAMERA.project(t[None])[0], R[:, 2], float(np.linalg.norm(t)), trocar=g)
+    assert r.ok, r.reason
