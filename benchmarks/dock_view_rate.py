@@ -57,27 +57,54 @@ def _viewer(url: str, stop, counts, slot: int) -> None:
     stop.wait()
 
 
+def _external_view(url_out, stop) -> None:
+    """The view's server in a process of its own, re-publishing one docking snapshot at 30 Hz:
+    the same encoding and serving work, none of it in the loop's process (a control for what the
+    CPU load alone does to the loop)."""
+    from colibri_dock.view import ViewPublisher, ViewServer
+
+    pub = ViewPublisher(max_rate_hz=0)
+    run_simulation(DockConfig(), 1, 7, perception="noisy", observer=pub)
+    snap = pub.slot.get()[1]
+    with ViewServer(pub.slot, "127.0.0.1", 0) as server:
+        url_out.put(server.url)
+        while not stop.is_set():
+            pub.slot.put(snap)
+            time.sleep(1 / 30)
+
+
 class _Periods:
     """An observer wrapper that records the wall time of each cycle."""
 
     def __init__(self, inner) -> None:
-        self.inner, self.walls = inner, []
+        self.inner, self.walls, self.cpu_s = inner, [], 0.0
 
     def __call__(self, **cycle) -> None:
         self.walls.append(time.perf_counter())
         if self.inner is not None:
+            c0 = time.thread_time()
             self.inner(**cycle)
+            self.cpu_s += time.thread_time() - c0
 
 
-def measure(viewers: int | None, trials: int, pace: float) -> dict:
-    """One configuration: ``viewers`` None = no view at all."""
+def measure(viewers: int | None, trials: int, pace: float, external: bool = False) -> dict:
+    """One configuration: ``viewers`` None = no view at all; ``external``: no view in the loop's
+    process, the viewers load a server in another process (:func:`_external_view`)."""
     cfg = DockConfig()
-    view = LiveView("127.0.0.1:0", pace=pace) if viewers is not None else None
+    view = LiveView("127.0.0.1:0", pace=pace) if viewers is not None and not external else None
     stop = mp.Event()
+    url = view.url if view else None
+    procs = []
+    if external:
+        q = mp.Queue()
+        procs.append(mp.Process(target=_external_view, args=(q, stop), daemon=True))
+        procs[0].start()
+        url = q.get(timeout=120)
     counts = mp.Array("i", 2 * max(viewers or 0, 1))
-    procs = [mp.Process(target=_viewer, args=(view.url, stop, counts, i), daemon=True) for i in range(viewers or 0)]
+    procs += [mp.Process(target=_viewer, args=(url, stop, counts, i), daemon=True) for i in range(viewers or 0)]
     for p in procs:
-        p.start()
+        if not p.is_alive() and p.exitcode is None:
+            p.start()
     periods = _Periods(view.publisher if view else None)
     if pace > 0 and view is None:
         from colibri_dock.view import ViewPublisher
@@ -104,29 +131,33 @@ def measure(viewers: int | None, trials: int, pace: float) -> dict:
             "p50_ms": float(np.percentile(dt, 50)), "p99_ms": float(np.percentile(dt, 99)),
             "late": int(np.sum(dt > 1.5 * nominal)), "docked": sum(r.success for r in results), "trials": trials,
             "frames_per_viewer_s": frames / max(viewers or 1, 1) / wall if viewers else 0.0,
-            "encoded": view.server.cache.encoded if view else 0}
+            "encoded": view.server.cache.encoded if view else 0,
+            "observer_us": 1e6 * periods.cpu_s / max(cycles, 1) if view else 0.0,
+            "load": os.getloadavg()[0]}
 
 
 def _table(rows: dict, title: str, paced: bool) -> list[str]:
     out = [f"### {title}", ""]
     if paced:
         out += ["| view | cycles | period p50 (ms) | period p99 (ms) | cycles late > 1.5 periods "
-                "| frames/s per viewer |", "|---|---|---|---|---|---|"]
+                "| frames/s per viewer | load average |", "|---|---|---|---|---|---|---|"]
     else:
-        out += ["| view | cycles/s median (min-max over rounds) | docked | frames/s per viewer | JPEGs encoded |",
-                "|---|---|---|---|---|"]
+        out += ["| view | cycles/s median (min-max over rounds) | docked | frames/s per viewer | JPEGs encoded "
+                "| view's CPU on the loop thread (us/cycle) | load average |", "|---|---|---|---|---|---|---|"]
     for name, runs in rows.items():
         rate = [r["rate_hz"] for r in runs]
         if paced:
             p50 = statistics.median(r["p50_ms"] for r in runs)
             out.append(f"| {name} | {sum(r['cycles'] for r in runs)} | {p50:.1f}"
                        f" | {statistics.median(r['p99_ms'] for r in runs):.1f} | {sum(r['late'] for r in runs)} | "
-                       f"{statistics.median(r['frames_per_viewer_s'] for r in runs):.1f} |")
+                       f"{statistics.median(r['frames_per_viewer_s'] for r in runs):.1f} | "
+                       f"{min(r['load'] for r in runs):.1f}-{max(r['load'] for r in runs):.1f} |")
         else:
             out.append(f"| {name} | {statistics.median(rate):.0f} ({min(rate):.0f}-{max(rate):.0f}) | "
                        f"{sum(r['docked'] for r in runs)}/{sum(r['trials'] for r in runs)} | "
                        f"{statistics.median(r['frames_per_viewer_s'] for r in runs):.1f} | "
-                       f"{sum(r['encoded'] for r in runs)} |")
+                       f"{sum(r['encoded'] for r in runs)} | {statistics.median(r['observer_us'] for r in runs):.0f} | "
+                       f"{min(r['load'] for r in runs):.1f}-{max(r['load'] for r in runs):.1f} |")
     return out + [""]
 
 
@@ -160,15 +191,16 @@ def main() -> None:
     if a.screenshot is not None:
         print(f"wrote {screenshot(a.screenshot)}")
         return
-    configs = {"no view": None, "view, 0 viewers": 0, "view, 1 viewer": 1, "view, 3 viewers": 3}
+    configs = {"no view": (None, False), "view, 0 viewers": (0, False), "view, 1 viewer": (1, False),
+               "view, 3 viewers": (3, False), "no view; 3 viewers of a server in another process": (3, True)}
     unpaced: dict = {k: [] for k in configs}
     paced: dict = {k: [] for k in configs}
     for rnd in range(a.rounds):
-        for name, v in configs.items():
-            unpaced[name].append(measure(v, a.trials, pace=0.0))
+        for name, (v, ext) in configs.items():
+            unpaced[name].append(measure(v, a.trials, pace=0.0, external=ext))
             print(f"round {rnd} unpaced {name}: {unpaced[name][-1]['rate_hz']:.0f} cycles/s", flush=True)
-        for name, v in configs.items():
-            paced[name].append(measure(v, 1, pace=1.0))
+        for name, (v, ext) in configs.items():
+            paced[name].append(measure(v, 1, pace=1.0, external=ext))
             r = paced[name][-1]
             print(f"round {rnd} real time {name}: p99 {r['p99_ms']:.1f} ms, late {r['late']}, "
                   f"{r['frames_per_viewer_s']:.1f} frames/s per viewer", flush=True)

@@ -77,14 +77,15 @@ def test_publisher_follows_a_simulated_docking(docking_states):
     assert d[-1] < d[0] - 2.0  # the distance to the TEP shrinks while approaching
     # the planner's TEP in the view is where the truth projects (within the estimate's error)
     from colibri_core.transforms import invert_T
+    from colibri_dock.view.publisher import derive
 
     s, snap = late[-1], snaps[states.index(late[-1])]
-    T_cam_trocar = snap.world[0]
+    T_cam_trocar = derive(snap)["world"][0]
     true_px = snap.camera.project(T_cam_trocar[:3, 3][None])[0]
     assert np.hypot(*(np.array(s["geometry"]["tep_target_px"]) - true_px)) < 15.0
     assert len(s["geometry"]["axis_px"]) > 2 and s["geometry"]["tep_cov_px"] is not None
     # the predicted tip is where the hand-eye in use puts the tool origin
-    T_base_cam = snap.arrays["T_base_cam"]
+    T_base_cam = derive(snap)["T_base_cam"]
     tip_cam = invert_T(T_base_cam)[:3, :3] @ np.array(s["tip_base"]) + invert_T(T_base_cam)[:3, 3]
     np.testing.assert_allclose(s["geometry"]["tip_predicted_px"], snap.camera.project(tip_cam[None])[0], atol=1e-6)
     p = states[len(states) // 2]["perception"]
@@ -94,9 +95,12 @@ def test_publisher_follows_a_simulated_docking(docking_states):
 
 def test_publisher_throttles_and_a_broken_view_never_stops_the_loop(docking_states):
     res, _, _ = docking_states
-    pub = ViewPublisher(max_rate_hz=2.0)
+    pub = ViewPublisher(max_rate_hz=1e-6)  # the first cycle, then only stage changes
+    stages = []
+    pub.slot.put = lambda snap: stages.append(snap.state["stage"])
     again = run_simulation(DockConfig(), 1, 4, perception="noisy", observer=pub)[0]
-    assert again.success and pub.calls == again.cycles and pub.published < again.cycles / 10
+    assert again.success and pub.calls == again.cycles and pub.published == len(stages)
+    assert stages == ["acquire", "align_axis", "align_xy", "approach", "insert", "done"]
     broken = ViewPublisher()
     broken._snapshot = None  # any failure inside the view
     third = run_simulation(DockConfig(), 1, 4, perception="noisy", observer=broken)[0]

@@ -17,21 +17,27 @@ class _Trocar:
     lumen_diameter_mm = 0.65
 
 
+class _Kinematics:
+    """The tool where the camera sits at the base origin (T_base_cam = identity)."""
+
+    def forward(self, q):
+        return invert_T(T_TOOL_CAM)
+
+
 def snapshot(stage: str, tep_base, fault: str | None = None, refusal: dict | None = None) -> Snapshot:
     """A published cycle with the camera at the base origin looking down +Z, a grey image."""
     state = {"t": 1.0, "label": "browser test", "trial": None, "stage": stage, "paused": False, "reason": "",
              "enabled": True, "robot": {"enabled": True, "homed": True, "moving": True, "fault": False,
                                         "estop": False, "watchdog": False, "fault_reason": ""},
              "safety": {"fault": fault, "estop_latched": False, "last_refusal": refusal, "events": 0},
-             "plan": {"axis_err_rad": 0.02}, "q": [0.0] * 5, "tip_base": [0.0, 3.0, 25.0], "speed_mm_s": 1.5,
-             "distance_mm": 12.5, "estimate": None,
+             "plan": {"axis_err_rad": 0.02}, "q": [0.0] * 5, "estimate": None,
              "perception": {"rate_hz": 30.0, "latency_ms": 20.0, "since_good_s": 0.03, "stale_after_s": 0.2},
              "stage_start": {}, "limits": {"axis_tol_rad": 0.01, "xy_tol_mm": 0.05, "approach_tol_mm": 0.05,
                                            "insertion_depth_mm": 2.0, "acquire_frames": 5}, "wall": 0.0}
-    arrays = {"T_base_cam": np.eye(4), "T_tool_cam": T_TOOL_CAM, "tep_base": np.asarray(tep_base, float),
+    arrays = {"q": np.zeros(5), "prev": None, "T_tool_cam": T_TOOL_CAM, "tep_base": np.asarray(tep_base, float),
               "tep_cov": np.eye(3) * 0.01, "axis_base": np.array([0.0, 0.0, -1.0])}
     return Snapshot(state, arrays, np.full((CAMERA.height, CAMERA.width, 3), 90, np.uint8), None,
-                    camera=CAMERA, trocar=_Trocar())
+                    camera=CAMERA, trocar=_Trocar(), kinematics=_Kinematics())
 
 
 def _marker_in_page(browser, png: bytes) -> np.ndarray:
@@ -66,7 +72,8 @@ def test_page_loads_updates_and_follows_the_state():
                          "'<style>#zoom, #zoomlabel { visibility: hidden; }</style>')")  # the x4 inset is cyan-framed
         assert browser.evaluate("document.getElementById('banner').textContent") == "ENABLED"
         assert browser.evaluate("document.getElementById('stage').textContent") == "ALIGN AXIS"
-        assert browser.evaluate("document.getElementById('dist').textContent") == "12.50 mm"
+        dist = np.linalg.norm(np.array([-4.0, -2.0, 40.0]) - [0.0, 3.0, 25.0])  # tip to TEP
+        assert browser.evaluate("document.getElementById('dist').textContent") == f"{dist:.2f} mm"
         assert browser.evaluate("document.getElementById('cam').naturalWidth") == CAMERA.width
         np.testing.assert_allclose(_marker_in_page(browser, browser.screenshot()), a_px, atol=2.5)
         frames = int(browser.evaluate("document.body.dataset.frames"))

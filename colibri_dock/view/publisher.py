@@ -26,9 +26,11 @@ class Snapshot:
     state: dict
     arrays: dict = field(default_factory=dict)
     image: np.ndarray | None = None
-    world: tuple | None = None  # (T_cam_trocar, T_cam_tool) of a simulated world
+    world: object = None        # (T_base_trocar, T_tool_cam_true) of a simulated world, or a function giving it
     camera: object = None       # the planner's CameraModel
     trocar: object = None       # the planner's TrocarGeometry
+    kinematics: object = None   # the planner's Kinematics
+    derived: dict | None = None  # filled by derive() in the server thread
 
 
 class LatestSlot:
@@ -91,9 +93,10 @@ class ViewPublisher:
         self._last_good_t: float | None = None
         self._events_seen = 0
         self._refusal: dict | None = None
-        self._prev_tip: tuple[float, np.ndarray] | None = None
+        self._prev_q: tuple[float, np.ndarray] | None = None
         self._stage_start: dict[str, float] = {}
         self._pace_origin: tuple[float, float] | None = None
+        self._published_stage = None
 
     def __call__(self, **cycle) -> None:
         """Once per control cycle (keywords: see :meth:`_cycle`). A failure here ends the view (it
@@ -122,9 +125,10 @@ class ViewPublisher:
         if self.pace > 0:
             self._keep_pace(t)
         wall = time.monotonic()
-        if wall - self._last_wall < self.min_interval_s:
-            return
+        if wall - self._last_wall < self.min_interval_s and step.stage == self._published_stage:
+            return  # a stage change (e.g. the last cycle's DONE) is always shown
         self._last_wall = wall
+        self._published_stage = step.stage
         self.slot.put(self._snapshot(t, now, q, step, robot_state, planner, safety, frame, enabled, world, trial))
         self.published += 1
 
@@ -146,13 +150,10 @@ class ViewPublisher:
                 "last_refusal": self._refusal, "events": len(events)}
 
     def _snapshot(self, t, now, q, step, robot_state, planner, safety, frame, enabled, world, trial) -> Snapshot:
-        q = np.asarray(q, float).copy()
-        T_base_tool = planner.kin.forward(q)
-        tip = T_base_tool[:3, 3].copy()
-        speed = None
-        if self._prev_tip is not None and t > self._prev_tip[0]:
-            speed = float(np.linalg.norm(tip - self._prev_tip[1]) / (t - self._prev_tip[0]))
-        self._prev_tip = (t, tip)
+        """Copies only: the kinematics (tip, camera pose, the drawn world) are the server's work
+        (:func:`derive`)."""
+        q = np.array(q, float)
+        prev, self._prev_q = self._prev_q, (float(t), q)
         tel = dict(step.telemetry)
         stage = step.stage.value
         for key in ("remaining_mm", "insert_remaining_mm"):
@@ -161,13 +162,10 @@ class ViewPublisher:
         point = planner.points.estimate
         est = self._last_est
         window = [x for x in self._estimates if x > now - 1.0]
-        tep = None if point is None else np.asarray(point.point, float).copy()
         state = {
             "t": float(t), "label": self.label, "trial": trial, "stage": stage, "paused": bool(step.paused),
             "reason": step.reason or planner.reason, "enabled": bool(enabled), "robot": _robot_json(robot_state),
-            "safety": self._safety_json(safety), "plan": tel, "q": q.tolist(), "tip_base": tip.tolist(),
-            "speed_mm_s": speed, "distance_mm": None if tep is None else float(np.linalg.norm(tep - tip)),
-            "estimate": None if est is None else est.to_json(),
+            "safety": self._safety_json(safety), "plan": tel, "q": q.tolist(),
             "perception": {"rate_hz": len(window) / min(1.0, max(t, 1e-3)) if window else 0.0,
                            "latency_ms": None if self._latency_s is None else 1000.0 * self._latency_s,
                            "since_good_s": None if self._last_good_t is None else float(now - self._last_good_t),
@@ -175,17 +173,39 @@ class ViewPublisher:
             "stage_start": {f"{s}:{k}": v for (s, k), v in self._stage_start.items()},
             "limits": _limits(planner), "wall": time.time(),
         }
-        arrays = {"T_base_cam": T_base_tool @ planner.T_tool_cam, "T_tool_cam": np.array(planner.T_tool_cam),
-                  "tep_base": tep, "tep_cov": None if point is None else np.array(point.cov, float),
+        arrays = {"q": q, "prev": prev, "T_tool_cam": np.array(planner.T_tool_cam), "estimate": est,
+                  "tep_base": None if point is None else np.array(point.point, float),
+                  "tep_cov": None if point is None else np.array(point.cov, float),
                   "axis_base": None if planner.axis_base is None else np.array(planner.axis_base, float)}
         image = getattr(frame, "rgb", frame if isinstance(frame, np.ndarray) else None)
         if world is None and self.scene is not None:
-            world = (self.scene.spec.T_base_trocar(now - self.scene.t0), self.scene.spec.T_tool_cam_true)
-        if world is not None:
-            from colibri_dock.view.scene import world_pose
+            spec, t_scene = self.scene.spec, now - self.scene.t0
+            world = lambda: (spec.T_base_trocar(t_scene), spec.T_tool_cam_true)  # noqa: E731 - evaluated later
+        return Snapshot(state, arrays, image, world, camera=planner.camera, trocar=planner.trocar,
+                        kinematics=planner.kin)
 
-            world = world_pose(planner.kin, q, world[0], world[1])
-        return Snapshot(state, arrays, image, world, camera=planner.camera, trocar=planner.trocar)
+
+def derive(snap: Snapshot) -> dict:
+    """What the snapshot's joints imply (server thread, once per snapshot): ``T_base_cam``,
+    ``tip_base``, ``speed_mm_s`` (since the previous published cycle), ``distance_mm`` (tip to the
+    TEP estimate) and ``world`` (``T_cam_trocar, T_cam_tool`` of a simulated world, or None)."""
+    if snap.derived is not None:
+        return snap.derived
+    from colibri_dock.view.scene import world_pose
+
+    a, kin = snap.arrays, snap.kinematics
+    T_base_tool = kin.forward(a["q"])
+    tip = T_base_tool[:3, 3]
+    speed = None
+    if a.get("prev") is not None and snap.state["t"] > a["prev"][0]:
+        tip0 = kin.forward(a["prev"][1])[:3, 3]
+        speed = float(np.linalg.norm(tip - tip0) / (snap.state["t"] - a["prev"][0]))
+    world = snap.world() if callable(snap.world) else snap.world
+    tep = a.get("tep_base")
+    snap.derived = {"T_base_cam": T_base_tool @ a["T_tool_cam"], "tip_base": tip.tolist(), "speed_mm_s": speed,
+                    "distance_mm": None if tep is None else float(np.linalg.norm(tep - tip)),
+                    "world": None if world is None else world_pose(kin, a["q"], world[0], world[1])}
+    return snap.derived
 
 
 def _limits(planner) -> dict:

@@ -76,13 +76,18 @@ def view_state(snap: Snapshot, seq: int) -> dict:
     """The JSON state of one snapshot: what was published (``wall``: its wall-clock time), plus
     the markers in pixels, the banner and the stage's progress."""
     from colibri_dock.tip_correction import calibrated_tip_px
+    from colibri_dock.view.publisher import derive
     from colibri_dock.view.scene import overlay_geometry
 
     st = dict(snap.state)
     a = snap.arrays
+    d = derive(snap)
+    est = a.get("estimate")
+    st.update(tip_base=d["tip_base"], speed_mm_s=d["speed_mm_s"], distance_mm=d["distance_mm"],
+              estimate=None if est is None else est.to_json())
     tip_pred = None if snap.camera is None else calibrated_tip_px(snap.camera, a["T_tool_cam"])
     st["geometry"] = (None if snap.camera is None else
-                      overlay_geometry(snap.camera, a.get("T_base_cam"), st.get("estimate"), a.get("tep_base"),
+                      overlay_geometry(snap.camera, d["T_base_cam"], st.get("estimate"), a.get("tep_base"),
                                        a.get("tep_cov"), a.get("axis_base"), tip_pred))
     st["tep_base"] = None if a.get("tep_base") is None else [float(x) for x in a["tep_base"]]
     cov = a.get("tep_cov")
@@ -100,17 +105,19 @@ def frame_rgb(snap: Snapshot, geometry: dict | None, max_width: int = 960) -> np
     (and hold the interpreter) less."""
     import cv2
 
+    from colibri_dock.view.publisher import derive
     from colibri_dock.view.scene import annotate, schematic_frame
 
     cam = snap.camera
+    world = derive(snap)["world"] if snap.kinematics is not None else None
     w0, h0 = (cam.width, cam.height) if cam is not None else (640, 360)
     w = min(w0, int(max_width))
     h = max(1, int(round(h0 * w / w0)))
     if snap.image is not None:
         img = cv2.resize(snap.image, (w, h), interpolation=cv2.INTER_AREA)  # a new array: the loop's stays
-    elif snap.world is not None and cam is not None:
+    elif world is not None and cam is not None:
         tro = snap.trocar
-        img = schematic_frame(cam.scaled(w, h), snap.world[0], snap.world[1], getattr(tro, "hub_diameter_mm", 2.0),
+        img = schematic_frame(cam.scaled(w, h), world[0], world[1], getattr(tro, "hub_diameter_mm", 2.0),
                               getattr(tro, "lumen_diameter_mm", 0.65))
     else:
         img = np.full((h, w, 3), 40, np.uint8)
