@@ -365,6 +365,7 @@ def export_models(opts: ExportOptions, say: Callable[[str], None] | None = None)
 
     out = Path(opts.out)
     new = {k for k, v in (("tep", opts.tep), ("pose", opts.pose)) if v is not None}
+    _clean_stale(out, say)
     old = _existing_export(out, new)
     fp16 = opts.weights_dtype == "fp16"
     if fp16 and not opts.check_data:
@@ -410,6 +411,8 @@ def _export_sections(opts: ExportOptions, tmp: Path, fp16: bool, say: Callable[[
 def _existing_export(out: Path, replacing: set[str]) -> dict | None:
     """The export already at ``out`` (None: nothing there); refuses to replace a folder that is
     not an export, or an unreadable one whose models would not all be replaced."""
+    if out.is_symlink():
+        raise ExportError(f"--out {out}: is a symbolic link; pass the folder it points to")
     if not out.exists():
         return None
     if not out.is_dir():
@@ -461,6 +464,30 @@ def _check_total_size(meta: dict, out: Path, max_total_mb: float | None) -> None
         raise ExportError(f"{out}: the models total {total_mb:.1f} MB, over the {limit:g} MB limit"
                           + (" for the shipped models" if max_total_mb is None else "")
                           + "; export with --weights-dtype fp16")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True
+    return True
+
+
+def _clean_stale(out: Path, say: Callable[[str], None]) -> None:
+    """Remove what a killed export left beside ``out`` (its temp folder; the old folder, put back
+    when the kill came between the two renames of :func:`_replace_dir`)."""
+    for p in sorted(out.parent.glob(f".{out.name}.*-*")):
+        kind, _, pid = p.name[len(out.name) + 2:].rpartition("-")
+        if kind not in ("export", "replaced") or not pid.isdigit() or _pid_alive(int(pid)):
+            continue
+        if kind == "replaced" and not out.exists():
+            os.rename(p, out)
+            say(f"note: put back {out} (an export was killed while replacing it)")
+        else:
+            shutil.rmtree(p, ignore_errors=True)
 
 
 def _replace_dir(tmp: Path, out: Path) -> None:

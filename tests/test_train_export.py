@@ -96,13 +96,14 @@ def test_a_failed_export_leaves_the_old_folder_intact(tiny, tmp_path, monkeypatc
             raise OSError("injected rename failure")
         real_rename(src, dst)
 
-    for target, name, exc in ((pose_mod, "export_pose", RuntimeError),        # tep.onnx already written
-                              (card_mod, "write_model_card", RuntimeError),   # models.json already written
-                              (export_mod.os, "rename", OSError)):            # the new folder in place of the old
+    tep_only = ExportOptions(out=out, tep=tiny["tep_ckpt"])   # (pose.onnx carried over)
+    for target, name, exc, o in ((pose_mod, "export_pose", RuntimeError, opts),         # tep.onnx already written
+                                 (card_mod, "write_model_card", RuntimeError, tep_only),  # models.json written
+                                 (export_mod.os, "rename", OSError, tep_only)):  # the new folder in place of the old
         with monkeypatch.context() as m:
             m.setattr(target, name, second_rename_fails if name == "rename" else boom)
             with pytest.raises(exc, match="injected"):
-                export_models(opts)
+                export_models(o)
         assert folder_hashes(out) == before, name
         assert leftovers(tmp_path, "models") == [], name
     with monkeypatch.context() as m:   # Ctrl-C in the middle
@@ -110,6 +111,22 @@ def test_a_failed_export_leaves_the_old_folder_intact(tiny, tmp_path, monkeypatc
         with pytest.raises(KeyboardInterrupt):
             export_models(opts)
     assert folder_hashes(out) == before and leftovers(tmp_path, "models") == []
+
+
+def test_what_a_killed_export_left_is_cleaned_up_or_put_back(tiny, tmp_path):
+    out = tmp_path / "models"
+    export_models(ExportOptions(out=out, tep=tiny["tep_ckpt"], pose=tiny["pose_ckpt"]))
+    pose_sha = _sha(out / "pose.onnx")
+    dead = 2_000_000_000   # above any pid_max (<= 2**22): no such process
+    os.rename(out, tmp_path / f".models.replaced-{dead}")         # killed between the two renames
+    (tmp_path / f".models.export-{dead + 1}").mkdir()              # killed while writing
+    (tmp_path / f".models.export-{dead + 1}" / "tep.onnx").write_bytes(b"half")
+    notes = []
+    export_models(ExportOptions(out=out, tep=tiny["tep_ckpt"]), say=notes.append)
+    assert any("put back" in n for n in notes)
+    assert read_models_json(out)["pose"]["sha256"] == pose_sha == _sha(out / "pose.onnx")
+    assert leftovers(tmp_path, "models") == []
+    verify_models_dir(out)
 
 
 def test_exporting_one_model_keeps_the_other_and_refuses_a_changed_one(tiny, tmp_path):
