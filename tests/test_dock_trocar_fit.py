@@ -116,3 +116,72 @@ def test_fit_handles_another_trocar_geometry():
     rgb = _draw_trocar(R, t)
     r = fit_trocar(rgb, CAMERA, CAMERA.project(t[None])[0], R[:, 2], float(np.linalg.norm(t)), trocar=g)
     assert r.ok, r.reason
+
+
+def test_refine_only_tracks_a_moved_trocar_from_the_last_fit():
+    R, t = _pose(25.0, 0.3)
+    first = fit_trocar(_draw_trocar(R, t), CAMERA, CAMERA.project(t[None])[0], R[:, 2], float(np.linalg.norm(t)))
+    assert first.ok
+    t2 = t + [0.05, -0.03, 0.4]                      # the next frame: moved a little
+    rgb2 = _draw_trocar(R, t2, seed=3)
+    tep2 = CAMERA.project(t2[None])[0]
+    r = fit_trocar(rgb2, CAMERA, tep2 + [0.8, 0.5], first.axis_cam, float(np.linalg.norm(first.tep_cam_mm)),
+                   refine_only=True)
+    assert r.ok, r.reason
+    assert np.linalg.norm(r.tep_px - tep2) < 0.3
+    assert np.degrees(np.arccos(np.clip(r.axis_cam @ R[:, 2], -1, 1))) < 1.0
+
+
+class _TrueDetector:
+    """The TEP detector's interface, answering the true TEP (confidence 0.9)."""
+
+    expected_size = None
+
+    def __init__(self, tep_px):
+        self.tep_px = np.asarray(tep_px, float)
+
+    def __call__(self, rgb):
+        from colibri_train.runtime_tep import TepResult
+
+        return TepResult(self.tep_px.copy(), 0.9, None, True)
+
+
+class _OffAxisRegressor:
+    """The axis regressor's interface, answering the true axis tilted by 8 deg; counts its calls."""
+
+    def __init__(self, axis):
+        self.axis = _tilted(np.asarray(axis, float), 8.0, np.array([0.2, 0.9, 0.1]))
+        self.calls = 0
+
+    def __call__(self, rgb, tep_px, camera):
+        from colibri_train.pose_runtime import AxisResult
+
+        self.calls += 1
+        return AxisResult(self.axis.copy(), rotation_from_axis(self.axis), 0.8)
+
+
+def test_learned_perception_reports_the_fit_and_seeds_it_from_the_network_every_nth_frame():
+    from colibri_dock.cameras.base import Frame
+    from colibri_dock.config import LearnedPerceptionConfig
+    from colibri_dock.perception.learned import LearnedPerception
+
+    R, t = _pose(25.0, 0.3)
+    rgb = _draw_trocar(R, t)
+    tep = CAMERA.project(t[None])[0]
+    reg = _OffAxisRegressor(R[:, 2])
+    cfg = LearnedPerceptionConfig(filter_frames=1, tracking=False, measure_tip=False, fit={"net_every": 3})
+    p = LearnedPerception(CAMERA, TrocarGeometry(), _TrueDetector(tep), reg, cfg)
+    ests = [p.process(frame=Frame(rgb, i / 30, i), now=i / 30) for i in range(4)]
+    assert all(e.found and e.extra["axis_source"] == "fit" for e in ests)
+    for e in ests:
+        assert np.degrees(np.arccos(np.clip(e.axis_cam @ R[:, 2], -1, 1))) < 1.0     # not the network's 8 deg
+        assert e.hub_major_px == pytest.approx(2.0 * CAMERA.fx / np.linalg.norm(t), rel=0.05)
+    assert reg.calls == 2            # frames 0 and 3 seed from the network, 1 and 2 from the last fit
+    assert p.fit_counts == {"fit": 4, "net": 0}
+    # the fit off: the network's axis is what comes out
+    p2 = LearnedPerception(CAMERA, TrocarGeometry(), _TrueDetector(tep), _OffAxisRegressor(R[:, 2]),
+                           LearnedPerceptionConfig(filter_frames=1, tracking=False, measure_tip=False,
+                                                   measure_hub=False, fit={"enabled": False}))
+    e = p2.process(frame=Frame(rgb, 0.0, 0), now=0.0)
+    assert e.extra["axis_source"] == "net"
+    assert np.degrees(np.arccos(np.clip(e.axis_cam @ R[:, 2], -1, 1))) == pytest.approx(8.0, abs=0.01)

@@ -242,7 +242,8 @@ class LearnedPerception(Perception):
             if major is None:
                 return None
             dist = hub_depth(cam_raw, tep_raw, axis, major, self.trocar.hub_diameter_mm)
-        fit = fit_trocar(raw, cam_raw, tep_raw, axis, dist, trocar=self.trocar, cfg=self.cfg.fit)
+        fit = fit_trocar(raw, cam_raw, tep_raw, axis, dist, trocar=self.trocar, cfg=self.cfg.fit,
+                         refine_only=net is None)
         self.timings["fit_s"] = time.perf_counter() - t0
         return fit
 

@@ -48,6 +48,7 @@ class TrocarFitConfig(StrictModel):
     search_px: float = Field(6.0, gt=0)         # first search either side of the model edge (image px) ...
     min_search_px: float = Field(2.5, gt=0)     # ... shrinking to this
     iterations: int = Field(8, ge=1)
+    track_iterations: int = Field(3, ge=1)      # steps when seeded by the previous frame's fit (no axis search)
     grid_deg: float = Field(15.0, ge=0)         # the axis search around the seed (0: none) ...
     grid_step_deg: float = Field(3.0, gt=0)     # ... and its spacing
     try_mirror: bool = False        # also fit the seed's mirror about the line of sight, keep the better
@@ -227,8 +228,12 @@ def _linearise(cam: CameraModel, R: np.ndarray, t: np.ndarray, p_tr: np.ndarray,
     uv, dP = _project_jac(cam, p_tr @ R.T + t)
     nrm = np.einsum("nij,nj->ni", dP, n_tr @ R.T)
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
-    dRot = -np.einsum("ij,njk->nik", R, _skew(p_tr))[:, :, :2]       # d P_cam / d (w_x, w_y)
-    J = np.concatenate([dP, np.einsum("nij,njk->nik", dP, dRot)], axis=2)
+    z = np.zeros(len(p_tr))
+    # d P_cam / d w = R (e_w x p) for R <- R exp([w]x): e_x x p = (0, -p_z, p_y), e_y x p = (p_z, 0, -p_x)
+    dwx = np.stack([z, -p_tr[:, 2], p_tr[:, 1]], 1) @ R.T
+    dwy = np.stack([p_tr[:, 2], z, -p_tr[:, 0]], 1) @ R.T
+    J = np.concatenate([dP, np.einsum("nij,nj->ni", dP, dwx)[:, :, None],
+                        np.einsum("nij,nj->ni", dP, dwy)[:, :, None]], axis=2)
     return uv, nrm, J
 
 
@@ -377,19 +382,25 @@ def _grid_axis(img: _FitImage, cam: CameraModel, pts: _Points, pose: _Pose, cfg:
     return _Pose(Rs[i], pose.t.copy())
 
 
-def _fit_from(img, cam, pts: _Points, R0, t0, cfg: TrocarFitConfig, min_step: float) -> tuple[_Pose | None, str]:
+def _fit_from(img, cam, pts: _Points, R0, t0, cfg: TrocarFitConfig, min_step: float,
+              refine_only: bool = False) -> tuple[_Pose | None, str]:
+    """The fit from one seed. ``refine_only`` (the seed is a previous frame's fit): only the joint
+    Gauss-Newton, ``track_iterations`` steps in a narrow window."""
     pose = _Pose(R0, np.asarray(t0, float))
-    # 1. the TEP and its distance from the lumen and the top's edge (the axis held)
-    for it in range(2):
-        delta, info = _gn_step(img, cam, pts, pose, cfg, cfg.search_px, robust=it > 0, min_step=min_step, dof=3)
-        if delta is None:
-            return None, info
-        pose = _apply(pose, delta)
-    # 2. the axis by a search over a cone around the seed, then 3. all five together
-    if cfg.grid_deg > 0:
-        pose = _grid_axis(img, cam, pts, pose, cfg)
-    half = cfg.search_px
-    for it in range(cfg.iterations):
+    half, iterations = cfg.search_px, cfg.iterations
+    if refine_only:
+        half, iterations = cfg.min_search_px + 1.0, cfg.track_iterations
+    else:
+        # 1. the TEP and its distance from the lumen and the top's edge (the axis held)
+        for it in range(2):
+            delta, info = _gn_step(img, cam, pts, pose, cfg, cfg.search_px, robust=it > 0, min_step=min_step, dof=3)
+            if delta is None:
+                return None, info
+            pose = _apply(pose, delta)
+        # 2. the axis by a search over a cone around the seed, then 3. all five together
+        if cfg.grid_deg > 0:
+            pose = _grid_axis(img, cam, pts, pose, cfg)
+    for it in range(iterations):
         delta, info = _gn_step(img, cam, pts, pose, cfg, half, robust=True, min_step=min_step)
         if delta is None:
             return None, info
@@ -433,11 +444,12 @@ def mirror_axis(axis_cam: np.ndarray, tep_cam: np.ndarray) -> np.ndarray:
 
 def fit_trocar(rgb: np.ndarray, camera: CameraModel, tep_px: np.ndarray, axis_cam: np.ndarray,
                distance_mm: float, trocar=None, hub_diameter_mm: float | None = None,
-               cfg: TrocarFitConfig | None = None) -> TrocarFitResult:
+               cfg: TrocarFitConfig | None = None, refine_only: bool = False) -> TrocarFitResult:
     """Fit the trocar model to ``rgb`` from a seed: the TEP pixel ``tep_px`` (pixels of ``rgb``),
     the axis ``axis_cam`` and the TEP's ``distance_mm`` along its ray (e.g. from the hub size).
     ``camera`` is rescaled to the image when its size differs; pixels in the result are the
-    image's."""
+    image's. ``refine_only``: the seed is a fit of a previous frame (tracking): a few joint steps,
+    no axis search."""
     from colibri_core.schemas import TrocarGeometry
 
     cfg = cfg or TrocarFitConfig()
@@ -466,12 +478,12 @@ def fit_trocar(rgb: np.ndarray, camera: CameraModel, tep_px: np.ndarray, axis_ca
         return TrocarFitResult(False, "the hub is outside the image")
     min_step = cfg.min_edge * max(mu, 8.0)
     pts = _Points(m, cfg)
-    seeds = [("given", a0)] + ([("mirror", mirror_axis(a0, t0))] if cfg.try_mirror else [])
+    seeds = [("given", a0)] + ([("mirror", mirror_axis(a0, t0))] if cfg.try_mirror and not refine_only else [])
     best, why, which = None, "", ""
     for name, a in seeds:
         if -(a @ t0) <= 0:
             continue
-        pose, reason = _fit_from(img, cam, pts, rotation_from_axis(a), t0, cfg, min_step)
+        pose, reason = _fit_from(img, cam, pts, rotation_from_axis(a), t0, cfg, min_step, refine_only)
         if pose is None:
             why = why or reason
             continue
