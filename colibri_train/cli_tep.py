@@ -280,6 +280,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
                                  check_frames=check_frames, card_extra=card_extra, max_total_mb=max_total_mb,
                                  tolerance=PrecisionTolerance(tep_px=fp16_max_tep_px, axis_deg=fp16_max_axis_deg))
             meta = export_models(opts, say=lambda msg: typer.echo(msg, err=True))
+        except KeyboardInterrupt:
+            _fail(f"interrupted: {out} is as it was", 130)
         except errs as exc:
             _fail(_one_line(exc))
         except (RuntimeError, OSError) as exc:
