@@ -42,7 +42,8 @@ def sim_robot(
     fault_at_s: float = typer.Option(None, "--fault-at-s", help="Latch an INJECTED fault at this time."),
     limit_axis: str = typer.Option(None, "--limit-axis", help="Trip this axis' limit switch ..."),
     limit_at_s: float = typer.Option(0.0, "--limit-at-s", help="... at this time."),
-    link_down_after_s: float = typer.Option(None, "--link-down-after-s", help="Lose every frame from then on."),
+    link_down_after_s: float = typer.Option(None, "--link-down-after-s", help="Lose every frame from then on ..."),
+    link_down_for_s: float = typer.Option(None, "--link-down-for-s", help="... for this long (default: for good)."),
     fail_verb: list[str] = typer.Option([], "--fail-verb", help="Answer this verb with an error (repeatable)."),
     fail_p: float = typer.Option(1.0, "--fail-p", help="Probability of failing a --fail-verb."),
     fail_code: str = typer.Option("BUSY", "--fail-code", help="Error code of injected failures."),
@@ -63,7 +64,8 @@ def sim_robot(
     try:
         faults = FaultConfig(drop_p=drop, corrupt_p=corrupt, delay_ms=delay_ms, stall_axis=stall_axis,
                              stall_after_s=stall_after_s, fault_at_s=fault_at_s, limit_axis=limit_axis,
-                             limit_at_s=limit_at_s, link_down_after_s=link_down_after_s, fail_verbs=list(fail_verb),
+                             limit_at_s=limit_at_s, link_down_after_s=link_down_after_s,
+                             link_down_for_s=link_down_for_s, fail_verbs=list(fail_verb),
                              fail_p=fail_p, fail_code=fail_code, seed=seed)
     except ValidationError as exc:
         _fail(format_validation_error(exc, "sim-robot flags"), 2)
@@ -89,7 +91,9 @@ def sim_robot(
     server.serve_forever(max_seconds=max_seconds)
     dev = server.device
     typer.echo(f"sim-robot: stopped after {server.frames_in} frames ({dev.executed_count} commands executed, "
-               f"{dev.cache_hits} answered from the reply cache, {dev.frames_dropped} dropped)", err=True)
+               f"{dev.cache_hits} answered from the reply cache, {dev.frames_dropped} dropped; watchdog "
+               f"{dev.wdg_s * 1000:.0f} ms fired {dev.watchdog_fires}x, longest gap while enabled "
+               f"{dev.max_enabled_gap_s * 1000:.1f} ms)", err=True)
 
 
 def _connect(port: str, config: Path | None, timeout_ms: float, retries: int):
@@ -107,33 +111,63 @@ def _connect(port: str, config: Path | None, timeout_ms: float, retries: int):
 
 _PORT = typer.Option(..., "--port", help="pyserial URL: /dev/ttyUSB0, /dev/pts/N, socket://127.0.0.1:PORT.")
 _CONFIG = typer.Option(None, "--config", help="Robot config (default configs/robot.yaml).")
-_TIMEOUT = typer.Option(50.0, "--timeout-ms", help="Reply timeout per attempt.")
-_RETRIES = typer.Option(2, "--retries", help="Retries per request (same SEQ).")
+_TIMEOUT = typer.Option(20.0, "--timeout-ms", min=1.0, help="Reply timeout per attempt (below the 50 ms watchdog).")
+_RETRIES = typer.Option(6, "--retries", min=0, help="Retries per request (same SEQ).")
+_DOCK_CONFIG = typer.Option(None, "--dock-config",
+                            help="Docking config whose safety: section checks the motion "
+                                 "(default configs/dock/default.yaml).")
 
 
-def _run(port, config, timeout_ms, retries, action):
-    """Connect, run ``action(robot)``, always leave the drives disabled, print RobotErrors as one line."""
+def _run(port, config, timeout_ms, retries, action, enables: bool = False):
+    """Connect, run ``action(robot)``, print failures as one line. ``enables``: the action may
+    enable the drives, so every exit (error, Ctrl-C, SIGTERM included) ends in a stop + the
+    drives disabled, said in one line."""
     from colibri_dock.robot.base import RobotError
+    from colibri_dock.robot.session import Terminated, drives_off, sigterm_as_interrupt
+    from colibri_dock.safety import MotionStopped, SafetyViolation
 
-    robot = _connect(port, config, timeout_ms, retries)
+    home_hint = " (run `colibri-dock robot home` first)"
+    clear_hint = " (run `colibri-dock robot clear`, then `robot home`)"
+    hints = {"NOTHOMED": home_hint, "not_ready": home_hint, "FAULT": clear_hint, "robot_fault": clear_hint}
+    with sigterm_as_interrupt():
+        robot, failure, code = None, None, 1
+        try:
+            robot = _connect(port, config, timeout_ms, retries)
+            return action(robot)
+        except RobotError as exc:
+            failure = f"{exc}{hints.get(exc.code, '')}"
+        except (SafetyViolation, MotionStopped) as exc:
+            failure = f"{exc}{hints.get(getattr(exc, 'check', ''), '')}"
+        except KeyboardInterrupt as exc:
+            failure, code = f"interrupted ({'SIGTERM' if isinstance(exc, Terminated) else 'Ctrl-C'})", 130
+        finally:
+            if failure is not None:
+                typer.echo(f"error: {failure}", err=True)
+            if robot is not None:
+                if enables:
+                    typer.echo(str(drives_off(robot, watchdog_s=robot.watchdog_s)), err=True)
+                robot.close()
+            if failure is not None:
+                raise typer.Exit(code)
+
+
+def _safety(robot, dock_config: Path | None):
+    """The safety layer of the docking config's ``safety:`` section around ``robot``; a robot
+    with a latched fault is refused before anything is sent (``RobotError`` FAULT)."""
+    from colibri_core.config import ConfigError
+    from colibri_dock.config import load_dock_config
+    from colibri_dock.robot.base import RobotError
+    from colibri_dock.safety import SafetyLayer
+
     try:
-        return action(robot)
-    except RobotError as exc:
-        hint = {"NOTHOMED": " (run `colibri-dock robot home` first)",
-                "FAULT": " (run `colibri-dock robot clear`, then `robot home`)"}.get(exc.code, "")
-        _fail(f"{exc}{hint}")
-    finally:
-        robot.close()
-
-
-def _disable(robot) -> None:
-    """Leave the drives disabled: the device watchdog would fault once this process stops talking."""
-    import contextlib
-
-    from colibri_dock.robot.base import RobotError
-
-    with contextlib.suppress(RobotError):
-        robot.enable(False)
+        cfg = load_dock_config(dock_config)
+    except ConfigError as exc:
+        _fail(str(exc), 2)
+    safety = SafetyLayer(robot, cfg.safety, robot.clock)
+    st = safety.state()
+    if st.fault or st.estop:
+        raise RobotError("FAULT", f"robot reports a fault ({st.fault_reason or 'e-stop'})")
+    return safety
 
 
 def _state_dict(robot) -> dict:
@@ -184,16 +218,15 @@ def identify(port: str = _PORT, config: Path = _CONFIG, timeout_ms: float = _TIM
 
 @robot_app.command("home")
 def home(port: str = _PORT, config: Path = _CONFIG, timeout_ms: float = _TIMEOUT, retries: int = _RETRIES,
+         dock_config: Path = _DOCK_CONFIG,
          timeout_s: float = typer.Option(60.0, "--timeout-s", help="Give up homing after this long.")) -> None:
-    """Enable the drives, home all axes, wait, disable the drives."""
+    """Enable the drives, home all axes (checked by the safety layer), wait, disable the drives."""
     def action(robot):
-        try:
-            robot.enable(True)
-            robot.home(timeout_s=timeout_s)
-        finally:
-            _disable(robot)
+        safety = _safety(robot, dock_config)
+        safety.enable(True)
+        safety.home(timeout_s=timeout_s)
         return robot.state().q
-    q = _run(port, config, timeout_ms, retries, action)
+    q = _run(port, config, timeout_ms, retries, action, enables=True)
     typer.echo(f"homed: q = {_fmt_q(q)}")
 
 
@@ -203,41 +236,34 @@ def _fmt_q(q) -> str:
 
 @robot_app.command("move")
 def move(port: str = _PORT, config: Path = _CONFIG, timeout_ms: float = _TIMEOUT, retries: int = _RETRIES,
+         dock_config: Path = _DOCK_CONFIG,
          x: float = typer.Option(None, "--x", help="mm"), y: float = typer.Option(None, "--y", help="mm"),
          z: float = typer.Option(None, "--z", help="mm (insertion axis)"),
          a_deg: float = typer.Option(None, "--a-deg", help="tilt about base X, degrees"),
          b_deg: float = typer.Option(None, "--b-deg", help="tilt about the tilted Y, degrees"),
          relative: bool = typer.Option(False, "--relative", help="Offsets from the current position."),
-         speed: float = typer.Option(None, "--speed", help="Translation speed cap, mm/s (tilts scale alike)."),
+         speed: float = typer.Option(None, "--speed", help="Translation speed, mm/s (default the safety layer's "
+                                                           "guarded_move_speed_mm_s; tilts scale alike)."),
          timeout_s: float = typer.Option(60.0, "--timeout-s", help="Give up waiting after this long.")) -> None:
-    """Absolute (or --relative) move; axes not given keep their position. Waits, then disables."""
+    """Absolute (or --relative) move through the safety layer (soft limits, speed caps); axes not
+    given keep their position. Waits until at rest on target, then disables the drives."""
     import numpy as np
 
     given = [x, y, z, None if a_deg is None else math.radians(a_deg), None if b_deg is None else math.radians(b_deg)]
     if all(v is None for v in given):
         _fail("give at least one of --x --y --z --a-deg --b-deg", 2)
-    if speed is not None and not speed > 0:
-        _fail(f"--speed must be > 0 mm/s, got {speed}", 2)
+    if not all(v is None or math.isfinite(v) for v in given):
+        _fail("--x --y --z --a-deg --b-deg must be finite numbers", 2)
+    if speed is not None and not (math.isfinite(speed) and speed > 0):
+        _fail(f"--speed must be a finite number > 0 mm/s, got {speed}", 2)
 
     def action(robot):
-        from colibri_dock.robot.base import RobotError
-
-        q = robot.state().q
+        safety = _safety(robot, dock_config)
+        q = safety.state().q
         target = np.array([(q[i] + v if relative else v) if v is not None else q[i] for i, v in enumerate(given)])
-        inside = robot.kinematics.within_limits(target)
-        if not inside.all():
-            ax = "xyzab"[int(np.argmin(inside))]
-            raise RobotError("LIMIT", f"target {ax} outside the travel limits of the config")
-        try:
-            robot.enable(True)
-            robot.move_to(target, speed)
-            st = robot.wait_idle(timeout_s=timeout_s)
-        finally:
-            _disable(robot)
-        if st.fault:
-            raise RobotError("FAULT", f"move ended with a fault: {st.fault_reason}")
-        return st.q
-    q = _run(port, config, timeout_ms, retries, action)
+        safety.enable(True)
+        return safety.guarded_move(target, v_max=speed, timeout_s=timeout_s).q
+    q = _run(port, config, timeout_ms, retries, action, enables=True)
     typer.echo(f"at: {_fmt_q(q)}")
 
 
@@ -262,20 +288,35 @@ def clear(port: str = _PORT, config: Path = _CONFIG, timeout_ms: float = _TIMEOU
     typer.echo("cleared: home before moving (`colibri-dock robot home`)")
 
 
+# verbs `robot raw` refuses: they move the robot (or leave it enabled) outside the safety layer
+_RAW_REFUSED = {"MOVA": "colibri-dock robot move", "VEL": "colibri-dock robot move",
+                "HOME": "colibri-dock robot home", "ENA 1": "colibri-dock robot home / robot move"}
+
+
 @robot_app.command("raw")
-def raw(verb: str = typer.Argument(..., help="Protocol verb, e.g. STAT? or WDG"),
+def raw(verb: str = typer.Argument(..., help="Protocol verb, e.g. STAT? or WDG (or the whole request in quotes)"),
         args: list[str] = typer.Argument(None, help="Integer arguments."),
         port: str = _PORT, config: Path = _CONFIG, timeout_ms: float = _TIMEOUT, retries: int = _RETRIES) -> None:
-    """Send one protocol request (framing, SEQ and CRC added) and print the reply values."""
+    """Send one protocol request (framing, SEQ and CRC added) and print the reply values.
+    Motion verbs (MOVA, VEL, HOME, ENA 1) are refused: use `robot move` / `robot home`."""
     from colibri_dock.robot import protocol as P  # noqa: N812
 
-    ints = []
-    for a in args or []:
+    tokens = verb.split() + list(args or [])
+    if not tokens:
+        _fail("give a protocol verb, e.g. STAT?", 2)
+    name, ints = tokens[0].upper(), []
+    if name not in P.VERBS:
+        _fail(f"unknown verb {tokens[0]!r} (protocol 1.0: {' '.join(P.VERBS)})", 2)
+    for a in tokens[1:]:
         v = P.parse_int(a)
         if v is None:
             _fail(f"argument {a!r} is not an integer", 2)
         ints.append(v)
-    vals = _run(port, config, timeout_ms, retries, lambda r: r.request(verb.upper(), *ints))
+    refused = _RAW_REFUSED.get(name) or (_RAW_REFUSED["ENA 1"] if name == "ENA" and ints[:1] == [1] else None)
+    if refused:
+        _fail(f"`robot raw {' '.join(tokens)}` would move the robot (or leave it enabled) outside the safety "
+              f"layer: use `{refused}`", 2)
+    vals = _run(port, config, timeout_ms, retries, lambda r: r.request(name, *ints))
     typer.echo(" ".join(["OK", *vals]))
 
 

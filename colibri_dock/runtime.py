@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from colibri_dock.planner import Command
@@ -73,6 +75,22 @@ class CommandExecutor:
 # ============================================================================== the rig loop
 
 
+def link_summary(robot) -> dict:
+    """The host link's figures for the log: the host's own requests (``host_tx_gaps``: gaps
+    between the frames this process sent, p50 / p99 / max) and the heartbeat's
+    (``robot.link_stats()``: for the link process the gaps on the wire, what the device
+    watchdog sees). Serial robot only; never raises."""
+    client = getattr(robot, "client", None)
+    if client is None or not hasattr(client, "tx_gaps"):
+        return {}
+    out = {"host_tx_gaps": client.tx_gaps.summary(), "stats": dict(client.stats)}
+    try:
+        out.update(robot.link_stats() if hasattr(robot, "link_stats") else {})
+    except Exception as exc:  # noqa: BLE001 - figures only
+        out["link_stats_error"] = f"{type(exc).__name__}: {exc}"
+    return out
+
+
 class OperatorEnable:
     """Motion only while enabled. On a TTY: SPACE toggles enable, ``q`` quits (a commanded
     stop), Ctrl-C stops too. Without a TTY the runtime refuses to move unless
@@ -126,15 +144,32 @@ class OperatorEnable:
             self._old = None
 
 
+@dataclass
+class BringUp:
+    """What the runtime does once the operator first enables, before docking, each step through
+    the safety layer and stopped by a disable (SPACE) or quit: drives on, homing if the robot is
+    not homed (only with ``home``; else the run ends in an error), the start pose ``q_start``
+    (a guarded move at the safety layer's ``guarded_move_speed_mm_s``)."""
+
+    home: bool = False
+    q_start: np.ndarray | None = None
+
+
 class RigRuntime:
     """``colibri-dock run``: camera -> perception -> planner -> safety layer -> robot, one
     cycle per frame, every cycle logged. ``source`` is either a camera (real frames for the
     learned perception) or a :class:`~colibri_dock.sim.scene.SimScene` (truth for oracle /
-    noisy perception, or rendered frames), so the runtime runs end to end without the rig."""
+    noisy perception, or rendered frames), so the runtime runs end to end without the rig.
+
+    Nothing moves before the operator's enable: until then the loop only waits (and shows its
+    status); the first enable runs the :class:`BringUp`, then docking starts. Every exit
+    (docked, aborted, time limit, quit, Ctrl-C / SIGTERM, an exception, a lost link) ends in a
+    commanded stop and the drives disabled (``drives``: what
+    :func:`~colibri_dock.robot.session.drives_off` reported)."""
 
     def __init__(self, config, robot, safety, planner, perception, camera=None, scene=None, logger=None,
                  operator: OperatorEnable | None = None, status=None, max_time_s: float | None = None,
-                 clock=None, observer=None) -> None:
+                 clock=None, observer=None, bring_up: BringUp | None = None) -> None:
         self.cfg = config
         self.robot = robot
         self.safety = safety
@@ -149,9 +184,14 @@ class RigRuntime:
         self.clock = clock or safety.clock
         self.executor = CommandExecutor(safety, config.control.velocity_ttl_s)
         self.observer = observer  # called once per cycle (colibri_dock.view: the live view, frame recording)
+        self.bring_up = bring_up or BringUp()
+        self.ready = False  # bring-up done: docking cycles run
+        self._last_stage, self._last_hand_eye = planner.stage, 0
         self.outcome = "running"
         self.reason = ""
         self.cycles = 0
+        self.drives = None  # DrivesOff, once the run ended
+        self._t0 = 0.0
 
     def _frame_and_estimate(self, now: float, q: np.ndarray):
         if self.scene is not None:
@@ -163,53 +203,27 @@ class RigRuntime:
         frame = self.camera.read()
         return frame, self.perception.process(frame=frame, now=self.clock.now())
 
-    def run(self) -> str:  # noqa: C901 - one loop, read top to bottom
-        from colibri_dock.planner import Stage
+    def run(self) -> str:
+        """The loop, until docked / aborted / stopped / interrupted / an error; the outcome."""
+        from colibri_dock.robot.session import Terminated
 
-        Violation = safety_violation_type()
         dt = 1.0 / self.cfg.control.rate_hz
-        log = self.logger
-        t0 = self.clock.now()
+        t0 = self._t0 = self.clock.now()
         next_t = t0
-        last_stage, last_enabled, last_hand_eye = self.planner.stage, None, 0
+        last_enabled = None
         try:
             self.operator.start()
             while True:
                 now = self.clock.now()
                 t = now - t0
-                st = self.safety.state()
-                q = np.asarray(st.q, float)
-                frame, est = self._frame_and_estimate(now, q)
                 enabled = self.operator.enabled and not self.operator.quit
-                if enabled != last_enabled and log:
-                    log.event(t, "enable" if enabled else "disable")
+                if enabled != last_enabled and self.logger:
+                    self.logger.event(t, "enable" if enabled else "disable")
                 last_enabled = enabled
-                step = self.planner.step(now, q, est, hold=not enabled)
-                self.perception.want_tip(self.planner.wants_tip)
-                try:
-                    self.executor.execute(step.command)
-                except Violation as exc:
-                    self.planner.abort(f"safety violation: {getattr(exc, 'check', '')}: {exc}")
-                    if log:
-                        log.event(t, "violation", str(exc), check=getattr(exc, "check", ""))
-                if log:
-                    log.write(self._record(t, frame, est, step, q, st))
-                    if self.planner.stage != last_stage:
-                        log.event(t, "stage", f"{last_stage.value} -> {self.planner.stage.value}")
-                    if self.planner.hand_eye_revision != last_hand_eye:
-                        log.event(t, "hand_eye", "T_tool_cam corrected from the seen instrument tip",
-                                  **self.planner.hand_eye_event())
-                if self.observer is not None:
-                    self.observer(t=t, now=now, q=q, estimate=est, step=step, robot_state=st, planner=self.planner,
-                                  safety=self.safety, frame=frame, enabled=enabled)
-                last_stage = self.planner.stage
-                last_hand_eye = self.planner.hand_eye_revision
-                self.cycles += 1
-                if self.status is not None:
-                    self.status(self._status_line(t, est, step, enabled))
-                if self.planner.stage in (Stage.DONE, Stage.ABORTED):
-                    self.outcome = "docked" if self.planner.stage == Stage.DONE else "aborted"
-                    self.reason = self.planner.reason
+                if not self.ready:  # nothing moves before the first enable; then the bring-up
+                    if not self._wait_or_bring_up(t, enabled):
+                        break
+                elif self._cycle(t, now, enabled):  # docked or aborted
                     break
                 if self.operator.quit:
                     self.outcome, self.reason = "stopped", "operator quit"
@@ -223,27 +237,125 @@ class RigRuntime:
                     self.clock.sleep(delay)
                 else:
                     next_t = self.clock.now()  # running late: do not try to catch up
-        except KeyboardInterrupt:
-            self.outcome, self.reason = "interrupted", "Ctrl-C"
+        except KeyboardInterrupt as exc:
+            self.outcome, self.reason = "interrupted", "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C"
         except EOFError:
             self.outcome, self.reason = "stopped", "camera replay ended"
         except Exception as exc:  # noqa: BLE001 - any failure ends in a commanded stop
             self.outcome, self.reason = "error", f"{type(exc).__name__}: {exc}"
         finally:
-            stop_error = ""
-            try:
-                self.safety.stop()
-            except Exception as exc:  # noqa: BLE001
-                stop_error = f"{type(exc).__name__}: {exc}"
-            self.operator.close()
-            if log:
-                log.event(self.clock.now() - t0, "stop", "commanded stop" + (f" failed: {stop_error}" if stop_error
-                                                                             else ""))
-                log.end(self.clock.now() - t0, self.outcome, self.reason, cycles=self.cycles,
-                        stage=self.planner.stage.value, pauses=self.planner.pauses,
-                        safety_events=self.safety.counts() if hasattr(self.safety, "counts") else {})
-                log.close()
+            self._end(t0)
         return self.outcome
+
+    def _cycle(self, t: float, now: float, enabled: bool) -> bool:
+        """One docking cycle: state -> frame + estimate -> planner -> safety layer, logged and
+        shown. True when the planner is done or aborted (``outcome`` set)."""
+        from colibri_dock.planner import Stage
+
+        log = self.logger
+        st = self.safety.state()
+        q = np.asarray(st.q, float)
+        frame, est = self._frame_and_estimate(now, q)
+        step = self.planner.step(now, q, est, hold=not enabled)
+        self.perception.want_tip(self.planner.wants_tip)
+        try:
+            self.executor.execute(step.command)
+        except safety_violation_type() as exc:
+            self.planner.abort(f"safety violation: {getattr(exc, 'check', '')}: {exc}")
+            if log:
+                log.event(t, "violation", str(exc), check=getattr(exc, "check", ""))
+        if log:
+            log.write(self._record(t, frame, est, step, q, st))
+            if self.planner.stage != self._last_stage:
+                log.event(t, "stage", f"{self._last_stage.value} -> {self.planner.stage.value}")
+            if self.planner.hand_eye_revision != self._last_hand_eye:
+                log.event(t, "hand_eye", "T_tool_cam corrected from the seen instrument tip",
+                          **self.planner.hand_eye_event())
+        if self.observer is not None:
+            self.observer(t=t, now=now, q=q, estimate=est, step=step, robot_state=st, planner=self.planner,
+                          safety=self.safety, frame=frame, enabled=enabled)
+        self._last_stage = self.planner.stage
+        self._last_hand_eye = self.planner.hand_eye_revision
+        self.cycles += 1
+        if self.status is not None:
+            self.status(self._status_line(t, est, step, enabled))
+        if self.planner.stage in (Stage.DONE, Stage.ABORTED):
+            self.outcome = "docked" if self.planner.stage == Stage.DONE else "aborted"
+            self.reason = self.planner.reason
+            return True
+        return False
+
+    def _wait_or_bring_up(self, t: float, enabled: bool) -> bool:
+        """Before docking: wait for the enable, then run the bring-up (a disable stops it and the
+        loop waits again). False: the run ends (``outcome`` set)."""
+        from colibri_dock.safety import MotionStopped
+
+        if not enabled:
+            if self.status is not None:
+                self.status(f"t {t:6.2f}s  disabled (SPACE to enable: drives on"
+                            f"{', homing' if self.bring_up.home else ''}"
+                            f"{', start pose' if self.bring_up.q_start is not None else ''}, then docking)")
+            return True
+        try:
+            self._run_bring_up(t)
+        except MotionStopped as exc:
+            if self.logger:
+                self.logger.event(t, "bring_up", f"stopped: {exc}")
+        except safety_violation_type() as exc:
+            self.outcome, self.reason = "aborted", f"bring-up: safety violation: {exc}"
+            if self.logger:
+                self.logger.event(t, "violation", str(exc), check=getattr(exc, "check", ""))
+            return False
+        return True
+
+    def _run_bring_up(self, t: float) -> None:
+        op, log = self.operator, self.logger
+
+        def should_stop() -> bool:
+            return not op.enabled or op.quit
+
+        def step(what: str, **fields) -> None:
+            if log:
+                log.event(self.clock.now() - self._t0, "bring_up", what, **fields)
+            if self.status is not None:
+                self.status(f"t {self.clock.now() - self._t0:6.2f}s  ENABLED  bring-up: {what} (SPACE stops)")
+
+        step("drives on")
+        self.safety.enable(True)
+        if not self.safety.state().homed:
+            if not self.bring_up.home:
+                raise RuntimeError("robot not homed (run with --home, or `colibri-dock robot home`)")
+            step("homing")
+            self.safety.home(should_stop=should_stop)
+        if self.bring_up.q_start is not None:
+            step("moving to the start pose", q=[float(x) for x in self.bring_up.q_start])
+            self.safety.guarded_move(self.bring_up.q_start, should_stop=should_stop)
+        if self.scene is not None:
+            self.scene.t0 = self.clock.now()
+        self.ready = True
+        step("done: docking")
+
+    def _end(self, t0: float) -> None:
+        """Commanded stop, drives off, the operator's terminal back, the log's last lines."""
+        from colibri_dock.robot.session import drives_off
+
+        stop_error = ""
+        try:
+            self.safety.stop()
+        except Exception as exc:  # noqa: BLE001
+            stop_error = f"{type(exc).__name__}: {exc}"
+        self.drives = drives_off(self.robot, watchdog_s=getattr(self.robot, "watchdog_s", None))
+        self.operator.close()
+        log = self.logger
+        if log:
+            t = self.clock.now() - t0
+            log.event(t, "stop", "commanded stop" + (f" failed: {stop_error}" if stop_error else ""))
+            log.event(t, "drives_off", self.drives.message, confirmed=self.drives.confirmed)
+            log.end(t, self.outcome, self.reason, cycles=self.cycles,
+                    stage=self.planner.stage.value, pauses=self.planner.pauses,
+                    safety_events=self.safety.counts() if hasattr(self.safety, "counts") else {},
+                    drives_off=self.drives.confirmed, link=link_summary(self.robot))
+            log.close()
 
     def _record(self, t, frame, est, step, q, st) -> dict:
         rec = {"type": "cycle", "t": float(t), "frame": None if frame is None else frame.index,

@@ -24,8 +24,18 @@ Checks (stable names in ``SafetyViolation.check`` and ``SafetyEvent.check``):
                               ``inserted_lateral_tolerance_mm`` from the insertion line
 ``insertion_tilt``            tool axis, once past the entry plane, tilted more than
                               ``inserted_tilt_tolerance_rad`` from the insertion direction
+``move_incomplete``           a guarded move (``guarded_move``) did not end at rest on its
+                              target within its time
 ``exception``                 any exception inside the layer or the robot (``RobotError`` ...)
 ============================  ============================================================
+
+Point-to-point motion outside the planner (the start pose of ``run``, ``calibrate record``'s
+pose set, ``robot move``) uses :meth:`SafetyLayer.guarded_move`: ``move_to``'s checks at
+``guarded_move_speed_mm_s``, then a wait that watches for faults, the operator's stop
+(``should_stop``) and the arrival. :meth:`SafetyLayer.home` checks the homing path (target in
+the soft limits, insertion limits) and the device's homing speed against the caps first.
+A ``should_stop`` that fires ends the motion in a commanded stop and :class:`MotionStopped`
+(not a violation: nothing latches).
 
 A violation records a :class:`SafetyEvent` (``kind="violation"``), commands a controlled stop
 (an e-stop if the stop fails), latches the layer's fault and raises :class:`SafetyViolation`.
@@ -50,7 +60,8 @@ from pydantic import Field
 from colibri_core.config import StrictModel
 from colibri_core.schemas import AxisLimits
 from colibri_dock.clock import Clock, WallClock
-from colibri_dock.robot.base import Robot, RobotState
+from colibri_dock.robot import protocol as P  # noqa: N812
+from colibri_dock.robot.base import Robot, RobotError, RobotState
 
 TRANSLATION = np.array([True, True, True, False, False])
 
@@ -75,6 +86,9 @@ class SafetyConfig(StrictModel):
     * ``rate_policy`` [stop]: ``stop`` makes rate caps (velocity, tip speed, acceleration, step)
       violations; ``clamp`` scales the command down instead and records a ``clamp`` event.
     * ``path_samples`` [16]: points checked along a move for the insertion limits.
+    * ``guarded_move_speed_mm_s`` [2.0]: translation speed of ``guarded_move`` (bring-up and
+      bench moves; at most ``max_velocity_mm_s``), tilts at the same fraction of theirs.
+    * ``guarded_move_timeout_s`` [60]: a guarded move not at rest by then: ``move_incomplete``.
     * ``state_max_age_s`` [0.0]: a command reuses the robot state this layer read (``state()``)
       if it is at most this old instead of reading it again; 0 reuses it only when no time has
       passed (same ``SimClock`` instant), which saves two round trips per simulated cycle.
@@ -100,6 +114,8 @@ class SafetyConfig(StrictModel):
     inserted_tilt_tolerance_rad: float = Field(0.05, gt=0.0, le=1.0)
     rate_policy: Literal["stop", "clamp"] = "stop"
     path_samples: int = Field(16, ge=2, le=1000)
+    guarded_move_speed_mm_s: float = Field(2.0, gt=0.0, le=100.0)
+    guarded_move_timeout_s: float = Field(60.0, gt=0.0, le=600.0)
     state_max_age_s: float = Field(0.0, ge=0.0, le=0.05)
 
 
@@ -120,6 +136,10 @@ class SafetyViolation(RuntimeError):  # noqa: N818 - the name is the contract
         super().__init__(f"safety: {check}: {message}")
         self.check = check
         self.message = message
+
+
+class MotionStopped(RuntimeError):  # noqa: N818 - it is not an error of the layer
+    """A guarded motion was stopped on request (``should_stop``); a stop was commanded."""
 
 
 @dataclass
@@ -236,7 +256,9 @@ class SafetyLayer:
         if st.fault or st.estop or st.watchdog:
             self._violate("robot_fault", f"robot reports a fault: {st.fault_reason or 'e-stop/watchdog'}", command)
         if not (st.enabled and st.homed):
-            self._violate("not_ready", f"robot not ready (enabled={st.enabled}, homed={st.homed})", command)
+            why = ", ".join(w for w, bad in (("drives not enabled", not st.enabled), ("not homed", not st.homed))
+                            if bad)
+            self._violate("not_ready", f"robot not ready ({why})", command)
         return st
 
     def _check_latches(self, command: dict) -> None:
@@ -468,15 +490,94 @@ class SafetyLayer:
         self.fault = None
         self._cleared_since_estop = True
 
-    def home(self, timeout_s: float = 30.0) -> None:
-        """Home the robot; completes the release of a latched e-stop after ``clear()``."""
+    def home(self, timeout_s: float = 30.0, should_stop=None) -> None:
+        """Home the robot; completes the release of a latched e-stop after ``clear()``.
+
+        Before ``HOME``: the robot must be enabled and report no fault, the homing target
+        (``home_position``) must be inside the soft limits, the straight path to it must keep
+        the insertion limits, and the device's homing speed (``HOMING_SPEED_FRACTION`` of the
+        robot's maximum) must be within the speed and tip-speed caps. ``should_stop()`` true
+        while homing: a stop and :class:`MotionStopped`."""
+        cmd = {"verb": "home"}
         if self.estop_latched and not self._cleared_since_estop:
-            self._violate("estop_latched", "e-stop latched: clear() before home()", {"verb": "home"}, latch=False)
+            self._violate("estop_latched", "e-stop latched: clear() before home()", cmd, latch=False)
+        if self.fault is not None:
+            self._violate("fault_latched", f"fault latched ({self.fault}): reset() or clear()", cmd, latch=False)
+        self._guarded("home", lambda: self._check_homing(cmd), cmd)
         self.last_state = None
-        self._guarded("home", lambda: self.robot.home(timeout_s))
+        try:
+            self.robot.home(timeout_s, should_stop)
+        except RobotError as exc:
+            if exc.code != "STOPPED":
+                self._violate("exception", f"home: RobotError: {exc}", cmd)
+            self._safe_stop()
+            raise MotionStopped("homing stopped on request (not homed)") from None
+        except Exception as exc:  # noqa: BLE001 - like every call here: stop + FAULT
+            self._violate("exception", f"home: {type(exc).__name__}: {exc}", cmd)
         if self.estop_latched:
             self.estop_latched = False
         self._cleared_since_estop = False
+
+    def _check_homing(self, cmd: dict) -> None:
+        st = self.robot.state()
+        if st.fault or st.estop or st.watchdog:
+            self._violate("robot_fault", f"robot reports a fault: {st.fault_reason or 'e-stop/watchdog'}", cmd)
+        if not st.enabled:
+            self._violate("not_ready", "robot not enabled: homing needs the drives on", cmd)
+        q_now = np.asarray(st.q, float)
+        target = np.asarray(self.kin.config.home_position, float)
+        self._check_workspace(target, q_now, "workspace", "homing target", cmd)
+        dq = target - q_now
+        samples = [q_now + s * dq for s in np.linspace(0.0, 1.0, self.config.path_samples)]
+        self._check_insertion(samples[1:], cmd)
+        v_home = P.HOMING_SPEED_FRACTION * self.kin.v_max
+        over = v_home > self.v_cap * (1 + 1e-9)
+        if over.any():
+            i = int(np.argmax(over))
+            self._violate("velocity", f"the device homes axis {'xyzab'[i]} at {v_home[i]:.3f}, above the cap "
+                          f"{self.v_cap[i]:.3f}", cmd)
+        moving = np.abs(dq) > 1e-12
+        if moving.any():
+            s_dot = float(np.min(v_home[moving] / np.abs(dq[moving])))
+            tip = max(self.tip_speed(q, dq) for q in samples) * s_dot
+            if tip > self.config.max_tip_speed_mm_s * (1 + 1e-9):
+                self._violate("tip_speed", f"homing moves the tip at {tip:.2f} mm/s > "
+                              f"{self.config.max_tip_speed_mm_s} mm/s", cmd)
+
+    def guarded_move(self, q: np.ndarray, v_max: float | None = None, timeout_s: float | None = None,
+                     should_stop=None, poll_s: float = 0.02) -> RobotState:
+        """A point-to-point move through every check of :meth:`move_to` at
+        ``guarded_move_speed_mm_s`` (or ``v_max``, at most the cap), then wait until it is at
+        rest: a fault on the way -> ``robot_fault``; not at rest within ``timeout_s`` (default
+        ``guarded_move_timeout_s``) or off target -> ``move_incomplete``; ``should_stop()``
+        true -> a stop and :class:`MotionStopped`. Returns the final state."""
+        c = self.config
+        v = min(c.guarded_move_speed_mm_s, c.max_velocity_mm_s) if v_max is None else v_max  # move_to checks it
+        target = np.asarray(q, dtype=float).reshape(5)
+        self.move_to(target, v)
+        cmd = {"verb": "guarded_move", "q": _plain(q), "v_max": _plain(v)}
+        timeout = c.guarded_move_timeout_s if timeout_s is None else timeout_s
+        t_end = self.clock.now() + timeout
+        while True:
+            st = self.state()
+            if st.fault or st.estop or st.watchdog:
+                self._violate("robot_fault", f"robot faulted during the move: {st.fault_reason or 'fault'}", cmd)
+            if not st.moving:
+                break
+            if should_stop is not None and should_stop():
+                self._safe_stop()
+                raise MotionStopped("move stopped on request")
+            if self.clock.now() >= t_end:
+                self._violate("move_incomplete", f"move not at rest after {timeout:.1f} s", cmd)
+            self.clock.sleep(poll_s)
+        cfg = self.kin.config
+        tol = np.array([cfg.position_tolerance_mm] * 3 + [cfg.tilt_tolerance_rad] * 2) * 10 + self.kin.resolution
+        err = np.abs(np.asarray(st.q, float) - target)
+        if np.any(err > tol):
+            i = int(np.argmax(err / tol))
+            self._violate("move_incomplete", f"robot stopped off target on axis {'xyzab'[i]} (|error| "
+                          f"{err[i]:.4g}, tolerance {tol[i]:.3g})", cmd)
+        return st
 
     def reset(self) -> None:
         """Drop the layer's latched fault after a software violation (the robot has no latched

@@ -148,7 +148,7 @@ def test_robot_fault_mid_way_is_reported_and_kept(tmp_path, camera_model, T_tool
 
 def test_pose_outside_limits_is_refused_before_moving(tmp_path, camera_model, T_tool_cam):
     robot, cam, _ = _rig(camera_model, T_tool_cam)
-    with pytest.raises(RecordError, match="outside the robot limits on axis a"):
+    with pytest.raises(RecordError, match="outside the safety layer.s soft limits on axis a"):
         record_calibration(robot, cam, tmp_path / "rec", [np.array([0, 0, 0, 0.9, 0.0])] * 3)
     assert not (tmp_path / "rec").exists()
 

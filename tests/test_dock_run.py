@@ -106,12 +106,14 @@ def test_interrupted_run_keeps_log_and_ends_in_commanded_stop(tmp_path):
     assert rt.run() == "interrupted"
     recs = read_log(log)
     assert recs[-1]["type"] == "end" and recs[-1]["outcome"] == "interrupted"
-    assert recs[-2]["kind"] == "stop"
+    assert recs[-3]["kind"] == "stop"
+    assert recs[-2]["kind"] == "drives_off" and recs[-2]["confirmed"] and recs[-1]["drives_off"]
+    assert str(rt.drives) == "drives: stopped and disabled"
     moving_cycles = [r for r in recs if r["type"] == "cycle" and r["command"]["kind"] == "velocity"]
     assert moving_cycles  # it was moving when interrupted
     clock.advance(0.5)
     st = robot.state()
-    assert not st.moving and not st.fault  # a controlled stop, not a watchdog or fault
+    assert not st.moving and not st.fault and not st.enabled  # a controlled stop, drives off, no watchdog
 
 
 def test_replay_camera_folder_and_video(tmp_path):

@@ -25,9 +25,9 @@ def ready_device(clock=None, wdg_ms=None, **faults):
     if wdg_ms is not None:
         assert send(dev, 0, "WDG", wdg_ms).ok
     assert send(dev, 1, "ENA", 1).ok and send(dev, 2, "HOME").ok
-    clock.advance(0.15)
-    assert send(dev, 3, "PING").ok  # feeds the watchdog (WDG 200 ms)
-    clock.advance(0.15)
+    for k in range(10):  # homing in place: the 0.2 s index search
+        clock.advance(0.03)
+        assert send(dev, 100 + k, "PING").ok  # feeds the watchdog (WDG 50 ms at power-on)
     assert send(dev, 4, "STAT?").values[0] == str(0b11)  # enabled + homed, at rest
     return dev, clock
 
@@ -42,6 +42,16 @@ def test_retried_mova_executes_once():
     assert [e[2] for e in dev.executed].count("MOVA") == 1 and dev.cache_hits == 1
     # a different command with a new SEQ executes (and is BUSY: the first move still runs)
     assert send(dev, 11, "MOVA", 2_000_000, 0, 0, 0, 0, 0).code == P.E_BUSY
+
+
+def test_a_heartbeat_between_a_request_and_its_retry_does_not_execute_it_twice():
+    dev, clock = ready_device()
+    frame = P.encode_request(10, "MOVA", [1_000_000, 0, 0, 0, 0, 0]).rstrip(b"\n")
+    r1 = dev.handle_line(frame)
+    assert send(dev, 10 + P.SEQ_MOD // 2, "PING").ok  # the link process's heartbeat, half the SEQ ring away
+    clock.advance(0.01)
+    assert dev.handle_line(frame) == r1  # the retry: answered from the reply cache
+    assert [e[2] for e in dev.executed].count("MOVA") == 1 and dev.cache_hits == 1
 
 
 class DropFirstReply:
@@ -82,20 +92,28 @@ def test_watchdog_fires_when_the_host_goes_quiet():
     robot = SimRobot(clock=clock, heartbeat_s=None)
     robot.bring_up()
     robot.velocity(np.array([1.0, 0, 0, 0, 0]), 0.1)
-    clock.advance(0.15)
-    assert not robot.state().watchdog  # the STAT?/POS? frames fed it
-    clock.advance(0.25)  # quiet for 250 ms > WDG 200 ms
+    clock.advance(0.04)
+    assert not robot.state().watchdog  # quiet for 40 ms < the power-on WDG of 50 ms
+    clock.advance(0.1)  # quiet for 100 ms
     st = robot.state()
     assert st.watchdog and st.fault and st.fault_reason == "WATCHDOG" and not st.moving
     with pytest.raises(RobotError) as exc:
         robot.move_to(np.zeros(5))
     assert exc.value.code == P.E_FAULT
     assert robot.device.watchdog_fires == 1
+    assert robot.device.max_enabled_gap_s == pytest.approx(0.1, abs=0.01)
+    # a watchdog stop was a controlled stop under power: CLR keeps the homing (an e-stop does not)
+    robot.clear()
+    st = robot.state()
+    assert st.homed and not st.enabled and not st.fault
+    robot.enable(True)
+    robot.move_to(np.array([0.2, 0, 0, 0, 0]))
+    assert robot.wait_idle().q[0] == pytest.approx(0.2)
 
 
 def test_heartbeat_keeps_the_watchdog_fed_while_the_planner_waits():
     clock = SimClock()
-    robot = SimRobot(clock=clock)  # heartbeat_s=0.05 emulated
+    robot = SimRobot(clock=clock)  # heartbeat_s=0.01 emulated
     robot.bring_up()
     clock.advance(5.0)
     assert not robot.state().fault
@@ -246,6 +264,19 @@ def test_link_loss_faults_the_robot_and_the_device_watchdog_stops_it():
     assert robot.device.watchdog and not robot.device.moving()
 
 
+def recover(robot, clock, tries: int = 20) -> None:
+    """CLR + bring-up over the lossy link, retried (each step may fail on lost frames)."""
+    for _ in range(tries):
+        clock.advance(0.2)  # CLR is BUSY until the controlled stop ended
+        try:
+            robot.request("CLR")
+            robot.bring_up()
+            return
+        except RobotError:
+            continue
+    raise AssertionError("no recovery")
+
+
 def test_fault_injection_10000_frames_in_process():
     """Drops, corruption and delays (some beyond the 50 ms timeout): nothing executes that was not
     sent, nothing executes twice, every acknowledged command executed exactly once, every other
@@ -275,7 +306,7 @@ def test_fault_injection_10000_frames_in_process():
     robot.bring_up()
     rng = np.random.default_rng(0)
     kin = robot.kinematics
-    n_err = 0
+    n_err = n_recovered = 0
     for i in range(6000):
         r = rng.random()
         if r < 0.3:
@@ -294,9 +325,9 @@ def test_fault_injection_10000_frames_in_process():
             n_err += 1
         outcome[robot.client.last_request_seq] = outcome_i
         clock.advance(float(rng.uniform(0, 0.03)))
-        if robot.device.fault_reason is not None:  # e.g. a watchdog after a long silence
-            robot.request("CLR")
-            robot.bring_up()
+        if robot.device.fault_reason is not None:  # a watchdog after several frames lost in a row
+            recover(robot, clock)
+            n_recovered += 1
     dev = robot.device
     frames = robot.client.stats["attempts"] + robot.link.heartbeats + dev.frames_valid  # requests + replies
     assert frames >= 10_000
@@ -304,15 +335,20 @@ def test_fault_injection_10000_frames_in_process():
     counts: dict[int, int] = {}
     for _, seq, verb, args in list(dev.executed)[n_before:]:
         assert sent.get(seq) == (verb, args), "executed something other than what was sent"
-        counts[seq] = counts.get(seq, 0) + 1
+        if verb != "PING":  # idempotent and never answered from the reply cache (docs/protocol.md 6)
+            counts[seq] = counts.get(seq, 0) + 1
     assert all(c == 1 for c in counts.values()), "a command executed twice"
+    pinged = {seq for _, seq, verb, _ in list(dev.executed)[n_before:] if verb == "PING"}
     for seq, out in outcome.items():
-        if out == "ok":
+        if sent[seq][0] == "PING":
+            assert out != "ok" or seq in pinged
+        elif out == "ok":
             assert counts.get(seq, 0) == 1
         else:
             assert counts.get(seq, 0) <= 1
     assert dev.limit_violations == 0
     assert n_err > 0 and robot.client.stats["timeouts"] > 0
+    assert n_recovered < 60  # a watchdog trip needs ~3 lost frames in a row (31 with this seed)
 
 
 @settings(max_examples=300, deadline=None)

@@ -13,6 +13,7 @@ import serial
 
 from colibri_dock.robot import protocol as P  # noqa: N812
 from colibri_dock.robot.base import RobotError
+from colibri_dock.robot.client import LinkConfig
 from colibri_dock.robot.faults import FaultConfig
 from colibri_dock.robot.serial_robot import SerialRobot
 from colibri_dock.robot.sim_server import start_sim_robot
@@ -46,7 +47,7 @@ def test_driver_against_sim_robot_thread(transport):
         try:
             robot.connect()
             exercise(robot)
-            assert robot.heartbeats >= 1  # the thread ran while we waited
+            assert robot.link_stats()["heartbeats"] >= 1  # the link process pinged while we waited
         finally:
             robot.close()
 
@@ -125,20 +126,45 @@ def test_retry_with_same_seq_over_pty_executes_once():
             port.close()
 
 
-def test_watchdog_fires_when_the_host_process_goes_quiet():
+def test_watchdog_fires_when_the_host_hangs_or_dies_not_while_it_is_busy():
+    """The link process pings while the host is alive; it stops after host_silence_ms without a
+    frame from the host (a hung host), and exits with the host: the device watchdog stops the robot."""
     with start_sim_robot("pty") as sim:
-        robot = SerialRobot(sim.url)
+        robot = SerialRobot(sim.url, link=LinkConfig(host_silence_ms=400))
+        robot.connect()
+        assert robot.heartbeat_mode == "process" and robot.link_stats()["heartbeat"] == "process"
+        robot.enable(True)
+        robot.home(timeout_s=10)
+        time.sleep(0.3)  # only the link process talks: no watchdog
+        assert not robot.state().watchdog
+        robot.velocity(np.array([0.3, 0, 0, 0, 0]), 0.1)
+        time.sleep(0.8)  # the host "hangs": 400 ms later the link process stops pinging
+        st = robot.state()
+        assert st.watchdog and st.fault and st.fault_reason == "WATCHDOG" and not st.moving
+        assert robot.link_stats()["heartbeats"] >= 10
+        robot.clear()  # a watchdog stop keeps the homing
+        robot.enable(True)
+        robot.move_to(np.array([0.2, 0, 0, 0, 0]))
+        assert robot.wait_idle(timeout_s=5).q[0] == pytest.approx(0.2)
+        robot.client.link.sock.close()  # the host dies without a word
+        time.sleep(0.3)
+        assert sim.device.watchdog and sim.device.fault_reason == "WATCHDOG" and not sim.device.moving()
+        robot.close()
+
+
+def test_heartbeat_thread_mode_and_its_quiet_host():
+    with start_sim_robot("pty") as sim:
+        robot = SerialRobot(sim.url, link=LinkConfig(heartbeat="thread"))
         robot.connect()
         robot.enable(True)
         robot.home(timeout_s=10)
-        time.sleep(0.5)  # only the heartbeat thread talks: no watchdog
-        assert not robot.state().watchdog
-        robot.velocity(np.array([0.3, 0, 0, 0, 0]), 0.1)
+        time.sleep(0.3)
+        assert not robot.state().watchdog and robot.heartbeats >= 1
         robot._hb_stop.set()  # the host goes quiet (as if the process hung)
         robot._hb_thread.join()
-        time.sleep(0.4)
+        time.sleep(0.3)
         st = robot.state()
-        assert st.watchdog and st.fault and st.fault_reason == "WATCHDOG" and not st.moving
+        assert st.watchdog and st.fault_reason == "WATCHDOG"
         robot.close()
 
 
@@ -168,7 +194,7 @@ def test_estop_latches_until_clear_and_home_over_pty():
 
 def test_link_loss_becomes_fault():
     sim = start_sim_robot("pty")
-    robot = SerialRobot(sim.url, timeout_s=0.05, retries=2)
+    robot = SerialRobot(sim.url)  # 20 ms x 7 attempts: link lost after ~140 ms
     try:
         robot.connect()
         robot.enable(True)
@@ -240,8 +266,9 @@ def test_fault_injection_over_a_real_pty():
     for _, seq, verb, args in executed:
         assert sent.get(seq) == (verb, args), "executed something that was not sent"
         counts[seq] = counts.get(seq, 0) + 1
-    assert all(c == 1 for c in counts.values())
-    assert all(counts.get(s, 0) == 1 for s, o in outcome.items() if o == "ok")
+    pings = {s for s, (verb, _) in sent.items() if verb == "PING"}  # idempotent, never from the reply cache
+    assert all(c == 1 for s, c in counts.items() if s not in pings)
+    assert all(counts.get(s, 0) >= 1 if s in pings else counts.get(s, 0) == 1 for s, o in outcome.items() if o == "ok")
     assert dev.limit_violations == 0
     assert sim.server.channel.dropped > 5 and sim.server.channel.corrupted > 5
     assert stats["retries"] > 10 and stats["stale"] > 0  # late replies were discarded by SEQ

@@ -21,7 +21,8 @@ def make(q_start=Q0, faults=None, **cfg):
 
 
 def executed_verbs(robot, since):
-    return [e[2] for e in list(robot.device.executed)[since:]]
+    """Verbs the robot executed since ``since`` (heartbeat PINGs left out)."""
+    return [e[2] for e in list(robot.device.executed)[since:] if e[2] != "PING"]
 
 
 def fire(robot, layer, check, fn):

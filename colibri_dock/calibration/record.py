@@ -1,14 +1,16 @@
 """Record a calibration set with the robot: move through a pose set, wait until settled, grab
 an image and the measured pose at each, write ``NNNNNN.png`` + ``poses.jsonl``.
 
-Every view is on disk (image first, then its pose line) before the next move, so a failure
-mid-way keeps everything recorded so far; the robot is stopped on any failure. Running the
-same command again on the folder resumes with the first pose not yet recorded.
+Every motion (homing, each pose) goes through the safety layer (:class:`~colibri_dock.safety.
+SafetyLayer`: soft limits, speed caps, guarded moves that watch for faults and the arrival);
+the pose set is checked against its soft limits before anything moves. Every view is on disk
+(image first, then its pose line) before the next move, so a failure mid-way keeps everything
+recorded so far; every exit (done, failure, Ctrl-C) stops the robot and disables the drives.
+Running the same command again on the folder resumes with the first pose not yet recorded.
 """
 
 from __future__ import annotations
 
-import contextlib
 import json
 import time
 from collections.abc import Callable
@@ -20,6 +22,7 @@ import numpy as np
 from colibri_core.kinematics import Kinematics
 from colibri_core.transforms import compose
 from colibri_dock.calibration.poses import PoseRecord, append_pose_record, pose_set, read_pose_records
+from colibri_dock.safety import SafetyConfig, SafetyLayer
 
 RECORD_META = "record.json"
 RECORD_FORMAT = "colibridoc-calibration-recording"
@@ -35,6 +38,7 @@ class RecordResult:
     recorded: list[PoseRecord]  # this run's views
     skipped: int  # views already in the folder (resume)
     total: int
+    drives: str = ""  # how the drives were left (drives_off)
 
 
 def default_target(kinematics: Kinematics, T_tool_cam: np.ndarray, distance_mm: float = 55.0,
@@ -55,41 +59,6 @@ def recording_poses(kinematics: Kinematics, T_tool_cam: np.ndarray, n_poses: int
     target = default_target(kinematics, T_tool_cam, distance_mm)
     return pose_set(kinematics, T_tool_cam, target, n_poses=n_poses, tilt_max_rad=tilt_max_rad,
                     z_range_mm=z_range_mm, aim_spread_mm=aim_spread_mm, seed=seed)
-
-
-def _robot_clock(robot):
-    from colibri_dock.clock import WallClock
-
-    return getattr(robot, "clock", None) or WallClock()
-
-
-def wait_settled(robot, q_target: np.ndarray, timeout_s: float = 60.0, poll_s: float = 0.02,
-                 settle_s: float | None = None) -> np.ndarray:
-    """Poll ``robot.state()`` until the move ended, check it reached ``q_target`` and is not
-    faulted, then wait ``settle_s`` (the config's settling time by default). Returns q."""
-    from colibri_dock.robot.base import RobotError
-
-    clock = _robot_clock(robot)
-    kin = robot.kinematics
-    t_end = clock.now() + timeout_s
-    while True:
-        st = robot.state()
-        if st.fault or st.estop or st.watchdog:
-            raise RobotError("FAULT", f"robot faulted during the move: {st.fault_reason or 'fault'}")
-        if not st.moving:
-            break
-        if clock.now() >= t_end:
-            raise RobotError("TIMEOUT", f"move did not finish within {timeout_s:.1f} s")
-        clock.sleep(poll_s)
-    clock.sleep(kin.config.settling_time_s if settle_s is None else settle_s)
-    q = np.asarray(robot.pose(), dtype=float)
-    tol = np.array([kin.config.position_tolerance_mm] * 3 + [kin.config.tilt_tolerance_rad] * 2)
-    err = np.abs(q - np.asarray(q_target, float))
-    if np.any(err > 10 * tol + kin.resolution):
-        axis = int(np.argmax(err / tol))
-        raise RobotError("POSITION", f"robot stopped off target on axis {'xyzab'[axis]} "
-                                     f"(|error| {err[axis]:.4g}, tolerance {tol[axis]:.3g})")
-    return q
 
 
 def _prepare_folder(folder: Path, qs: list[np.ndarray], meta: dict) -> int:
@@ -124,34 +93,41 @@ def _prepare_folder(folder: Path, qs: list[np.ndarray], meta: dict) -> int:
 
 def record_calibration(robot, camera, folder: str | Path, qs: list[np.ndarray], meta: dict | None = None,
                        move_timeout_s: float = 60.0, settle_s: float | None = None, bring_up: bool = True,
-                       discard_frames: int = 1,
-                       progress: Callable[[int, int, PoseRecord], None] | None = None) -> RecordResult:
+                       discard_frames: int = 1, progress: Callable[[int, int, PoseRecord], None] | None = None,
+                       safety: SafetyConfig | None = None) -> RecordResult:
     """Record one view per joint vector of ``qs`` (resuming a partial recording).
 
     ``robot``: a connected :class:`~colibri_dock.robot.base.Robot`; ``camera``: anything with
-    ``read() -> Frame`` (``colibri_dock.cameras``). With ``bring_up`` the robot is enabled and
-    homed first. ``discard_frames`` frames are dropped after settling (a live camera may hold
-    a frame exposed during the move). On any failure the robot is stopped and :class:`RecordError` says how many
-    views are kept."""
+    ``read() -> Frame`` (``colibri_dock.cameras``); ``safety``: the limits every motion is checked
+    against (default :class:`SafetyConfig`'s). With ``bring_up`` the drives are enabled and the
+    robot homed if it is not. ``discard_frames`` frames are dropped after settling (a live camera
+    may hold a frame exposed during the move). Each exit stops the robot and disables the
+    drives; a failure raises :class:`RecordError` saying how many views are kept."""
     from colibri_core.dataset import write_png
+    from colibri_dock.robot.session import drives_off
 
     folder = Path(folder)
     kin: Kinematics = robot.kinematics
+    layer = SafetyLayer(robot, safety or SafetyConfig(), getattr(robot, "clock", None))
     for i, q in enumerate(qs):
-        ok = kin.within_limits(q)
-        if not ok.all():
-            raise RecordError(f"pose {i} is outside the robot limits on axis {'xyzab'[int(np.argmin(ok))]}")
+        q = np.asarray(q, dtype=float).reshape(5)
+        bad = ~np.isfinite(q) | (q < layer.q_lo) | (q > layer.q_hi)
+        if bad.any():
+            ax = int(np.argmax(bad))
+            raise RecordError(f"pose {i} is outside the safety layer's soft limits on axis {'xyzab'[ax]} "
+                              f"({q[ax]:.4g} not in [{layer.q_lo[ax]:.4g}, {layer.q_hi[ax]:.4g}])")
     skipped = _prepare_folder(folder, qs, meta or {})
     poses_path = folder / "poses.jsonl"
     recorded: list[PoseRecord] = []
     try:
         if skipped < len(qs) and bring_up:
-            robot.enable(True)
-            robot.home()
+            layer.enable(True)
+            if not layer.state().homed:
+                layer.home()
         for i in range(skipped, len(qs)):
             q_target = np.asarray(qs[i], dtype=float)
-            robot.move_to(q_target)
-            wait_settled(robot, q_target, move_timeout_s, settle_s=settle_s)
+            layer.guarded_move(q_target, timeout_s=move_timeout_s)
+            layer.clock.sleep(kin.config.settling_time_s if settle_s is None else settle_s)
             for _ in range(discard_frames):
                 camera.read()
             frame = camera.read()
@@ -165,16 +141,13 @@ def record_calibration(robot, camera, folder: str | Path, qs: list[np.ndarray], 
             if progress:
                 progress(i, len(qs), rec)
     except BaseException as exc:  # any failure (Ctrl-C included) stops the robot and keeps the views
-        with contextlib.suppress(Exception):
-            robot.stop()
+        off = drives_off(robot)
         if not isinstance(exc, Exception):
             raise
         n = skipped + len(recorded)
         raise RecordError(f"recording stopped at pose {n} of {len(qs)} ({type(exc).__name__}: {exc}); "
-                          f"the {n} views recorded are kept in {folder} (run again to resume)") from exc
-    with contextlib.suppress(Exception):
-        robot.stop()
-    return RecordResult(folder, recorded, skipped, len(qs))
+                          f"the {n} views recorded are kept in {folder} (run again to resume); {off}") from exc
+    return RecordResult(folder, recorded, skipped, len(qs), str(drives_off(robot)))
 
 
 def open_robot(url: str, config=None, clock=None):

@@ -1,21 +1,17 @@
-"""Robots behind one interface: the serial driver and the in-process simulated robot."""
+"""Robots behind one interface: the serial driver and the in-process simulated robot.
 
-from colibri_dock.robot.base import Robot, RobotError, RobotInfo, RobotState
-from colibri_dock.robot.faults import FaultConfig
-from colibri_dock.robot.sim_robot import SimRobot
+Imported lazily, so the link process (``colibri_dock.robot.link_proxy``) starts light."""
 
-__all__ = ["FaultConfig", "Robot", "RobotError", "RobotInfo", "RobotState", "SerialRobot", "SimRobot",
-           "start_sim_robot"]
+_WHERE = {"Robot": "base", "RobotError": "base", "RobotInfo": "base", "RobotState": "base",
+          "FaultConfig": "faults", "SimRobot": "sim_robot", "SerialRobot": "serial_robot",
+          "start_sim_robot": "sim_server"}
+
+__all__ = sorted(_WHERE)
 
 
 def __getattr__(name: str):
-    # pyserial is imported only when the serial side is used
-    if name == "SerialRobot":
-        from colibri_dock.robot.serial_robot import SerialRobot
+    if name not in _WHERE:
+        raise AttributeError(name)
+    import importlib
 
-        return SerialRobot
-    if name == "start_sim_robot":
-        from colibri_dock.robot.sim_server import start_sim_robot
-
-        return start_sim_robot
-    raise AttributeError(name)
+    return getattr(importlib.import_module(f"colibri_dock.robot.{_WHERE[name]}"), name)

@@ -67,8 +67,9 @@ class Robot(ABC):
     def identify(self) -> RobotInfo: ...
 
     @abstractmethod
-    def home(self, timeout_s: float = 30.0) -> None:
-        """Home all axes; blocks until homed (or raises)."""
+    def home(self, timeout_s: float = 30.0, should_stop=None) -> None:
+        """Home all axes; blocks until homed (or raises). ``should_stop()`` true while homing:
+        stop and raise ``RobotError("STOPPED")``."""
 
     @abstractmethod
     def enable(self, on: bool = True) -> None: ...

@@ -15,19 +15,62 @@ from __future__ import annotations
 
 import random
 import threading
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
+from pydantic import Field, model_validator
 
+from colibri_core.config import StrictModel
 from colibri_core.kinematics import Kinematics
 from colibri_core.schemas import RobotConfig
 from colibri_dock.clock import Clock, WallClock
 from colibri_dock.robot import protocol as P  # noqa: N812
 from colibri_dock.robot.base import Robot, RobotError, RobotInfo, RobotState
+from colibri_dock.robot.link_proxy import TxGapStats
 
 E_LINK = "LINK"
 E_TIMEOUT = "TIMEOUT"
 E_PROTO = "PROTO"  # a reply that does not fit the request (wrong value count)
+E_STOPPED = "STOPPED"  # a blocking call (homing) stopped on request
+
+
+class LinkConfig(StrictModel):
+    """The host's link to the robot (``robot_link:`` of the docking config).
+
+    * ``watchdog_ms`` [50]: the device watchdog, set with ``WDG`` on every connect (20-5000).
+    * ``heartbeat_ms`` [10]: a ``PING`` whenever no frame went out for this long (at most a
+      third of the watchdog).
+    * ``timeout_ms`` [20]: reply timeout per attempt (below the watchdog: a retry feeds it).
+    * ``retries`` [6]: retries per request with the same SEQ (gives up after ~140 ms).
+    * ``link_loss_after`` [7]: consecutive failed attempts that declare the link lost.
+    * ``heartbeat`` [process]: who sends it: ``process`` (the link process,
+      :mod:`colibri_dock.robot.link_proxy`, which owns the port: no GIL shared with perception
+      and planner) or ``thread`` (a thread of the host process; delayed whenever a thread
+      holding the GIL is preempted on busy cores).
+    * ``host_silence_ms`` [1000]: the link process stops pinging when the host sent nothing
+      for this long (a hung host: the device watchdog then stops the robot); 0: never.
+    * ``realtime_heartbeat`` [true]: ask for ``SCHED_FIFO`` for the heartbeat (needs
+      CAP_SYS_NICE; without it the heartbeat runs at normal priority).
+    """
+
+    watchdog_ms: int = Field(50, ge=20, le=5000)
+    heartbeat_ms: float = Field(10.0, gt=0.0, le=1000.0)
+    timeout_ms: float = Field(20.0, gt=0.0, le=5000.0)
+    retries: int = Field(6, ge=0, le=100)
+    link_loss_after: int = Field(7, ge=1, le=1000)
+    heartbeat: Literal["process", "thread"] = "process"
+    host_silence_ms: float = Field(1000.0, ge=0.0, le=60000.0)
+    realtime_heartbeat: bool = True
+
+    @model_validator(mode="after")
+    def _feeds_the_watchdog(self) -> LinkConfig:
+        if self.heartbeat_ms * 3 > self.watchdog_ms:
+            raise ValueError(f"heartbeat_ms ({self.heartbeat_ms:g}) must be at most a third of watchdog_ms "
+                             f"({self.watchdog_ms}), or a late heartbeat trips the watchdog")
+        if self.timeout_ms >= self.watchdog_ms:
+            raise ValueError(f"timeout_ms ({self.timeout_ms:g}) must be below watchdog_ms ({self.watchdog_ms}): "
+                             f"a retry must reach the device before its watchdog fires")
+        return self
 
 
 class Link(Protocol):
@@ -59,6 +102,7 @@ class ProtocolClient:
         self.link_lost = False
         self.link_lost_reason = ""
         self.last_tx = -float("inf")
+        self.tx_gaps = TxGapStats()
         self.last_request_seq = -1
         self.stats = {"requests": 0, "attempts": 0, "retries": 0, "timeouts": 0, "stale": 0,
                       "garbage": 0, "errors": 0, "link_lost": 0}
@@ -71,8 +115,11 @@ class ProtocolClient:
     def _attempt(self, frame: bytes, seq: int) -> P.Reply | None:
         self.stats["attempts"] += 1
         self.link.write(frame)
-        self.last_tx = self.clock.now()
-        deadline = self.last_tx + self.timeout_s
+        now = self.clock.now()
+        if self.last_tx > -float("inf"):
+            self.tx_gaps.add(now - self.last_tx)
+        self.last_tx = now
+        deadline = now + self.timeout_s
         for _ in range(10_000):  # bounded: each iteration consumes a line or ends at the deadline
             line = self.link.read_line(deadline)
             if line is None:
@@ -216,7 +263,9 @@ class ProtocolRobot(Robot):
     def enable(self, on: bool = True) -> None:
         self.request("ENA", 1 if on else 0)
 
-    def home(self, timeout_s: float = 30.0) -> None:
+    def home(self, timeout_s: float = 30.0, should_stop=None) -> None:
+        """``HOME`` and poll until homed. ``should_stop()`` true while homing: ``STOP`` and
+        ``RobotError("STOPPED")`` (the robot is then not homed)."""
         self.request("HOME")
         t_end = self.clock.now() + timeout_s
         for _ in range(int(timeout_s / self.poll_s) + 10):
@@ -225,6 +274,9 @@ class ProtocolRobot(Robot):
                 raise RobotError(P.E_FAULT, f"homing failed: {st.fault_reason}")
             if st.homed and not st.moving:
                 return
+            if should_stop is not None and should_stop():
+                self.stop()
+                raise RobotError(E_STOPPED, "homing stopped (not homed)")
             if self.clock.now() >= t_end:
                 break
             self.clock.sleep(self.poll_s)

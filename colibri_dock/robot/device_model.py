@@ -39,10 +39,10 @@ from colibri_dock.robot import protocol as P  # noqa: N812
 from colibri_dock.robot.faults import AXIS_INDEX, FaultConfig
 
 FIRMWARE = "sim-1.0.0"
-HOMING_SPEED_FRACTION = 0.5
+HOMING_SPEED_FRACTION = P.HOMING_SPEED_FRACTION
 HOMING_INDEX_S = 0.2  # index-mark search at the end of homing
 FOLLOWING_ERROR = np.array([0.02, 0.02, 0.02, 2e-4, 2e-4])  # mm, rad: stall detection threshold
-WDG_DEFAULT_MS = 200
+WDG_DEFAULT_MS = 50  # power-on watchdog (dVRK: 30 ms); hosts set theirs with WDG on connect
 WDG_RANGE_MS = (20, 5000)
 _EPS_T = 1e-12
 
@@ -120,6 +120,7 @@ class DeviceModel:
         self.tripped = np.zeros(5, dtype=bool)
         self.wdg_s = WDG_DEFAULT_MS / 1000.0
         self.t_last_frame = self.t
+        self.max_enabled_gap_s = 0.0  # longest time without a valid frame while enabled (watchdog margin)
         self.stalled = np.zeros(5, dtype=bool)
         self.stall_pos = np.zeros(5)
         self._rng = random.Random(self.faults.seed + 1)
@@ -314,6 +315,8 @@ class DeviceModel:
                 self.frames_dropped += 1
                 return None
             self.frames_valid += 1
+            if self.enabled:
+                self.max_enabled_gap_s = max(self.max_enabled_gap_s, self.t - self.t_last_frame)
             self.t_last_frame = self.t
             if self._last is not None and self._last[0] == frame.seq and self._last[1] == frame.body:
                 self.cache_hits += 1
@@ -325,7 +328,8 @@ class DeviceModel:
                 reply = P.encode_err(cmd.seq, self.faults.fail_code, f"injected failure of {cmd.verb}")
             else:
                 reply = self.execute(cmd)
-            self._last = (frame.seq, frame.body, reply)
+            if getattr(cmd, "verb", "") != "PING":  # a heartbeat between a request and its retry must
+                self._last = (frame.seq, frame.body, reply)  # not turn the retry into a second execution
             return reply
 
     def execute(self, cmd: P.Command) -> bytes:
@@ -390,10 +394,14 @@ class DeviceModel:
             if self._in_motion():
                 return (P.E_BUSY, "still stopping")
             if self.fault_reason is not None or self.estop or self.watchdog:
+                # a watchdog stop is a controlled stop under power: the encoders kept counting, so
+                # the homing stays valid; any other fault (e-stop, stall, limit) needs a new homing
+                comms_only = (self.fault_reason == "WATCHDOG" and not self.estop and not self.tripped.any()
+                              and not self.stalled.any())
                 self.fault_reason = None
                 self.estop = self.watchdog = False
                 self.tripped[:] = False
-                self.homed = False
+                self.homed = self.homed and comms_only
                 self.enabled = False
             return []
         if verb == "ENA":

@@ -25,7 +25,8 @@ class FaultConfig(StrictModel):
     Link (each direction independently): ``drop_p`` loses a frame, ``corrupt_p`` changes one
     byte of it (the CRC then drops it), ``delay_ms`` delays each reply by a uniform 0..delay_ms
     (replies later than the host's timeout arrive stale and are discarded by SEQ);
-    ``link_down_after_s`` loses every frame from then on (link loss).
+    ``link_down_after_s`` loses every frame from then on (link loss), for ``link_down_for_s``
+    seconds when that is set (a glitch: the link comes back).
     Device: ``stall_axis`` stops moving from ``stall_after_s`` on (the controller detects the
     following error and latches ``STALL_<AXIS>``); ``fault_at_s`` latches an ``INJECTED``
     fault; ``limit_axis`` trips that axis' limit switch at ``limit_at_s`` (``LIMIT_<AXIS>``);
@@ -36,6 +37,7 @@ class FaultConfig(StrictModel):
     corrupt_p: float = Field(0.0, ge=0.0, le=1.0)
     delay_ms: float = Field(0.0, ge=0.0, le=10000.0)
     link_down_after_s: float | None = Field(None, ge=0.0)
+    link_down_for_s: float | None = Field(None, gt=0.0)
     stall_axis: AxisName | None = None
     stall_after_s: float = Field(0.0, ge=0.0)
     fault_at_s: float | None = Field(None, ge=0.0)
@@ -62,8 +64,8 @@ class LossyChannel:
         self.corrupted = 0
 
     def _down(self, t: float) -> bool:
-        f = self.faults.link_down_after_s
-        return f is not None and t - self.t0 >= f
+        f, d = self.faults.link_down_after_s, self.faults.link_down_for_s
+        return f is not None and t - self.t0 >= f and (d is None or t - self.t0 < f + d)
 
     def _mangle(self, data: bytes, t: float) -> bytes | None:
         if self._down(t):

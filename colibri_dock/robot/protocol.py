@@ -15,13 +15,16 @@ from __future__ import annotations
 import binascii
 import re
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 PROTOCOL_VERSION = "1.0"
 MAX_LINE = 200  # bytes per frame without the newline; longer lines are dropped
 SEQ_MOD = 65536
 MAX_TTL_MS = 100
+HOMING_SPEED_FRACTION = 0.5  # HOME moves every axis at this fraction of its maximum speed (docs/protocol.md)
 MAX_ABS_INT = 2_000_000_000  # every integer on the wire fits a signed 32-bit int
 
 # Stable error codes (docs/protocol.md, "Errors").
@@ -241,11 +244,14 @@ class LineSplitter:
 
 # ---- unit conversion (code: mm, rad, s; wire: nm, urad, ms) ---------------------------------
 
-_SCALE = np.array([1e6, 1e6, 1e6, 1e6, 1e6])  # mm -> nm and rad -> urad are both 1e6
+_SCALE = 1e6  # mm -> nm and rad -> urad are both 1e6 (numpy is imported by these two only: the link
+#              process, colibri_dock.robot.link_proxy, starts without it)
 
 
 def q_to_wire(q) -> list[int]:
     """Joints (mm, mm, mm, rad, rad) -> (nm, nm, nm, urad, urad) as ints. Also for rates."""
+    import numpy as np
+
     q = np.asarray(q, dtype=float).reshape(5)
     if not np.all(np.isfinite(q)):
         raise ValueError("non-finite joint value")
@@ -254,6 +260,8 @@ def q_to_wire(q) -> list[int]:
 
 def q_from_wire(vals) -> np.ndarray:
     """(nm, nm, nm, urad, urad) -> (mm, mm, mm, rad, rad); accepts ints or strings."""
+    import numpy as np
+
     return np.array([int(v) for v in vals], dtype=float).reshape(5) / _SCALE
 
 

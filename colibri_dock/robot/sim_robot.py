@@ -93,6 +93,18 @@ class InProcessLink:
                 self.device.handle_line(req.rstrip(b"\n"), tk)  # the heartbeat thread reads the reply
             self.heartbeats += 1
 
+    def heartbeat_until(self, t: float) -> None:
+        """Deliver the heartbeats due before ``t`` now (the host is quiet but alive)."""
+        hb = self.heartbeat_s
+        if self.closed or not hb or self.last_frame_t is None or t - self.last_frame_t < hb:
+            return
+        self._emulate_heartbeat(t)
+        n = int((t - self.last_frame_t) / hb)
+        if self.last_frame_t + n * hb >= t:  # _emulate_heartbeat sends only those before t
+            n -= 1
+        self.last_frame_t += n * hb
+        self._last_data = b""
+
     def write(self, data: bytes) -> None:
         if self.closed:
             raise RobotError("LINK", "link closed")
@@ -121,8 +133,10 @@ class InProcessLink:
 class SimRobot(ProtocolRobot):
     """The simulated 5-DoF robot in-process (connects lazily on first use).
 
-    ``SimRobot(config=None, clock=None, faults=None, *, initial_q=None, timeout_s=0.05,
-    retries=2, heartbeat_s=0.05, wire_baud=None, link_loss_after=3)``
+    ``SimRobot(config=None, clock=None, faults=None, *, initial_q=None, timeout_s=0.02,
+    retries=6, heartbeat_s=0.01, wire_baud=None, link_loss_after=7)``: the defaults of the
+    serial driver (:class:`~colibri_dock.robot.client.LinkConfig`); the device watchdog is its
+    power-on 50 ms
 
     ``initial_q``: where the (unhomed) robot stands at power-on (default: the home position).
     ``wire_baud``: model the serial transfer time of every frame (e.g. 115200), default instant.
@@ -131,8 +145,8 @@ class SimRobot(ProtocolRobot):
 
     def __init__(self, config: RobotConfig | None = None, clock: Clock | None = None,
                  faults: FaultConfig | None = None, *, initial_q: np.ndarray | None = None,
-                 timeout_s: float = 0.05, retries: int = 2, heartbeat_s: float | None = 0.05,
-                 wire_baud: int | None = None, link_loss_after: int = 3) -> None:
+                 timeout_s: float = 0.02, retries: int = 6, heartbeat_s: float | None = 0.01,
+                 wire_baud: int | None = None, link_loss_after: int = 7) -> None:
         super().__init__(config, clock or WallClock(), timeout_s, retries, link_loss_after)
         self.faults = faults or FaultConfig()
         self.device = DeviceModel(self.config, self.clock, self.faults, initial_q=initial_q)
@@ -157,8 +171,12 @@ class SimRobot(ProtocolRobot):
         super().connect()
 
     def true_q(self) -> np.ndarray:
-        """The simulated robot's true joints now (unquantised; ground truth for simulations)."""
-        self.device.advance(self.clock.now())
+        """The simulated robot's true joints now (unquantised; ground truth for simulations).
+        The heartbeats a real host would have sent meanwhile are delivered first."""
+        now = self.clock.now()
+        if self.link is not None:
+            self.link.heartbeat_until(now)
+        self.device.advance(now)
         return self.device.actual_q()
 
     def true_tool_pose(self) -> np.ndarray:

@@ -77,9 +77,16 @@ class SimRobotServer:
 
     # ---- I/O ---------------------------------------------------------------------------------
     def _on_bytes(self, data: bytes) -> None:
-        for line in self._splitter.feed(data):
+        """Frames found since the device was last advanced arrived in between: when this
+        process was not scheduled (a loaded machine) they are stamped evenly over that window,
+        as a controller's UART would have seen them, so the simulator's own lateness does not
+        trip the device watchdog (a host that really went quiet still does)."""
+        lines = self._splitter.feed(data)
+        now = self.clock.now()
+        t_seen = min(self.device.t, now)
+        for k, line in enumerate(lines):
             self.frames_in += 1
-            t = self.clock.now()
+            t = t_seen + (now - t_seen) * (k + 1) / len(lines)
             req = self.channel.to_device(line + b"\n", t)
             if req is None:
                 continue
@@ -121,6 +128,7 @@ class SimRobotServer:
                 fds = [self._master]
             else:
                 fds = [self._listener] + ([self._conn] if self._conn is not None else [])
+            t_call = self.clock.now()
             try:
                 ready, _, _ = select.select(fds, [], [], wait)
             except (OSError, ValueError):
@@ -149,7 +157,8 @@ class SimRobotServer:
                         self._conn = None
                     continue
                 self._on_bytes(data)
-            self.device.advance()
+            if not ready:  # known quiet until t_call + wait (later: maybe only this thread was not running)
+                self.device.advance(min(self.clock.now(), t_call + wait))
         self.close()
 
     def stop(self) -> None:
@@ -210,7 +219,8 @@ def fault_flags(faults: FaultConfig) -> list[str]:
     """``sim-robot`` command-line flags reproducing ``faults``."""
     f, out = faults, []
     pairs = [("--drop", f.drop_p, 0.0), ("--corrupt", f.corrupt_p, 0.0), ("--delay-ms", f.delay_ms, 0.0),
-             ("--link-down-after-s", f.link_down_after_s, None), ("--stall-axis", f.stall_axis, None),
+             ("--link-down-after-s", f.link_down_after_s, None), ("--link-down-for-s", f.link_down_for_s, None),
+             ("--stall-axis", f.stall_axis, None),
              ("--stall-after-s", f.stall_after_s, 0.0), ("--fault-at-s", f.fault_at_s, None),
              ("--limit-axis", f.limit_axis, None), ("--limit-at-s", f.limit_at_s, 0.0), ("--seed", f.seed, 0)]
     for flag, value, default in pairs:
