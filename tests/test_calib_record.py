@@ -170,3 +170,51 @@ def test_ctrl_c_stops_the_robot_and_keeps_the_views(tmp_path, camera_model, T_to
     with pytest.raises(KeyboardInterrupt):
         record_calibration(robot, Interrupting(cam, 3), tmp_path / "rec", qs, discard_frames=0)
     assert stops and len(read_pose_records(tmp_path / "rec" / "poses.jsonl")) == 2
+
+
+class BlackCamera:
+    """Frames of nothing (the recording does not look at them)."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def read(self):
+        from colibri_dock.cameras.base import Frame
+
+        self.n += 1
+        return Frame(np.zeros((36, 64, 3), np.uint8), float(self.n), self.n - 1)
+
+    def close(self) -> None:
+        pass
+
+
+def test_record_over_a_pty_moves_only_through_the_safety_layer(tmp_path, T_tool_cam):
+    """Against the sim-robot over a pty: a pose set with a pose outside the soft limits is refused
+    before anything is sent; the poses are guarded moves at the safety layer's speed; a stall
+    injected on the first move stops the recording with the drives off."""
+    from colibri_dock.robot.faults import FaultConfig
+    from colibri_dock.robot.serial_robot import SerialRobot
+    from colibri_dock.robot.sim_server import start_sim_robot
+
+    kin = Kinematics()
+    qs = recording_poses(kin, T_tool_cam, n_poses=3, tilt_max_rad=0.2)
+    with start_sim_robot("pty") as sim:
+        robot = SerialRobot(sim.url)
+        robot.connect()
+        bad = [qs[0], np.array([0.0, 0.0, 0.0, 0.49, 0.0])]  # inside the travel (0.5 rad), not the soft limits
+        with pytest.raises(RecordError, match="pose 1 is outside the safety layer's soft limits on axis a"):
+            record_calibration(robot, BlackCamera(), tmp_path / "bad", bad, discard_frames=0)
+        assert not any(e[2] in ("ENA", "HOME", "MOVA") for e in sim.device.executed_log())
+        res = record_calibration(robot, BlackCamera(), tmp_path / "ok", qs, discard_frames=0)
+        assert len(res.recorded) == 3 and res.drives == "drives: stopped and disabled"
+        movas = [e[3] for e in sim.device.executed_log() if e[2] == "MOVA"]
+        assert len(movas) == 3 and all(a[5] == 2_000_000 for a in movas)  # 2 mm/s guarded moves
+        assert not sim.device.enabled and not sim.device.watchdog
+        robot.close()
+    with start_sim_robot("pty", faults=FaultConfig(stall_axis="a", stall_after_s=0.0)) as sim:
+        robot = SerialRobot(sim.url)
+        robot.connect()
+        with pytest.raises(RecordError, match=r"stopped at pose 0 of 3 .*STALL_A.*drives: stopped and disabled"):
+            record_calibration(robot, BlackCamera(), tmp_path / "stall", qs, discard_frames=0)
+        assert not sim.device.enabled and not sim.device.moving()
+        robot.close()

@@ -1,6 +1,10 @@
 """`colibri-dock robot status|home|move|stop|estop|clear|raw` against the simulated robot (TCP, 127.0.0.1)."""
 
 import json
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 from typer.testing import CliRunner
@@ -106,3 +110,37 @@ def test_bad_port_and_bad_arguments_are_one_line_errors():
         assert res.exit_code == 2 and "at least one" in res.output
         res = run("robot", "raw", "WDG", "abc", "--port", sim.url)
         assert res.exit_code == 2 and "not an integer" in res.output
+
+
+def test_a_stall_during_a_bench_move_is_one_line_and_leaves_the_drives_off():
+    from colibri_dock.robot.faults import FaultConfig
+
+    with start_sim_robot("pty", faults=FaultConfig(stall_axis="x", stall_after_s=0.0)) as sim:
+        assert run("robot", "home", "--port", sim.url).exit_code == 0  # homing in place: x does not move
+        res = run("robot", "move", "--port", sim.url, "--x", "1")
+        assert res.exit_code == 1 and "robot_fault" in res.output and "STALL_X" in res.output
+        assert "drives: stopped and disabled" in res.output and "Traceback" not in res.output
+        assert not sim.device.enabled and not sim.device.moving()
+
+
+@pytest.mark.parametrize("sig, name", [(signal.SIGTERM, "SIGTERM"), (signal.SIGINT, "Ctrl-C")])
+def test_signals_during_a_bench_move_stop_it_and_disable_the_drives(sig, name):
+    with start_sim_robot("pty") as sim:
+        assert run("robot", "home", "--port", sim.url).exit_code == 0
+        cmd = [sys.executable, "-c", "from colibri_dock.cli import app; app()", "robot", "move", "--port", sim.url,
+               "--x", "3", "--speed", "0.5"]
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+        try:
+            t_end = time.monotonic() + 60
+            while not (sim.device.moving() and sim.device.actual_q()[0] > 0.1) and time.monotonic() < t_end:
+                time.sleep(0.05)
+            proc.send_signal(sig)
+            out, err = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode == 130 and f"interrupted ({name})" in err, err
+        assert err.count("drives: stopped and disabled") == 1 and "Traceback" not in err
+        dev = sim.device
+        assert not dev.enabled and not dev.moving() and 0.1 < dev.actual_q()[0] < 2.9

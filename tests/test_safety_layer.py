@@ -236,3 +236,54 @@ def test_malformed_commands_become_violations_not_crashes():
     layer.reset()
     fire(robot, layer, "exception", lambda: layer.move_to([1.0, 2.0]))  # wrong length
     assert all(isinstance(e.command, dict) for e in layer.events)
+
+
+def test_guarded_move_reaches_the_target_at_the_guarded_speed_and_checks_first():
+    robot, layer, clock = make(guarded_move_speed_mm_s=1.5)
+    st = layer.guarded_move(Q0 + [1.0, 0, 0, 0.05, 0])
+    assert np.allclose(st.q, Q0 + [1.0, 0, 0, 0.05, 0], atol=1e-4) and not st.moving
+    mova = [e for e in robot.device.executed if e[2] == "MOVA"][-1]
+    assert mova[3][5] == 1_500_000  # VMAX nm/s
+    fire(robot, layer, "workspace", lambda: layer.guarded_move(Q0 + [14.6, 0, 0, 0, 0]))
+    layer.reset()
+    fire(robot, layer, "velocity", lambda: layer.guarded_move(Q0 + [1.0, 0, 0, 0, 0], v_max=6.0))
+    layer.reset()
+    fire(robot, layer, "nonfinite", lambda: layer.guarded_move(Q0 + [np.nan, 0, 0, 0, 0]))
+
+
+def test_guarded_move_stops_on_request_and_on_a_fault():
+    from colibri_dock.safety import MotionStopped
+
+    robot, layer, clock = make()
+    n = robot.device.executed_count
+    with pytest.raises(MotionStopped):
+        layer.guarded_move(Q0 + [3.0, 0, 0, 0, 0], should_stop=lambda: clock.now() > 0.5 + robot.device.t0)
+    assert "STOP" in executed_verbs(robot, n) and layer.fault is None  # a stop, nothing latched
+    clock.advance(0.5)
+    assert not robot.state().moving and robot.state().q[0] < 2.5
+    robot, layer, clock = make(faults=FaultConfig(stall_axis="y", stall_after_s=0.0))
+    with pytest.raises(SafetyViolation) as exc:
+        layer.guarded_move(Q0 + [0, 1.0, 0, 0, 0])
+    assert exc.value.check == "robot_fault" and "STALL_Y" in str(exc.value)
+
+
+def test_homing_is_checked_before_home():
+    from colibri_core.schemas import AxisLimits
+
+    clock = SimClock()
+    robot = SimRobot(clock=clock, initial_q=np.array([2.0, 0, 0, 0, 0]))
+    robot.enable(True)
+    limits = AxisLimits(x_mm=(1.0, 10.0), y_mm=(-10.0, 10.0), z_mm=(-5.0, 20.0), a_rad=(-0.4, 0.4),
+                        b_rad=(-0.4, 0.4))
+    layer = SafetyLayer(robot, SafetyConfig(soft_limits=limits), clock)  # home (x 0) outside
+    with pytest.raises(SafetyViolation) as exc:
+        layer.home()
+    assert exc.value.check == "workspace" and "homing target" in str(exc.value)
+    assert "HOME" not in [e[2] for e in robot.device.executed]
+    layer = SafetyLayer(robot, SafetyConfig(max_velocity_mm_s=1.5), clock)  # the device homes at 2 mm/s
+    with pytest.raises(SafetyViolation) as exc:
+        layer.home()
+    assert exc.value.check == "velocity" and "HOME" not in [e[2] for e in robot.device.executed]
+    layer = SafetyLayer(robot, SafetyConfig(), clock)
+    layer.home()
+    assert robot.state().homed
