@@ -3,7 +3,7 @@
 # pretrained weights): render the training set, train the TEP detector and the axis regressor
 # side by side (one thread each), export both (fp16 weights, fp32 compute) into $MODELS.
 #
-#   scripts/train_shipped.sh            # ~2 h 45 min on the 2-core development machine
+#   scripts/train_shipped.sh            # ~2 h 45 min on the 2-core development machine (quiet)
 #   DATA=/big/disk MODELS=out/models scripts/train_shipped.sh
 #
 # Resumable: run it again after an interruption (Ctrl-C, a reboot): the render continues with
@@ -15,9 +15,9 @@ cd "$(dirname "$0")/.."
 DATA=${DATA:-data}
 RUNS=${RUNS:-runs/shipped}
 MODELS=${MODELS:-models}
-FRAMES=${FRAMES:-1200}
-TEP_STEPS=${TEP_STEPS:-2000}
-POSE_STEPS=${POSE_STEPS:-1400}
+FRAMES=${FRAMES:-1000}
+TEP_STEPS=${TEP_STEPS:-1100}
+POSE_STEPS=${POSE_STEPS:-650}
 BUDGET_S=${BUDGET_S:-8400}          # each training stops here at the latest (2 h 20 min)
 TRAIN="$DATA/train720"
 
@@ -44,7 +44,8 @@ OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 colibri-train pose --config configs/train/sh
     --data "$TRAIN" --out "$RUNS/pose" $(resume_flag "$RUNS/pose") --steps "$POSE_STEPS" --batch 32 \
     --lr 1e-3 --val-every 350 --time-budget "$BUDGET_S" --no-progress > "$RUNS/pose.log" 2>&1 &
 pose_pid=$!
-trap 'kill -INT $tep_pid $pose_pid 2>/dev/null; wait; echo "interrupted: rerun to continue" >&2; exit 130' INT TERM
+# both trainings save last.pt on SIGTERM (a background job may have SIGINT ignored: forward TERM)
+trap 'kill -TERM $tep_pid $pose_pid 2>/dev/null; wait; echo "interrupted: rerun to continue" >&2; exit 130' INT TERM
 rc=0
 wait $tep_pid || rc=$?
 wait $pose_pid || rc=$?
