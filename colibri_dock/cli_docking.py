@@ -42,6 +42,34 @@ def _shipped_models() -> Path:
         _fail(str(exc))
 
 
+def _check_writable(path: Path, flag: str, folder: bool = False) -> None:
+    """One line (exit 2) unless ``path`` (a file, or a ``folder``) can be written."""
+    from colibri_core.paths import OutputPathError, check_output_dir, check_output_file
+
+    try:
+        (check_output_dir if folder else check_output_file)(path, flag)
+    except OutputPathError as exc:
+        _fail(str(exc))
+
+
+def _trial_stream_path(json_out: Path) -> Path:
+    """``sim --json X.json`` streams each trial to ``X.trials.jsonl`` beside it."""
+    return json_out.with_name(json_out.stem + ".trials.jsonl")
+
+
+def _open_trial_stream(json_out: Path | None):
+    """The per-trial JSON-lines stream beside ``--json`` (checked writable, opened), or None."""
+    if json_out is None:
+        return None
+    _check_writable(json_out, "--json")
+    path = _trial_stream_path(json_out)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path.open("w", encoding="utf-8")
+    except OSError as exc:
+        _fail(f"--json {json_out}: cannot write {path} ({exc.strerror or exc})")
+
+
 def sim(
     trials: int = typer.Option(20, "--trials", "-n", min=1, help="Number of randomized trials."),
     seed: int = typer.Option(0, "--seed", "-s", help="Master seed; trial i depends only on (seed, i)."),
@@ -56,7 +84,8 @@ def sim(
                                             help="Override planner.use_depth_speed."),
     models: Path | None = typer.Option(None, "--models", help="Exported models for --perception render "
                                                              "(default: the config's, else the shipped models)."),
-    json_out: Path | None = typer.Option(None, "--json", help="Write the summary and every trial as JSON."),
+    json_out: Path | None = typer.Option(None, "--json", help="Write the summary and every trial as JSON "
+                                                            "(each trial also to X.trials.jsonl as it ends)."),
     plots: Path | None = typer.Option(None, "--plots", help="Write summary plots to this folder."),
     log_dir: Path | None = typer.Option(None, "--log-dir", help="Write one JSON-lines log per trial (for replay)."),
     first: int = typer.Option(0, "--first", min=0, help="Index of the first trial (rerun trial i alone)."),
@@ -71,8 +100,11 @@ def sim(
                                        help="With --log-dir: save rendered frames beside each trial log."),
 ) -> None:
     """Closed-loop docking simulation over randomized trials; prints a markdown summary."""
+    import json
+
     from rich.console import Console
 
+    from colibri_core.jsonio import json_default
     from colibri_dock.sim.faults import DockFaults, FaultSpecError
     from colibri_dock.sim.metrics import summarize
     from colibri_dock.sim.report import markdown_summary, plot_summary
@@ -102,6 +134,10 @@ def sim(
         render_options = {"width": w, "height": h, "samples": render_samples, "engine": render_engine}
     if record_frames and log_dir is None:
         _fail("--record-frames needs --log-dir (the frames go beside the trial logs)")
+    stream = _open_trial_stream(json_out)  # every output checked before the first trial
+    for folder, flag in ((plots, "--plots"), (log_dir, "--log-dir")):
+        if folder is not None:
+            _check_writable(Path(folder), flag, folder=True)
     from colibri_dock.view.cli import LoopExtras, sim_frames_folder
 
     try:
@@ -119,6 +155,9 @@ def sim(
         def progress(i, res):
             nonlocal ok
             ok += int(res.success)
+            if stream is not None:  # each trial on disk as it finishes
+                stream.write(json.dumps(res.to_json(), default=json_default) + "\n")
+                stream.flush()
             bar.update(task, advance=1, info=f"docked {ok}/{i - first + 1}")
 
         try:
@@ -130,6 +169,8 @@ def sim(
             _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
         finally:
             extras.close()
+            if stream is not None:
+                stream.close()
     summary = summarize(results)
     title = f"Docking simulation: {trials} trials, perception {perception}, robot {robot}, depth {cfg.depth.mode}"
     if faults:
@@ -138,9 +179,12 @@ def sim(
     if json_out is not None:
         from colibri_core.dataset import atomic_write_json
 
-        atomic_write_json(json_out, {"summary": summary, "settings": {
-            "trials": trials, "seed": seed, "perception": perception, "robot": robot, "faults": faults,
-            "first": first, "config": cfg.model_dump(mode="json")}, "trials": [r.to_json() for r in results]})
+        try:
+            atomic_write_json(json_out, {"summary": summary, "settings": {
+                "trials": trials, "seed": seed, "perception": perception, "robot": robot, "faults": faults,
+                "first": first, "config": cfg.model_dump(mode="json")}, "trials": [r.to_json() for r in results]})
+        except (OSError, ValueError) as exc:
+            _fail(f"--json {json_out}: not written ({exc}); every trial is in {_trial_stream_path(json_out)}", 1)
     if plots is not None:
         for p in plot_summary(results, plots):
             console.print(f"wrote {p}")
@@ -181,6 +225,47 @@ def replay(
         _fail(str(exc).splitlines()[0], 1)
 
 
+def _run_log_path(log: Path | None) -> Path:
+    """The run's log path (default ``runs/dock_<time>.jsonl``): new and writable, else one line."""
+    import datetime as dt
+
+    if log is None:
+        log = Path("runs") / f"dock_{dt.datetime.now():%Y%m%d_%H%M%S}.jsonl"
+    if log.exists():
+        _fail(f"--log {log}: exists (logs are never overwritten)")
+    _check_writable(log, "--log")
+    return log
+
+
+def _open_run_log(log: Path):
+    """The run's JSON-lines log, opened before the robot is touched; one line, exit 2."""
+    from colibri_dock.logging_jsonl import JsonlLogger
+
+    try:
+        return JsonlLogger(log)
+    except OSError as exc:
+        _fail(f"--log {log}: cannot write it ({exc.strerror or exc})")
+
+
+def _preflight(robot, home: bool, logger, console) -> str | None:
+    """Before anything moves: the robot's state allows a run (else the refusal, one line), the
+    drives are off, a WATCHDOG stop of the previous session is cleared (it keeps the homing)."""
+    st = robot.state()
+    if st.fault and st.fault_reason == "WATCHDOG" and not st.estop:
+        robot.clear()  # the last session lost its link; the device stopped the robot itself
+        logger.event(0.0, "robot", "cleared the WATCHDOG stop latched by the previous session (homing kept)")
+        console.print("robot: cleared the WATCHDOG stop latched by the previous session (homing kept)")
+        st = robot.state()
+    if st.fault or st.estop:
+        return (f"robot reports a fault ({st.fault_reason or 'e-stop'}): `colibri-dock robot clear`, then "
+                f"`robot home` (or run --home)")
+    if st.enabled:
+        robot.enable(False)  # left on by someone: off until the operator enables
+    if not st.homed and not home:
+        return "robot not homed: pass --home (homes after the operator's enable) or run `colibri-dock robot home`"
+    return None
+
+
 def run(
     port: str = typer.Option(..., "--port", help="Robot serial URL: /dev/ttyUSB0, a pty path, socket://host:port."),
     camera: str = typer.Option(..., "--camera", help="Device index (0), video/folder path or replay:PATH, "
@@ -196,7 +281,7 @@ def run(
                                                         "never overwritten)."),
     assume_enabled: bool = typer.Option(False, "--assume-enabled",
                                         help="No terminal: allow motion without the operator's SPACE enable."),
-    home: bool = typer.Option(False, "--home", help="Home the robot first if it is not homed."),
+    home: bool = typer.Option(False, "--home", help="Home the robot (after the enable) if it is not homed."),
     max_time: float | None = typer.Option(None, "--max-time", min=0.1, help="Stop after this many seconds."),
     view: str | None = typer.Option(None, "--view", help="Serve the read-only live view at [HOST:]PORT "
                                                          "(host 127.0.0.1 unless given; docs/view.md)."),
@@ -205,8 +290,26 @@ def run(
 ) -> None:
     """Dock on the bench rig: camera -> perception -> staged planner -> safety layer -> robot.
 
-    Motion only while enabled: SPACE toggles the operator enable, q quits; every cycle is logged."""
-    import datetime as dt
+    Nothing moves before the operator's enable (SPACE toggles it, q quits; --assume-enabled
+    without a terminal); then the drives go on, the robot homes (--home) and moves to the start
+    pose through the safety layer, and docks. Every exit stops the robot and disables the
+    drives (said in one line); every cycle is logged."""
+    from colibri_dock.robot.session import Terminated, sigterm_as_interrupt
+
+    try:
+        with sigterm_as_interrupt():
+            code = _run_rig(port, camera, config, models, calib, hand_eye, perception, log, assume_enabled, home,
+                            max_time, view, record_frames)
+    except KeyboardInterrupt as exc:  # before the robot was connected: nothing moved
+        _fail(f"interrupted ({'SIGTERM' if isinstance(exc, Terminated) else 'Ctrl-C'}) before the robot "
+              f"was connected", 130)
+    if code:
+        raise typer.Exit(code)
+
+
+def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, assume_enabled, home, max_time,
+             view, record_frames) -> int:  # noqa: C901 - the command's steps in order
+    """``run``'s body: every input checked before the robot is touched; the exit code."""
     import sys
 
     from rich.console import Console
@@ -216,10 +319,12 @@ def run(
     from colibri_core.kinematics import Kinematics
     from colibri_core.schemas import load_robot_config, load_trocar_config
     from colibri_core.transforms import load_transform_yaml
-    from colibri_dock.logging_jsonl import JsonlLogger, file_sha256
+    from colibri_dock.clock import WallClock
+    from colibri_dock.logging_jsonl import file_sha256
     from colibri_dock.planner import StagedPlanner
     from colibri_dock.robot.base import RobotError
-    from colibri_dock.runtime import OperatorEnable, RigRuntime
+    from colibri_dock.robot.session import Terminated, drives_off
+    from colibri_dock.runtime import BringUp, OperatorEnable, RigRuntime
 
     cfg = _load_config(config)
     operator = OperatorEnable(assume_enabled=assume_enabled)
@@ -249,77 +354,60 @@ def run(
         robot_cfg = load_robot_config(cfg.files.robot)
     except (CalibrationFileError, FileNotFoundError, ValueError) as exc:
         _fail(str(exc))
-    if log is None:
-        log = Path("runs") / f"dock_{dt.datetime.now():%Y%m%d_%H%M%S}.jsonl"
-    if log.exists():
-        _fail(f"--log {log}: exists (logs are never overwritten)")
+    log = _run_log_path(log)
     from colibri_dock.view.cli import LoopExtras
     from colibri_dock.view.recorder import frames_dir_for
 
-    try:  # before the robot is touched: a bad --view is a usage error
-        extras = LoopExtras(view, label=f"run {camera}", record_to=frames_dir_for(log) if record_frames else None)
-    except ValueError as exc:
-        _fail(str(exc))
     console = Console(stderr=True)
     kin = Kinematics(robot_cfg)
     from colibri_dock.robot.serial_robot import SerialRobot
     from colibri_dock.safety import SafetyLayer
     from colibri_dock.sim.trial import planner_limits
 
+    percept, scene, spec = _run_perception(perception, cfg, cam_model, geometry, T_tool_cam, models_dir, kin,
+                                           camera, sim_camera)
+    logger = _open_run_log(log)
+    try:  # before the robot is touched: a bad --view is a usage error
+        extras = LoopExtras(view, label=f"run {camera}", record_to=frames_dir_for(log) if record_frames else None)
+    except ValueError as exc:
+        logger.close()
+        _fail(str(exc))
+    logger.header("run", dump_config(cfg), port=port, camera=camera, perception=perception,
+                  models_dir=str(models_dir) if models_dir else None,
+                  calibration={"camera_file": str(camera_file), "camera_sha256": file_sha256(camera_file),
+                               "hand_eye_file": str(hand_eye_file), "hand_eye_sha256": file_sha256(hand_eye_file),
+                               "T_tool_cam": T_tool_cam, "camera": cam_model.to_dict()},
+                  robot=None, link=cfg.robot_link.model_dump(), argv=sys.argv)
+    robot = SerialRobot(port, config=robot_cfg, link=cfg.robot_link, clock=WallClock())
     try:
-        robot = SerialRobot(port, config=robot_cfg)
         robot.connect()
     except (RobotError, OSError, ValueError) as exc:
+        logger.end(0.0, "refused", f"--port {port}: {exc}")
+        logger.close()
+        extras.close()
+        robot.close()
         _fail(f"--port {port}: {exc}")
-    source = scene = None
+    logger.event(0.0, "robot", "connected", info=robot.info.__dict__ if robot.info else None,
+                 watchdog_ms=cfg.robot_link.watchdog_ms)
+    source = runtime = None
+    outcome, reason, code = "refused", "", 1
     try:
-        st = robot.state()
-        if st.fault or st.estop:
-            _fail(f"robot reports a fault ({st.fault_reason or 'e-stop'}): clear it (colibri-dock robot) first", 1)
-        if not st.enabled:
-            robot.enable(True)
-        if not st.homed:
-            if not home:
-                _fail("robot not homed: pass --home (it moves!) or run `colibri-dock robot home`", 1)
-            robot.home()
+        refusal = _preflight(robot, home, logger, console)
+        if refusal:
+            reason = refusal
+            typer.echo(f"error: {refusal}", err=True)
+            return 1
         safety = SafetyLayer(robot, cfg.safety, robot.clock)
-        from colibri_dock.perception import make_perception
-
-        percept = make_perception(perception, cam_model, geometry.trocar, cfg.perception,
-                                  models_dir=str(models_dir) if models_dir else None, T_tool_cam=T_tool_cam)
-        if sim_camera:
-            from colibri_dock.sim.scene import SimScene
-            from colibri_dock.sim.world import sample_trial
-
-            parts = camera.split(":")
-            seed = int(parts[1]) if len(parts) > 1 and parts[1] else 0
-            index = int(parts[2]) if len(parts) > 2 and parts[2] else 0
-            spec = sample_trial(cfg.sim, kin, cam_model, geometry, T_tool_cam, seed=seed, index=index)
-            render = None
-            if perception == "learned":
-                from colibri_dock.cameras.render_camera import RenderCamera
-
-                render = RenderCamera(cam_model)
-            scene = SimScene(spec, kin, render, t0=robot.clock.now())
-            console.print(f"sim scene {seed}:{index}: moving to its start pose")
-            robot.move_to(spec.q_start)
-            robot.wait_idle(30.0)
-            scene.t0 = robot.clock.now()
-        else:
+        if not sim_camera:
             from colibri_dock.cameras import open_camera
 
             source = open_camera(camera, cam_model.width, cam_model.height)
         planner = StagedPlanner(cfg, kin, cam_model, T_tool_cam, geometry.trocar,
                                 **planner_limits(safety, kin, cfg.control.velocity_ttl_s, cfg.planner))
-        logger = JsonlLogger(log)
-        logger.header("run", dump_config(cfg), port=port, camera=camera, perception=perception,
-                      models_dir=str(models_dir) if models_dir else None,
-                      calibration={"camera_file": str(camera_file), "camera_sha256": file_sha256(camera_file),
-                                   "hand_eye_file": str(hand_eye_file), "hand_eye_sha256": file_sha256(hand_eye_file),
-                                   "T_tool_cam": T_tool_cam, "camera": cam_model.to_dict()},
-                      robot=robot.info.__dict__ if robot.info else None, argv=sys.argv)
         if operator.tty and not assume_enabled:
-            console.print("[bold]SPACE[/bold]: enable / disable motion, [bold]q[/bold]: quit (commanded stop)")
+            console.print("[bold]SPACE[/bold]: enable motion (drives on"
+                          f"{', homing' if home else ''}{', start pose' if spec is not None else ''}, docking) / "
+                          "disable, [bold]q[/bold]: quit (commanded stop)")
         live_status = None
         if operator.tty:
             def live_status(line: str) -> None:
@@ -327,24 +415,68 @@ def run(
         if extras.view is not None:
             extras.view.publisher.scene = scene
         runtime = RigRuntime(cfg, robot, safety, planner, percept, camera=source, scene=scene, logger=logger,
-                             operator=operator, status=live_status, max_time_s=max_time, observer=extras.observer)
+                             operator=operator, status=live_status, max_time_s=max_time, observer=extras.observer,
+                             bring_up=BringUp(home=home, q_start=None if spec is None else spec.q_start))
         outcome = runtime.run()
-    except RobotError as exc:
-        _fail(f"robot: {exc}", 1)
+        reason = runtime.reason
+        code = 0 if outcome == "docked" else 130 if outcome == "interrupted" else 1
+        console.print("")
+        typer.echo(f"{outcome}: {runtime.reason} ({runtime.cycles} cycles, log {log})")
+        return code
+    except KeyboardInterrupt as exc:  # outside the loop (preflight, camera): nothing moved
+        outcome, reason = "interrupted", "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C"
+        typer.echo(f"interrupted: {reason} (log {log})", err=True)
+        return 130
+    except (RobotError, OSError, ValueError, RuntimeError) as exc:
+        outcome, reason = "error", f"{type(exc).__name__}: {exc}"
+        typer.echo(f"error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", err=True)
+        return 1
     finally:
         if source is not None:
             source.close()
-        import contextlib
-
-        with contextlib.suppress(Exception):
-            robot.stop()
-        with contextlib.suppress(Exception):
-            robot.close()
+        drives = runtime.drives if runtime is not None and runtime.drives is not None else None
+        if drives is None:  # the runtime did not get to its own end
+            drives = drives_off(robot, watchdog_s=robot.watchdog_s)
+            logger.event(0.0, "drives_off", drives.message, confirmed=drives.confirmed)
+            logger.end(0.0, outcome, reason, drives_off=drives.confirmed)
+        typer.echo(str(drives), err=True)
+        robot.close()
+        logger.close()
         extras.close()
-    console.print("")
-    typer.echo(f"{outcome}: {runtime.reason} ({runtime.cycles} cycles, log {log})")
-    if outcome != "docked":
-        raise typer.Exit(1)
+
+
+def _run_perception(perception, cfg, cam_model, geometry, T_tool_cam, models_dir, kin, camera, sim_camera):
+    """The perception and, for ``--camera sim[:SEED[:INDEX]]``, the simulated scene and its trial
+    (start pose), built before the robot is connected; bad input: one line, exit 2."""
+    from colibri_dock.perception import make_perception
+
+    try:
+        percept = make_perception(perception, cam_model, geometry.trocar, cfg.perception,
+                                  models_dir=str(models_dir) if models_dir else None, T_tool_cam=T_tool_cam)
+    except (FileNotFoundError, ValueError, RuntimeError, ImportError) as exc:
+        _fail(f"perception {perception}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+    if not sim_camera:
+        return percept, None, None
+    from colibri_dock.clock import WallClock
+    from colibri_dock.sim.scene import SimScene
+    from colibri_dock.sim.world import sample_trial
+
+    parts = camera.split(":")
+    try:
+        seed = int(parts[1]) if len(parts) > 1 and parts[1] else 0
+        index = int(parts[2]) if len(parts) > 2 and parts[2] else 0
+    except ValueError:
+        _fail(f"--camera {camera!r}: expected sim[:SEED[:INDEX]] with integer SEED and INDEX")
+    try:
+        spec = sample_trial(cfg.sim, kin, cam_model, geometry, T_tool_cam, seed=seed, index=index)
+    except (ValueError, RuntimeError) as exc:
+        _fail(f"--camera {camera}: {str(exc).splitlines()[0]}")
+    render = None
+    if perception == "learned":
+        from colibri_dock.cameras.render_camera import RenderCamera
+
+        render = RenderCamera(cam_model)
+    return percept, SimScene(spec, kin, render, t0=WallClock().now()), spec
 
 
 def register(app: typer.Typer) -> None:

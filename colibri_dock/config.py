@@ -20,6 +20,8 @@ except ImportError:  # pragma: no cover - only while the safety layer is not yet
     class SafetyConfig(StrictModel):  # type: ignore[no-redef]
         model_config = {"extra": "allow"}
 
+from colibri_dock.robot.client import LinkConfig  # noqa: E402 - the host link (watchdog, heartbeat)
+
 DEG = np.pi / 180.0
 
 
@@ -233,6 +235,7 @@ class DockConfig(StrictModel):
     success: SuccessConfig = SuccessConfig()
     sim: SimConfig = SimConfig()
     safety: SafetyConfig = Field(default_factory=SafetyConfig)
+    robot_link: LinkConfig = Field(default_factory=LinkConfig)
 
     @model_validator(mode="after")
     def _tip_settings_agree(self) -> DockConfig:

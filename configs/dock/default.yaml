@@ -137,3 +137,13 @@ sim:                      # randomized trials
   min_start_clearance_mm: 1.0
 
 safety: {}                # colibri_dock.safety.SafetyConfig (issue 6); empty = its defaults
+
+robot_link:               # the host's serial link to the robot (colibri_dock.robot.client.LinkConfig)
+  watchdog_ms: 50         # device watchdog, set on every connect: no frame for this long -> controlled stop
+  heartbeat_ms: 10        # PING whenever no frame went out for this long (<= watchdog / 3) ...
+  heartbeat: process      # ... from the link process that owns the port (no GIL shared with perception) | thread
+  host_silence_ms: 5000   # the link process stops pinging when the host sent nothing this long (hung host); 0: never
+  timeout_ms: 20          # reply timeout per attempt (< watchdog: a retry feeds it) ...
+  retries: 6              # ... retried with the same SEQ (a request gives up after ~140 ms)
+  link_loss_after: 7      # consecutive failed attempts that declare the link lost
+  realtime_heartbeat: true  # ask for SCHED_FIFO for the heartbeat (needs CAP_SYS_NICE; else normal priority)
