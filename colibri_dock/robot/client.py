@@ -47,8 +47,10 @@ class LinkConfig(StrictModel):
       :mod:`colibri_dock.robot.link_proxy`, which owns the port: no GIL shared with perception
       and planner) or ``thread`` (a thread of the host process; delayed whenever a thread
       holding the GIL is preempted on busy cores).
-    * ``host_silence_ms`` [1000]: the link process stops pinging when the host sent nothing
-      for this long (a hung host: the device watchdog then stops the robot); 0: never.
+    * ``host_silence_ms`` [5000]: the link process stops pinging when the host sent nothing
+      for this long (a hung host: the device watchdog then latches; its velocity commands have
+      expired long before); 0: never. Not shorter than the longest stall of a busy host (1.2 s
+      measured with a pure-Python thread in the host on a loaded 2-core machine).
     * ``realtime_heartbeat`` [true]: ask for ``SCHED_FIFO`` for the heartbeat (needs
       CAP_SYS_NICE; without it the heartbeat runs at normal priority).
     """
@@ -59,7 +61,7 @@ class LinkConfig(StrictModel):
     retries: int = Field(6, ge=0, le=100)
     link_loss_after: int = Field(7, ge=1, le=1000)
     heartbeat: Literal["process", "thread"] = "process"
-    host_silence_ms: float = Field(1000.0, ge=0.0, le=60000.0)
+    host_silence_ms: float = Field(5000.0, ge=0.0, le=60000.0)
     realtime_heartbeat: bool = True
 
     @model_validator(mode="after")

@@ -88,7 +88,7 @@ def raise_thread_priority(priority: int = 10) -> str:
 class LinkProxy:
     """The loop: host socket <-> serial port, PING when the line is quiet."""
 
-    def __init__(self, url: str, host: socket.socket, heartbeat_s: float, host_silence_s: float = 1.0,
+    def __init__(self, url: str, host: socket.socket, heartbeat_s: float, host_silence_s: float = 5.0,
                  baudrate: int = 115200) -> None:
         self.url, self.baudrate = url, baudrate
         self.host = host
@@ -199,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fd", type=int, required=True, help="the host's end of a socketpair")
     ap.add_argument("--baud", type=int, default=115200)
     ap.add_argument("--heartbeat-ms", type=float, default=10.0)
-    ap.add_argument("--host-silence-ms", type=float, default=1000.0)
+    ap.add_argument("--host-silence-ms", type=float, default=5000.0)
     ap.add_argument("--realtime", action="store_true")
     args = ap.parse_args(argv)
     import signal
