@@ -71,6 +71,8 @@ def camera_cmd(
     min_corners: int = typer.Option(8, "--min-corners", min=4, help="Corners an image needs to be used."),
     min_images: int = typer.Option(4, "--min-images", min=3, help="Usable images needed."),
     free_k3: bool = typer.Option(False, "--free-k3", help="Also estimate k3 (default: k3 = 0, narrow-field lens)."),
+    tangential: str = typer.Option("auto", "--tangential", help="p1, p2: auto (kept only when significant, "
+                                   ">= 3 sigma) | estimate | zero."),
 ) -> None:
     """Camera intrinsics from ChArUco board images (OpenCV FileStorage camera.yaml).
 
@@ -84,12 +86,19 @@ def camera_cmd(
         from colibri_dock.calibration.intrinsics import calibrate_folder
 
         spec = _board(board)
-        res = calibrate_folder(images, spec, min_corners=min_corners, min_images=min_images, fix_k3=not free_k3)
+        if tangential not in ("auto", "estimate", "zero"):
+            _fail(f"--tangential {tangential!r}: expected auto, estimate or zero")
+        from colibri_core.paths import check_output_file
+
+        check_output_file(out, "--out")
+        res = calibrate_folder(images, spec, min_corners=min_corners, min_images=min_images, fix_k3=not free_k3,
+                               tangential=tangential)
         cam = res.camera
         cam.to_yaml(out, extra=res.summary_extra(str(spec)))
         CameraModel.from_yaml(out)  # the written file must load back through the shared model
         atomic_write_json(out.with_name(out.name + ".report.json"), {
-            "board": str(spec), "rms_px": res.rms_px, "passes": res.passes,
+            "board": str(spec), "rms_px": res.rms_px, "passes": res.passes, "tangential": res.tangential,
+            "tangential_z": res.tangential_z,
             "K": cam.K.tolist(), "dist": cam.dist.tolist(), "width": cam.width, "height": cam.height,
             "std_fx_fy_cx_cy_px": None if res.std_K is None else res.std_K.tolist(),
             "images": [{"image": r.name, "corners": r.n_corners, "error_px": r.error_px} for r in res.images],
@@ -104,6 +113,9 @@ def camera_cmd(
         std = res.std_K if res.std_K is not None else [float("nan")] * 4
         typer.echo(f"fx {cam.fx:.2f} fy {cam.fy:.2f} px (+-{std[0]:.2f}, {std[1]:.2f}); cx {cam.cx:.2f} "
                    f"cy {cam.cy:.2f} px (+-{std[2]:.2f}, {std[3]:.2f}); dist {' '.join(f'{d:.5g}' for d in cam.dist)}")
+        if res.tangential_z is not None:
+            kept = "kept" if res.tangential else "not significant, held at 0"
+            typer.echo(f"tangential p1, p2: {kept} (max |p| / std = {res.tangential_z:.1f}; --tangential)")
         typer.echo(f"RMS reprojection error {res.rms_px:.4f} px over {len(res.used)} images; wrote {out}")
 
     _run(body)

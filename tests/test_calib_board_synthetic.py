@@ -108,3 +108,69 @@ def test_synthetic_set_files_and_truth(tmp_path, camera):
     with pytest.raises(SyntheticSetError, match="not empty"):
         make_synthetic_set(tmp_path / "other", camera, T_tool_cam, spec, n_poses=3)
     assert (tmp_path / "other" / "keep.txt").read_text() == "mine"
+
+
+# --- the two renderers agree, and the tool is at least as accurate as plain OpenCV
+
+
+def _issue_like_set(n_views: int, seed: int = 0):
+    """The issue's board (7x5, 10 mm, 7 mm, DICT_5X5_100) on a 640x360 camera, noise sigma 2."""
+    from colibri_dock.calibration.synthetic import random_view_poses, render_board_warp
+
+    spec = BoardSpec.parse("charuco:7x5:10:7:DICT_5X5_100")
+    cam = CameraModel(np.array([[500.0, 0, 326.2], [0, 500.0, 175.8], [0, 0, 1]]), 640, 360)
+    rng = np.random.default_rng(seed)
+    poses = random_view_poses(spec, cam, n_views, rng, board_width_px=350)
+    opts = RenderOptions(noise_sigma=2.0)
+    return spec, cam, poses, [(f"{i}", render_board_warp(spec, cam, T, opts, rng=rng)) for i, T in enumerate(poses)]
+
+
+def test_the_warp_renderer_agrees_with_the_remap_renderer():
+    """Two independent image formations put the corners at the same place: OpenCV's raw corners
+    are +0.5 px off in both, the project's refined ones unbiased in both."""
+    from colibri_dock.calibration.board import opencv_charuco_bias_px
+
+    spec, cam, poses, warp_images = _issue_like_set(3)
+    remap = BoardRenderer(spec, cam, RenderOptions(noise_sigma=2.0), distance_mm=cam.fx * spec.size_mm[0] / 350)
+    rng = np.random.default_rng(1)
+    for corners, expected in (("opencv", opencv_charuco_bias_px()), ("subpix", 0.0)):
+        det = BoardDetector(spec, corners=corners)
+        for images in (warp_images, [(n, remap.render(T, rng)) for n, T in zip("abc", poses, strict=True)]):
+            e = np.concatenate([d.pixels - cam.project_T(T, det.object_points(d))
+                                for d, T in ((det.detect(img), T) for (_, img), T in zip(images, poses, strict=True))])
+            assert np.abs(e.mean(axis=0) - expected).max() < 0.02, (corners, e.mean(axis=0))
+
+
+def test_calibration_is_at_least_as_accurate_as_plain_opencv():
+    """On one small set: the refined corners beat OpenCV's (minus its bias), and the calibrated
+    principal point and focal lengths are no further from the truth than plain
+    cv2.calibrateCamera on OpenCV's own corners (within one of OpenCV's standard deviations; a
+    single set cannot tell more, benchmarks/calib_ab.py has the statistics)."""
+    import cv2
+
+    from colibri_dock.calibration.intrinsics import calibrate_intrinsics
+
+    spec, cam, poses, images = _issue_like_set(10)
+    corner_rms = {}
+    for corners in ("opencv-shift", "subpix"):
+        det = BoardDetector(spec, corners=corners)
+        e = np.concatenate([d.pixels - cam.project_T(T, det.object_points(d))
+                            for d, T in ((det.detect(img), T) for (_, img), T in zip(images, poses, strict=True))])
+        corner_rms[corners] = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+    assert corner_rms["subpix"] < corner_rms["opencv-shift"] < 0.1
+    board, detector = spec.make_board(), cv2.aruco.CharucoDetector(spec.make_board())
+    obj, img = [], []
+    for _, rgb in images:
+        c, ids, _, _ = detector.detectBoard(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+        o, p = board.matchImagePoints(c, ids)
+        obj.append(o)
+        img.append(p)
+    _, K_cv, _, _, _, std_cv, _, _ = cv2.calibrateCameraExtended(obj, img, cam.size, None, None)
+    tool = calibrate_intrinsics(images, spec)
+    idx = [(0, 0), (1, 1), (0, 2), (1, 2)]
+    err_cv = np.array([abs(K_cv[i] - cam.K[i]) for i in idx])
+    err_tool = np.array([abs(tool.camera.K[i] - cam.K[i]) for i in idx])
+    assert np.all(err_tool <= err_cv + np.ravel(std_cv)[:4]), (err_tool, err_cv)
+    # no spurious tangential term: a principal point twice as certain as plain OpenCV's, and honest
+    assert not tool.tangential and np.all(tool.std_K[2:] < 0.6 * np.ravel(std_cv)[2:4])
+    assert np.all(err_tool <= 3 * tool.std_K)

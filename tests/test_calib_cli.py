@@ -49,9 +49,13 @@ def test_synth_camera_hand_eye_end_to_end(synth_set, tmp_path):
     assert r.exit_code == 0, r.output
     assert "RMS reprojection error" in r.output and "000024.png" in r.output
     cam = CameraModel.from_yaml(cam_out)  # loads back through the shared model
-    assert abs(cam.fx / truth["camera"].fx - 1) < 0.005 and abs(cam.cx - truth["camera"].cx) < 1.0
     report = json.loads((tmp_path / "camera.yaml.report.json").read_text())
     assert len(report["images"]) == 25 and report["not_found"] == []
+    # within 3 of its own standard deviations (robot poses tilt little: cx is known to ~0.45 px)
+    std = report["std_fx_fy_cx_cy_px"]
+    assert abs(cam.fx / truth["camera"].fx - 1) < 0.005
+    assert abs(cam.cx - truth["camera"].cx) < 3 * std[2] and abs(cam.cy - truth["camera"].cy) < 3 * std[3]
+    assert report["tangential"] and report["tangential_z"] > 3  # the truth lens has p1, p2: found
 
     r = invoke("hand-eye", "--images", synth_set, "--poses", synth_set / "poses.jsonl", "--camera", cam_out,
                "--board", BOARD, "--method", "all", "--out", he_out)

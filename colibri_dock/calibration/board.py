@@ -117,13 +117,32 @@ class Detection:
         return int(len(self.ids))
 
 
+CORNER_MODES = ("subpix", "opencv-shift", "opencv")
+
+
+def opencv_charuco_bias_px() -> float:
+    """The offset ``CharucoDetector.detectBoard`` adds to every corner in this OpenCV: +0.5 px up
+    to 4.12 (opencv/opencv#25539, fixed by PR #28380, merged January 2026), 0 after."""
+    import cv2
+
+    major, minor = (int(x) for x in cv2.__version__.split(".")[:2])
+    return 0.5 if (major, minor) <= (4, 12) else 0.0
+
+
 class BoardDetector:
     """``cv2.aruco.CharucoDetector`` for one board; optionally uses known intrinsics, which lets
-    OpenCV interpolate corners through the distorted lens (the calibration's second pass)."""
+    OpenCV interpolate corners through the distorted lens (the calibration's second pass).
 
-    def __init__(self, spec: BoardSpec, camera=None, min_markers: int = 2) -> None:
+    ``corners``: ``"subpix"`` (default) refines every corner again with :func:`refine_corners`;
+    ``"opencv-shift"`` keeps OpenCV's corners minus its half-pixel bias; ``"opencv"`` keeps them as
+    returned (biased; for comparisons only)."""
+
+    def __init__(self, spec: BoardSpec, camera=None, min_markers: int = 2, corners: str = "subpix") -> None:
         import cv2
 
+        if corners not in CORNER_MODES:
+            raise ValueError(f"corners={corners!r}: expected one of {', '.join(CORNER_MODES)}")
+        self.corners = corners
         self.spec = spec
         self.board = spec.make_board()
         charuco_params = cv2.aruco.CharucoParameters()
@@ -134,6 +153,7 @@ class BoardDetector:
         detector_params = cv2.aruco.DetectorParameters()
         detector_params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
         self._detector = cv2.aruco.CharucoDetector(self.board, charuco_params, detector_params)
+        self._links = gap_corner_links(spec)
 
     def detect(self, image: np.ndarray) -> Detection:
         """Detect the board's corners in an RGB or grey uint8 image (empty detection if absent)."""
@@ -144,40 +164,89 @@ class BoardDetector:
         n_markers = 0 if marker_ids is None else len(marker_ids)
         if ids is None or corners is None or len(ids) == 0:
             return Detection(np.zeros(0, dtype=int), np.zeros((0, 2)), n_markers)
-        pixels = refine_corners(grey, np.asarray(corners, dtype=np.float64).reshape(-1, 2),
-                                inset=self.spec.marker_inset)
-        return Detection(np.asarray(ids, dtype=int).reshape(-1), pixels, n_markers)
+        pixels = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+        ids = np.asarray(ids, dtype=int).reshape(-1)
+        if self.corners == "subpix":
+            halves = gap_half_windows(pixels, ids, marker_corners, marker_ids, self._links, self.spec.marker_inset)
+            pixels = refine_corners(grey, pixels, half_windows=halves)
+        elif self.corners == "opencv-shift":
+            pixels = pixels - opencv_charuco_bias_px()
+        return Detection(ids, pixels, n_markers)
 
     def object_points(self, detection: Detection) -> np.ndarray:
         """Board-frame points (N, 3) mm of a detection's corners."""
         return self.spec.corners_mm()[detection.ids]
 
 
-def refine_corners(grey: np.ndarray, pixels: np.ndarray, inset: float = 0.14) -> np.ndarray:
+def refine_corners(grey: np.ndarray, pixels: np.ndarray, inset: float = 0.14,
+                   half_windows: np.ndarray | None = None) -> np.ndarray:
     """Re-run ``cv2.cornerSubPix`` on ChArUco corners.
 
     OpenCV up to 4.12 returns ``CharucoDetector.detectBoard`` corners shifted by +0.5 px in
     both axes (opencv/opencv#25539, fixed by PR #28380): its refinement shifts the points by
     -0.5 before ``cornerSubPix`` and back by +0.5 after it, although ``cornerSubPix``
     converges to the saddle point regardless. Refining again from the returned points gives
-    the saddle point in the pixel-centre convention with any OpenCV version. The window
-    stays inside the white gap between a corner and its markers (``inset``: that gap as a
-    fraction of the square; the corner spacing in pixels gives the scale).
+    the saddle point in the pixel-centre convention with any OpenCV version.
+
+    ``half_windows``: the window half-size of each corner (see :func:`gap_half_windows`); without
+    them, ``0.85 * inset`` times each corner's distance to its nearest neighbour (``inset``: the
+    white gap between a corner and its markers as a fraction of the square). A corner whose
+    re-refinement runs away (> 1.5 px, e.g. cut by the image edge) keeps OpenCV's position.
     """
     import cv2
 
     if len(pixels) == 0:
         return pixels
-    if len(pixels) > 1:
-        d = np.linalg.norm(pixels[:, None, :] - pixels[None, :, :], axis=2)
-        np.fill_diagonal(d, np.inf)
-        spacing = float(np.median(d.min(axis=1)))
-    else:
-        spacing = 15.0
-    half = int(np.clip(np.floor(0.85 * inset * spacing), 2, 12))
+    if half_windows is None:
+        half_windows = np.floor(0.85 * inset * _neighbour_spacing(pixels))
+    halves = np.clip(np.nan_to_num(np.asarray(half_windows, float), nan=2.0), 2, 12).astype(int)
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
-    pts = pixels.astype(np.float32).reshape(-1, 1, 2)
-    refined = cv2.cornerSubPix(grey, pts, (half, half), (-1, -1), criteria).reshape(-1, 2).astype(np.float64)
-    # drop nothing: where the re-refinement ran away (a corner cut by the image edge) keep OpenCV's
+    refined = pixels.astype(np.float64).copy()
+    for half in np.unique(halves):  # one call per window size
+        sel = halves == half
+        pts = pixels[sel].astype(np.float32).reshape(-1, 1, 2)
+        refined[sel] = cv2.cornerSubPix(grey, pts, (int(half), int(half)), (-1, -1), criteria).reshape(-1, 2)
     moved = np.linalg.norm(refined - pixels, axis=1)
     return np.where((moved < 1.5)[:, None], refined, pixels)
+
+
+def _neighbour_spacing(pixels: np.ndarray) -> np.ndarray:
+    """Each point's distance to its nearest other point (15 px for a lone point)."""
+    if len(pixels) < 2:
+        return np.full(len(pixels), 15.0)
+    d = np.linalg.norm(pixels[:, None, :] - pixels[None, :, :], axis=2)
+    np.fill_diagonal(d, np.inf)
+    return d.min(axis=1)
+
+
+def gap_corner_links(spec: BoardSpec) -> list[list[tuple[int, int]]]:
+    """For each chessboard corner id: the (marker id, marker corner index) pairs of the two
+    markers whose corners face it across the white gap (at ``gap * sqrt(2)`` in the board)."""
+    board = spec.make_board()
+    gap = (spec.square_mm - spec.marker_mm) / 2.0
+    corners = spec.corners_mm()[:, :2]
+    marker_pts = np.asarray(board.getObjPoints(), dtype=float)[:, :, :2]  # (markers, 4, 2)
+    ids = np.asarray(board.getIds(), dtype=int).reshape(-1)
+    d = np.linalg.norm(marker_pts[None] - corners[:, None, None, :], axis=3)  # (corners, markers, 4)
+    close = np.abs(d - gap * np.sqrt(2.0)) < 1e-6 * spec.square_mm
+    return [[(int(ids[m]), int(k)) for m, k in zip(*np.nonzero(close[c]), strict=True)] for c in range(len(corners))]
+
+
+def gap_half_windows(pixels: np.ndarray, ids: np.ndarray, marker_corners, marker_ids,
+                     links: list[list[tuple[int, int]]], inset: float) -> np.ndarray:
+    """Per-corner ``cornerSubPix`` half-window: ``floor(d / sqrt(2) - 0.5)``, ``d`` the image
+    distance to the nearest facing marker corner. The facing marker corner sits at the white
+    gap's diagonal, so an axis-aligned window of half-size ``d / sqrt(2)`` stays inside the gap
+    whatever the board's tilt, roll or perspective; half a pixel more keeps it off the marker's
+    anti-aliased edge (OpenCV's own rule, ``d - 2``, enters the markers on a square-on board once
+    ``d`` exceeds ~7 px). Corners without a detected facing marker use the spacing rule."""
+    found = {}
+    if marker_ids is not None:
+        for mid, quad in zip(np.asarray(marker_ids).reshape(-1), marker_corners, strict=True):
+            found[int(mid)] = np.asarray(quad, dtype=float).reshape(4, 2)
+    fallback = np.floor(0.85 * inset * _neighbour_spacing(pixels))
+    out = np.empty(len(pixels))
+    for i, (cid, p) in enumerate(zip(ids, pixels, strict=True)):
+        dists = [np.linalg.norm(found[m][k] - p) for m, k in links[int(cid)] if m in found]
+        out[i] = np.floor(min(dists) / np.sqrt(2.0) - 0.5) if dists else fallback[i]
+    return out

@@ -22,6 +22,9 @@ from colibri_dock.calibration.board import BoardDetector, BoardSpec, Detection
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
+TANGENTIAL_Z = 3.0  # "auto": p1, p2 kept when one is at least this many standard deviations from 0
+
+
 class CalibrationError(ValueError):
     """Calibration input is unusable (too few images, inconsistent sizes, ...)."""
 
@@ -41,6 +44,8 @@ class IntrinsicsResult:
     not_found: list[str] = field(default_factory=list)  # board not found / too few corners
     std_K: np.ndarray | None = None  # standard deviations of fx, fy, cx, cy (px)
     passes: int = 2
+    tangential: bool = True  # p1, p2 estimated (else held at 0)
+    tangential_z: float | None = None  # max |p| / std(p) of the fit with p1, p2 free (the "auto" test)
 
     @property
     def used(self) -> list[ImageResult]:
@@ -90,7 +95,7 @@ def _calibrate(detections: list[Detection], spec: BoardSpec, size: tuple[int, in
     rms, K, dist, _rv, _tv, std_intr, _std_extr, per_view = cv2.calibrateCameraExtended(
         obj, img, size, K0, dist0, flags=flags, criteria=criteria)
     return float(rms), K, np.asarray(dist).reshape(-1)[:5], np.asarray(per_view).reshape(-1), \
-        np.asarray(std_intr).reshape(-1)[:4]
+        np.asarray(std_intr).reshape(-1)
 
 
 def calibrate_intrinsics(
@@ -99,15 +104,25 @@ def calibrate_intrinsics(
     min_corners: int = 8,
     min_images: int = 4,
     fix_k3: bool = True,
-    zero_tangent: bool = False,
+    tangential: str = "auto",
     progress=None,
+    corners: str = "subpix",
 ) -> IntrinsicsResult:
     """Calibrate a camera from ``(name, RGB image)`` pairs showing the ChArUco board.
 
     Images where fewer than ``min_corners`` corners are found are listed in ``not_found``;
     fewer than ``min_images`` usable images raise :class:`CalibrationError`. ``fix_k3`` keeps
-    k3 = 0 (the usual choice for a narrow-field lens, where k3 is not observable)."""
+    k3 = 0 (the usual choice for a narrow-field lens, where k3 is not observable).
+
+    ``tangential``: ``"auto"`` (default) fits p1, p2 and keeps them only when one differs from 0
+    by at least ``TANGENTIAL_Z`` of its standard deviations, else refits with p1 = p2 = 0: the
+    principal point trades off against p1, p2, and a spurious tangential term moves it by
+    several times its own uncertainty (benchmarks/results/calib.md); ``"estimate"`` always fits
+    them, ``"zero"`` never (MATLAB's default). ``corners``: see :class:`BoardDetector`."""
     import cv2
+
+    if tangential not in ("auto", "estimate", "zero"):
+        raise ValueError(f"tangential={tangential!r}: expected auto, estimate or zero")
 
     if not images:
         raise CalibrationError("no images to calibrate from")
@@ -118,7 +133,7 @@ def calibrate_intrinsics(
         raise CalibrationError(f"images differ in size: {images[0][0]} is {first[0]}x{first[1]}, "
                                f"{odd} is not (calibrate one camera resolution at a time)")
     size = sizes.pop()
-    flags = (cv2.CALIB_FIX_K3 if fix_k3 else 0) | (cv2.CALIB_ZERO_TANGENT_DIST if zero_tangent else 0)
+    flags = (cv2.CALIB_FIX_K3 if fix_k3 else 0) | (cv2.CALIB_ZERO_TANGENT_DIST if tangential == "zero" else 0)
 
     def detect_all(detector: BoardDetector):
         found, missing = [], []
@@ -129,7 +144,7 @@ def calibrate_intrinsics(
                 progress(name, len(d))
         return found, missing
 
-    found, missing = detect_all(BoardDetector(spec))
+    found, missing = detect_all(BoardDetector(spec, corners=corners))
     if len(found) < min_images:
         raise CalibrationError(
             f"only {len(found)} of {len(images)} images show the board with >= {min_corners} corners "
@@ -137,16 +152,23 @@ def calibrate_intrinsics(
     _rms1, K1, dist1, _pv, _std = _calibrate([d for _, d in found], spec, size, flags, None)
     first = CameraModel(K1, size[0], size[1], dist1)
 
-    found2, missing2 = detect_all(BoardDetector(spec, camera=first))
+    found2, missing2 = detect_all(BoardDetector(spec, camera=first, corners=corners))
     passes = 2
     if len(found2) < min_images:  # the second pass must not lose the calibration
         found2, missing2, passes = found, missing, 1
     rms, K, dist, per_view, std = _calibrate([d for _, d in found2], spec, size, flags, first)
+    z = None
+    if tangential != "zero":
+        z = float(np.max(np.abs(dist[2:4]) / np.maximum(std[6:8], 1e-300)))
+        if tangential == "auto" and not z >= TANGENTIAL_Z:
+            rms, K, dist, per_view, std = _calibrate([d for _, d in found2], spec, size,
+                                                     flags | cv2.CALIB_ZERO_TANGENT_DIST, first)
     camera = CameraModel(K, size[0], size[1], dist)
     errors = dict(zip([n for n, _ in found2], per_view.tolist(), strict=True))
     counts = {n: len(d) for n, d in found2 + missing2}
     results = [ImageResult(n, counts[n], errors.get(n)) for n, _ in images]
-    return IntrinsicsResult(camera, rms, results, [n for n, _ in missing2], std, passes)
+    return IntrinsicsResult(camera, rms, results, [n for n, _ in missing2], std[:4], passes,
+                            tangential=bool(np.any(dist[2:4] != 0)), tangential_z=z)
 
 
 def calibrate_folder(folder: str | Path, spec: BoardSpec, **kwargs) -> IntrinsicsResult:

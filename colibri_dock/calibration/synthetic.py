@@ -124,6 +124,66 @@ class BoardRenderer:
         return np.repeat(grey[:, :, None], 3, axis=2)
 
 
+def render_board_warp(spec: BoardSpec, camera: CameraModel, T_cam_board: np.ndarray,
+                      options: RenderOptions | None = None, supersample: int = 4, texels_per_mm: float = 30.0,
+                      rng: np.random.Generator | None = None) -> np.ndarray:
+    """An independent renderer (no lens distortion): ``cv2.warpPerspective`` of the board image by
+    the plane-to-image homography ``K_s [r1 r2 t] A`` on a ``supersample``-times finer grid, then
+    the block mean. ``A`` maps texel centres to board mm, ``K_s`` is ``K`` on the fine grid (pixel
+    centres kept). It shares no code with :class:`BoardRenderer`, so their agreement checks both."""
+    import cv2
+
+    if camera.has_distortion:
+        raise ValueError("render_board_warp draws without lens distortion; use BoardRenderer")
+    o = options or RenderOptions()
+    margin_px = int(round(o.margin_squares * spec.square_mm * texels_per_mm))
+    size = (int(round(spec.size_mm[0] * texels_per_mm)) + 2 * margin_px,
+            int(round(spec.size_mm[1] * texels_per_mm)) + 2 * margin_px)
+    tex = spec.make_board().generateImage(size, marginSize=margin_px, borderBits=1).astype(np.float32)
+    tex = o.black + tex / 255.0 * (o.white - o.black)
+    margin_mm = margin_px / texels_per_mm
+    A = np.array([[1 / texels_per_mm, 0, 0.5 / texels_per_mm - margin_mm],
+                  [0, 1 / texels_per_mm, 0.5 / texels_per_mm - margin_mm], [0, 0, 1]])
+    Ks = camera.scaled(camera.width * supersample, camera.height * supersample).K
+    T = np.asarray(T_cam_board, dtype=float)
+    if T[2, 3] <= 0:
+        raise ValueError("the board must be in front of the camera")
+    H = Ks @ np.stack([T[:3, 0], T[:3, 1], T[:3, 3]], axis=1) @ A
+    big = cv2.warpPerspective(tex, H, (camera.width * supersample, camera.height * supersample),
+                              flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=float(o.background))
+    img = big.reshape(camera.height, supersample, camera.width, supersample).mean(axis=(1, 3))
+    if o.blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), o.blur_sigma_px)
+    if o.noise_sigma > 0:
+        img = img + (rng or np.random.default_rng(0)).normal(0.0, o.noise_sigma, img.shape)
+    grey = np.clip(np.round(img), 0, 255).astype(np.uint8)
+    return np.repeat(grey[:, :, None], 3, axis=2)
+
+
+def random_view_poses(spec: BoardSpec, camera: CameraModel, n: int, rng: np.random.Generator,
+                      board_width_px: float = 700.0, distance_range: tuple[float, float] = (0.8, 1.3),
+                      tilt_max_rad: float = 0.75, roll_max_rad: float = 0.6, spread: float = 0.15) -> list[np.ndarray]:
+    """``n`` hand-held-style views ``T_cam_board``: the board centre on a ray through a random pixel
+    within ``spread`` of the image centre (fraction of the size), at a distance where the board
+    is about ``board_width_px`` wide (times a factor in ``distance_range``), tilted by up to
+    ``tilt_max_rad`` about a random in-plane axis and rolled by up to ``roll_max_rad``."""
+    from scipy.spatial.transform import Rotation
+
+    d_mid = camera.fx * spec.size_mm[0] / board_width_px
+    out = []
+    for _ in range(n):
+        u = (0.5 + rng.uniform(-spread, spread)) * camera.width
+        v = (0.5 + rng.uniform(-spread, spread)) * camera.height
+        ray = np.linalg.solve(camera.K, [u, v, 1.0])
+        centre = ray / ray[2] * d_mid * rng.uniform(*distance_range)
+        axis = rng.normal(size=2)
+        axis = np.append(axis / np.linalg.norm(axis), 0.0)
+        R = (Rotation.from_rotvec(axis * rng.uniform(0.1 * tilt_max_rad, tilt_max_rad)).as_matrix()
+             @ Rotation.from_rotvec([0.0, 0.0, rng.uniform(-roll_max_rad, roll_max_rad)]).as_matrix())
+        out.append(make_T(R, centre - R @ spec.centre_mm))
+    return out
+
+
 def place_board(kinematics: Kinematics, T_tool_cam: np.ndarray, spec: BoardSpec,
                 distance_mm: float = 55.0, q_start: np.ndarray | None = None,
                 tilt_rad: tuple[float, float] = (0.12, -0.08)) -> np.ndarray:
