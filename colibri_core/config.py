@@ -80,9 +80,10 @@ def bool_where_number(value: Any, annotation: Any) -> bool:
 
 class StrictModel(BaseModel):
     """Base of every config model: unknown keys are errors, values are validated on assignment,
-    and a boolean is not a number (``count: true`` is an error, not 1)."""
+    a boolean is not a number (``count: true`` is an error, not 1) and a number is finite
+    (``.nan`` / ``.inf`` are errors: no setting means "unlimited" by infinity)."""
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False, allow_inf_nan=False)
 
     @field_validator("*", mode="before")
     @classmethod
@@ -151,9 +152,14 @@ def _describe(err: dict) -> str:
     return f"key '{loc}': {msg}, got {shown}"
 
 
+def one_line(text: str) -> str:
+    """``text`` with its line breaks and other control characters escaped (user data in an error)."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 def format_validation_error(exc: ValidationError, source: str) -> str:
     errs = exc.errors()
-    return f"{source}: " + "; ".join(_describe(e) for e in errs)
+    return one_line(f"{source}: " + "; ".join(_describe(e) for e in errs))
 
 
 def config_from_dict(data: Any, model: type[M], source: str = "<config>") -> M:
