@@ -6,7 +6,7 @@ BIN     = $(VENV)/bin
 STAMP   = $(VENV)/.colibridoc-installed
 OUT    ?= out/demo
 
-.PHONY: install demo test lint clean browser
+.PHONY: install demo test lint clean browser wheel-smoke
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,12 @@ browser:
 test: $(STAMP) browser
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+	$(MAKE) --no-print-directory wheel-smoke
+
+## The slim rig install: a wheel of this checkout, installed with [dock] (no torch, no bpy) into a
+## fresh venv, runs colibri-dock sim-robot, sim, run and calibrate outside the checkout.
+wheel-smoke: $(STAMP)
+	.ci/wheel_smoke.sh $(PYTHON) $(BIN)/python
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .ruff_cache
