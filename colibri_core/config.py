@@ -37,12 +37,12 @@ def _admits_bool(annotation: Any) -> bool:
     return False
 
 
-def _expected(annotation: Any) -> str:
+def _expected(annotation: Any, scalar: bool) -> str:
     text = str(annotation)
     if "float" in text:
-        return "a number (or numbers)"
+        return "a number" if scalar else "numbers"
     if "int" in text:
-        return "an integer (or integers)"
+        return "an integer" if scalar else "integers"
     return "no boolean here"
 
 
@@ -90,7 +90,7 @@ class StrictModel(BaseModel):
     def _no_bool_as_number(cls, value: Any, info) -> Any:
         field = cls.model_fields.get(info.field_name) if info.field_name else None
         if field is not None and bool_where_number(value, field.annotation):
-            raise ValueError(f"expected {_expected(field.annotation)}, not true/false")
+            raise ValueError(f"expected {_expected(field.annotation, isinstance(value, bool))}, not true/false")
         return value
 
 

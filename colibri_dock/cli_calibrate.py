@@ -156,6 +156,9 @@ def hand_eye_cmd(
         if method != "all" and method not in METHODS:
             raise CalibrationError(f"--method {method!r}: expected one of {', '.join(METHODS)}, all")
         spec = _board(board)
+        from colibri_core.paths import check_output_file
+
+        check_output_file(out, "--out")
         cam = CameraModel.from_yaml(camera)
         kin = Kinematics(load_robot_config(robot_config)) if robot_config else None
         poses_path = poses if poses is not None else images / "poses.jsonl"

@@ -84,8 +84,8 @@ def test_overrides_and_round_trip(tmp_path):
     [
         ("max_velocity: {translation: true, tilt: 1}\n", "key 'max_velocity.translation': expected a number"),
         ("settling_time_s: false\n", "key 'settling_time_s': expected a number"),
-        ("limits: {x_mm: [true, 5]}\n", "key 'limits.x_mm': expected a number"),
-        ("home_position: [0, 0, 0, 0, yes]\n", "key 'home_position': expected a number"),
+        ("limits: {x_mm: [true, 5]}\n", "key 'limits.x_mm': expected numbers"),
+        ("home_position: [0, 0, 0, 0, yes]\n", "key 'home_position': expected numbers"),
     ],
 )
 def test_a_boolean_is_not_a_number(tmp_path, text, needle):

@@ -32,3 +32,37 @@ def test_every_cli_lists_its_commands():
         out = subprocess.run([str(exe), "--help"], capture_output=True, text=True, cwd=ROOT)
         assert out.returncode == 0, out.stderr
         assert "Usage" in out.stdout and "Commands" in out.stdout, out.stdout
+
+
+def test_the_wheel_ships_the_bundled_configs_and_finds_them_without_the_checkout(tmp_path):
+    """A wheel built from the tracked files holds every configs/*.yaml as colibri_core/configs/...,
+    and the installed package (unpacked, first on sys.path, run from elsewhere) finds its
+    defaults there: the rig install needs no checkout (.ci/wheel_smoke.sh runs the commands)."""
+    import tarfile
+    import zipfile
+
+    files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                           capture_output=True, check=True).stdout.decode().split("\0")
+    src = tmp_path / "src"
+    with tarfile.open(tmp_path / "src.tar", "w") as tar:
+        for f in filter(None, files):
+            if (ROOT / f).exists() or (ROOT / f).is_symlink():
+                tar.add(ROOT / f, arcname=f, recursive=False)
+    with tarfile.open(tmp_path / "src.tar") as tar:
+        tar.extractall(src, filter="tar")
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--quiet", "--no-deps", "--no-build-isolation", "-w",
+                    str(tmp_path / "dist"), str(src)], check=True, capture_output=True)
+    wheel = next((tmp_path / "dist").glob("colibridoc-*.whl"))
+    names = set(zipfile.ZipFile(wheel).namelist())
+    bundled = {p.relative_to(ROOT / "configs").as_posix() for p in (ROOT / "configs").rglob("*.yaml")}
+    assert bundled and {f"colibri_core/configs/{b}" for b in bundled} <= names
+    zipfile.ZipFile(wheel).extractall(tmp_path / "site")
+    code = (f"import sys; sys.path.insert(0, {str(tmp_path / 'site')!r});"
+            "from colibri_core.config import config_dir, default_config_path;"
+            "from colibri_gen.config import resolve_path;"
+            "print(config_dir()); print(default_config_path('dock/default.yaml'));"
+            "print(resolve_path('configs/camera.yaml'))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
+    lines = out.stdout.split()
+    site = tmp_path / "site" / "colibri_core" / "configs"
+    assert lines == [str(site), str(site / "dock" / "default.yaml"), str(site / "camera.yaml")], out.stdout
