@@ -108,7 +108,11 @@ def import_coco(annotations: str | Path, images_dir: str | Path, out: str | Path
             if len(kps) < 3 * (kp_idx + 1):
                 raise DatasetError(f"{ann_path}: annotation {a.get('id')} has {len(kps) // 3} keypoints, "
                                    f"expected at least {kp_idx + 1}")
-            x, y, v = (float(k) for k in kps[3 * kp_idx:3 * kp_idx + 3])
+            triple = kps[3 * kp_idx:3 * kp_idx + 3]
+            if not all(isinstance(k, int | float) and not isinstance(k, bool) and np.isfinite(k) for k in triple):
+                raise DatasetError(f"{ann_path}: annotation {a.get('id')} (image {im['id']}): keypoint "
+                                   f"[x, y, v] must be finite numbers, got {triple!r}")
+            x, y, v = (float(k) for k in triple)
             if int(v) in (1, 2):
                 labelled.append((np.array([x - offset, y - offset]), int(v)))
             else:
@@ -130,6 +134,10 @@ def import_coco(annotations: str | Path, images_dir: str | Path, out: str | Path
         listed = ", ".join(f"{w}x{h}" for w, h in sorted(sizes))
         raise DatasetError(f"{ann_path}: images must all have one size with width/height given, found {listed}")
     W, H = next(iter(sizes))
+    for im, tep, _ in plan:
+        if tep is not None and not (-0.5 <= tep[0] <= W - 0.5 and -0.5 <= tep[1] <= H - 0.5):
+            raise DatasetError(f"{ann_path}: image {im['id']} ('{im.get('file_name')}'): the labelled TEP "
+                               f"({tep[0] + offset:g}, {tep[1] + offset:g}) is outside the {W}x{H} image")
     if camera is not None:
         cam = CameraModel.from_yaml(camera)
         if (cam.width, cam.height) != (W, H):

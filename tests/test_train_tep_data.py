@@ -240,3 +240,13 @@ def test_resume_on_an_empty_folder_says_so_and_bad_out_folders_are_one_line(tmp_
     assert r.exit_code == 2 and f"{afile} is a file, not a folder" in r.output and afile.read_text() == "keep"
     r = _tep("--data", root, "--out", "/proc/colibri-run")
     assert r.exit_code == 2 and "cannot write in /proc" in r.output
+
+
+@pytest.mark.parametrize("point, message", [((float("nan"), 5.0), "must be finite numbers"),
+                                            (("12", 5.0), "must be finite numbers"),
+                                            ((70.0, 5.0), "the labelled TEP (70, 5) is outside the 64x48 image")])
+def test_coco_import_refuses_a_bad_keypoint_naming_it(tmp_path, point, message):
+    path, imgs = _coco(tmp_path, [(10.5, 20.5), point])
+    with pytest.raises(DatasetError) as exc:
+        import_coco(path, imgs, tmp_path / "out")
+    assert message in str(exc.value) and str(path) in str(exc.value) and not (tmp_path / "out").exists()
