@@ -174,6 +174,9 @@ def config_from_dict(data: Any, model: type[M], source: str = "<config>") -> M:
         raise ConfigError(format_validation_error(exc, source)) from None
 
 
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)  # libyaml: the same safe subset, ~20x faster
+
+
 def read_yaml(path: str | Path) -> Any:
     """Safe-load a YAML file; one-line :class:`ConfigError` on any problem."""
     path = Path(path)
@@ -181,7 +184,7 @@ def read_yaml(path: str | Path) -> Any:
         raise ConfigError(f"{path}: config file not found")
     try:
         with path.open("r", encoding="utf-8") as fh:
-            return yaml.safe_load(fh)
+            return yaml.load(fh, Loader=_SAFE_LOADER)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""

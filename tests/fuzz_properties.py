@@ -118,7 +118,8 @@ def check_config(name: str, model: type, doc) -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / f"{name}.yaml"
-        path.write_text(yaml.safe_dump(doc, allow_unicode=True), encoding="utf-8")
+        path.write_text(yaml.dump(doc, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper), allow_unicode=True),
+                        encoding="utf-8")
         before = path.read_bytes()
         try:
             cfg = load_config(path, model)
