@@ -37,13 +37,14 @@ def _admits_bool(annotation: Any) -> bool:
     return False
 
 
-def _expected(annotation: Any, scalar: bool) -> str:
+def _expected(annotation: Any, scalar: bool) -> str | None:
+    """What a numeric field expects, or None when it holds no number (pydantic's own message then)."""
     text = str(annotation)
     if "float" in text:
         return "a number" if scalar else "numbers"
     if "int" in text:
         return "an integer" if scalar else "integers"
-    return "no boolean here"
+    return None
 
 
 def _item_types(annotation: Any, value: Any) -> list[Any]:
@@ -90,7 +91,9 @@ class StrictModel(BaseModel):
     def _no_bool_as_number(cls, value: Any, info) -> Any:
         field = cls.model_fields.get(info.field_name) if info.field_name else None
         if field is not None and bool_where_number(value, field.annotation):
-            raise ValueError(f"expected {_expected(field.annotation, isinstance(value, bool))}, not true/false")
+            expected = _expected(field.annotation, isinstance(value, bool))
+            if expected is not None:
+                raise ValueError(f"expected {expected}, not true/false")
         return value
 
 
