@@ -97,11 +97,12 @@ def test_watchdog_fires_when_the_host_goes_quiet():
     clock.advance(0.1)  # quiet for 100 ms
     st = robot.state()
     assert st.watchdog and st.fault and st.fault_reason == "WATCHDOG" and not st.moving
+    assert not st.enabled  # the drives went off once the controlled stop ended
     with pytest.raises(RobotError) as exc:
         robot.move_to(np.zeros(5))
     assert exc.value.code == P.E_FAULT
     assert robot.device.watchdog_fires == 1
-    assert robot.device.max_enabled_gap_s == pytest.approx(0.1, abs=0.01)
+    assert robot.device.max_enabled_gap_s == pytest.approx(0.05, abs=0.005)  # until the watchdog fired
     # a watchdog stop was a controlled stop under power: CLR keeps the homing (an e-stop does not)
     robot.clear()
     st = robot.state()

@@ -120,6 +120,7 @@ class DeviceModel:
         self.tripped = np.zeros(5, dtype=bool)
         self.wdg_s = WDG_DEFAULT_MS / 1000.0
         self.t_last_frame = self.t
+        self._off_at_rest = False
         self.max_enabled_gap_s = 0.0  # longest time without a valid frame while enabled (watchdog margin)
         self.stalled = np.zeros(5, dtype=bool)
         self.stall_pos = np.zeros(5)
@@ -182,7 +183,9 @@ class DeviceModel:
         if self.enabled and self.fault_reason is None and t >= self.t_last_frame + self.wdg_s - _EPS_T:
             self.watchdog = True
             self.watchdog_fires += 1
+            self.max_enabled_gap_s = max(self.max_enabled_gap_s, t - self.t_last_frame)
             self._latch("WATCHDOG")
+            self._off_at_rest = True  # the host is gone: drives off once the controlled stop ended
         if self.mode == "ramp" and t >= self.t_exp - _EPS_T:
             self.vt = np.zeros(5)
             self.t_exp = math.inf
@@ -221,6 +224,9 @@ class DeviceModel:
                 self._latch(f"STALL_{AXES[int(np.argmax(bad))].upper()}")
             elif not self._in_motion():
                 self.p[self.stalled] = self.stall_pos[self.stalled]
+        if self._off_at_rest and not self._in_motion():
+            self.enabled = False
+            self._off_at_rest = False
         # travel-limit backstop (never reached when the accept checks are right)
         lo, hi = self.kin.q_min, self.kin.q_max
         tol = self.kin.resolution * 0.5
