@@ -132,3 +132,20 @@ def test_output_loads_back_as_the_runtime_loads_it(clean_set, camera, tmp_path):
     save_transform_yaml(out, res.T_tool_cam, "T_tool_cam", extra=res.extra())
     np.testing.assert_allclose(load_transform_yaml(out, "T_tool_cam"), res.T_tool_cam, atol=1e-12)
     np.testing.assert_allclose(load_transform_yaml(out, "T_base_board"), res.T_base_board, atol=1e-12)
+
+
+@pytest.mark.parametrize("fields, message", [
+    ('"q": ["x", 0, 0, 0, 0]', "'q' must be 5 finite numbers"),
+    ('"q": [NaN, 0, 0, 0, 0]', "'q' must be 5 finite numbers"),
+    ('"q": [true, 0, 0, 0, 0]', "'q' must be 5 finite numbers"),
+    ('"T_base_tool": [[1, 0], [0]]', "'T_base_tool' must be a rigid 4x4"),
+    ('"q": [0, 0, 0, 0, 0], "index": "3"', "'index' must be an integer"),
+])
+def test_a_bad_pose_line_is_one_line_naming_file_and_line(tmp_path, fields, message):
+    from colibri_dock.calibration.poses import PoseFileError, read_pose_records
+
+    path = tmp_path / "poses.jsonl"
+    path.write_text('{"image": "a.png", "q": [0, 0, 0, 0, 0]}\n{"image": "b.png", ' + fields + "}\n")
+    with pytest.raises(PoseFileError) as exc:
+        read_pose_records(path)
+    assert str(exc.value).startswith(f"{path}:2: ") and message in str(exc.value)

@@ -57,6 +57,18 @@ def append_pose_record(path: str | Path, record: PoseRecord) -> None:
         os.close(fd)
 
 
+def _finite_array(value, shape: tuple[int, ...]) -> np.ndarray | None:
+    """``value`` as a finite float array of ``shape``, else None (strings, booleans, ragged lists)."""
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return None
+    flat = np.asarray(value, dtype=object).ravel() if a.shape == shape else []
+    if a.shape != shape or any(isinstance(x, bool) for x in flat) or not np.all(np.isfinite(a)):
+        return None
+    return a
+
+
 def read_pose_records(path: str | Path, kinematics: Kinematics | None = None) -> list[PoseRecord]:
     """Read ``poses.jsonl``. A torn last line (killed writer) is skipped; any other bad line is
     an error naming the file and line. ``T_base_tool`` is computed from ``q`` with
@@ -79,20 +91,23 @@ def read_pose_records(path: str | Path, kinematics: Kinematics | None = None) ->
             raise PoseFileError(f"{path}:{lineno}: each line needs an 'image' key")
         q = obj.get("q")
         if q is not None:
-            q = np.asarray(q, dtype=float)
-            if q.shape != (5,):
-                raise PoseFileError(f"{path}:{lineno}: 'q' must be [x, y, z, a, b] (mm, rad)")
+            q = _finite_array(q, (5,))
+            if q is None:
+                raise PoseFileError(f"{path}:{lineno}: 'q' must be 5 finite numbers [x, y, z, a, b] (mm, rad)")
         T = obj.get("T_base_tool")
         if T is None:
             if q is None:
                 raise PoseFileError(f"{path}:{lineno}: needs 'T_base_tool' (4x4) or 'q'")
             T = (kinematics or Kinematics()).forward(q)
-        T = np.asarray(T, dtype=float)
-        if T.shape != (4, 4) or not is_rigid(T, atol=1e-5):
+        T = _finite_array(T, (4, 4))
+        if T is None or not is_rigid(T, atol=1e-5):
             raise PoseFileError(f"{path}:{lineno}: 'T_base_tool' must be a rigid 4x4 matrix (row-major, mm)")
+        index = obj.get("index", len(records))
+        if isinstance(index, bool) or not isinstance(index, int):
+            raise PoseFileError(f"{path}:{lineno}: 'index' must be an integer, got {index!r}")
         extra = {k: v for k, v in obj.items() if k not in ("image", "q", "T_base_tool", "index")}
-        records.append(PoseRecord(str(obj["image"]), q if q is not None else np.full(5, np.nan), T,
-                                  int(obj.get("index", len(records))), extra or None))
+        records.append(PoseRecord(str(obj["image"]), q if q is not None else np.full(5, np.nan), T, index,
+                                  extra or None))
     if not records:
         raise PoseFileError(f"{path}: no poses in the file")
     names = [r.image for r in records]
