@@ -185,3 +185,24 @@ def test_learned_perception_reports_the_fit_and_seeds_it_from_the_network_every_
     e = p2.process(frame=Frame(rgb, 0.0, 0), now=0.0)
     assert e.extra["axis_source"] == "net"
     assert np.degrees(np.arccos(np.clip(e.axis_cam @ R[:, 2], -1, 1))) == pytest.approx(8.0, abs=0.01)
+
+
+def test_a_held_fit_outranks_the_network_in_the_axis_filter():
+    from colibri_dock.cameras.base import Frame
+    from colibri_dock.config import LearnedPerceptionConfig
+    from colibri_dock.perception.learned import LearnedPerception
+
+    R, t = _pose(25.0, 0.3)
+    rgb = _draw_trocar(R, t)
+    blank = np.full_like(rgb, 150)              # the fit finds nothing there; the (fake) detector still does
+    tep = CAMERA.project(t[None])[0]
+    reg = _OffAxisRegressor(R[:, 2])
+    cfg = LearnedPerceptionConfig(filter_frames=3, tracking=False, measure_tip=False, measure_hub=False)
+    p = LearnedPerception(CAMERA, TrocarGeometry(), _TrueDetector(tep), reg, cfg)
+    out = [p.process(frame=Frame(img, i / 30, i), now=i / 30) for i, img in enumerate([rgb, blank, blank, blank,
+                                                                                          blank])]
+    src = [e.extra["axis_source"] for e in out]
+    assert src == ["fit", "net", "net", "net", "net"]
+    err = [np.degrees(np.arccos(np.clip(e.axis_cam @ R[:, 2], -1, 1))) for e in out]
+    assert max(err[:3]) < 1.0           # within the window the held fit is what comes out ...
+    assert err[3] == pytest.approx(8.0, abs=0.05)   # ... after it, the network's axis

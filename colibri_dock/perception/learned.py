@@ -104,6 +104,7 @@ class LearnedPerception(Perception):
         self._tip_wanted = True
         self._fit_lock = None     # the last accepted model fit (seeds the next frame's)
         self._fit_count = 0
+        self._fit_age = 1 << 30   # frames since the last accepted fit
 
     def want_tip(self, wanted: bool) -> None:
         self._tip_wanted = bool(wanted)
@@ -151,7 +152,7 @@ class LearnedPerception(Perception):
         det, mode = self._detect(rgb)
         self.timings = {"detector_s": time.perf_counter() - t0, "detector_" + mode: 1.0}
         if not det.found or det.tep_px is None or det.confidence < self.cfg.min_confidence:
-            self._track_px, self._fit_lock = None, None
+            self._track_px, self._fit_lock, self._fit_age = None, None, 1 << 30
             self._tep_filter.update(None)
             self._axis_filter.update(None)
             miss = Estimate.missing(frame.timestamp, frame.index, reason="not_found", confidence=det.confidence)
@@ -162,7 +163,10 @@ class LearnedPerception(Perception):
         cam_raw = self._camera_for(raw)
         meas = self._measure(raw, rgb, cam_raw, (np.asarray(det.tep_px, float) + 0.5) * scale - 0.5)
         tep = self._tep_filter.update(meas["tep_px"])
-        axis = self._axis_filter.update(meas["axis_cam"], meas["axis_conf"])
+        # a fit held within the filter's window outranks the network: its frames keep the window's fits
+        self._fit_age = 0 if meas["source"] == "fit" else self._fit_age + 1
+        skip_net = meas["source"] == "net" and self._fit_age < self.cfg.filter_frames
+        axis = self._axis_filter.update(None if skip_net else meas["axis_cam"], meas["axis_conf"])
         tep = meas["tep_px"] if tep is None else np.asarray(tep, float)
         axis = meas["axis_cam"] if axis is None else np.asarray(axis, float)
         self._track_px = (tep + 0.5) / scale - 0.5

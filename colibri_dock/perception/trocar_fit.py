@@ -51,6 +51,10 @@ class TrocarFitConfig(StrictModel):
     track_iterations: int = Field(3, ge=1)      # steps when seeded by the previous frame's fit (no axis search)
     grid_deg: float = Field(15.0, ge=0)         # the axis search around the seed (0: none) ...
     grid_step_deg: float = Field(3.0, gt=0)     # ... and its spacing
+    wide_deg: float = Field(0.0, ge=0)          # also seeds from every axis this close to the line of sight
+    #                                             (0: off; 50 measured worse on renders: wrong minima passed the gate)
+    wide_step_deg: float = Field(4.0, gt=0)     # ... on this grid ...
+    wide_peaks: int = Field(2, ge=1)            # ... its best this many separated axes, each refined
     try_mirror: bool = False        # also fit the seed's mirror about the line of sight, keep the better
     weights: tuple[float, float, float, float, float] = (2.0, 1.0, 0.0, 1.0, 1.0)  # lumen top foot collar side
     grid_groups: tuple[int, ...] = (1, 3, 4)    # edge groups scoring the axis search (top, collar, side)
@@ -60,7 +64,7 @@ class TrocarFitConfig(StrictModel):
     min_collar_support: float = Field(0.7, ge=0, le=1)  # accept: ... of the visible collar points (the tilt's
     #                                             main cue; a shadow or the sclera taking its edge shows here)
     max_axis_std_deg: float = Field(0.4, gt=0)  # accept: the fit's axis standard deviation
-    max_seed_deg: float = Field(35.0, gt=0)     # accept: the fitted axis within this of the seed
+    max_seed_deg: float = Field(90.0, gt=0)     # accept: the fitted axis within this of the seed (90: off)
     max_tep_shift_px: float = Field(12.0, gt=0)  # accept: the fitted TEP within this of the seed (image px)
     min_major_px: float = Field(20.0, gt=0)     # accept: the hub's apparent diameter (image px)
 
@@ -300,6 +304,7 @@ class _Pose:
     cov: np.ndarray | None = None
     residual_px: float = float("nan")
     iterations: int = 0
+    seed_deg: float = 0.0     # angle from the given seed's axis
 
 
 def _top_intensity(img: _EdgeImage, cam: CameraModel, R, t, m: _Model) -> float:
@@ -361,45 +366,84 @@ def _cone_rotations(max_deg: float, step_deg: float) -> np.ndarray:
     return np.eye(3)[None] + s * K + (1 - c) * (K @ K)
 
 
-def _grid_axis(img: _FitImage, cam: CameraModel, pts: _Points, pose: _Pose, cfg: TrocarFitConfig) -> _Pose:
-    """The axis (TEP kept) whose projected edges lie on the strongest image edges: a search over
-    a cone around the current axis, scored on a blurred edge-strength image (the visible points
-    of the current pose stand for the cone's)."""
-    Q = _cone_rotations(cfg.grid_deg, cfg.grid_step_deg)
-    Rs = pose.R[None] @ Q                                           # (K, 3, 3)
-    p_tr, n_tr, grp, _ = pts.visible(pose.R, pose.t)
-    keep = np.isin(grp, cfg.grid_groups)
-    p_tr, n_tr = p_tr[keep], n_tr[keep]
-    P = np.einsum("kij,nj->kni", Rs, p_tr) + pose.t
-    Pn = np.einsum("kij,nj->kni", Rs, p_tr + 0.02 * n_tr) + pose.t
-    uv = _project_local(cam, np.concatenate([P.reshape(-1, 3), Pn.reshape(-1, 3)]), pose.t)
+def _grid_scores(img: _FitImage, cam: CameraModel, p_tr: np.ndarray, n_tr: np.ndarray, Rs: np.ndarray,
+                 t: np.ndarray) -> np.ndarray:
+    """The mean blurred edge strength across the model edges ``p_tr`` (normals ``n_tr``) for each
+    rotation of ``Rs`` (K, 3, 3) with the TEP at ``t``: (K,)."""
+    P = np.einsum("kij,nj->kni", Rs, p_tr) + t
+    Pn = np.einsum("kij,nj->kni", Rs, p_tr + 0.02 * n_tr) + t
+    uv = _project_local(cam, np.concatenate([P.reshape(-1, 3), Pn.reshape(-1, 3)]), t)
     n = P.shape[0] * P.shape[1]
     nrm = uv[n:] - uv[:n]
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
     gx, gy = img.sample_grad(uv[:n])
-    e = np.abs(gx * nrm[:, 0] + gy * nrm[:, 1]).reshape(P.shape[0], P.shape[1])
-    i = int(np.argmax(e.mean(axis=1)))
+    return np.abs(gx * nrm[:, 0] + gy * nrm[:, 1]).reshape(P.shape[0], P.shape[1]).mean(axis=1)
+
+
+def _grid_axis(img: _FitImage, cam: CameraModel, pts: _Points, pose: _Pose, cfg: TrocarFitConfig) -> _Pose:
+    """The axis (TEP kept) whose projected edges lie on the strongest image edges: a search over
+    a cone around the current axis, scored on a blurred edge-strength image (the visible points
+    of the current pose stand for the cone's)."""
+    Rs = pose.R[None] @ _cone_rotations(cfg.grid_deg, cfg.grid_step_deg)
+    p_tr, n_tr, grp, _ = pts.visible(pose.R, pose.t)
+    keep = np.isin(grp, cfg.grid_groups)
+    i = int(np.argmax(_grid_scores(img, cam, p_tr[keep], n_tr[keep], Rs, pose.t)))
     return _Pose(Rs[i], pose.t.copy())
+
+
+def _wide_axes(img: _FitImage, cam: CameraModel, pts: _Points, pose: _Pose, cfg: TrocarFitConfig) -> list[_Pose]:
+    """Seeds independent of the network's axis: the ``wide_peaks`` best separated axes of a search
+    over every axis within ``wide_deg`` of the line of sight (top and collar circles scored)."""
+    view = -pose.t / np.linalg.norm(pose.t)
+    Rs = rotation_from_axis(view)[None] @ _cone_rotations(cfg.wide_deg, cfg.wide_step_deg)
+    keep = np.isin(pts.g, (TOP, COLLAR))
+    score = _grid_scores(img, cam, pts.p[keep], pts.n[keep], Rs, pose.t)
+    axes = Rs[:, :, 2]
+    out: list[_Pose] = []
+    for i in np.argsort(-score):
+        if len(out) >= cfg.wide_peaks:
+            break
+        if all(np.degrees(np.arccos(np.clip(axes[i] @ o.R[:, 2], -1, 1))) > 2.5 * cfg.wide_step_deg for o in out):
+            out.append(_Pose(Rs[i], pose.t.copy()))
+    return out
 
 
 def _fit_from(img, cam, pts: _Points, R0, t0, cfg: TrocarFitConfig, min_step: float,
               refine_only: bool = False) -> tuple[_Pose | None, str]:
     """The fit from one seed. ``refine_only`` (the seed is a previous frame's fit): only the joint
-    Gauss-Newton, ``track_iterations`` steps in a narrow window."""
+    Gauss-Newton, ``track_iterations`` steps in a narrow window. Otherwise: the TEP and its
+    distance first (the axis held), then the axis from a search around the seed and (``wide_deg``)
+    from a search of every axis facing the camera, each refined jointly; the best supported wins,
+    the one nearest the seed among equals."""
     pose = _Pose(R0, np.asarray(t0, float))
-    half, iterations = cfg.search_px, cfg.iterations
     if refine_only:
-        half, iterations = cfg.min_search_px + 1.0, cfg.track_iterations
-    else:
-        # 1. the TEP and its distance from the lumen and the top's edge (the axis held)
-        for it in range(2):
-            delta, info = _gn_step(img, cam, pts, pose, cfg, cfg.search_px, robust=it > 0, min_step=min_step, dof=3)
-            if delta is None:
-                return None, info
-            pose = _apply(pose, delta)
-        # 2. the axis by a search over a cone around the seed, then 3. all five together
-        if cfg.grid_deg > 0:
-            pose = _grid_axis(img, cam, pts, pose, cfg)
+        return _refine(img, cam, pts, pose, cfg, min_step, cfg.min_search_px + 1.0, cfg.track_iterations)
+    for it in range(2):
+        delta, info = _gn_step(img, cam, pts, pose, cfg, cfg.search_px, robust=it > 0, min_step=min_step, dof=3)
+        if delta is None:
+            return None, info
+        pose = _apply(pose, delta)
+    seeds = [_grid_axis(img, cam, pts, pose, cfg) if cfg.grid_deg > 0 else pose]
+    if cfg.wide_deg > 0:
+        seeds += _wide_axes(img, cam, pts, pose, cfg)
+    a_seed = R0[:, 2]
+    best, why = None, ""
+    for seed in seeds:
+        cand, reason = _refine(img, cam, pts, seed, cfg, min_step, cfg.search_px, cfg.iterations)
+        if cand is None:
+            why = why or reason
+            continue
+        cand.seed_deg = float(np.degrees(np.arccos(np.clip(cand.R[:, 2] @ a_seed, -1, 1))))
+        if best is None or cand.cost < best.cost - 0.05 or (cand.cost <= best.cost + 0.05
+                                                             and cand.seed_deg < best.seed_deg):
+            best = cand
+    return (best, "") if best is not None else (None, why)
+
+
+def _refine(img, cam, pts: _Points, pose: _Pose, cfg: TrocarFitConfig, min_step: float, half: float,
+            iterations: int) -> tuple[_Pose | None, str]:
+    """Joint robust Gauss-Newton on all five parameters with a shrinking search window, then the
+    final measurement (:func:`_finish`)."""
     for it in range(iterations):
         delta, info = _gn_step(img, cam, pts, pose, cfg, half, robust=True, min_step=min_step)
         if delta is None:
