@@ -1,8 +1,8 @@
 """Many fuzzed inputs through the checks of tests/fuzz_properties.py (the suite runs 25 per kind):
-every config schema, label lines, models.json, run-log records and protocol frames sent to the
-simulated robot. Prints how many inputs were tried per kind (accepted / refused with one line),
-and the tracebacks, data losses and unsafe motions found (each stops its kind: hypothesis then
-shrinks it to a minimal input, printed).
+every config schema, label lines, models.json, run-log records, camera and hand-eye files, and
+protocol frames sent to the simulated robot. Prints how many inputs were tried per kind
+(accepted / refused with one line), and the tracebacks, data losses and unsafe motions found
+(each stops its kind: hypothesis then shrinks it to a minimal input, printed).
 
     .venv/bin/python benchmarks/fuzz_inputs.py --examples 2000
 """
@@ -41,6 +41,8 @@ def kinds(n: int) -> dict:
     models = st.one_of(fuzz.mutated(fuzz.models_json_template()), fuzz.values)
     out["models.json"] = s(given(models)(fuzz.check_models_json))
     out["log record"] = s(given(fuzz.log_records)(fuzz.check_log))
+    out["camera file"] = s(given(fuzz.camera_files)(fuzz.check_camera_file))
+    out["hand-eye file"] = s(given(fuzz.transform_files)(fuzz.check_transform_file))
     out["protocol frame"] = s(given(fuzz.wire_sessions, st.lists(st.floats(0, 0.3), min_size=16, max_size=16))(
         fuzz.check_device))
     return out

@@ -203,14 +203,9 @@ class CameraModel:
             raise CalibrationFileError(f"{path}: not an OpenCV FileStorage YAML file")
         try:
             K = _read_mat(fs, "camera_matrix", path)
-            dist_node = fs.getNode("distortion_coefficients")
-            dist = np.zeros(5) if dist_node.empty() else dist_node.mat()
-            if dist is None:
-                raise CalibrationFileError(f"{path}: 'distortion_coefficients' is not a matrix")
-            w, h = fs.getNode("image_width"), fs.getNode("image_height")
-            if w.empty() or h.empty():
-                raise CalibrationFileError(f"{path}: 'image_width' and 'image_height' are required")
-            width, height = int(w.real()), int(h.real())
+            dist = np.zeros(5) if fs.getNode("distortion_coefficients").empty() else \
+                _read_mat(fs, "distortion_coefficients", path)
+            width, height = (_read_size(fs, key, path) for key in ("image_width", "image_height"))
         finally:
             fs.release()
         if K.shape != (3, 3):
@@ -259,14 +254,43 @@ class CameraModel:
             raise CalibrationFileError(f"camera: malformed intrinsics ({exc})") from None
 
 
+def read_filestorage_matrix(node) -> np.ndarray | None:
+    """An ``!!opencv-matrix`` FileStorage node as float64 (rows, cols), read element by element;
+    None when it is not one (rows x cols numbers in ``data``). OpenCV's own ``FileNode.mat()``
+    (4.11) reads an integer in a ``dt: d`` matrix, ``0`` written for ``0.``, as 2**32 and raises
+    on a count mismatch."""
+    if not node.isMap():
+        return None
+    rows, cols, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
+    if rows.empty() or cols.empty() or not data.isSeq() or not (rows.isInt() and cols.isInt()):
+        return None
+    r, c = int(rows.real()), int(cols.real())
+    if r < 1 or c < 1 or data.size() != r * c:
+        return None
+    items = [data.at(i) for i in range(data.size())]
+    if not all(e.isInt() or e.isReal() for e in items):
+        return None
+    return np.array([e.real() for e in items], dtype=np.float64).reshape(r, c)
+
+
 def _read_mat(fs, key: str, path: Path) -> np.ndarray:
     node = fs.getNode(key)
     if node.empty():
         raise CalibrationFileError(f"{path}: '{key}' is required")
-    m = node.mat()
+    m = read_filestorage_matrix(node)
     if m is None:
-        raise CalibrationFileError(f"{path}: '{key}' is not an opencv-matrix")
-    return np.asarray(m, dtype=np.float64)
+        raise CalibrationFileError(f"{path}: '{key}' is not an opencv-matrix (rows x cols numbers in 'data')")
+    return m
+
+
+def _read_size(fs, key: str, path: Path) -> int:
+    node = fs.getNode(key)
+    if node.empty():
+        raise CalibrationFileError(f"{path}: 'image_width' and 'image_height' are required")
+    value = node.real() if node.isReal() or node.isInt() else float("nan")
+    if not (np.isfinite(value) and value == int(value) and value > 0):
+        raise CalibrationFileError(f"{path}: '{key}' must be a whole number of pixels > 0")
+    return int(value)
 
 
 def blender_params_from_K(K: np.ndarray, width: int, height: int,
@@ -300,3 +324,56 @@ def K_from_blender_params(p: BlenderCameraParams) -> np.ndarray:
     cx = (W - 1) / 2.0 - p.shift_x * W
     cy = (H - 1) / 2.0 + p.shift_y * W * fy / fx
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+# ----------------------------------------------------------------------------- optics (depth of field)
+@dataclass(frozen=True)
+class CameraOptics:
+    """The lens behind ``K``, for depth of field: the optional camera-file fields ``f_number``,
+    ``focus_distance_mm`` and ``pixel_pitch_um`` (at the file's ``image_width``). Thin lens: the
+    focal length is ``fx * pitch``, the aperture ``focal / f_number``; a point at depth ``z`` is
+    imaged as a disc of :meth:`blur_px`."""
+
+    f_number: float
+    focus_distance_mm: float
+    pixel_pitch_um: float
+    width: int                          # the image width the pitch is given at
+
+    def focal_length_mm(self, camera: CameraModel) -> float:
+        return camera.fx * (self.width / camera.width) * self.pixel_pitch_um * 1e-3
+
+    def pinhole_aperture_radius_mm(self, camera: CameraModel) -> float:
+        """The radius of the disc around the camera centre that a pinhole camera focused at
+        ``focus_distance_mm`` must sample to blur like the thin lens (what Blender's DOF needs)."""
+        f = self.focal_length_mm(camera)
+        return 0.5 * f / self.f_number * self.focus_distance_mm / max(self.focus_distance_mm - f, 1e-6)
+
+    def blur_px(self, camera: CameraModel, z_mm: float | np.ndarray) -> np.ndarray:
+        """Diameter (px of ``camera``) of the blur disc of a point at depth ``z_mm``."""
+        defocus = np.abs(1.0 / np.asarray(z_mm, float) - 1.0 / self.focus_distance_mm)
+        return camera.fx * 2.0 * self.pinhole_aperture_radius_mm(camera) * defocus
+
+
+def read_camera_optics(path: str | Path) -> CameraOptics | None:
+    """The optics fields of an OpenCV FileStorage camera file; None when it has none (all three or
+    none; one-line :class:`CalibrationFileError` otherwise)."""
+    import cv2
+
+    keys = ("f_number", "focus_distance_mm", "pixel_pitch_um")
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:
+        nodes = {k: fs.getNode(k) for k in keys}
+        width = fs.getNode("image_width")
+        found = {k: float(n.real()) for k, n in nodes.items() if not n.empty()}
+        w = int(width.real()) if not width.empty() else 0
+    finally:
+        fs.release()
+    if not found:
+        return None
+    if len(found) < len(keys):
+        missing = ", ".join(k for k in keys if k not in found)
+        raise CalibrationFileError(f"{path}: optics fields need all of {', '.join(keys)} (missing {missing})")
+    bad = [k for k, v in found.items() if not v > 0]
+    if bad or w <= 0:
+        raise CalibrationFileError(f"{path}: {', '.join(bad) or 'image_width'} must be positive")
+    return CameraOptics(found["f_number"], found["focus_distance_mm"], found["pixel_pitch_um"], w)

@@ -89,7 +89,7 @@ def look_at_R(forward: np.ndarray, up_hint: np.ndarray = (0.0, 0.0, 1.0)) -> np.
 def is_rigid(T: np.ndarray, atol: float = 1e-6) -> bool:
     """True if ``T`` is a proper rigid transform (orthonormal, det +1, last row 0 0 0 1)."""
     T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or np.abs(T).max() > 1e12:
         return False
     R = T[:3, :3]
     return bool(
@@ -131,8 +131,10 @@ def load_transform_yaml(path: str | Path, name: str = "T_tool_cam") -> np.ndarra
         raise ValueError(f"{path}: not an OpenCV FileStorage YAML file") from None
     if not fs.isOpened():
         raise ValueError(f"{path}: not an OpenCV FileStorage YAML file")
+    from colibri_core.camera import read_filestorage_matrix
+
     node = fs.getNode(name)
-    T = None if node.empty() else node.mat()
+    T = None if node.empty() else read_filestorage_matrix(node)
     fs.release()
     if T is None or T.shape != (4, 4):
         raise ValueError(f"{path}: key '{name}' missing or not a 4x4 matrix")

@@ -360,3 +360,83 @@ def check_device(lines: list[bytes], dts: list[float]) -> None:
         dev.advance(clock.now())
         safe("the end")
     _count("protocol frame", enabled_ok)
+
+
+# ----------------------------------------------------------------------------- calibration files
+
+def _yaml_number(v) -> str:
+    if isinstance(v, float) and math.isnan(v):
+        return ".nan"
+    if isinstance(v, float) and math.isinf(v):
+        return ".inf" if v > 0 else "-.inf"
+    return json.dumps(v) if not isinstance(v, str) else v
+
+
+def _opencv_matrix(name: str, rows: int, cols: int, data: list) -> str:
+    body = ", ".join(_yaml_number(v) for v in data)
+    return f"{name}: !!opencv-matrix\n   rows: {rows}\n   cols: {cols}\n   dt: d\n   data: [ {body} ]\n"
+
+
+camera_numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-5e3, 5e3),
+                           st.integers(-10, 5000), st.sampled_from(["x", "", "1e999", "[]"]))
+camera_files = st.tuples(
+    st.lists(camera_numbers, min_size=9, max_size=9),
+    st.lists(camera_numbers, min_size=0, max_size=6), st.one_of(st.integers(-5, 5000), camera_numbers),
+    st.one_of(st.integers(-5, 5000), camera_numbers), st.sampled_from([3, 2, 4]), st.booleans())
+
+
+def check_camera_file(spec) -> None:
+    """An OpenCV FileStorage camera file with these numbers: a camera the projection can honour
+    (finite, fx, fy > 0, no skew, principal point in the image) or one line naming the file."""
+    from colibri_core.camera import CalibrationFileError, CameraModel
+
+    K, dist, width, height, rows, keep_good = spec
+    if keep_good:  # half of the inputs: the rig camera with one value replaced
+        good = [1812.4, 0.0, 646.2, 0.0, 1809.7, 357.9, 0.0, 0.0, 1.0]
+        good[len(dist) % 9] = K[0]
+        K, dist, width, height, rows = good, [-0.085, 0.21, 0.0004, -0.0006, 0.0], 1280, 720, 3
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "camera.yaml"
+        text = (f"%YAML:1.0\n---\nimage_width: {_yaml_number(width)}\nimage_height: {_yaml_number(height)}\n"
+                + _opencv_matrix("camera_matrix", rows, 3, K[: rows * 3])
+                + _opencv_matrix("distortion_coefficients", 1, max(len(dist), 1), dist or [0]))
+        path.write_text(text)
+        try:
+            cam = CameraModel.from_yaml(path)
+            accepted = True
+        except CalibrationFileError as exc:
+            _one_line(exc, str(path))
+            accepted = False
+        assert path.read_text() == text
+    if accepted:
+        assert np.all(np.isfinite(cam.K)) and np.all(np.isfinite(cam.dist)) and cam.fx > 0 and cam.fy > 0
+        assert cam.K[0, 1] == 0 and cam.in_image(np.array([cam.cx, cam.cy]))[0]
+    _count("camera file", accepted)
+
+
+def check_transform_file(entries: list) -> None:
+    """A hand-eye file: a finite rigid T_tool_cam or one line naming the file."""
+    from colibri_core.transforms import is_rigid, load_transform_yaml
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "hand_eye.yaml"
+        text = "%YAML:1.0\n---\n" + _opencv_matrix("T_tool_cam", 4, 4, entries)
+        path.write_text(text)
+        try:
+            T = load_transform_yaml(path)
+            accepted = True
+        except ValueError as exc:
+            _one_line(exc, str(path))
+            accepted = False
+        assert path.read_text() == text
+    if accepted:
+        assert np.all(np.isfinite(T)) and is_rigid(T, atol=1e-4)
+    _count("hand-eye file", accepted)
+
+
+_T_GOOD = [1.0, 0, 0, 0.5, 0, 1.0, 0, -2.0, 0, 0, 1.0, 30.0, 0, 0, 0, 1.0]
+transform_files = st.one_of(
+    st.tuples(st.integers(0, 15), camera_numbers).map(lambda iv: [iv[1] if i == iv[0] else v
+                                                                   for i, v in enumerate(_T_GOOD)]),
+    st.lists(camera_numbers, min_size=16, max_size=16),
+)

@@ -202,3 +202,19 @@ def test_a_nan_focal_in_a_calibration_file_names_the_file_and_the_value(tmp_path
 def test_malformed_camera_dicts_are_one_line_errors(d):
     with pytest.raises(CalibrationFileError):
         CameraModel.from_dict(d)
+
+
+def test_a_hand_written_camera_file_with_integers_reads_right(tmp_path):
+    """``0`` instead of ``0.`` in a ``dt: d`` matrix: OpenCV 4.11's FileNode.mat() reads 2**32 there
+    (a huge skew / a garbage K); the project reads the numbers one by one."""
+    path = tmp_path / "camera.yaml"
+    path.write_text("%YAML:1.0\n---\nimage_width: 1280\nimage_height: 720\ncamera_matrix: !!opencv-matrix\n"
+                    "   rows: 3\n   cols: 3\n   dt: d\n   data: [ 1812, 0, 646, 0, 1810, 358, 0, 0, 1 ]\n"
+                    "distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n"
+                    "   data: [ -0.085, 0.21, 0, 0, 0 ]\n")
+    cam = CameraModel.from_yaml(path)
+    np.testing.assert_array_equal(cam.K, [[1812, 0, 646], [0, 1810, 358], [0, 0, 1]])
+    np.testing.assert_array_equal(cam.dist, [-0.085, 0.21, 0, 0, 0])
+    path.write_text(path.read_text().replace("data: [ -0.085, 0.21, 0, 0, 0 ]", "data: [ -0.085, 0.21 ]"))
+    with pytest.raises(CalibrationFileError, match="'distortion_coefficients' is not an opencv-matrix"):
+        CameraModel.from_yaml(path)

@@ -98,3 +98,13 @@ def test_a_broken_hand_eye_file_is_one_line_naming_the_file(tmp_path, edit, mess
         load_transform_yaml(path, "T_tool_cam")
     text = str(exc.value)
     assert text.startswith(f"{path}: 'T_tool_cam' ") and message in text and "\n" not in text
+
+
+def test_a_hand_written_transform_with_integers_reads_right(tmp_path):
+    path = tmp_path / "hand_eye.yaml"
+    path.write_text("%YAML:1.0\n---\nT_tool_cam: !!opencv-matrix\n   rows: 4\n   cols: 4\n   dt: d\n"
+                    "   data: [ 1, 0, 0, 0.5, 0, 1, 0, -2, 0, 0, 1, 30, 0, 0, 0, 1 ]\n")
+    np.testing.assert_array_equal(load_transform_yaml(path), make_T(np.eye(3), [0.5, -2, 30]))
+    path.write_text(path.read_text().replace("0, 0, 0, 1 ]", "0, 0, x, 1 ]"))
+    with pytest.raises(ValueError, match="missing or not a 4x4 matrix"):
+        load_transform_yaml(path)

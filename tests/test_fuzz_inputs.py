@@ -59,6 +59,18 @@ def test_protocol_frames_to_the_simulated_robot(lines, dts):
     fuzz.check_device(lines, dts)
 
 
+@FEW
+@given(fuzz.camera_files)
+def test_camera_files(spec):
+    fuzz.check_camera_file(spec)
+
+
+@FEW
+@given(fuzz.transform_files)
+def test_hand_eye_files(entries):
+    fuzz.check_transform_file(entries)
+
+
 def test_the_checks_catch_what_they_claim():
     """The properties are not vacuous: a known-good input is accepted, a known-bad one refused."""
     fuzz.COUNTS.clear()
