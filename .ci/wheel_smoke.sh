@@ -16,7 +16,12 @@ step() { printf '[wheel-smoke %3ds] %s\n' "$SECONDS" "$*"; }
 
 step "wheel from the checkout (tracked and new files, no build leftovers)"
 mkdir -p "$TMP/src"
-(cd "$ROOT" && git ls-files -z --cached --others --exclude-standard | tar --null -T - -cf -) | tar -xf - -C "$TMP/src"
+if git -C "$ROOT" rev-parse --is-inside-work-tree >/dev/null 2>&1; then
+  (cd "$ROOT" && git ls-files -z --cached --others --exclude-standard | tar --null -T - -cf -) | tar -xf - -C "$TMP/src"
+else  # an exported tree: everything but the environment and outputs
+  tar -C "$ROOT" --exclude=./.venv --exclude=./out --exclude=./runs --exclude=./data --exclude=./build \
+      --exclude='*.egg-info' --exclude=__pycache__ -cf - . | tar -xf - -C "$TMP/src"
+fi
 "$DEV_PYTHON" -m pip wheel --quiet --no-deps --no-build-isolation -w "$TMP/dist" "$TMP/src" 2>&1 | grep -v -i warning || true
 WHEEL=$(ls "$TMP"/dist/colibridoc-*.whl)
 "$DEV_PYTHON" - "$WHEEL" "$ROOT/configs" <<'EOF'
