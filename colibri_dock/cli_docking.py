@@ -92,6 +92,12 @@ def sim(
     render_size: str = typer.Option("320x180", "--render-size", help="WxH of rendered frames (render perception)."),
     render_samples: int = typer.Option(2, "--render-samples", min=1, help="Render samples (render perception)."),
     render_engine: str = typer.Option("cycles", "--render-engine", help="cycles | eevee | workbench"),
+    render_mode: str = typer.Option("foveated", "--render-mode",
+                                    help="foveated (full resolution only where the perception reads: "
+                                         "cameras/foveated.py) | full (every frame rendered whole, every cycle)."),
+    render_reuse_px: float | None = typer.Option(None, "--render-reuse-px", min=0.0,
+                                                 help="Foveated: reuse the last frame while the scene moved less "
+                                                      "than this (px at 1280 wide; 0: never)."),
     view: str | None = typer.Option(None, "--view", help="Serve the read-only live view at [HOST:]PORT "
                                                          "(host 127.0.0.1 unless given; docs/view.md)."),
     view_speed: float = typer.Option(1.0, "--view-speed", min=0.0,
@@ -131,7 +137,18 @@ def sim(
             w, h = (int(x) for x in render_size.lower().split("x"))
         except ValueError:
             _fail(f"--render-size {render_size!r}: expected WxH, e.g. 320x180")
-        render_options = {"width": w, "height": h, "samples": render_samples, "engine": render_engine}
+        if render_mode not in ("foveated", "full"):
+            _fail(f"--render-mode {render_mode!r}: expected foveated or full")
+        from colibri_dock.cameras.foveated import FoveaConfig
+
+        fovea = FoveaConfig() if render_mode == "foveated" else FoveaConfig(mode="full", skip_stages=[], reuse_px=0.0)
+        if render_reuse_px is not None:
+            fovea.reuse_px = render_reuse_px
+        if render_mode == "foveated" and (w % fovea.coarse_factor or h % fovea.coarse_factor):
+            _fail(f"--render-size {render_size}: a foveated render needs a size divisible by {fovea.coarse_factor} "
+                  "(or --render-mode full)")
+        render_options = {"width": w, "height": h, "samples": render_samples, "engine": render_engine,
+                          "fovea": fovea}
     if record_frames and log_dir is None:
         _fail("--record-frames needs --log-dir (the frames go beside the trial logs)")
     stream = _open_trial_stream(json_out)  # every output checked before the first trial

@@ -346,14 +346,54 @@ class SceneRenderer:
                         return v
             return None
 
-        H, W = self.warp.render_camera.height, self.warp.render_camera.width
         rgba = np.stack([get(f"Combined.{c}") for c in "RGBA"], axis=-1)
+        H, W = rgba.shape[:2]  # the render canvas, or the block of a border render (render_raw_region)
         depth = get("Depth.Z", ".Z")
         trocar = get("trocar.X", "trocar.V", "trocar")
         entry = get("entry.X", "entry.V", "entry")
         zeros = np.zeros((H, W), np.float32)
         return {"rgba": rgba, "depth": depth if depth is not None else np.full((H, W), np.inf, np.float32),
                 "trocar": trocar if trocar is not None else zeros, "entry": entry if entry is not None else zeros}
+
+    def render_raw_region(self, box: tuple[int, int, int, int] | None = None,
+                          render_camera: CameraModel | None = None) -> dict[str, np.ndarray]:
+        """:meth:`render_raw` of part of a frame (the foveated sim camera's entry point): the pixel
+        block ``box`` = (x0, y0, x1, y1) (end exclusive, origin top left) of the render canvas
+        ``render_camera`` (default the overscan canvas; another one, e.g. the canvas of a smaller
+        output, is put on the Blender camera for this render only), through Blender's render border,
+        cropped. With the same render seed a block's pixels are those of the whole render."""
+        rc = render_camera or self.warp.render_camera
+        W, H = rc.width, rc.height
+        r, cd = self.scene.render, self.cam.data
+        keys = (r, ("resolution_x", "resolution_y", "pixel_aspect_x", "pixel_aspect_y", "use_border",
+                    "use_crop_to_border", "border_min_x", "border_max_x", "border_min_y", "border_max_y")), \
+               (cd, ("sensor_fit", "sensor_width", "lens", "shift_x", "shift_y"))
+        saved = [(ob, k, getattr(ob, k)) for ob, names in keys for k in names]
+        try:
+            if render_camera is not None:
+                bp = render_camera.to_blender()
+                cd.sensor_fit, cd.sensor_width, cd.lens = bp.sensor_fit, bp.sensor_width_mm, bp.lens_mm
+                cd.shift_x, cd.shift_y = bp.shift_x, bp.shift_y
+                r.resolution_x, r.resolution_y = bp.resolution_x, bp.resolution_y
+                r.pixel_aspect_x, r.pixel_aspect_y = bp.pixel_aspect_x, bp.pixel_aspect_y
+            if box is not None:
+                x0, y0, x1, y1 = (int(v) for v in box)
+                if not (0 <= x0 < x1 <= W and 0 <= y0 < y1 <= H):
+                    raise ValueError(f"render_raw_region: box {box} is not inside the {W}x{H} canvas")
+                # Blender truncates border * size to pixels (y counts from the bottom): a quarter
+                # pixel past each edge lands on it whichever way it rounds
+                r.use_border = r.use_crop_to_border = True
+                r.border_min_x, r.border_max_x = (x0 + 0.25) / W, min(1.0, (x1 + 0.25) / W)
+                r.border_min_y, r.border_max_y = (H - y1 + 0.25) / H, min(1.0, (H - y0 + 0.25) / H)
+            raw = self.render_raw()
+        finally:
+            for ob, k, v in saved:
+                setattr(ob, k, v)
+        want = (H, W) if box is None else (y1 - y0, x1 - x0)
+        if raw["rgba"].shape[:2] != want:
+            raise RuntimeError(f"render_raw_region: Blender rendered {raw['rgba'].shape[1]}x{raw['rgba'].shape[0]} "
+                               f"pixels for a {want[1]}x{want[0]} block")
+        return raw
 
     def render_bare(self, path: str | Path | None = None) -> None:
         """A plain ``bpy.ops.render.render(write_still=True)`` of the current state (benchmark
