@@ -371,7 +371,10 @@ class SceneRenderer:
         saved = [(ob, k, getattr(ob, k)) for ob, names in keys for k in names]
         try:
             if render_camera is not None:
-                bp = render_camera.to_blender()
+                from colibri_core.camera import blender_params_from_K
+
+                # the same lens (focal length, aperture: depth of field), another sensor / pixel grid
+                bp = blender_params_from_K(render_camera.K, W, H, sensor_width_mm=cd.lens * W / render_camera.fx)
                 cd.sensor_fit, cd.sensor_width, cd.lens = bp.sensor_fit, bp.sensor_width_mm, bp.lens_mm
                 cd.shift_x, cd.shift_y = bp.shift_x, bp.shift_y
                 r.resolution_x, r.resolution_y = bp.resolution_x, bp.resolution_y
