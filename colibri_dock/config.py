@@ -13,6 +13,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from colibri_core.config import StrictModel, default_config_path, load_config
+from colibri_dock.perception.trocar_fit import TrocarFitConfig
 
 try:  # the safety layer's own schema (issue 6); typed here so a docking config validates it
     from colibri_dock.safety import SafetyConfig
@@ -90,6 +91,7 @@ class LearnedPerceptionConfig(StrictModel):
     tip_every: int = Field(2, ge=1)                  # ... on every N-th frame (~30 ms per call at 1280x720)
     tip_frames: int = Field(40, ge=0)                # ... until it was found this often (the planner's
     #                                                  planner.tip.refine_frames); 0: on every N-th frame always
+    fit: TrocarFitConfig = TrocarFitConfig()         # the trocar model fitted to the image (TEP, axis, size)
 
 
 class PerceptionConfig(StrictModel):
@@ -125,6 +127,7 @@ class StageTimeouts(StrictModel):
     align_xy_s: float = Field(8.0, gt=0)
     approach_s: float = Field(30.0, gt=0)
     insert_s: float = Field(10.0, gt=0)
+    retreat_s: float = Field(5.0, gt=0)
 
 
 class TipCorrectionConfig(StrictModel):
@@ -144,6 +147,30 @@ class TipCorrectionConfig(StrictModel):
     max_correction_px: float = Field(40.0, gt=0)      # seen this far from the calibrated tip: abort
     required: bool = False                            # no usable sightings within wait_s: abort (else go on
     #                                                   with the calibration alone)
+
+
+class GateConfig(StrictModel):
+    """The pre-insertion gate (``colibri_dock.plan_gate``): before the tip goes the last
+    ``near_mm`` to the TEP, the estimate must agree with itself across the views; if it does
+    not, the tool retreats along its axis and the trocar is acquired afresh."""
+
+    enabled: bool = True
+    max_ray_spread_mm: float = Field(0.25, gt=0)      # RMS distance of the kept TEP rays from the estimate
+    max_axis_spread_rad: float = Field(6.0 * DEG, gt=0)  # latest axes vs the one in use (median), and the
+    #                                                   axes seen from the views farthest apart
+    depth_sigma: float = Field(4.0, gt=0)             # hub depth vs ray depth: allowed difference in joint stds ...
+    depth_tol_mm: float = Field(0.3, ge=0)            # ... plus this
+    max_ray_std_mm: float = Field(1.0, gt=0)          # ray depth std needed to confirm the hub depth (align_xy probes)
+    hub_error_rel: float = Field(0.1, ge=0)           # until the rays confirm the hub depth, the tip keeps this
+    #                                                   share of the distance more from the TEP (the fit's worst ~8 %)
+    require_hub: bool = True                          # no hub size measured around the TEP: fail
+    min_hub: int = Field(5, ge=1)                     # hub depths needed in the window ...
+    hub_within_frames: int = Field(30, ge=1)          # ... within this many good frames, else fail at once
+    max_tip_offset_mm: float = Field(0.2, gt=0)       # seen tip vs detected TEP pixel (as mm at the tip)
+    tip_frames: int = Field(3, ge=1)                  # latest TEP detections (median) compared with the tip
+    lead_mm: float = Field(1.0, ge=0)                 # checked this far before the near zone (while moving)
+    retreat_mm: float = Field(3.0, gt=0)              # back along the tool axis after a failed gate
+    max_retries: int = Field(2, ge=0)                 # failed gates re-acquired before the clean abort
 
 
 class PlannerConfig(StrictModel):
@@ -173,6 +200,7 @@ class PlannerConfig(StrictModel):
     abort_lost_s: float = Field(3.0, gt=0)            # lost this long -> abort
     timeouts: StageTimeouts = StageTimeouts()
     tip: TipCorrectionConfig = TipCorrectionConfig()
+    gate: GateConfig = GateConfig()
     combine_alignment: bool = False                   # align axis and XY in one stage
     probe_mm: float = Field(4.0, ge=0)                # sideways probe for parallax (ray mode)
     gain_rot: float = Field(8.0, gt=0)                # 1/s on the axis angle
@@ -207,6 +235,25 @@ class RangeConfig(StrictModel):
         return self
 
 
+class ContactConfig(StrictModel):
+    """The simulated instrument touching the eye or the trocar (``colibri_dock.sim.contact``)."""
+
+    max_lumen_push_mm: float = Field(0.5, ge=0)       # in the lumen: reach past its wall allowed (the eye gives)
+    tolerance_mm: float = Field(0.0, ge=0)            # outside it: overlaps up to this are not contacts
+    shaft_mm: float = Field(30.0, gt=0)               # length of shaft behind the tip that is checked
+
+
+class RenderLoopConfig(StrictModel):
+    """``--perception render``: time and optics as the rig has them (``colibri_dock.sim.render_loop``)."""
+
+    latency_s: float | None = Field(None, ge=0)       # estimate reaches the planner this late; None: as long as
+    #                                                   the perception took on the frame (measured here)
+    latency_scale: float = Field(1.0, gt=0)           # x the measured time (< 1: a faster rig computer)
+    exposure_s: float = Field(0.01, ge=0)             # motion blur over this exposure at the joint speeds; 0: off
+    depth_of_field: bool = True                       # the camera file's f_number / focus_distance_mm / pixel_pitch_um
+    instrument: bool = True                           # the instrument in the frames (it occludes the trocar)
+
+
 class SimConfig(StrictModel):
     """Randomized closed-loop trials."""
 
@@ -224,6 +271,8 @@ class SimConfig(StrictModel):
     time_limit_s: float = Field(60.0, gt=0)
     image_margin_px: float = Field(40.0, ge=0)        # TEP inside the image at the start
     min_start_clearance_mm: float = Field(1.0, ge=0)  # tip outside globe + trocar at the start
+    contact: ContactConfig = ContactConfig()
+    render: RenderLoopConfig = RenderLoopConfig()
 
 
 class DockConfig(StrictModel):

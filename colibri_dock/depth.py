@@ -367,6 +367,11 @@ class TepPointEstimator:
     per view that averaging does not remove), so they enter as one along-ray measurement, the
     mean hub point of the window with the variance ``(rho hub_rel_sigma)^2 / N + (rho
     hub_bias_rel_sigma)^2``; 0: each frame's hub depth enters on its own (independent errors).
+
+    The consistency checks of the planner's pre-insertion gate read the two cues apart:
+    :meth:`ray_only` (the rays alone), :meth:`hub_only` (the hub depths alone; kept in ``ray``
+    mode too, where they do not enter the estimate) and :meth:`ray_spread_mm` (how far the kept
+    rays pass from the estimate).
     """
 
     def __init__(self, mode: str = "fused", window_s: float = 3.0, ray_sigma_rad: float = 1e-3,
@@ -390,46 +395,60 @@ class TepPointEstimator:
         self.reset()
 
     def reset(self) -> None:
-        self._meas: deque[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = deque()
-        self._A = np.zeros((3, 3))
-        self._b = np.zeros(3)
+        # entries: (t, A_ray, b_ray, u, origin, A_hub, b_hub); A_hub / b_hub: a per-frame hub depth
+        # (hub_bias_rel_sigma == 0), else zero. The sums keep the rays and the hub terms apart.
+        self._meas: deque[tuple] = deque()
+        self._A, self._b = np.zeros((3, 3)), np.zeros(3)
+        self._A_h, self._b_h = np.zeros((3, 3)), np.zeros(3)
         self._est: PointEstimate | None = None
         self._dir_sum = np.zeros(3)
-        self._old: deque[tuple[float, np.ndarray, np.ndarray]] = deque()  # left the lateral window
-        self._A_old = np.zeros((3, 3))
-        self._b_old = np.zeros(3)
+        self._old: deque[tuple] = deque()  # left the lateral window
+        self._A_old, self._b_old = np.zeros((3, 3)), np.zeros(3)
+        self._A_old_h, self._b_old_h = np.zeros((3, 3)), np.zeros(3)
         self._prior_point: np.ndarray | None = None
-        self._hub: deque[tuple[float, np.ndarray, float]] = deque()  # (t, hub point, distance)
+        self._hub: deque[tuple[float, np.ndarray, float]] = deque()  # (t, hub point, distance) in use
         self._hub_sum = np.zeros(3)
         self._hub_rho_sum = 0.0
+        self._seen_hub: deque[tuple[float, np.ndarray, float]] = deque()  # every hub depth (the checks)
+        self._seen_sum, self._seen_rho = np.zeros(3), 0.0
+        self._u_last: np.ndarray | None = None
         self.rejected = 0
         self._reject_run = 0
+
+    def _gated_out(self, o: np.ndarray, u: np.ndarray) -> bool:
+        """The outlier gate; True: reject this ray. A run of rejections restarts the estimate."""
+        est = self._est
+        if est is None or est.n < 3:
+            self._reject_run = 0
+            return False
+        w = est.point - o
+        along = float(w @ u)
+        lateral = float(np.linalg.norm(w - along * u))
+        if lateral <= max(self.gate_min_mm, self.gate_sigma * max(along, 1.0) * self.ray_sigma_rad):
+            self._reject_run = 0
+            return False
+        self.rejected += 1
+        self._reject_run += 1
+        if self._reject_run < self.max_reject_run:
+            return True
+        # many consecutive rejections: the estimate itself is wrong (an early outlier or the trocar
+        # moved): start again from the new measurements
+        rejected = self.rejected
+        self.reset()
+        self.rejected = rejected
+        return False
 
     def add(self, t: float, origin: np.ndarray, direction: np.ndarray, distance: float | None = None) -> bool:
         """Add a measurement; returns False if gated out as an outlier."""
         o = np.asarray(origin, float)
         u = np.asarray(direction, float)
         u = u / np.linalg.norm(u)
+        hub_distance = distance
         if self.mode == "ray":
-            distance = None
+            distance = None   # kept for the checks only
+        if self._gated_out(o, u):
+            return False
         est = self._est
-        if est is not None and est.n >= 3:
-            w = est.point - o
-            along = float(w @ u)
-            lateral = float(np.linalg.norm(w - along * u))
-            sig = max(along, 1.0) * self.ray_sigma_rad
-            if lateral > max(self.gate_min_mm, self.gate_sigma * sig):
-                self.rejected += 1
-                self._reject_run += 1
-                if self._reject_run < self.max_reject_run:
-                    return False
-                # many consecutive rejections: the estimate itself is wrong (an early outlier or
-                # the trocar moved): start again from the new measurements
-                rejected = self.rejected
-                self.reset()
-                self.rejected = rejected
-                est = None
-        self._reject_run = 0
         if distance is not None:
             rho = float(distance)
         elif est is not None:
@@ -443,61 +462,87 @@ class TepPointEstimator:
             self._prior_point = o + self.prior_distance_mm * u
         rho = max(rho, self.min_distance_mm)
         uu = np.outer(u, u)
-        w_lat = 1.0 / (rho * self.ray_sigma_rad) ** 2
-        A = w_lat * (np.eye(3) - uu)
+        A = (np.eye(3) - uu) / (rho * self.ray_sigma_rad) ** 2
         b = A @ o
+        A_h, b_h = np.zeros((3, 3)), np.zeros(3)
         if distance is not None and self.hub_bias_rel_sigma > 0:
             point = o + rho * u
             self._hub.append((t, point, rho))
             self._hub_sum += point
             self._hub_rho_sum += rho
         elif distance is not None:
-            w_al = 1.0 / (rho * self.hub_rel_sigma) ** 2
-            A = A + w_al * uu
-            b = b + w_al * uu @ (o + rho * u)
-        self._meas.append((t, A, b, u))
+            A_h = uu / (rho * self.hub_rel_sigma) ** 2
+            b_h = A_h @ (o + rho * u)
+        if hub_distance is not None:
+            self._seen_hub.append((t, o + float(hub_distance) * u, float(hub_distance)))
+            self._seen_sum += self._seen_hub[-1][1]
+            self._seen_rho += float(hub_distance)
+        self._meas.append((t, A, b, u, o, A_h, b_h))
         self._A += A
         self._b += b
+        self._A_h += A_h
+        self._b_h += b_h
         self._dir_sum += u
+        self._forget(t)
+        self._u_last = u
+        self._est = self._solve(u)
+        return True
+
+    def _forget(self, t: float) -> None:
+        """Move measurements older than ``window_s`` to the depth window; drop what is older still."""
         while self._meas and self._meas[0][0] < t - self.window_s:
-            t0, A0, b0, u0 = self._meas.popleft()
+            entry = self._meas.popleft()
+            _, A0, b0, u0, _, Ah0, bh0 = entry
             self._A -= A0
             self._b -= b0
+            self._A_h -= Ah0
+            self._b_h -= bh0
             self._dir_sum -= u0
             if self.depth_window_s is not None:
-                self._old.append((t0, A0, b0))
+                self._old.append(entry)
                 self._A_old += A0
                 self._b_old += b0
+                self._A_old_h += Ah0
+                self._b_old_h += bh0
         hub_keep = self.depth_window_s or self.window_s
         while self._hub and self._hub[0][0] < t - hub_keep:
             _, p0, r0 = self._hub.popleft()
             self._hub_sum -= p0
             self._hub_rho_sum -= r0
+        while self._seen_hub and self._seen_hub[0][0] < t - hub_keep:
+            _, p0, r0 = self._seen_hub.popleft()
+            self._seen_sum -= p0
+            self._seen_rho -= r0
         while self._old and self._old[0][0] < t - self.depth_window_s:
-            _, A0, b0 = self._old.popleft()
+            _, A0, b0, _, _, Ah0, bh0 = self._old.popleft()
             self._A_old -= A0
             self._b_old -= b0
-        self._est = self._solve(u)
-        return True
+            self._A_old_h -= Ah0
+            self._b_old_h -= bh0
 
-    def _solve(self, u_last: np.ndarray) -> PointEstimate | None:
+    def _solve(self, u_last: np.ndarray, use_hub: bool = True) -> PointEstimate | None:
         ref = self._est.point if self._est is not None else self._prior_point
         prior_w = 1e-6  # keeps the system invertible while the rays are (nearly) parallel
         A = self._A + prior_w * np.eye(3)
         b = self._b + prior_w * ref
+        if use_hub:
+            A = A + self._A_h
+            b = b + self._b_h
         if self._old:
             # the older rays' information along the newest ray only (their depth, not their lateral)
+            A_old, b_old = (self._A_old + self._A_old_h, self._b_old + self._b_old_h) if use_hub else (
+                self._A_old, self._b_old)
             try:
-                cov_old = _inv3(self._A_old + prior_w * np.eye(3))
+                cov_old = _inv3(A_old + prior_w * np.eye(3))
             except np.linalg.LinAlgError:
                 cov_old = None
             if cov_old is not None:
-                p_old = cov_old @ (self._b_old + prior_w * ref)
+                p_old = cov_old @ (b_old + prior_w * ref)
                 w_along = 1.0 / max(float(u_last @ cov_old @ u_last), 1e-12)
                 uu = np.outer(u_last, u_last)
                 A = A + w_along * uu
                 b = b + w_along * uu @ p_old
-        if self._hub:
+        if self._hub and use_hub:
             # the window's hub depths as one along-ray measurement with a bias floor
             n_h = len(self._hub)
             rho = self._hub_rho_sum / n_h
@@ -520,3 +565,40 @@ class TepPointEstimator:
     @property
     def estimate(self) -> PointEstimate | None:
         return self._est
+
+    # ------------------------------------------------------------------ the two cues apart (checks)
+    @property
+    def newest_ray(self) -> np.ndarray | None:
+        """The direction of the newest ray (what ``along_std_mm`` is measured along)."""
+        return self._u_last
+
+    def ray_only(self) -> PointEstimate | None:
+        """The TEP from the rays alone (triangulation; the hub depths left out)."""
+        if self._u_last is None or not self._meas:
+            return None
+        return self._solve(self._u_last, use_hub=False)
+
+    def hub_only(self) -> tuple[np.ndarray, float, int] | None:
+        """The mean hub point of the window (every hub depth seen, in any mode), its std along the
+        newest ray (``hub_rel_sigma`` per frame averaged, with the ``hub_bias_rel_sigma`` floor) and
+        the number of hub depths; None without any."""
+        n = len(self._seen_hub)
+        if n == 0:
+            return None
+        point, rho = self._seen_sum / n, self._seen_rho / n
+        std = rho * float(np.sqrt(self.hub_rel_sigma ** 2 / n + self.hub_bias_rel_sigma ** 2))
+        return point, std, n
+
+    def ray_spread_mm(self, point: np.ndarray | None = None) -> tuple[float, int]:
+        """RMS distance of the kept rays (lateral and depth window) from ``point`` (default: the
+        estimate), and their number: how well the views agree on one point."""
+        if point is None:
+            point = self._est.point if self._est is not None else None
+        entries = list(self._old) + list(self._meas)
+        if point is None or not entries:
+            return 0.0, 0
+        O = np.stack([e[4] for e in entries])
+        U = np.stack([e[3] for e in entries])
+        W = np.asarray(point, float)[None] - O
+        lateral = W - np.sum(W * U, axis=1, keepdims=True) * U
+        return float(np.sqrt(np.mean(np.sum(lateral ** 2, axis=1)))), len(entries)

@@ -28,6 +28,50 @@ TIP_STAGES = (Stage.ACQUIRE, Stage.ALIGN_AXIS, Stage.ALIGN_XY)  # the tip may co
 AXIS_GATE_RAD = float(np.deg2rad(12.0))  # an axis this far from the window mean is an outlier
 
 
+class AxisViews:
+    """Every trocar axis seen since the acquire with the camera->TEP ray it was seen along (base
+    frame). A true axis is the same from every view; a flipped one (mirrored about the viewing ray)
+    turns with the view: :meth:`spread` compares the first views with the ones farthest from them
+    (cheap per cycle: the first group's means are computed once, the far group's when it changes)."""
+
+    K = 10          # views per group
+    MAX = 3000      # entries kept
+
+    def __init__(self) -> None:
+        self.rays: list[np.ndarray] = []
+        self.axes: list[np.ndarray] = []
+        self._first: tuple[np.ndarray, np.ndarray] | None = None   # (mean ray, robust mean axis)
+        self._angles: list[float] = []                             # each later view's angle from the first
+        self._far: tuple | None = None                             # (indices, view change, axis change)
+
+    def add(self, ray: np.ndarray, axis: np.ndarray) -> None:
+        if len(self.rays) >= self.MAX:
+            return
+        self.rays.append(np.asarray(ray, float) / np.linalg.norm(ray))
+        self.axes.append(np.asarray(axis, float))
+        if self._first is None and len(self.rays) == self.K:
+            m = np.mean(self.rays, axis=0)
+            self._first = (m / np.linalg.norm(m), robust_axis_mean(np.stack(self.axes))[0])
+        elif self._first is not None:
+            self._angles.append(float(np.arccos(np.clip(self.rays[-1] @ self._first[0], -1.0, 1.0))))
+
+    def clear(self) -> None:
+        self.__init__()
+
+    def spread(self) -> tuple[float, float]:
+        """``(view change, axis change)`` rad: the median angle of the ``K`` views farthest from the
+        first ``K`` views' mean ray, and the angle between the two groups' mean axes (0, 0 while
+        there are fewer than ``2 K`` views)."""
+        if len(self._angles) < self.K:
+            return 0.0, 0.0
+        far = tuple(np.sort(np.argpartition(self._angles, -self.K)[-self.K:]))
+        if self._far is None or self._far[0] != far:
+            m = np.median(np.stack([self.axes[self.K + i] for i in far]), axis=0)  # robust and cheap
+            change = float(np.arccos(np.clip(m @ self._first[1] / np.linalg.norm(m), -1.0, 1.0)))
+            self._far = (far, float(np.median([self._angles[i] for i in far])), change)
+        return self._far[1], self._far[2]
+
+
 class BaseFrameEstimates:
     """``record_joints(now, q)`` every cycle, ``ingest(est, now, stage) -> good`` per estimate;
     ``tep_base`` / ``axis_base`` / ``points.estimate`` are what the planner steers by."""
@@ -52,6 +96,9 @@ class BaseFrameEstimates:
         self.hand_eye_stage: str | None = None  # the stage of the last correction
         self.rejected_frames = 0     # estimates the depth estimator refused (recounted on a correction)
         self.hub_depths = 0          # monocular depths in use (0: triangulated only; recounted on a correction)
+        self.recent: deque[tuple[float, np.ndarray, np.ndarray | None]] = deque(maxlen=64)  # (t, tep_px, tip_px)
+        self.views = AxisViews()                 # every axis seen since the acquire, with its ray (the gate)
+        self.seen_axes: deque[np.ndarray] = deque(maxlen=max(1, config.planner.axis_window))  # outliers included
 
     def _new_points(self) -> TepPointEstimator:
         d = self.cfg.depth
@@ -115,6 +162,8 @@ class BaseFrameEstimates:
         if not good:
             return False
         q_f = self.q_at(est.timestamp)
+        self.recent.append((est.timestamp, np.asarray(est.tep_px, float),
+                            None if est.tip_px is None else np.asarray(est.tip_px, float)))
         ok = self._place(est.timestamp, q_f, est)
         self._placed.append([est.timestamp, q_f, est, ok])
         if not ok:
@@ -129,17 +178,21 @@ class BaseFrameEstimates:
         R, c = T[:3, :3], T[:3, 3]
         ray = R @ self.camera.unproject(np.asarray(est.tep_px, float)[None])[0]
         axis = R @ (np.asarray(est.axis_cam, float) / np.linalg.norm(est.axis_cam))
+        seen_axis = axis
         mean_axis = self.axis_base if gate_axis is None else gate_axis
         if mean_axis is not None and len(self._axes) >= 3 and angle_between_axes(axis, mean_axis) > AXIS_GATE_RAD:
             axis = None  # an axis outlier: keep the TEP, drop the axis
         dist = None
-        if est.hub_major_px is not None and self.cfg.depth.mode != "ray":
+        if est.hub_major_px is not None:  # in ray mode too: the gate compares it with the rays
             axis_cam_for_hub = R.T @ (mean_axis if mean_axis is not None else axis if axis is not None else ray)
             dist = hub_depth(self.camera, est.tep_px, axis_cam_for_hub, est.hub_major_px,
                              self.trocar.hub_diameter_mm, iterations=1)
         ok = self.points.add(t, c, ray, dist)
-        if ok and dist is not None:
+        if ok and dist is not None and self.cfg.depth.mode != "ray":
             self.hub_depths += 1
+        if ok:
+            self.seen_axes.append(seen_axis)
+            self.views.add(ray, seen_axis)
         if ok and axis is not None:
             self._axes.append((t, axis))
             self._axis_cache = None
@@ -156,6 +209,8 @@ class BaseFrameEstimates:
         self.points = self._new_points()
         self._axes.clear()
         self._axis_cache = None
+        self.views.clear()
+        self.seen_axes.clear()
         self.hub_depths = 0
         for entry in self._placed:
             t, q_f, est, was_ok = entry
@@ -163,6 +218,22 @@ class BaseFrameEstimates:
                 ok = self._place(t, q_f, est, gate_axis=gate)
                 self.rejected_frames += int(was_ok) - int(ok)
                 entry[3] = ok
+
+    def axes(self) -> np.ndarray:
+        """The axis window (N, 3), base frame."""
+        return np.stack([a for _, a in self._axes]) if self._axes else np.zeros((0, 3))
+
+    def forget_trocar(self) -> None:
+        """Start the trocar estimates afresh (re-acquire after a failed gate); the joints history
+        and the hand-eye (with its tip correction) are kept."""
+        self.points = self._new_points()
+        self._axes.clear()
+        self._axis_cache = None
+        self._placed.clear()
+        self.recent.clear()
+        self.views.clear()
+        self.seen_axes.clear()
+        self.hub_depths = 0
 
     # ------------------------------------------------------------------ hand-eye
     def wants_tip(self, stage: Stage) -> bool:

@@ -15,6 +15,7 @@ class Stage(StrEnum):
     ALIGN_XY = "align_xy"
     APPROACH = "approach"
     INSERT = "insert"
+    RETREAT = "retreat"     # back along the tool axis after a failed pre-insertion gate, then acquire again
     DONE = "done"
     ABORTED = "aborted"
 

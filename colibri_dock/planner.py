@@ -5,7 +5,10 @@ is anti-parallel to the estimated trocar axis) -> ``align_xy`` (translate in the
 plane until the tip lies on the camera->TEP ray) -> ``approach`` (move along that ray with
 ViSP's adaptive gain, speed capped, correcting the tip's offset from the ray and the axis every
 frame, so the tip's projection stays on the TEP's projection and small trocar motion is
-followed) -> ``insert`` (a pure tool-Z move to the configured depth) -> ``done``.
+followed) -> ``insert`` (a pure tool-Z move to the configured depth) -> ``done``. Before the tip
+goes the last ``near_mm`` to the TEP, the pre-insertion gate (:mod:`colibri_dock.plan_gate`) checks
+that the estimate agrees with itself across the views; if not: ``retreat`` along the tool axis and
+``acquire`` afresh (``planner.gate.max_retries``, then abort).
 
 Each perception estimate is placed in the robot base frame by
 :class:`~colibri_dock.plan_estimates.BaseFrameEstimates` (joints at the frame's capture time; the
@@ -28,6 +31,7 @@ from colibri_core.transforms import make_T
 from colibri_dock.config import DockConfig
 from colibri_dock.perception.base import Estimate
 from colibri_dock.plan_estimates import TIP_STAGES, BaseFrameEstimates
+from colibri_dock.plan_gate import CONFIRMED, CONTRADICTED, InsertionGate
 from colibri_dock.plan_types import MOTION_STAGES, Command, PlanStep, Stage, adaptive_gain, rotate_towards
 
 __all__ = ["MOTION_STAGES", "TIP_STAGES", "Command", "PlanStep", "Stage", "StagedPlanner", "adaptive_gain"]
@@ -88,6 +92,7 @@ class StagedPlanner:
         self._hold_tip: np.ndarray | None = None
         self._probe: np.ndarray | None = None
         self._probe_sign = 1.0
+        self._probe_for_gate = False   # the probe is for the gate's depth check only (ends when it can confirm)
         self._insert_target: np.ndarray | None = None
         self._insert_reference: dict | None = None
         self._insert_sent = False
@@ -97,6 +102,12 @@ class StagedPlanner:
         self.pauses = 0
         self.stage_times: dict[str, float] = {}
         self.t_start: float | None = None
+        self.gate = InsertionGate(self.pc.gate) if self.pc.gate.enabled else None
+        self.gate_events: list[dict] = []   # every gate verdict (t, ok, reason, what it measured)
+        self.gate_failures = 0
+        self._gate_passed = False
+        self._depth_ok = self.gate is None   # the gate's depth cross-check holds (updated every cycle)
+        self._retreat_target: np.ndarray | None = None
 
     # ------------------------------------------------------------------ what the planner knows
     # (BaseFrameEstimates: the estimates in the base frame, the hand-eye and its tip correction)
@@ -225,6 +236,8 @@ class StagedPlanner:
         w_hat = w / np.linalg.norm(w)
         x = float((tep_est.point - p) @ w_hat)
         margin = pc.depth_margin_sigma * tep_est.along_std_mm
+        if not self._depth_ok:  # the hub depth not yet confirmed by the rays: as if it erred by its worst
+            margin += pc.gate.hub_error_rel * float(np.linalg.norm(tep_est.point - self.T_base_cam(q)[:3, 3]))
         room = x - margin - pc.overlap_standoff_mm
         axis_err = tel.get("axis_err_rad", np.pi)
         scale = 1.0
@@ -293,8 +306,9 @@ class StagedPlanner:
         if self.stage in (Stage.DONE, Stage.ABORTED):
             return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
 
-        # ---- trocar lost / pause / resume / abort (not during insertion: the tool hides the trocar)
-        if self.stage != Stage.INSERT:
+        # ---- trocar lost / pause / resume / abort (not during insertion: the tool hides the trocar;
+        # not during a retreat: it does not depend on perception)
+        if self.stage not in (Stage.INSERT, Stage.RETREAT):
             fresh = self._last_good_t is not None and now - self._last_good_t <= self.cfg.perception.stale_after_s
             if not fresh:
                 self._good_streak = 0  # resuming needs resume_frames new good frames
@@ -317,7 +331,7 @@ class StagedPlanner:
 
         timeout = getattr(pc.timeouts, {"acquire": "acquire_s", "align_axis": "align_axis_s",
                                         "align_xy": "align_xy_s", "approach": "approach_s",
-                                        "insert": "insert_s"}[self.stage.value])
+                                        "insert": "insert_s", "retreat": "retreat_s"}[self.stage.value])
         if self._stage_time > timeout:
             self.abort(f"{self.stage.value} timed out after {timeout:.1f} s")
             return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
@@ -341,6 +355,9 @@ class StagedPlanner:
                 return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
             tel["tip"] = self.tip.status.state
 
+        if self.stage == Stage.RETREAT:
+            return self._retreat_step(q, now, tel)
+
         if self.stage == Stage.ACQUIRE:
             if self._acquire_t0 is None:
                 self._acquire_t0 = now
@@ -361,6 +378,8 @@ class StagedPlanner:
 
         if self.stage in (Stage.ALIGN_AXIS, Stage.ALIGN_XY) and self._check_reach(tep_est, axis):
             return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+        if (failed := self._watch_estimate(now, q, p, d, tel)) is not None:
+            return failed
 
         if self.stage == Stage.ALIGN_AXIS:
             if pc.overlap_approach:
@@ -384,7 +403,10 @@ class StagedPlanner:
             # with measure_hub off): wait for enough parallax
             ray_only = self.cfg.depth.mode == "ray" or self.hub_depths == 0
             need_std = self.cfg.depth.max_along_std_mm if ray_only else self.cfg.depth.max_along_std_fused_mm
-            need_parallax = need_std > 0 and tep_est.along_std_mm > need_std
+            depth_parallax = need_std > 0 and tep_est.along_std_mm > need_std
+            need_parallax = depth_parallax or self._gate_needs_parallax()
+            if self._probe is not None and self._probe_for_gate and not need_parallax:
+                self._probe = None  # the gate's probe ends as soon as the rays can confirm the hub depth
             if need_parallax and pc.probe_mm > 0 and lateral < 3 * pc.xy_tol_mm and self._probe is None:
                 # sideways across the camera's view, alternating sides (each probe and its return
                 # add baseline; the depth window keeps it)
@@ -392,6 +414,7 @@ class StagedPlanner:
                 side = side / (np.linalg.norm(side) + 1e-12)
                 self._probe = p + self._probe_sign * side * pc.probe_mm
                 self._probe_sign = -self._probe_sign
+                self._probe_for_gate = not depth_parallax
             if self._probe is not None:
                 e = self._probe - p - d * ((self._probe - p) @ d)
                 if np.linalg.norm(e) < 0.1:
@@ -425,7 +448,17 @@ class StagedPlanner:
                 v_cap = min(v_cap, pc.v_near_mm_s)
             aligned = lateral < pc.approach_lateral_tol_mm and tel["axis_err_rad"] < pc.approach_axis_tol_rad
             self._aligned = self._aligned + 1 if aligned else 0
-            v_along = self._speed(x, v_cap) if x > 0 else -self._speed(-x, pc.v_near_mm_s)
+            # the gate: checked once aligned within gate.lead_mm of the near zone; until it passes the
+            # tip goes no closer than the near zone's edge
+            standoff = margin + pc.near_mm
+            pending = self.gate is not None and not self._gate_passed
+            gate_now = not self._depth_ok or (self._aligned >= pc.settle_cycles and x - standoff < pc.gate.lead_mm)
+            if pending and gate_now:
+                if (failed := self._run_gate(now, q, p, d, tel)) is not None:
+                    return failed
+                pending = False
+            x_goal = x - standoff if pending else x
+            v_along = self._speed(x_goal, v_cap) if x_goal > 0 else -self._speed(-x_goal, pc.v_near_mm_s)
             # along the ray past the estimate by this much before the tool-Z insertion takes over
             # (on the ray the tip meets the true TEP whatever the depth error)
             overshoot = min(pc.pass_through_overshoot_sigma * tep_est.along_std_mm, pc.pass_through_overshoot_max_mm)
@@ -479,6 +512,80 @@ class StagedPlanner:
             return PlanStep(Command("hold"), self.stage, False, False, "", tel)
 
         raise AssertionError(f"unhandled stage {self.stage}")
+
+    # ------------------------------------------------------------------ pre-insertion gate
+    def _run_gate(self, now: float, q: np.ndarray, p: np.ndarray, d: np.ndarray, tel: dict) -> PlanStep | None:
+        """The gate, once per approach when the tip is near the TEP and aligned: None when it
+        passes (or is off), else the first step of the retreat along the tool axis."""
+        if self.gate is None:
+            self._gate_passed = True
+            return None
+        verdict = self.gate.check(self.estimates)
+        self.gate_events.append({"t": float(now), "ok": verdict.ok, "reason": verdict.reason, **verdict.values})
+        tel["gate"] = "passed" if verdict.ok else "failed"
+        if verdict.ok:
+            self._gate_passed = True
+            return None
+        return self._fail_gate(now, q, p, d, verdict.reason, tel)
+
+    def _watch_estimate(self, now: float, q: np.ndarray, p: np.ndarray, d: np.ndarray, tel: dict) -> PlanStep | None:
+        """Every cycle while aligning / approaching: the gate's axis and depth checks. Sets
+        ``_depth_ok`` (the rays confirm the hub depth); a failure fails the gate at once (the
+        retreat's first step)."""
+        if self.gate is None or self.stage not in MOTION_STAGES:
+            return None
+        values: dict = {}
+        state, why = self.gate.watch(self.estimates, values)
+        self._depth_ok = state == CONFIRMED
+        tel["depth_check"] = state
+        if state != CONTRADICTED:
+            return None
+        self.gate_events.append({"t": float(now), "ok": False, "reason": why, "stage": self.stage.value, **values})
+        return self._fail_gate(now, q, p, d, why, tel)
+
+    def _fail_gate(self, now: float, q: np.ndarray, p: np.ndarray, d: np.ndarray, why: str, tel: dict) -> PlanStep:
+        """Count the failure and start the retreat: ``gate.retreat_mm`` back along the tool axis,
+        shortened where that would leave the joint range (by halves, down to none)."""
+        self.gate_failures += 1
+        self.reason = why
+        back, margin = self.pc.gate.retreat_mm, np.array([0.05, 0.05, 0.05, 1e-3, 1e-3])
+        while back > 0.1:
+            q_back = self.docked_q(p - d * back, -d)
+            if np.all((q_back >= self.q_lo + margin) & (q_back <= self.q_hi - margin)):
+                break
+            back *= 0.5
+        self._retreat_target = p - d * (back if back > 0.1 else 0.0)
+        self._enter(Stage.RETREAT, now)
+        return self._retreat_step(q, now, tel)
+
+    def _gate_needs_parallax(self) -> bool:
+        """The gate compares the hub depth with the ray depth; with too little parallax the rays
+        cannot confirm it, so align_xy probes for more (only when there are hub depths)."""
+        if self.gate is None:
+            return False
+        ray = self.points.ray_only()
+        return self.points.hub_only() is not None and ray is not None and ray.along_std_mm > self.pc.gate.max_ray_std_mm
+
+    def _retreat_step(self, q: np.ndarray, now: float, tel: dict) -> PlanStep:
+        """Back along the tool axis (no rotation) to ``_retreat_target``; there, acquire the trocar
+        afresh, or, after ``max_retries`` re-acquisitions, abort."""
+        p = self.kin.forward(q)[:3, 3]
+        e = self._retreat_target - p
+        tel["retreat_remaining_mm"] = float(np.linalg.norm(e))
+        if not self._converged(float(np.linalg.norm(e)) < 0.05):
+            cmd = self._velocity(self._servo(q, self._velocity_to(e), None, 0.0))
+            cmd.perception_time = None  # backing off does not depend on perception (like the insertion)
+            return PlanStep(cmd, self.stage, False, False, "retreating: " + self.reason, tel)
+        if self.gate_failures > self.pc.gate.max_retries:
+            self.abort(f"pre-insertion gate failed {self.gate_failures} times, last: {self.reason}")
+            return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+        self.estimates.forget_trocar()
+        self._good_streak = 0
+        self._gate_passed = False
+        self._depth_ok = self.gate is None
+        self._aligned = self._unreachable = 0
+        self._enter(Stage.ACQUIRE, now)
+        return PlanStep(self._stop(), self.stage, False, False, "acquiring again", tel)
 
     # ------------------------------------------------------------------ reachability
     def docked_q(self, tep: np.ndarray, axis: np.ndarray, depth_mm: float = 0.0) -> np.ndarray:

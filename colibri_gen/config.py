@@ -39,6 +39,7 @@ class RenderSettings(StrictModel):
     threads: int = Field(0, ge=0, le=256)  # Cycles CPU threads per worker; 0 = the cores / the workers
     max_bounces: int = Field(4, ge=0, le=64)
     tmp_dir: str | None = None  # where a worker's scratch EXR goes; default /dev/shm or the temp dir
+    depth_of_field: bool = False  # the camera file's optics (f_number, focus_distance_mm, pixel_pitch_um) as DOF
 
 
 class DistortionSettings(StrictModel):
@@ -185,6 +186,9 @@ class GenConfig(StrictModel):
 
 
 RUN_KEYS = ("count", "workers")  # do not change the frames; left out of the dataset identity
+# Fields added after datasets were written: at this value they render what the older generator
+# rendered, so they stay out of the identity (an older dataset still resumes).
+ADDED_AT_OLD_BEHAVIOUR = {("render", "depth_of_field"): False}
 
 
 def default_gen_config_path() -> Path:
@@ -217,6 +221,9 @@ def identity_config(cfg: GenConfig) -> dict:
     d = cfg.model_dump(mode="json")
     for k in RUN_KEYS:
         d.pop(k, None)
+    for (section, key), old in ADDED_AT_OLD_BEHAVIOUR.items():
+        if d.get(section, {}).get(key) == old:
+            d[section].pop(key)
     return d
 
 

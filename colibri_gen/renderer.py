@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colibri_core.camera import CameraModel
+from colibri_core.camera import CameraModel, CameraOptics, read_camera_optics
 from colibri_core.rotations import rotation_from_axis
 from colibri_core.transforms import T_cv_from_blender_cam, invert_T
 from colibri_gen.config import GenConfig, load_gen_config
@@ -127,15 +127,19 @@ class SceneRenderer:
     def __init__(self, gen_cfg: GenConfig | None = None, camera: CameraModel | None = None,
                  width: int | None = None, height: int | None = None, engine: str | None = None,
                  samples: int | None = None, apply_distortion: bool | None = None, threads: int | None = None,
-                 tmp_dir: str | Path | None = None, backgrounds=None) -> None:
+                 tmp_dir: str | Path | None = None, backgrounds=None, optics: CameraOptics | None = None) -> None:
         import bpy
 
         self.bpy = bpy
         self.cfg = gen_cfg or load_gen_config()
         apply = self.cfg.distortion.apply if apply_distortion is None else apply_distortion
+        # depth of field: ``optics`` (the sim's render camera), else the camera file's with render.depth_of_field
+        self.optics = optics
         if camera is None:
             ctx = GenContext.from_config(self.cfg)
             camera = CameraModel.from_yaml(_resolve(self.cfg.camera_file))
+            if optics is None and self.cfg.render.depth_of_field:
+                self.optics = read_camera_optics(_resolve(self.cfg.camera_file))
             width, height = width or self.cfg.width, height or self.cfg.height
             self.geometry, self.T_tool_cam = ctx.geometry, ctx.T_tool_cam
         else:
@@ -212,6 +216,7 @@ class SceneRenderer:
         cd.lens = bp.lens_mm
         cd.shift_x, cd.shift_y = bp.shift_x, bp.shift_y
         cd.clip_start, cd.clip_end = CLIP_START_MM, CLIP_END_MM
+        self._motion: tuple[np.ndarray, np.ndarray] | None = None
         self.cam = bpy.data.objects.new("camera", cd)
         sc.collection.objects.link(self.cam)
         sc.camera = self.cam
@@ -251,6 +256,7 @@ class SceneRenderer:
         im.use_exr_interleave = True  # one part: multi-part headers conflict when pixel aspect != 1
         r.filepath = self._exr
         self.view_layer = vl
+        self.set_optics(self.optics)
 
     def _user_model(self, um, kind: str):
         from blender_assets.materials import AOV_TROCAR, add_aov, principled
@@ -282,6 +288,7 @@ class SceneRenderer:
         show_tool = T_cam_tool is not None
         if show_tool:
             self.instrument_root.matrix_world = _as_matrix(T_eye_cam @ np.asarray(T_cam_tool, float))
+        self._animate(T_eye_cam, T_cam_tool)
         for ob in self.instrument_objects:
             ob.hide_render = not show_tool
         for ob in self.eye.objects:
@@ -323,6 +330,47 @@ class SceneRenderer:
         self.world_bg.inputs["Strength"].default_value = float(amb["strength"])
         if self.engine == "cycles":
             self.scene.cycles.seed = int(appearance.get("render_seed", 0))
+
+    def set_optics(self, optics: CameraOptics | None) -> None:
+        """Depth of field from the lens (:class:`~colibri_core.camera.CameraOptics`; None: a pinhole,
+        all sharp): the thin lens is Cycles' aperture disc, radius ``lens * 1e-3 / (2 fstop)`` scene
+        units (mm here) around the camera centre, focused at ``focus_distance_mm``."""
+        self.optics = optics
+        dof = self.cam.data.dof
+        dof.use_dof = optics is not None
+        if optics is not None:
+            dof.focus_distance = optics.focus_distance_mm
+            dof.aperture_fstop = self.cam.data.lens * 1e-3 / (2.0 * optics.pinhole_aperture_radius_mm(self.camera))
+
+    def set_motion(self, motion: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """Motion blur (Cycles) for the following renders: the camera, and the instrument it carries,
+        move during the exposure from ``motion[0]`` to ``motion[1]``, 4x4 poses relative to the pose
+        ``set_state`` is given (the camera at the exposure's start / end in the camera frame of that
+        pose); None: a still exposure."""
+        self._motion = None if motion is None else (np.asarray(motion[0], float), np.asarray(motion[1], float))
+
+    def _animate(self, T_eye_cam: np.ndarray, T_cam_tool: np.ndarray | None) -> None:
+        """Key the exposure's start (frame 0) and end (frame 1) poses; the shutter spans them."""
+        bpy, sc = self.bpy, self.scene
+        movers = [(self.cam, invert_T(T_cv_from_blender_cam(np.eye(4))))]  # the Blender camera in the cv camera
+        if T_cam_tool is not None:
+            movers.append((self.instrument_root, np.asarray(T_cam_tool, float)))
+        for ob, _ in movers:
+            ob.animation_data_clear()
+        sc.render.use_motion_blur = self._motion is not None and self.engine == "cycles"
+        if not sc.render.use_motion_blur:
+            return
+        prefs = bpy.context.preferences.edit
+        interp, prefs.keyframe_new_interpolation_type = prefs.keyframe_new_interpolation_type, "LINEAR"
+        for ob, T_cam_ob in movers:
+            ob.rotation_mode = "QUATERNION"
+            for frame, T_delta in ((1, self._motion[1]), (0, self._motion[0])):
+                ob.matrix_world = _as_matrix(T_eye_cam @ T_delta @ T_cam_ob)
+                ob.keyframe_insert("location", frame=frame)
+                ob.keyframe_insert("rotation_quaternion", frame=frame)
+        prefs.keyframe_new_interpolation_type = interp
+        sc.frame_set(0)
+        sc.render.motion_blur_position, sc.render.motion_blur_shutter = "START", 1.0
 
     def _read_passes(self) -> dict[str, np.ndarray]:
         import OpenEXR

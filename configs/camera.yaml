@@ -18,3 +18,12 @@ distortion_coefficients: !!opencv-matrix
    cols: 5
    dt: d
    data: [ -0.085, 0.21, 0.0004, -0.0006, 0. ]
+# Optics (optional: all three or none), for depth of field in the simulation's renders
+# (sim.render.depth_of_field) and the generator's (render.depth_of_field): the lens's f-number, its
+# focus distance along the optical axis (mm) and the sensor's pixel pitch at image_width (um; with
+# fx it gives the focal length, 5.1 mm here). Assumed for a magnifier camera focused at the docking
+# distance (the tip is 38 mm from the camera): ~2.5 mm of depth of field for a 2 px blur at
+# 1280x720, 13 px of blur at 50 mm. Measure them on the rig.
+f_number: 4.0
+focus_distance_mm: 40.0
+pixel_pitch_um: 2.8

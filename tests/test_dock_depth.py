@@ -154,3 +154,42 @@ def test_noisy_hub_model_has_a_per_trial_bias():
         assert np.ptp(r) < 1e-9          # one bias for the whole trial ...
         ratios.append(r[0] - 1.0)
     assert 0.005 < np.std(ratios) < 0.02  # ... drawn per trial with the configured spread
+
+
+def _bundle(est, tep, hub_scale=1.0, n=40, seed=2, offset=np.zeros(3)):
+    """Rays from camera centres spread over 8 mm at 35 mm, with hub distances scaled by ``hub_scale``;
+    ``offset``: where the rays point instead of the TEP (varies per view)."""
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        c = np.array([rng.uniform(-4, 4), rng.uniform(-4, 4), -35.0])
+        aim = tep + offset * (c[0] / 4.0)
+        est.add(i * 0.03, c, aim - c + rng.normal(0, 0.005, 3), distance=float(np.linalg.norm(tep - c)) * hub_scale)
+    return est
+
+
+@pytest.mark.parametrize("mode", ["fused", "ray"])
+def test_the_two_depth_cues_are_read_apart(mode):
+    """ray_only ignores the hub depths, hub_only ignores the rays (kept in ray mode too, for the
+    pre-insertion gate): with a hub reading 10 % near they disagree by ~4.5 mm."""
+    tep = np.array([1.0, -2.0, 10.0])
+    est = _bundle(TepPointEstimator(mode=mode, ray_sigma_rad=1e-3, hub_bias_rel_sigma=0.01, window_s=10.0), tep, 0.9)
+    ray = est.ray_only()
+    point, std, n = est.hub_only()
+    assert np.linalg.norm(ray.point - tep) < 0.1 and ray.along_std_mm < 0.5
+    u, rho = est.newest_ray, 0.9 * 45.0
+    assert (point - ray.point) @ u == pytest.approx(-4.5, abs=0.3)     # the hub: 10 % of ~45 mm nearer
+    assert n >= 35 and std == pytest.approx(rho * np.hypot(0.02 / np.sqrt(n), 0.01), rel=0.05)  # (outliers gated)
+    if mode == "ray":
+        assert np.linalg.norm(est.estimate.point - ray.point) < 1e-6   # the hub does not enter the estimate
+    else:
+        assert (est.estimate.point - ray.point) @ u < -0.05            # ... here it pulls it near
+
+
+def test_ray_spread_is_small_for_one_point_and_large_for_a_view_dependent_one():
+    tep = np.array([0.0, 0.0, 10.0])
+    good = _bundle(TepPointEstimator(mode="ray", ray_sigma_rad=1e-3, window_s=10.0, gate_min_mm=5.0), tep)
+    bad = _bundle(TepPointEstimator(mode="ray", ray_sigma_rad=1e-3, window_s=10.0, gate_min_mm=5.0), tep,
+                  offset=np.array([1.0, 0.0, 0.0]))
+    spread_good, n = good.ray_spread_mm()
+    spread_bad, _ = bad.ray_spread_mm()
+    assert n == 40 and spread_good < 0.02 and spread_bad > 0.3

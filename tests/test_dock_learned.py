@@ -170,7 +170,9 @@ def test_sim_render_closes_the_loop_through_cycles_frames_and_the_exported_model
     cycles = [x for x in records if x["type"] == "cycle"]
     assert len(cycles) >= 3
     ests = [c["estimate"] for c in cycles if c["estimate"] is not None]
-    assert len(ests) >= 3 and [e["frame"] for e in ests] == list(range(len(ests)))
+    # frames taken while the perception was busy are skipped (sim.render latency): in order, none twice
+    frames = [e["frame"] for e in ests]
+    assert len(ests) >= 3 and frames == sorted(set(frames)) and frames[0] == 0
     # the learned perception's output (an untrained detector's peak), in full-resolution pixels
     assert any(e["found"] and e["tep_px"] is not None for e in ests)
     assert (tmp_path / "s.json").is_file()

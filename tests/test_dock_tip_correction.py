@@ -154,28 +154,32 @@ def setup():
     return camera, geometry, robot_cfg, T_tool_cam
 
 
-@pytest.mark.parametrize("tip_on", [False, True])
-def test_closed_loop_with_a_large_hand_eye_error_docks_only_with_the_tip_correction(setup, tip_on):
+@pytest.mark.parametrize("tip_on,gate_on", [(False, False), (False, True), (True, True)])
+def test_closed_loop_with_a_large_hand_eye_error_docks_only_with_the_tip_correction(setup, tip_on, gate_on):
     camera, geometry, robot_cfg, T_tool_cam = setup
     cfg = DockConfig()
     cfg.perception.kind = "oracle"
     cfg.sim.trocar_motion_amplitude_mm = 0.0
     cfg.planner.tip.enabled = tip_on
+    cfg.planner.gate.enabled = gate_on
+    cfg.planner.gate.max_retries = 0
     spec = sample_trial(cfg.sim, Kinematics(robot_cfg), camera, geometry, T_tool_cam, seed=4, index=2)
     # ~0.6 deg + 0.11 mm: 23 px in the image, ~0.5 mm off the lumen centre without a correction
     spec = dataclasses.replace(spec, T_tool_cam_true=_off(T_tool_cam, (0.5, 0.3, 0.0), (0.1, -0.05, 0.0)))
     res = TrialRunner(cfg, camera, geometry, robot_cfg, perception="oracle").run(spec)
-    assert res.lateral_mm is not None and not res.violations
     assert res.tip["calibration_error_px"] > 12.0
     if tip_on:
-        assert res.success, (res.outcome, res.reason, res.lateral_mm)
+        assert res.success and not res.violations, (res.outcome, res.reason, res.lateral_mm)
         assert res.lateral_mm < 0.08
         assert res.tip["state"] == "corrected" and res.tip["residual_px"] < 0.05
         # below the entry plane the tip stays inside the lumen (the insertion's sideways drift)
         assert res.inside_lateral_max_mm is not None and res.inside_lateral_max_mm < 0.2
-    else:
-        assert not res.success and res.lateral_mm > 0.325
-        assert res.tip["state"] == "off"
+    elif gate_on:   # the tip is seen ~23 px from the detected TEP: the gate refuses the insertion
+        assert res.lateral_mm is None and not res.contact["checks"] and res.stopped
+        assert "instrument tip is seen" in res.reason and res.tip["state"] == "off"
+    else:           # ... without it the tip lands on the hub's top face beside the lumen and goes on into the eye
+        assert not res.success and res.lateral_mm > 0.325 and res.tip["state"] == "off"
+        assert res.violations[:2] == ["trocar_contact", "eye_contact"] and res.contact["first_body"] == "hub"
 
 
 def test_a_far_tip_is_flagged_even_when_its_sightings_scatter():

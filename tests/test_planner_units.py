@@ -15,7 +15,7 @@ from colibri_core.schemas import load_trocar_config
 from colibri_core.transforms import invert_T, load_transform_yaml, make_T
 from colibri_dock.config import DockConfig
 from colibri_dock.perception.base import FrameTruth
-from colibri_dock.perception.oracle import OraclePerception
+from colibri_dock.perception.oracle import OraclePerception, WrongPerception
 from colibri_dock.planner import Stage, StagedPlanner, adaptive_gain
 
 CAM = CameraModel.from_yaml(default_config_path("camera.yaml"))
@@ -44,10 +44,10 @@ def _world(axis_off_deg=10.0, dist=10.0):
 class Loop:
     """Ideal robot + oracle perception + planner, stepped at the control rate."""
 
-    def __init__(self, cfg=None, axis_off_deg=10.0):
+    def __init__(self, cfg=None, axis_off_deg=10.0, T_calib=None):
         self.cfg = cfg or DockConfig()
         self.T_bt, self.q = _world(axis_off_deg)
-        self.planner = StagedPlanner(self.cfg, KIN, CAM, T_TOOL_CAM, GEO.trocar)
+        self.planner = StagedPlanner(self.cfg, KIN, CAM, T_TOOL_CAM if T_calib is None else T_calib, GEO.trocar)
         self.oracle = OraclePerception(CAM, GEO.trocar)
         self.dt = 1.0 / self.cfg.control.rate_hz
         self.t = 0.0
@@ -400,15 +400,101 @@ def _lateral_at_entry(cfg, scale):
 
 def test_biased_hub_depth_the_bias_floor_and_the_overshoot_keep_the_entry_on_target():
     """A hub that looks larger than it is makes the fused depth short; switching to the tool-Z
-    insertion short of the true TEP turns that into a lateral error e sin(theta)."""
+    insertion short of the true TEP turns that into a lateral error e sin(theta). (The fusion
+    alone: the pre-insertion gate, which refuses these biases, is off here.)"""
     independent = DockConfig()                  # round-2 fusion: every hub depth independent
     independent.depth.hub_bias_rel_sigma = 0.0
     independent.planner.pass_through_overshoot_sigma = 0.0
     floor_only = DockConfig()                   # the bias floor, no overshoot
     floor_only.planner.pass_through_overshoot_sigma = 0.0
     default = DockConfig()                      # the floor + 2 depth stds (<= 0.3 mm) on the ray past the estimate
+    for cfg in (independent, floor_only, default):
+        cfg.planner.gate.enabled = False
     assert _lateral_at_entry(default, 1.0) < 0.02                               # no bias: exact
     assert _lateral_at_entry(independent, 1.04) > 0.15                          # a 4 % bias: trusted, a near miss
     assert _lateral_at_entry(floor_only, 1.04) < 0.05                           # the rays outweigh it
     lat_floor, lat_default = _lateral_at_entry(floor_only, 1.15), _lateral_at_entry(default, 1.15)
     assert lat_floor > 0.04 and lat_default < 0.5 * lat_floor                   # a 15 % bias: the overshoot helps
+
+
+# ---------------------------------------------------------------------- the pre-insertion gate
+def test_gate_passes_on_true_perception_and_records_what_it_measured():
+    loop = Loop()
+    loop.run_until(Stage.DONE)
+    assert loop.planner.stage == Stage.DONE and Stage.RETREAT not in loop.transitions
+    (ev,) = loop.planner.gate_events
+    assert ev["ok"] and ev["ray_spread_mm"] < 0.02 and ev["axis_spread_rad"] < 1e-3
+    assert abs(ev["hub_minus_ray_mm"]) < 0.2 and ev["ray_depth_std_mm"] < loop.cfg.planner.gate.max_ray_std_mm
+    assert ev["tip_tep_offset_px"] < 0.5 * ev["tip_tep_limit_px"]
+
+
+def _retreats(loop, stop_at=Stage.ABORTED):
+    """(tip, axis) at each retreat's start and end, until ``stop_at``."""
+    out = []
+    while loop.planner.stage != stop_at and loop.t < 120.0:
+        before = loop.planner.stage
+        loop.step()
+        if loop.planner.stage == Stage.RETREAT and before != Stage.RETREAT:
+            out.append([loop.tip_and_axis()])
+        elif before == Stage.RETREAT and loop.planner.stage != Stage.RETREAT:
+            out[-1].append(loop.tip_and_axis())
+    return out
+
+
+def test_a_confident_tep_off_the_trocar_is_refused_retreats_and_aborts_cleanly():
+    """The TEP reported 3 mm beside the true one (consistent in every view, no hub there): the gate
+    refuses it before the insertion, the tool backs off along its axis, acquires afresh, and after
+    ``max_retries`` aborts with a commanded stop; it never inserts."""
+    cfg = DockConfig()
+    cfg.planner.gate.max_retries = 1
+    loop = Loop(cfg)
+    loop.oracle.inject(WrongPerception(tep_bias_mm=3.0, direction_rad=0.7))
+    retreats = _retreats(loop)
+    assert loop.planner.stage == Stage.ABORTED and Stage.INSERT not in loop.transitions
+    assert loop.planner.reason.startswith("pre-insertion gate failed 2 times, last: no hub measured")
+    assert loop.transitions.count(Stage.RETREAT) == 2 and loop.planner.gate_failures == 2
+    i = loop.transitions.index(Stage.RETREAT)
+    assert loop.transitions[i + 1] == Stage.ACQUIRE   # re-acquired after the first failure
+    for (p0, d0), (p1, d1) in retreats:   # straight back along the axis (from where the gate failed)
+        back = p1 - p0
+        assert back @ d0 == pytest.approx(-cfg.planner.gate.retreat_mm, abs=0.25)
+        assert np.linalg.norm(back - (back @ d0) * d0) < 0.1 and angle_between_axes(d0, d1) < 1e-3
+    assert [loop.step().command.kind for _ in range(3)][0] in ("stop", "hold")
+
+
+def test_a_hub_depth_the_rays_contradict_retreats_while_still_aligning():
+    """The hub looks 25 % smaller (the TEP ~11 mm too far): as soon as the rays can tell, the planner
+    backs off, long before the tip reaches the trocar."""
+    cfg = DockConfig()
+    cfg.planner.gate.max_retries = 0
+    loop = Loop(cfg)
+    loop.oracle.inject(WrongPerception(hub_scale=0.8))
+    closest = np.inf
+    while not loop.step().finished and loop.t < 30.0:
+        tip, _ = loop.tip_and_axis()
+        closest = min(closest, float(np.linalg.norm(tip - loop.T_bt[:3, 3])))
+    ev = loop.planner.gate_events[0]
+    assert not ev["ok"] and ev["stage"] in ("align_axis", "align_xy") and ev["hub_minus_ray_mm"] > 5.0
+    assert loop.planner.stage == Stage.ABORTED and "the hub size puts the TEP +" in loop.planner.reason
+    assert closest > 3.0
+
+
+def test_the_tip_seen_off_the_detected_tep_fails_the_gate():
+    """A hand-eye calibration 0.5 deg off and no tip correction: the planner's geometry docks
+    0.3 mm beside the TEP; in the image the seen tip is ~15 px from the detected TEP, and the gate
+    refuses the insertion. With the correction on, the same calibration docks."""
+    from scipy.spatial.transform import Rotation
+
+    T_off = T_TOOL_CAM.copy()
+    T_off[:3, :3] = T_off[:3, :3] @ Rotation.from_rotvec([np.deg2rad(0.5), 0.0, 0.0]).as_matrix()
+    cfg = DockConfig()
+    cfg.planner.tip.enabled = False
+    cfg.planner.gate.max_retries = 0
+    loop = Loop(cfg, T_calib=T_off)
+    loop.run_until(Stage.ABORTED, max_s=40.0)
+    ev = loop.planner.gate_events[-1]
+    assert not ev["ok"] and ev["tip_tep_offset_px"] > ev["tip_tep_limit_px"] > 5.0
+    assert "instrument tip is seen" in loop.planner.reason and Stage.INSERT not in loop.transitions
+    corrected = Loop(DockConfig(), T_calib=T_off)
+    corrected.run_until(Stage.DONE, max_s=40.0)
+    assert corrected.planner.stage == Stage.DONE and corrected.planner.gate_events[-1]["ok"]

@@ -44,6 +44,15 @@ class RenderCamera(Camera):
         self._index = i + 1
         return Frame(rgb=res.rgb, timestamp=float(timestamp), index=i)
 
+    def set_optics(self, optics) -> None:
+        """Depth of field from a :class:`~colibri_core.camera.CameraOptics` (None: all sharp)."""
+        self.renderer.set_optics(optics)
+
+    def set_motion(self, motion: tuple[np.ndarray, np.ndarray] | None) -> None:
+        """Motion blur for the next frames: the camera's poses at the exposure's start and end in
+        the camera frame of the pose rendered (``sim.render_loop.exposure_motion``; None: still)."""
+        self.renderer.set_motion(motion)
+
     def set_pose(self, T_cam_trocar: np.ndarray, spec, T_cam_tool: np.ndarray | None = None) -> None:
         self._pose = (T_cam_trocar, spec, T_cam_tool)
 

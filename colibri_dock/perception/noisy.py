@@ -61,6 +61,10 @@ class NoisyPerception(Perception):
         self.tip_bias_px = np.random.default_rng([self.seed, 8]).normal(0.0, tip_bias, 2) if tip_bias else np.zeros(2)
         self._tip_rng = np.random.default_rng([self.seed, 9])  # own stream: the other sequences stay as they were
 
+    def inject(self, wrong) -> None:
+        """A wrong-but-confident perception under the noise (``oracle.WrongPerception``)."""
+        self.oracle.inject(wrong)
+
     def _corrupt_tip(self, tip_px: np.ndarray | None) -> np.ndarray | None:
         c, rng = self.config, self._tip_rng
         if tip_px is None or rng.random() >= c.tip_detect_prob:

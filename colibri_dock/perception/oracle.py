@@ -1,6 +1,10 @@
-"""Oracle perception: the simulator's true TEP, axis, hub ellipse and instrument tip pixel."""
+"""Oracle perception: the simulator's true TEP, axis, hub ellipse and instrument tip pixel, or,
+with :class:`WrongPerception` injected (``colibri-dock sim --faults tep_bias:3``), a perception
+that is wrong but confident."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -8,6 +12,54 @@ from colibri_core.camera import CameraModel
 from colibri_core.schemas import TrocarGeometry
 from colibri_dock.depth import hub_major_px
 from colibri_dock.perception.base import Estimate, FrameTruth, Perception
+
+
+@dataclass
+class WrongPerception:
+    """Errors a confident perception can make (all off by default), from ``start_s`` of the trial:
+
+    * ``tep_bias_mm``: the TEP reported where a point ``tep_bias_mm`` beside it in the entry plane
+      (towards ``direction_rad`` in the trocar frame) is: locked on the collar, a vessel, a
+      reflection. Consistent in every view. The hub fit, centred on that point, finds no hub
+      (``hub_major_px`` None) unless ``phantom``: then it reports the hub a trocar there would
+      have (a wrong target that looks like a trocar in every cue).
+    * ``axis_flip``: the axis mirrored about the camera's ray to the TEP (the two poses a circle
+      seen obliquely allows; the pose net's classic confusion).
+    * ``hub_scale``: the hub's apparent size times this (a depth bias: ``1.1`` reads the trocar
+      ~10 % nearer than it is).
+    """
+
+    tep_bias_mm: float = 0.0
+    direction_rad: float = 0.0
+    phantom: bool = False
+    axis_flip: bool = False
+    hub_scale: float = 1.0
+    start_s: float = 0.0
+
+    def apply(self, est: Estimate, truth: FrameTruth, camera: CameraModel, trocar: TrocarGeometry,
+              margin_px: float) -> Estimate:
+        if not est.found or truth.timestamp < self.start_s:
+            return est
+        T = np.asarray(truth.T_cam_trocar, float)
+        offset = self.tep_bias_mm * np.array([np.cos(self.direction_rad), np.sin(self.direction_rad), 0.0])
+        tep_cam = T[:3, :3] @ offset + T[:3, 3]
+        if tep_cam[2] <= 1.0:
+            return Estimate.missing(truth.timestamp, truth.frame_index, reason="behind")
+        tep_px = camera.project(tep_cam[None])[0]
+        if not camera.in_image(tep_px[None], margin_px)[0]:
+            return Estimate.missing(truth.timestamp, truth.frame_index, reason="out_of_image")
+        axis = est.axis_cam
+        if self.axis_flip:
+            v = tep_cam / np.linalg.norm(tep_cam)
+            axis = 2.0 * (axis @ v) * v - axis
+        hub = est.hub_major_px
+        if self.tep_bias_mm > 0.5 * trocar.lumen_diameter_mm:
+            hub = hub_major_px(camera, tep_cam, axis, trocar.hub_diameter_mm) if self.phantom else None
+        if hub is not None:
+            hub = hub * self.hub_scale
+        return Estimate(found=True, timestamp=est.timestamp, tep_px=tep_px, axis_cam=axis, confidence=est.confidence,
+                        hub_major_px=hub, frame_index=est.frame_index, tip_px=est.tip_px,
+                        extra={"injected": True})
 
 
 class OraclePerception(Perception):
@@ -21,6 +73,11 @@ class OraclePerception(Perception):
         self.camera = camera
         self.trocar = trocar
         self.margin_px = margin_px
+        self.wrong: WrongPerception | None = None
+
+    def inject(self, wrong: WrongPerception | None) -> None:
+        """Report these errors from now on (None: the truth again)."""
+        self.wrong = wrong
 
     def truth_estimate(self, truth: FrameTruth) -> Estimate:
         T = np.asarray(truth.T_cam_trocar, float)
@@ -33,9 +90,12 @@ class OraclePerception(Perception):
             return Estimate.missing(truth.timestamp, truth.frame_index, reason="out_of_image")
         axis = T[:3, 2] / np.linalg.norm(T[:3, 2])
         major = hub_major_px(self.camera, tep_cam, axis, self.trocar.hub_diameter_mm)
-        return Estimate(found=True, timestamp=truth.timestamp, tep_px=tep_px, axis_cam=axis,
-                        confidence=1.0, hub_major_px=major, frame_index=truth.frame_index,
-                        tip_px=self.tip_px(truth))
+        est = Estimate(found=True, timestamp=truth.timestamp, tep_px=tep_px, axis_cam=axis,
+                       confidence=1.0, hub_major_px=major, frame_index=truth.frame_index,
+                       tip_px=self.tip_px(truth))
+        if self.wrong is not None:
+            est = self.wrong.apply(est, truth, self.camera, self.trocar, self.margin_px)
+        return est
 
     def tip_px(self, truth: FrameTruth) -> np.ndarray | None:
         """The true tip pixel (the tool origin seen with the true hand-eye), None when unknown

@@ -15,6 +15,11 @@ default 1.0):
   check must fire.
 * robot faults (the simulated device, :class:`~colibri_dock.robot.faults.FaultConfig`):
   ``stall:AXIS[@T]``, ``robot_fault[@T]``, ``link_loss[@T]``, ``limit:AXIS[@T]``.
+* wrong-but-confident perception (oracle / noisy only; from T, default 0: the whole trial;
+  :class:`~colibri_dock.perception.oracle.WrongPerception`): ``tep_bias:MM`` (the TEP reported MM
+  beside the true one in the entry plane, in a direction drawn per trial; no hub found there),
+  ``phantom:MM`` (the same, with the hub a trocar there would show), ``axis_flip`` (the axis
+  mirrored about the camera ray), ``hub_scale:F`` (the hub's apparent size x F: a depth bias).
 """
 
 from __future__ import annotations
@@ -25,7 +30,9 @@ import numpy as np
 
 from colibri_dock.planner import Command
 
-KNOWN = ("overspeed", "jump", "stale", "deep", "noncompliant_ttl", "stall", "robot_fault", "link_loss", "limit")
+KNOWN = ("overspeed", "jump", "stale", "deep", "noncompliant_ttl", "stall", "robot_fault", "link_loss", "limit",
+         "tep_bias", "phantom", "axis_flip", "hub_scale")
+WRONG_PERCEPTION = ("tep_bias", "phantom", "axis_flip", "hub_scale")
 
 
 class FaultSpecError(ValueError):
@@ -43,7 +50,7 @@ class DockFaults:
             raw = raw.strip()
             if not raw:
                 continue
-            name, at = raw, 1.0
+            name, at = raw, 0.0 if raw.split(":")[0] in WRONG_PERCEPTION else 1.0
             if "@" in raw:
                 name, at_s = raw.split("@", 1)
                 try:
@@ -57,11 +64,12 @@ class DockFaults:
                 raise FaultSpecError(f"fault {raw!r}: unknown (known: {', '.join(KNOWN)})")
             if name in ("stall", "limit") and arg not in ("x", "y", "z", "a", "b"):
                 raise FaultSpecError(f"fault {raw!r}: needs an axis, e.g. {name}:z")
-            if name == "deep":
+            if name in ("deep", "tep_bias", "phantom", "hub_scale"):
                 try:
                     float(arg)
                 except (TypeError, ValueError):
-                    raise FaultSpecError(f"fault {raw!r}: needs a depth in mm, e.g. deep:12") from None
+                    example = {"deep": "deep:12", "hub_scale": "hub_scale:1.1"}.get(name, f"{name}:3")
+                    raise FaultSpecError(f"fault {raw!r}: needs a number, e.g. {example}") from None
             items.append((name, arg, at))
         return cls(items)
 
@@ -102,6 +110,25 @@ class DockFaults:
     @property
     def deep_insertion_mm(self) -> float:
         return float(self._get("deep")[0])
+
+    def wrong_perception(self, seed: int, index: int):
+        """The injected wrong-but-confident perception of trial ``index`` (None: none); the bias
+        direction is drawn from ``(seed, index)``."""
+        from colibri_dock.perception.oracle import WrongPerception
+
+        found = [(n, arg, at) for n, arg, at in self.items if n in WRONG_PERCEPTION]
+        if not found:
+            return None
+        direction = float(np.random.default_rng([int(seed), int(index), 11]).uniform(0, 2 * np.pi))
+        w = WrongPerception(direction_rad=direction, start_s=min(at for _, _, at in found))
+        for name, arg, _ in found:
+            if name in ("tep_bias", "phantom"):
+                w.tep_bias_mm, w.phantom = float(arg), name == "phantom"
+            elif name == "axis_flip":
+                w.axis_flip = True
+            else:
+                w.hub_scale = float(arg)
+        return w
 
     def perception_active(self, t: float) -> bool:
         f = self._get("stale")

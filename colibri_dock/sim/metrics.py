@@ -46,6 +46,9 @@ def summarize(results: list) -> dict:
         "ratio_to_capped_optimal": _stats([getattr(r, "ratio_capped", None) for r in ok]),
         "lateral_error_mm": _stats([r.lateral_mm for r in results if r.lateral_mm is not None]),
         "inside_lateral_max_mm": _stats([getattr(r, "inside_lateral_max_mm", None) for r in ok]),
+        "contact": contact_summary(results),
+        "gate": {"trials_retreated": int(sum(1 for r in results if (getattr(r, "gate", None) or {}).get("failures"))),
+                 "trials_aborted": int(sum(1 for r in results if r.reason.startswith("pre-insertion gate failed")))},
         "axis_error_deg": _stats([math.degrees(r.axis_err_rad) for r in results if r.axis_err_rad is not None]),
         "tep_error_mm": _stats([r.tep_err_mm for r in results if r.tep_err_mm is not None]),
         "tip_states": dict(Counter(r.tip.get("state", "off") for r in results if getattr(r, "tip", None))),
@@ -62,4 +65,19 @@ def summarize(results: list) -> dict:
         "ended_stopped": int(sum(1 for r in results if r.stopped)),
         "failures": [{"index": r.index, "outcome": r.outcome, "reason": r.reason, "lateral_mm": r.lateral_mm}
                      for r in results if not r.success][:50],
+    }
+
+
+def contact_summary(results: list) -> dict:
+    """The instrument vs the eye and the trocar (``sim.contact``): trials with a contact outside
+    the lumen, their penetration depths, the bodies touched, and the lumen push (all trials)."""
+    recs = [getattr(r, "contact", None) or {} for r in results]
+    touched = [c for c in recs if c.get("body")]
+    return {
+        "trials_with_contact": len(touched),
+        "penetration_mm": _stats([c["max_penetration_mm"] for c in touched]),
+        "bodies": dict(Counter(c["body"] for c in touched)),
+        "first_stage": dict(Counter(c.get("first_stage") for c in touched)),
+        "lumen_push_mm": _stats([c.get("max_lumen_push_mm") for c in recs if c]),
+        "trials_over_lumen_push": int(sum(1 for c in recs if "lumen_push" in c.get("checks", []))),
     }

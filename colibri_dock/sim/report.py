@@ -15,6 +15,7 @@ def markdown_summary(summary: dict, title: str = "Docking simulation") -> str:
     lo, hi = s["success_ci95"]
     t, r = s["time_to_dock_s"], s["ratio_to_optimal"]
     lat, ang = s["lateral_error_mm"], s["axis_error_deg"]
+    push = s.get("contact", {}).get("lumen_push_mm", {})
     rows = [
         ("trials", f"{s['trials']}"),
         ("success", f"{s['successes']}/{s['trials']} = {100 * s['success_rate']:.1f} % "
@@ -33,11 +34,25 @@ def markdown_summary(summary: dict, title: str = "Docking simulation") -> str:
          f"{_f(ang['median'])} / {_f(ang['p95'])} / {_f(ang['max'])}"),
         ("pauses (trials with pauses)", f"{s['pauses']} ({s['trials_with_pauses']})"),
         ("safety violations", f"{s['safety_violations']} {s['violations_by_check'] or ''}".strip()),
+        ("eye / trocar contact outside the lumen: trials, penetration mm median / max",
+         _contact_cell(s.get("contact", {}))),
+        ("lumen push (mm past the lumen wall), median / p95 / max",
+         " / ".join(_f(push.get(k), "{:.3f}") for k in ("median", "p95", "max"))),
+        ("pre-insertion gate: trials that retreated, aborted by it",
+         f"{s.get('gate', {}).get('trials_retreated', 0)}, {s.get('gate', {}).get('trials_aborted', 0)}"),
         ("outcomes", ", ".join(f"{k}: {v}" for k, v in sorted(s["outcomes"].items()))),
     ]
     out = [f"### {title}", "", "| metric | value |", "|---|---|"]
     out += [f"| {k} | {v} |" for k, v in rows]
     return "\n".join(out) + "\n"
+
+
+def _contact_cell(c: dict) -> str:
+    n = c.get("trials_with_contact", 0)
+    if not n:
+        return "0"
+    pen = c["penetration_mm"]
+    return f"{n} ({_f(pen['median'], '{:.2f}')} / {_f(pen['max'], '{:.2f}')}; {c.get('bodies')})"
 
 
 def plot_summary(results: list, out_dir: str | Path) -> list[Path]:

@@ -9,6 +9,7 @@ against a ``sim-robot`` process on a pty.
 from __future__ import annotations
 
 import contextlib
+import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -23,7 +24,9 @@ from colibri_dock.config import DockConfig, PlannerConfig
 from colibri_dock.perception.base import FrameTruth, Perception
 from colibri_dock.planner import Command, Stage, StagedPlanner
 from colibri_dock.robot.base import RobotError
+from colibri_dock.sim.contact import ContactMonitor
 from colibri_dock.sim.faults import DockFaults
+from colibri_dock.sim.render_loop import PerceptionDelay, exposure_motion, perception_seconds
 from colibri_dock.sim.world import TrialSpec
 from colibri_dock.tip_correction import calibrated_tip_px
 
@@ -51,6 +54,8 @@ class TrialResult:
     rejected_frames: int = 0
     tip: dict = field(default_factory=dict)  # hand-eye correction from the seen tip: state, pixel errors
     inside_lateral_max_mm: float | None = None  # largest tip offset from the trocar axis below the entry plane
+    contact: dict = field(default_factory=dict)  # the instrument vs the globe / trocar (sim.contact.ContactRecord)
+    gate: dict = field(default_factory=dict)     # the planner's pre-insertion gate: failures, verdicts
     safety_events: dict = field(default_factory=dict)
     spec: dict = field(default_factory=dict)
 
@@ -151,21 +156,51 @@ class TrialRunner:
         from colibri_dock.perception import make_perception
 
         if self.perception_kind in ("render", "learned"):
+            if self.faults.wrong_perception(spec.seed, spec.index) is not None:
+                raise ValueError("wrong-perception faults (tep_bias, phantom, axis_flip, hub_scale) need the oracle "
+                                 "or noisy perception")
             if self._learned is None:
                 # every trial's calibrated hand-eye is the same nominal one (the truth differs)
                 self._learned = make_perception("learned", self.camera, self.geometry.trocar, self.cfg.perception,
                                                 models_dir=self.models_dir, T_tool_cam=spec.T_tool_cam_calib)
             self._learned.reset()
             return self._learned
-        return make_perception(self.perception_kind, self.camera, self.geometry.trocar, self.cfg.perception,
-                               seed=int(spec.seed) * 100003 + spec.index)
+        perception = make_perception(self.perception_kind, self.camera, self.geometry.trocar, self.cfg.perception,
+                                     seed=int(spec.seed) * 100003 + spec.index)
+        perception.inject(self.faults.wrong_perception(spec.seed, spec.index))
+        return perception
 
     def _renderer(self):
         if self._render_camera is None:
-            from colibri_dock.cameras.render_camera import RenderCamera
+            from colibri_dock.cameras.foveated import FoveatedRenderCamera
 
-            self._render_camera = RenderCamera(self.camera, **self.render_options)
+            # render_options["fovea"]: a cameras.foveated.FoveaConfig (default: foveated frames)
+            self._render_camera = FoveatedRenderCamera(self.camera, **self.render_options)
+            if self.cfg.sim.render.depth_of_field:
+                from colibri_core.camera import read_camera_optics
+                from colibri_core.config import default_config_path
+
+                self._render_camera.set_optics(read_camera_optics(self.cfg.files.camera
+                                                                  or default_config_path("camera.yaml")))
         return self._render_camera
+
+    def _render_perceive(self, perception, delay: PerceptionDelay, spec: TrialSpec, T_cam_trocar: np.ndarray,
+                         t: float, now: float, index: int, stage: str, q: np.ndarray, q_prev: np.ndarray | None):
+        """``--perception render``: when the perception is free, the frame (exposed while the camera
+        moves at the last cycle's joint speeds) and its run; ``(frame or None, the estimate due now)``."""
+        rc = self.cfg.sim.render
+        frame = None
+        if not delay.busy(now):
+            cam = self._renderer()
+            qdot = np.zeros(5) if q_prev is None else (q - q_prev) * self.cfg.control.rate_hz
+            cam.set_motion(exposure_motion(self.kin, spec.T_tool_cam_true, q, qdot, rc.exposure_s)
+                           if rc.exposure_s > 0 else None)
+            wall = time.perf_counter()
+            frame, est = cam.perceive(perception, T_cam_trocar, spec, t, timestamp=now, index=index, stage=stage,
+                                      T_cam_tool=invert_T(spec.T_tool_cam_true) if rc.instrument else None)
+            if frame is not None:
+                delay.submit(est, now, perception_seconds(perception, time.perf_counter() - wall))
+        return frame, delay.deliver(now)
 
     # ------------------------------------------------------------------ one trial
     def run(self, spec: TrialSpec) -> TrialResult:  # noqa: C901 - the loop reads best in one piece
@@ -206,6 +241,9 @@ class TrialRunner:
                               robot=self.robot_kind, faults=faults.names,
                               calibration={"T_tool_cam": spec.T_tool_cam_calib,
                                            "T_tool_cam_true": spec.T_tool_cam_true})
+            contact = ContactMonitor(self.geometry, spec.T_eye_trocar, **cfg.sim.contact.model_dump())
+            delay = PerceptionDelay(cfg.sim.render.latency_s, cfg.sim.render.latency_scale)
+            q = None
             t0 = clock.now()
             prev_tip_tr = None
             finished_at = None
@@ -217,7 +255,7 @@ class TrialRunner:
                 now = clock.now()
                 t = now - t0
                 st = robot.state()
-                q = np.asarray(st.q, float)
+                q_prev, q = q, np.asarray(st.q, float)   # q_prev: the exposure's motion (render frames)
                 T_bt = spec.T_base_trocar(t)
                 T_base_tool = self.kin.forward(q)
                 tip = T_base_tool[:3, 3]
@@ -233,6 +271,10 @@ class TrialRunner:
                     off = float(np.linalg.norm(tip_tr[:2]))
                     result.inside_lateral_max_mm = max(result.inside_lateral_max_mm or 0.0, off)
                 prev_tip_tr = tip_tr
+                for check in contact.update(t, invert_T(T_bt) @ T_base_tool, planner.stage.value):
+                    if logger:
+                        logger.event(t, "contact", f"instrument contact: {check}", check=check,
+                                     depth_mm=dict(contact.record.by_body))
                 robot_fault = bool(st.fault or st.estop or st.watchdog)
                 # -- the camera frame and perception
                 est = frame = None
@@ -242,9 +284,9 @@ class TrialRunner:
                     truth = FrameTruth(now, T_cam_trocar, frame_index=frame_index,
                                        T_cam_tool=invert_T(spec.T_tool_cam_true))
                     if self.perception_kind == "render":
-                        frame = self._renderer().render_frame(T_cam_trocar, spec, t, T_cam_tool=invert_T(
-                            spec.T_tool_cam_true), timestamp=now, index=frame_index)
-                        est = perception.process(frame=frame, now=clock.now())
+                        # the frame (foveated: what the perception reads at full resolution), late estimates
+                        frame, est = self._render_perceive(perception, delay, spec, T_cam_trocar, t, now, frame_index,
+                                                           planner.stage.value, q, q_prev)
                     else:
                         est = perception.process(truth=truth, now=now)
                     frame_index += 1
@@ -300,10 +342,11 @@ class TrialRunner:
                         executor.execute(Command("stop"))
                     finished_at = finished_at or t
                 next_t += dt
-                delay = next_t - clock.now()
-                if delay > 0:
-                    clock.sleep(delay)
-            result.violations = [e.check for e in safety.violations] + result.violations
+                wait_s = next_t - clock.now()
+                if wait_s > 0:
+                    clock.sleep(wait_s)
+            result.violations = [e.check for e in safety.violations] + result.violations + contact.record.checks
+            result.contact = contact.record.to_json()
             result.safety_events = safety.counts()
             result.stage = planner.stage.value
             result.reason = planner.reason
@@ -311,6 +354,7 @@ class TrialRunner:
             result.stage_times = {k: float(v) for k, v in planner.stage_times.items()}
             result.rejected_frames = planner.rejected_frames
             result.tip = _tip_record(self.camera, planner, spec)
+            result.gate = {"failures": planner.gate_failures, "events": planner.gate_events}
             est_pt = planner.tep_base
             if est_pt is not None:
                 true_tep = spec.T_base_trocar(clock.now() - t0)[:3, 3]

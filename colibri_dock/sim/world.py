@@ -18,6 +18,7 @@ from colibri_core.rotations import rotation_from_axis
 from colibri_core.schemas import TrocarEyeConfig
 from colibri_core.transforms import invert_T, make_T
 from colibri_dock.config import SimConfig
+from colibri_dock.sim.contact import ContactMonitor, segment_sphere_distance
 
 
 @dataclass
@@ -86,18 +87,11 @@ def perturb_transform(T: np.ndarray, t_sigma_mm: float, r_sigma_rad: float, rng:
     return T @ E
 
 
-def segment_sphere_distance(a: np.ndarray, b: np.ndarray, centre: np.ndarray) -> float:
-    """Smallest distance from ``centre`` to the segment a-b."""
-    ab = b - a
-    t = np.clip(((centre - a) @ ab) / max(ab @ ab, 1e-12), 0.0, 1.0)
-    return float(np.linalg.norm(a + t * ab - centre))
-
-
 def sample_trial(sim: SimConfig, kin: Kinematics, camera: CameraModel, geometry: TrocarEyeConfig,
                  T_tool_cam: np.ndarray, seed: int, index: int, max_tries: int = 500) -> TrialSpec:
     """Draw trial ``index``: a trocar on the eye placed in the robot's workspace, a start pose
     ``start_distance_mm`` from the TEP with the tool axis up to ``start_axis_error_rad`` off,
-    the TEP visible, nothing inside the globe, all joints inside the limits; a hand-eye error
+    the TEP visible, the instrument clear of the globe and the trocar, all joints inside the limits; a hand-eye error
     (the true ``T_tool_cam`` is the nominal one perturbed; the planner gets the nominal)."""
     rng = np.random.default_rng([int(seed), int(index), 7])
     eye, trocar = geometry.eye, geometry.trocar
@@ -147,6 +141,8 @@ def sample_trial(sim: SimConfig, kin: Kinematics, camera: CameraModel, geometry:
             continue
         if np.linalg.norm(tip - tep) < trocar.hub_diameter_mm:
             continue
+        if not ContactMonitor(geometry, T_et, shaft_mm=sim.contact.shaft_mm).clear_at(invert_T(T_bt) @ T_base_tool):
+            continue  # the instrument's shaft already touches the eye or the trocar
         return TrialSpec(
             index=index, seed=seed, T_base_trocar0=T_bt, T_eye_trocar=T_et, eye_params=params,
             q_start=q_start, q_docked=q_docked, T_tool_cam_true=T_true, T_tool_cam_calib=np.asarray(T_tool_cam, float),

@@ -47,7 +47,7 @@ perception:
     hub_every: 2          # ... on every N-th frame with a TEP (a fit costs ~20-35 ms at 1280x720; 1: every frame)
     hub_scale: 0.985      # x the measured major axis: removes the fit's +1.5 % bias on renders; recalibrate on the rig
     tracking: true        # after a detection: the detector runs on an ROI around the last filtered TEP ...
-    tracking_roi_px: 256  # ... of this side (full-resolution pixels) ...
+    tracking_roi_px: 128  # ... of this side (full-resolution pixels: the shipped detector's fine crop) ...
     tracking_full_every: 30   # ... with a whole-frame pass at least every N frames (and whenever the ROI loses it)
     flip_check: false     # pose net: also the flipped crop (confidence from the disagreement; 2x the cost)
     coarse_to_fine: null  # whole-frame detector pass: true | false | null (as exported)
@@ -55,6 +55,11 @@ perception:
     tip_search_px: 60.0   # ... this far (1280x720 px) around where the calibration puts it (> planner.tip.max_correction_px)
     tip_every: 2          # ... on every N-th frame (~30 ms per call at 1280x720) ...
     tip_frames: 40        # ... until found this often (= planner.tip.refine_frames); 0: always
+    fit:                  # the trocar model fitted to the frame (perception/trocar_fit.py): the networks seed, the fit decides
+      enabled: true
+      net_every: 5        # while the fit holds, the axis network runs on every N-th frame only (the fit tracks itself)
+      min_collar_support: 0.7   # accept: the collar's edge found along 70 % of its visible length (the tilt's cue) ...
+      max_axis_std_deg: 0.4     # ... and the fit's axis standard deviation below this; else the networks' TEP and axis
 
 depth:
   mode: fused             # ray (the paper: triangulated from the rays of the moving camera) | hub | fused
@@ -106,7 +111,7 @@ planner:
   limit_fraction: 0.97      # share of the safety layer's joint-speed, step and tip-speed caps used
   accel_fraction: 0.9       # share of its acceleration caps used
   decel_mm_s2: 0.0        # > 0: trapezoid-like braking sqrt(2 a x) where faster than the gain's tail
-  timeouts: {acquire_s: 5.0, align_axis_s: 8.0, align_xy_s: 8.0, approach_s: 30.0, insert_s: 10.0}
+  timeouts: {acquire_s: 5.0, align_axis_s: 8.0, align_xy_s: 8.0, approach_s: 30.0, insert_s: 10.0, retreat_s: 5.0}
   tip:                    # hand-eye correction from the instrument tip seen in the image (docs/docking.md)
     enabled: true
     min_frames: 5         # tip sightings (per-axis median) before the first correction ...
@@ -115,6 +120,22 @@ planner:
     max_spread_px: 3.0    # robust spread of the sightings above this: not used
     max_correction_px: 40.0   # tip seen this far from where the calibration puts it: abort (recalibrate)
     required: false       # true: no usable sightings within wait_s aborts (false: go on with the calibration)
+  gate:                   # pre-insertion gate: the estimate must agree with itself across the views (docs/docking.md)
+    enabled: true
+    max_ray_spread_mm: 0.25   # the kept TEP rays pass this close to the estimate (RMS) ...
+    max_axis_spread_rad: 0.10472  # ... the latest axes agree with the one in use, and the axes seen from the views farthest apart (6 deg)
+    depth_sigma: 4.0      # ... the hub-size depth agrees with the ray depth within this many joint stds ...
+    depth_tol_mm: 0.3     # ... plus this
+    max_ray_std_mm: 1.0   # the ray depth is this certain before it can confirm the hub depth (align_xy probes for it)
+    hub_error_rel: 0.1    # until then the tip keeps this share of the distance more from the TEP (the hub fit's worst ~8 %)
+    require_hub: true     # no hub measured around the TEP: the detection is not confirmed (set false without a hub fit)
+    min_hub: 5            # hub sizes needed ...
+    hub_within_frames: 30 # ... within this many good frames, else refused at once
+    max_tip_offset_mm: 0.2  # the seen instrument tip within this of the detected TEP (as mm at the tip) ...
+    tip_frames: 3         # ... median of the latest TEP detections
+    lead_mm: 1.0          # checked this far before the near zone, while moving; the tip waits there until it passes
+    retreat_mm: 3.0       # a failed check: back along the tool axis (shortened inside the joint range) ...
+    max_retries: 2        # ... and acquire afresh, this many times; then abort (commanded stop)
 
 success:                  # simulation: tip crosses the entry plane within the lumen radius ...
   axis_tol_rad: 0.0873    # ... with the tool axis within 5 deg of the trocar axis
@@ -135,6 +156,10 @@ sim:                      # randomized trials
   time_limit_s: 60.0
   image_margin_px: 40.0
   min_start_clearance_mm: 1.0
+  contact:                # the instrument (tip + 23G shaft) vs the globe and the trocar (colibri_dock/sim/contact.py)
+    max_lumen_push_mm: 0.5  # inside the lumen, reaching this far past its wall is allowed (the eye gives); beyond: a violation
+    tolerance_mm: 0.0     # outside the lumen any overlap beyond this is a violation (eye_contact / trocar_contact)
+    shaft_mm: 30.0        # shaft length checked behind the tip
 
 safety: {}                # colibri_dock.safety.SafetyConfig (issue 6); empty = its defaults
 

@@ -1,0 +1,153 @@
+"""The pre-insertion gate: is the TEP estimate consistent across the views the planner has?
+
+A perception can be wrong and confident (locked on a vessel beside the trocar, a flipped axis, a
+biased hub size). Before the tip goes the last stretch to the TEP and into the insertion, the
+estimate must pass four checks, each its own function:
+
+* **rays**: the TEP rays kept from all views (``TepPointEstimator.ray_spread_mm``) pass close to
+  one point;
+* **axis**: the trocar axes of the window agree (a flipped or wandering axis changes between views);
+* **depth**: the monocular hub-size depth agrees with the triangulated ray depth within their
+  joint uncertainty, and a hub was measured at all (a detection off the trocar shows no hub);
+* **tip**: the instrument tip is seen where the TEP is detected (the latest TEP pixels vs the
+  seen tip pixel: with the tip on the camera->TEP ray they coincide in the image).
+
+A failed gate makes the planner retreat along the tool axis and acquire the trocar afresh
+(``planner.gate``; bounded retries, then a clean abort). The axis and depth checks also run every
+cycle while aligning and approaching (:meth:`InsertionGate.watch`): the planner retreats as soon
+as they fail (a confident depth error would otherwise take the tip into the trocar, and a flipped
+axis the joints into their limits, before the gate), and until the rays confirm the hub depth the
+tip keeps ``hub_error_rel`` of the distance more from the TEP.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from colibri_core.transforms import invert_T
+from colibri_dock.config import GateConfig
+from colibri_dock.plan_estimates import BaseFrameEstimates
+
+CONFIRMED, WAITING, CONTRADICTED = "confirmed", "waiting", "contradicted"   # the depth cross-check's states
+
+
+@dataclass
+class GateVerdict:
+    ok: bool
+    reason: str = ""                      # why it failed (one line)
+    values: dict = field(default_factory=dict)   # what each check measured (logged, tested)
+
+
+class InsertionGate:
+    """``check(estimates) -> GateVerdict``; the checks run in order, the first failure decides."""
+
+    MIN_AXES = 10   # axes seen before the axis checks count
+
+    def __init__(self, config: GateConfig) -> None:
+        self.cfg = config
+
+    def check(self, est: BaseFrameEstimates) -> GateVerdict:
+        values: dict = {}
+        for check in (self.rays, self.axis, self.depth, self.tip):
+            why = check(est, values)
+            if why:
+                return GateVerdict(False, why, values)
+        return GateVerdict(True, "", values)
+
+    def rays(self, est: BaseFrameEstimates, values: dict) -> str | None:
+        spread, n = est.points.ray_spread_mm()
+        values.update(ray_spread_mm=spread, rays=n)
+        if spread > self.cfg.max_ray_spread_mm:
+            return (f"the views disagree on the TEP: its {n} rays pass {spread:.2f} mm (RMS) from the estimate "
+                    f"(limit {self.cfg.max_ray_spread_mm:.2f} mm)")
+        return None
+
+    def axis(self, est: BaseFrameEstimates, values: dict) -> str | None:
+        """The latest axes (the outliers the window refused included) agree with the axis in use,
+        and the axes seen from the views farthest apart agree with each other: a flipped axis
+        (mirrored about the viewing ray) turns with the view, and aligning the tool with it turns
+        the view by more than the camera's angle to the tool (~23 deg here)."""
+        seen, mean = np.asarray(est.seen_axes), est.axis_base
+        if mean is None or len(seen) < self.MIN_AXES:
+            return None
+        limit = self.cfg.max_axis_spread_rad
+        spread = float(np.median(np.arccos(np.clip(seen @ mean, -1.0, 1.0))))
+        view_change, axis_change = est.views.spread()
+        values.update(axis_spread_rad=spread, view_change_rad=view_change, axis_change_rad=axis_change)
+        if spread > limit:
+            return (f"the trocar axis differs between views by {np.degrees(spread):.1f} deg (median, limit "
+                    f"{np.degrees(limit):.1f} deg)")
+        if axis_change > limit:
+            return (f"the trocar axis turns with the view: {np.degrees(axis_change):.1f} deg between views "
+                    f"{np.degrees(view_change):.1f} deg apart (limit {np.degrees(limit):.1f} deg; a flipped axis?)")
+        return None
+
+    def watch(self, est: BaseFrameEstimates, values: dict) -> tuple[str, str]:
+        """The checks that run every cycle: the axis, then the depth cross-check; ``(state, why)``
+        with the depth state, or ``CONTRADICTED`` when either fails."""
+        why = self.axis(est, values)
+        if why:
+            return CONTRADICTED, why
+        return self.depth_state(est, values)
+
+    def depth(self, est: BaseFrameEstimates, values: dict) -> str | None:
+        state, why = self.depth_state(est, values)
+        return None if state == CONFIRMED else why
+
+    def depth_state(self, est: BaseFrameEstimates, values: dict | None = None) -> tuple[str, str]:
+        """``(CONFIRMED | WAITING | CONTRADICTED, why)``: the hub-size depth and the ray depth agree
+        (or no hub is required and none was measured); too few hub sizes or too little parallax to
+        tell yet; or they disagree beyond their joint uncertainty (the planner retreats at once)."""
+        c, values = self.cfg, {} if values is None else values
+        hub, ray = est.points.hub_only(), est.points.ray_only()
+        n_hub = 0 if hub is None else hub[2]
+        values["hub_depths"] = n_hub
+        if n_hub < c.min_hub:
+            if not c.require_hub and n_hub == 0:
+                return CONFIRMED, ""
+            frames = len(est.views.rays)
+            state = CONTRADICTED if frames >= c.hub_within_frames else WAITING
+            return state, (f"no hub measured around the detected TEP ({n_hub} hub sizes in {frames} frames, need "
+                           f"{c.min_hub}): the detection is not confirmed by the trocar's shape")
+        std = np.inf if ray is None else ray.along_std_mm
+        values["ray_depth_std_mm"] = std
+        if std > c.max_ray_std_mm:
+            return WAITING, (f"the rays cannot confirm the hub depth yet (ray depth std {std:.2f} mm > "
+                             f"{c.max_ray_std_mm:g} mm: too little parallax)")
+        diff = float((hub[0] - ray.point) @ est.points.newest_ray)
+        joint = float(np.hypot(hub[1], std))
+        values.update(hub_minus_ray_mm=diff, hub_depth_std_mm=hub[1])
+        if abs(diff) > c.depth_sigma * joint + c.depth_tol_mm:
+            return CONTRADICTED, (f"the hub size puts the TEP {diff:+.2f} mm along the ray from where the rays "
+                                  f"do (joint std {joint:.2f} mm, limit {c.depth_sigma:g} stds + "
+                                  f"{c.depth_tol_mm:g} mm)")
+        return CONFIRMED, ""
+
+    def tip(self, est: BaseFrameEstimates, values: dict) -> str | None:
+        seen = seen_tip_px(est)
+        recent = list(est.recent)[-self.cfg.tip_frames:]
+        if seen is None or not recent:
+            return None
+        tep_px = np.median(np.stack([p for _, p, _ in recent]), axis=0)
+        offset_px = float(np.linalg.norm(tep_px - seen))
+        tip_depth = float(invert_T(est.T_tool_cam)[2, 3])
+        limit_px = self.cfg.max_tip_offset_mm * est.camera.fx / tip_depth
+        values.update(tip_tep_offset_px=offset_px, tip_tep_limit_px=limit_px)
+        if offset_px > limit_px:
+            return (f"the instrument tip is seen {offset_px:.1f} px from the detected TEP just before the insertion "
+                    f"(limit {limit_px:.1f} px = {self.cfg.max_tip_offset_mm:g} mm at the tip)")
+        return None
+
+
+def seen_tip_px(est: BaseFrameEstimates) -> np.ndarray | None:
+    """Where the image shows the instrument tip: the median of the latest sightings, else the tip
+    correction's estimate (the median it applied); None when the tip was never seen."""
+    fresh = [tip for _, _, tip in est.recent if tip is not None]
+    if len(fresh) >= 3:
+        return np.median(np.stack(fresh), axis=0)
+    tip = est.tip
+    if tip is None or tip.status.state != "corrected":
+        return None
+    return tip.predicted_px + np.asarray(tip.status.correction_px, float)
