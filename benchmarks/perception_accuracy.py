@@ -94,6 +94,32 @@ def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | N
             "ms_per_frame_median": 1000 * float(np.median(times))}
 
 
+def _table(r: dict) -> str:
+    """A short markdown summary of :func:`evaluate`'s result."""
+    def px(s: dict) -> str:
+        if not s.get("n") or s.get("median_px") is None:
+            return "| - | - | - | - |"
+        return (f"| {s['median_px']:.2f} | {100 * s['pck2']:.1f} % | {100 * s['pck5']:.1f} % "
+                f"| {100 * s['failure']:.1f} % |")
+
+    def deg(s: dict) -> str:
+        if not s.get("n"):
+            return "| 0 | - | - | - |"
+        return f"| {s['n']} | {s['median_deg']:.2f} | {100 * s['under5']:.1f} % | {100 * s['under10']:.1f} % |"
+
+    neg = "-" if r["no_tep_detected"] is None else f"{100 * r['no_tep_detected']:.1f} % of {r['no_tep_frames']}"
+    fit = "-" if r["fit_share"] is None else f"{100 * r['fit_share']:.0f} %"
+    return "\n".join([
+        f"{r['label'] or r['data']}: {r['frames']} frames, models {r['models']}, "
+        f"{r['ms_per_frame_median']:.0f} ms per frame (median)",
+        "| TEP | median px | PCK@2 | PCK@5 | failure |", "|---|---|---|---|---|",
+        "| detector " + px(r["tep_detector"]), "| reported " + px(r["tep_final"]),
+        f"detections on frames without a visible TEP: {neg}; the fit decided the axis on {fit} of the found TEPs",
+        "| axis | n | median deg | < 5 deg | < 10 deg |", "|---|---|---|---|---|",
+        "| network " + deg(r["axis_net"]), "| fit (where accepted) " + deg(r["axis_fit"]),
+        "| reported " + deg(r["axis_out"])])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True)
@@ -105,7 +131,7 @@ def main() -> None:
     a = ap.parse_args()
     r = evaluate(a.data, a.models, not a.no_fit, a.max_frames)
     r["label"] = a.label
-    print(json.dumps(r, indent=1))
+    print(_table(r))
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(r, indent=1))

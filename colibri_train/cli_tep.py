@@ -251,6 +251,9 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         crop: str = typer.Option("256x256", "--crop", help="Coarse-to-fine full-resolution window WxH."),
         coarse_fallback: bool = typer.Option(False, "--coarse-fallback",
                                              help="Coarse-to-fine: whole-frame pass when the coarse pass misses."),
+        min_peak: float = typer.Option(None, "--min-peak", min=0.0, max=1.0,
+                                       help="The detector's peak threshold in models.json (default: the "
+                                            "training config's decoder.min_peak); tune it on held-out frames."),
         weights_dtype: str = typer.Option("fp32", "--weights-dtype",
                                           help="fp32 | fp16 (fp16 storage, fp32 compute: half the size; needs "
                                                "--check-data, refused when it moves the results)."),
@@ -276,7 +279,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
 
             opts = ExportOptions(out=out, tep=tep, pose=pose, opset=opset, coarse_to_fine=coarse_to_fine,
                                  crop_size=(crop_wh[0], crop_wh[1]), coarse_fallback=coarse_fallback,
-                                 weights_dtype=weights_dtype, check_data=list(check_data or []),
+                                 min_peak=min_peak, weights_dtype=weights_dtype, check_data=list(check_data or []),
                                  check_frames=check_frames, card_extra=card_extra, max_total_mb=max_total_mb,
                                  tolerance=PrecisionTolerance(tep_px=fp16_max_tep_px, axis_deg=fp16_max_axis_deg))
             meta = export_models(opts, say=lambda msg: typer.echo(msg, err=True))

@@ -77,6 +77,7 @@ class ExportOptions:
     coarse_to_fine: bool = False
     crop_size: tuple[int, int] = (256, 256)
     coarse_fallback: bool = False
+    min_peak: float | None = None      # the detector's decoder threshold in models.json (None: the training's)
     weights_dtype: str = "fp32"
     check_data: list[Path] = field(default_factory=list)   # frames for the fp16-vs-fp32 measurement
     check_frames: int = 8
@@ -209,10 +210,11 @@ def check_records(data: list[Path], require: str, n: int) -> list:
 def export_tep(ckpt_path: str | Path, out_dir: str | Path, opset: int = 17, coarse_to_fine: bool = False,
                crop_size: tuple[int, int] = (256, 256), check: bool = True, coarse_fallback: bool = False,
                weights_dtype: str = "fp32", check_records: list | None = None,
-               tolerance: PrecisionTolerance | None = None) -> dict:
+               tolerance: PrecisionTolerance | None = None, min_peak: float | None = None) -> dict:
     """Write ``out_dir/tep.onnx``; returns the ``tep`` section of ``models.json``. With ``check``,
     ONNX Runtime's output on a random input is compared with torch's (max abs diff recorded).
-    ``weights_dtype="fp16"`` needs ``check_records`` (frames to measure fp16 against fp32 on)."""
+    ``weights_dtype="fp16"`` needs ``check_records`` (frames to measure fp16 against fp32 on);
+    ``min_peak`` replaces the training config's decoder threshold (tuned on held-out frames)."""
     import torch
 
     from colibri_train.checkpoint import load_checkpoint, load_model_weights
@@ -232,6 +234,8 @@ def export_tep(ckpt_path: str | Path, out_dir: str | Path, opset: int = 17, coar
     attach_state_dict(proto, "net.", net.state_dict())
     fp32 = proto.SerializeToString()
     section = _tep_section(cfg, coarse_to_fine, crop_size, coarse_fallback, opset)
+    if min_peak is not None:
+        section["decoder"] = {**(section["decoder"] or {}), "min_peak": float(min_peak)}
     section["onnx_vs_torch_max_abs_diff"] = _check_tep_against_torch(wrapper, fp32, ckpt_path) if check else None
     section.update(provenance(ckpt_path, ckpt))
     data = store_weights(proto, fp32, weights_dtype, section,
@@ -399,7 +403,8 @@ def _export_sections(opts: ExportOptions, tmp: Path, fp16: bool, say: Callable[[
         say(f"tep: exporting {opts.tep} ({opts.weights_dtype} weights)")
         sections["tep"] = export_tep(opts.tep, tmp, opset=opts.opset, coarse_to_fine=opts.coarse_to_fine,
                                      crop_size=opts.crop_size, check=opts.check, coarse_fallback=opts.coarse_fallback,
-                                     weights_dtype=opts.weights_dtype, check_records=recs, tolerance=opts.tolerance)
+                                     weights_dtype=opts.weights_dtype, check_records=recs, tolerance=opts.tolerance,
+                                     min_peak=opts.min_peak)
     if opts.pose is not None:
         recs = check_records(opts.check_data, "axis", opts.check_frames) if fp16 else None
         say(f"pose: exporting {opts.pose} ({opts.weights_dtype} weights)")

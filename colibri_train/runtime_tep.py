@@ -229,19 +229,29 @@ class TepDetector:
         tep_c, conf_c = decode(hm_c, DecoderSettings.from_dict({**self.decoder.to_dict(), "decoder": "subpixel"}))
         t1 = time.perf_counter()
         if tep_c is None and self.coarse_fallback:
-            hm = self.heatmap(img)
-            tep, conf = decode(hm, self.decoder)
-            t2 = time.perf_counter()
-            return TepResult(tep, conf, hm if self.return_heatmap else None, tep is not None, None,
-                             {"coarse": t1 - t0, "fallback": t2 - t1, "total": t2 - t0})
+            return self._whole_frame(img, t0, {"coarse": t1 - t0})
         if tep_c is None:
             full = np.zeros((h, w), np.float32) if self.return_heatmap else None
             return TepResult(None, conf_c, full, False, None, {"coarse": t1 - t0, "total": t1 - t0})
         tep_c = (tep_c + 0.5) * np.array([w / ws, h / hs]) - 0.5
         tep, conf, full = self._window(img, tep_c, self.crop_size)
         t2 = time.perf_counter()
+        if tep is None and self.coarse_fallback:  # the coarse peak was not the TEP: the whole frame
+            return self._whole_frame(img, t0, {"coarse": t1 - t0, "fine": t2 - t1})
         return TepResult(tep, conf, full, tep is not None, tep_c, {"coarse": t1 - t0, "fine": t2 - t1,
                                                                    "total": t2 - t0})
+
+    def _whole_frame(self, img: np.ndarray, t0: float, timings: dict) -> TepResult:
+        """The coarse-to-fine fallback: the network on the whole full-resolution frame (seconds on
+        a CPU at 1280x720; only when the coarse pass or its window found nothing)."""
+        import time
+
+        t1 = time.perf_counter()
+        hm = self.heatmap(img)
+        tep, conf = decode(hm, self.decoder)
+        t2 = time.perf_counter()
+        return TepResult(tep, conf, hm if self.return_heatmap else None, tep is not None, None,
+                         {**timings, "fallback": t2 - t1, "total": t2 - t0})
 
     def _window(self, img: np.ndarray, centre_px: np.ndarray, size: tuple[int, int]):
         """Detect in a full-resolution ``size`` window around ``centre_px`` (clamped into the

@@ -1,7 +1,11 @@
 #!/usr/bin/env bash
 # The main job on embedded defaults (what `make demo` runs, with the venv's bin on PATH):
-# generator -> verify -> short CPU training of both networks -> ONNX export -> evaluation ->
-# closed-loop docking simulation. Everything goes under $OUT (default out/demo).
+#   A. the shipped models (models/, trained on this 2-core machine: models/MODEL_CARD.md): their
+#      sha256 checked, the learned perception measured on a few fresh 1280x720 renders, then
+#      docking from rendered frames through it (colibri-dock sim --perception render);
+#   B. a chain check: generator -> verify -> short CPU training of both networks -> ONNX export ->
+#      evaluation -> closed-loop docking simulation with the noisy perception.
+# Everything goes under $OUT (default out/demo).
 #
 # Re-running continues: the dataset is rendered with --resume, each training run resumes its
 # own folder for another time budget (until its --steps are done), export / eval / sim outputs
@@ -10,7 +14,7 @@
 #
 # Wall time: about 10 min on a shared 2-core machine (load ~8), mostly rendering and CPU inference.
 # Knobs (environment): OUT, DEMO_TEP_BUDGET_S, DEMO_POSE_BUDGET_S, DEMO_TEP_STEPS, DEMO_POSE_STEPS,
-# DEMO_TRIALS, DEMO_DEVICE.
+# DEMO_TRIALS, DEMO_DEVICE, DEMO_RENDER_TRIALS, DEMO_RENDER_SIZE, DEMO_CHAIN (0: skip part B).
 set -euo pipefail
 
 OUT=${OUT:-out/demo}
@@ -20,6 +24,10 @@ TEP_STEPS=${DEMO_TEP_STEPS:-300}
 POSE_STEPS=${DEMO_POSE_STEPS:-300}
 TRIALS=${DEMO_TRIALS:-20}
 DEVICE=${DEMO_DEVICE:-cpu}
+RENDER_TRIALS=${DEMO_RENDER_TRIALS:-3}
+RENDER_SIZE=${DEMO_RENDER_SIZE:-1280x720}
+CHAIN=${DEMO_CHAIN:-1}
+HELDOUT="$OUT/heldout720"
 DATA="$OUT/dataset"
 RUNS="$OUT/runs"
 MODELS="$OUT/models"
@@ -37,6 +45,27 @@ resume_flag() { if [[ -f "$1/last.pt" ]]; then echo --resume; fi; }
 
 mkdir -p "$OUT" "$RUNS" "$EVAL"
 
+echo "A. the shipped models"
+step "A1/4 check the shipped models (every file's sha256 against models.json)"
+colibri-train verify-models
+
+step "A2/4 render 6 fresh 1280x720 frames (seed 4242: no training saw them) -> $HELDOUT"
+colibri-gen render --out "$HELDOUT" --count 6 --seed 4242 --width 1280 --height 720 --samples 2 --resume --quiet
+
+step "A3/4 the learned perception with the shipped models on them (runtime code path, per frame)"
+python "$(dirname "$0")/../benchmarks/perception_accuracy.py" --data "$HELDOUT" --json "$EVAL/shipped_heldout.json" \
+    --label "6 fresh renders"
+echo "(6 frames show it works; the measured accuracy on 200 + 200 held-out frames: BENCHMARKS.md)"
+
+step "A4/4 dock from rendered $RENDER_SIZE frames through the shipped models: $RENDER_TRIALS trials -> $OUT/sim_render.json"
+colibri-dock sim --perception render --trials "$RENDER_TRIALS" --seed 2026 --render-size "$RENDER_SIZE" \
+    --json "$OUT/sim_render.json"
+t_shipped=$(( $(date +%s) - t_start ))
+echo "(part A took ${t_shipped} s)"
+if [[ "$CHAIN" == 0 ]]; then exit 0; fi
+
+echo
+echo "B. chain check: render -> train -> export -> evaluate -> dock (NOT the shipped models)"
 step "1/8 render the default small dataset (24 frames, 640x360, Cycles) -> $DATA"
 colibri-gen render --out "$DATA" --resume || {
     rc=$?
@@ -84,7 +113,8 @@ colibri-dock sim --trials "$TRIALS" --perception noisy --json "$OUT/sim.json"
 elapsed=$(( $(date +%s) - t_start ))
 cat <<EOF
 
-==> demo finished in ${elapsed} s. Outputs under $OUT:
+==> demo finished in ${elapsed} s (part A, the shipped models: ${t_shipped} s). Outputs under $OUT:
+  shipped      $EVAL/shipped_heldout.json (perception on $HELDOUT), $OUT/sim_render.json (render docking)
   dataset      $DATA  (dataset.json, labels.jsonl, images/ heatmaps/ depth/ masks/)
   preview      $OUT/preview.png
   training     $RUNS/tep, $RUNS/pose  (config.yaml, metrics.jsonl, best.pt, last.pt)

@@ -242,11 +242,35 @@ def test_coarse_fallback_runs_the_whole_frame_when_the_coarse_pass_misses():
     assert len(be3.calls) == 2 and be3.calls[1] == (256, 256)
 
 
+class _BlindInWindows(_FakeBackend):
+    """Sees the disk in the shrunk and in the whole frame, nothing in a fine window (as when the
+    coarse pass peaked on a distractor)."""
+
+    def __call__(self, x):
+        out = super().__call__(x)
+        return out * 0 if x.shape[-2:] == (256, 256) else out
+
+
+def test_coarse_fallback_also_runs_when_the_fine_window_finds_nothing():
+    import cv2
+
+    img = np.full((720, 1280, 3), 40, np.uint8)
+    cv2.circle(img, (900, 200), 48, (255, 255, 255), -1)
+    plain = TepDetector(_BlindInWindows(), coarse_to_fine=True, coarse_scale=0.25)(img)
+    assert not plain.found
+    be = _BlindInWindows()
+    fb = TepDetector(be, coarse_to_fine=True, coarse_scale=0.25, coarse_fallback=True)(img)
+    assert fb.found and np.linalg.norm(fb.tep_px - (900, 200)) < 0.5
+    assert be.calls == [(320, 192), (256, 256), (1280, 736)] and {"fine", "fallback"} <= set(fb.timings_s)
+
+
 def test_export_records_the_coarse_fallback_for_the_runtime(trained, tmp_path):
     ds, run = trained
     out = tmp_path / "export_fb"
-    r = _cli("export", "--tep", run / "best.pt", "--out", out, "--coarse-to-fine", "--coarse-fallback")
+    r = _cli("export", "--tep", run / "best.pt", "--out", out, "--coarse-to-fine", "--coarse-fallback",
+             "--min-peak", "0.45")
     assert r.exit_code == 0, r.output
-    assert json.loads((out / "models.json").read_text())["tep"]["coarse_to_fine"]["fallback"] is True
+    tep = json.loads((out / "models.json").read_text())["tep"]
+    assert tep["coarse_to_fine"]["fallback"] is True and tep["decoder"]["min_peak"] == 0.45
     det = TepDetector.from_export(out)
-    assert det.coarse_to_fine and det.coarse_fallback
+    assert det.coarse_to_fine and det.coarse_fallback and det.decoder.min_peak == 0.45
