@@ -60,6 +60,15 @@ echo "(6 frames show it works; the measured accuracy on 200 + 200 held-out frame
 step "A4/4 dock from rendered $RENDER_SIZE frames through the shipped models: $RENDER_TRIALS trials -> $OUT/sim_render.json"
 colibri-dock sim --perception render --trials "$RENDER_TRIALS" --seed 2026 --render-size "$RENDER_SIZE" \
     --json "$OUT/sim_render.json"
+python - "$OUT/sim_render.json" <<'PY'
+import json, sys
+for t in json.load(open(sys.argv[1]))["trials"]:
+    print(f"  trial {t['index']}: {t['outcome']} ({t['reason'] or 'docked'}); safety violations {len(t['violations'])}")
+PY
+echo "(each estimate reaches the planner as late as the perception took on this CPU, 0.3-1 s: older than"
+echo " perception.stale_after_s (0.2 s), so it never counts as seeing the trocar, and the safety layer would"
+echo " stop any command on perception older than 0.25 s. Docking from pixels needs the perception at rig"
+echo " rate: BENCHMARKS.md, render-in-the-loop)"
 t_shipped=$(( $(date +%s) - t_start ))
 echo "(part A took ${t_shipped} s)"
 if [[ "$CHAIN" == 0 ]]; then exit 0; fi

@@ -57,6 +57,7 @@ fi
 
 step "3/3 export both (coarse-to-fine, fp16 weights) -> $MODELS"
 colibri-train export --tep "$RUNS/tep/best.pt" --pose "$RUNS/pose/best.pt" --out "$MODELS" \
-    --coarse-to-fine --crop 128x128 --coarse-fallback --min-peak 0.45 --weights-dtype fp16 --check-data "$TRAIN"
+    --coarse-to-fine --crop 128x128 --coarse-fallback --min-peak 0.45 --weights-dtype fp16 --check-data "$TRAIN" \
+    --card-extra configs/train/shipped/card.md
 
 step "done in $(( $(date +%s) - t0 )) s: $MODELS (colibri-dock, colibri-train eval use it without a path)"
