@@ -156,6 +156,9 @@ def test_fault_injection_docking_fault_ends_in_a_stop_with_the_drives_off(tmp_pa
         res = CliRunner().invoke(app, ["run", "--port", sim.url, "--camera", "sim:3:1", "--perception", "oracle",
                                        "--assume-enabled", "--home", "--log", str(tmp_path / "f.jsonl"),
                                        "--max-time", "30"])
-        assert res.exit_code == 1 and "aborted: safety violation: robot_fault" in res.output, res.output
+        # the fault is seen by the state poll (robot_fault) or, when the machine is busy, first by the
+        # velocity command it refuses (exception): either way a safety abort with the drives off
+        assert res.exit_code == 1 and "aborted: safety violation:" in res.output, res.output
+        assert ("robot_fault" in res.output or "FAULT: fault latched" in res.output), res.output
         assert "INJECTED" in res.output and "drives: stopped and disabled" in res.output
         assert not sim.device.enabled and not sim.device.moving()

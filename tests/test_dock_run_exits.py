@@ -116,9 +116,9 @@ def test_sigterm_mid_docking(sim, tmp_path):
     try:
         t_end = time.monotonic() + 60
         while not (log.exists() and docking_started(log)) and time.monotonic() < t_end:
-            time.sleep(0.1)
-        time.sleep(0.5)
-        assert sim.device.enabled  # docking
+            time.sleep(0.05)
+        # docking (on a saturated machine a short run can end soon after it started: signal at once)
+        assert proc.poll() is None and sim.device.enabled, proc.poll() is not None and proc.communicate()[1]
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=30)
     finally:

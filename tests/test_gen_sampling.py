@@ -215,3 +215,14 @@ def test_frame_selection():
             parse_shard(bad)
     with pytest.raises(RenderError, match="outside"):
         parse_frames("12", 10)
+
+
+def test_a_field_added_at_its_old_behaviour_stays_out_of_the_dataset_identity():
+    """A dataset written before render.depth_of_field existed still resumes; turning it on makes
+    another dataset."""
+    from colibri_gen.config import identity_config, load_gen_config
+
+    off = identity_config(load_gen_config())
+    assert "depth_of_field" not in off["render"] and "samples" in off["render"]
+    on = identity_config(load_gen_config(overrides={"render": {"depth_of_field": True}}))
+    assert on["render"]["depth_of_field"] is True and on != off
