@@ -9,7 +9,7 @@ error of the network (crop at the detected TEP), of the fit where it holds, and 
 perception reports. Pixels are those of the dataset's camera.
 
     python benchmarks/perception_accuracy.py --data data/test720 [--models models] [--json out.json]
-        [--label NAME] [--no-fit] [--max-frames N]
+        [--label NAME] [--no-fit] [--no-fallback] [--max-frames N]
 """
 
 from __future__ import annotations
@@ -45,7 +45,8 @@ def _angle_deg(a, b) -> float:
     return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1, 1))))
 
 
-def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | None, threads: int = 2) -> dict:
+def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | None, threads: int = 2,
+             fallback: bool | None = None) -> dict:
     from colibri_core.camera import CameraModel
     from colibri_core.dataset import read_labels, read_rgb
     from colibri_core.schemas import load_trocar_config
@@ -57,7 +58,8 @@ def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | N
     camera = CameraModel.from_dict(meta["camera"])
     trocar = load_trocar_config().trocar
     cfg = LearnedPerceptionConfig(models_dir=str(models) if models else None, filter_frames=1, tracking=False,
-                                  measure_tip=False, hub_every=1, min_confidence=0.3, fit={"enabled": use_fit})
+                                  measure_tip=False, hub_every=1, min_confidence=0.3, fit={"enabled": use_fit},
+                                  whole_frame_fallback=fallback)
     p = LearnedPerception.from_config(camera, trocar, cfg)
     labels = read_labels(data)[: max_frames or None]
     det_err, fin_err, fp, net_ax, fit_ax, out_ax, fit_ok, times = [], [], [], [], [], [], [], []
@@ -126,10 +128,13 @@ def main() -> None:
     ap.add_argument("--models", type=Path, default=None, help="models folder (default: the shipped models/)")
     ap.add_argument("--no-fit", action="store_true", help="the networks alone (no model fit)")
     ap.add_argument("--max-frames", type=int, default=None)
+    ap.add_argument("--no-fallback", action="store_true",
+                    help="no whole-frame detector pass (the rig config's default); default: as exported")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--label", default="")
     a = ap.parse_args()
-    r = evaluate(a.data, a.models, not a.no_fit, a.max_frames)
+    r = evaluate(a.data, a.models, not a.no_fit, a.max_frames, fallback=False if a.no_fallback else None)
+    r["whole_frame_fallback"] = "off" if a.no_fallback else "as exported"
     r["label"] = a.label
     print(_table(r))
     if a.json:

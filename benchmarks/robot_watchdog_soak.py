@@ -74,10 +74,10 @@ class Inference:
             from colibri_core.camera import CameraModel
             from colibri_core.config import default_config_path
             from colibri_core.schemas import load_trocar_config
-            from colibri_dock.config import DockConfig
+            from colibri_dock.config import load_dock_config
             from colibri_dock.perception import make_perception
 
-            cfg = DockConfig()
+            cfg = load_dock_config()   # what `colibri-dock run` uses (configs/dock/default.yaml)
             cam = CameraModel.from_yaml(default_config_path("camera.yaml"))
             self.percept = make_perception("learned", cam, load_trocar_config(None).trocar, cfg.perception,
                                            models_dir=models)

@@ -85,6 +85,8 @@ class LearnedPerceptionConfig(StrictModel):
     tracking_full_every: int = Field(30, ge=1)       # a whole-frame pass at least every N frames
     flip_check: bool = False                         # pose net: second pass on the flipped crop (confidence)
     coarse_to_fine: bool | None = None               # whole-frame pass; None: as exported
+    whole_frame_fallback: bool | None = None         # coarse-to-fine found nothing: the network on the whole
+    #                                                  full-resolution frame (seconds on a CPU); None: as exported
     measure_tip: bool = True                         # find the instrument tip in the image (hand-eye check)
     tip_search_px: float = Field(60.0, gt=0)         # ... this far (1280x720 px) around the calibrated prediction
     #                                                  (must exceed planner.tip.max_correction_px)

@@ -57,6 +57,31 @@ def _frames(n: int = 3, size=(96, 54)):
     return out
 
 
+def test_the_runtime_decides_the_whole_frame_fallback(models_dir, tmp_path):
+    """perception.learned.whole_frame_fallback: null keeps the export's choice, true / false override
+    it (the rig default is false: a whole 1280x720 pass blocks a CPU loop for seconds)."""
+    import json
+    import shutil
+
+    camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
+    trocar = load_trocar_config().trocar
+    on = tmp_path / "fallback_on"
+    shutil.copytree(models_dir, on)
+    meta = json.loads((on / "models.json").read_text())
+    meta["tep"]["coarse_to_fine"] = {**(meta["tep"].get("coarse_to_fine") or {}), "enabled": True, "fallback": True}
+    (on / "models.json").write_text(json.dumps(meta))
+    for setting, folder, expected in [(None, on, True), (False, on, False), (True, models_dir, True),
+                                      (None, models_dir, False)]:
+        cfg = DockConfig().perception
+        cfg.learned.whole_frame_fallback = setting
+        p = make_perception("learned", camera, trocar, cfg, models_dir=str(folder))
+        assert p.detector.coarse_fallback is expected, (setting, folder)
+    assert DockConfig().perception.learned.whole_frame_fallback is None
+    from colibri_dock.config import load_dock_config
+
+    assert load_dock_config().perception.learned.whole_frame_fallback is False
+
+
 def test_learned_perception_onnx_returns_well_formed_estimates(models_dir):
     camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
     trocar = load_trocar_config().trocar
@@ -159,7 +184,9 @@ def test_sim_render_closes_the_loop_through_cycles_frames_and_the_exported_model
     from colibri_dock.logging_jsonl import read_log
 
     cfg = tmp_path / "dock.yaml"
-    cfg.write_text("sim: {time_limit_s: 0.1}\nperception: {learned: {min_confidence: 0.0, measure_hub: false}}\n")
+    # latency 0: an estimate every cycle, however busy the machine (the measured latency: test_dock_render_loop)
+    cfg.write_text("sim: {time_limit_s: 0.1, render: {latency_s: 0.0}}\n"
+                   "perception: {learned: {min_confidence: 0.0, measure_hub: false}}\n")
     r = CliRunner().invoke(app, ["sim", "--perception", "render", "--trials", "1", "--models", str(models_dir),
                                  "--config", str(cfg), "--render-size", "64x36", "--render-samples", "1",
                                  "--log-dir", str(tmp_path / "logs"), "--json", str(tmp_path / "s.json")])
@@ -170,9 +197,8 @@ def test_sim_render_closes_the_loop_through_cycles_frames_and_the_exported_model
     cycles = [x for x in records if x["type"] == "cycle"]
     assert len(cycles) >= 3
     ests = [c["estimate"] for c in cycles if c["estimate"] is not None]
-    # frames taken while the perception was busy are skipped (sim.render latency): in order, none twice
     frames = [e["frame"] for e in ests]
-    assert len(ests) >= 3 and frames == sorted(set(frames)) and frames[0] == 0
+    assert len(ests) >= 3 and frames == list(range(len(frames)))
     # the learned perception's output (an untrained detector's peak), in full-resolution pixels
     assert any(e["found"] and e["tep_px"] is not None for e in ests)
     assert (tmp_path / "s.json").is_file()

@@ -92,7 +92,8 @@ def test_exception_and_ctrl_c_mid_docking(sim, tmp_path, monkeypatch, raised, co
 
     def failing_truth(self, q, now):
         calls.append(1)
-        if len(calls) == 20:  # docking is moving by then
+        # mid-docking: once the robot moves (a busy machine acquires later), at the latest at the 300th frame
+        if (len(calls) >= 20 and sim.device.moving()) or len(calls) == 300:
             raise raised
         return original(self, q, now)
 

@@ -80,8 +80,9 @@ class LearnedPerception(Perception):
             except ImportError:
                 backend = "torch"
         # no frame-sized heatmap per call (the perception only uses the TEP and its confidence)
+        fallback = {} if config.whole_frame_fallback is None else {"coarse_fallback": config.whole_frame_fallback}
         detector = TepDetector.from_export(d, backend=backend, coarse_to_fine=config.coarse_to_fine,
-                                           return_heatmap=False)
+                                           return_heatmap=False, **fallback)
         regressor = AxisRegressor.from_export(d, backend=backend, flip_check=config.flip_check)
         tip = None
         if config.measure_tip and T_tool_cam is not None:

@@ -51,6 +51,9 @@ perception:
     tracking_full_every: 30   # ... with a whole-frame pass at least every N frames (and whenever the ROI loses it)
     flip_check: false     # pose net: also the flipped crop (confidence from the disagreement; 2x the cost)
     coarse_to_fine: null  # whole-frame detector pass: true | false | null (as exported)
+    whole_frame_fallback: false  # coarse pass and its window found nothing: the whole 1280x720 frame at full
+    #                       resolution (null: as exported). Off on a CPU: it blocks the loop 3.6-8 s per frame
+    #                       (the link's hung-host guard stops the heartbeat after 5 s); on with a GPU
     measure_tip: true     # find the instrument tip in the image (corrects the hand-eye; needs --hand-eye) ...
     tip_search_px: 60.0   # ... this far (1280x720 px) around where the calibration puts it (> planner.tip.max_correction_px)
     tip_every: 2          # ... on every N-th frame (~30 ms per call at 1280x720) ...
