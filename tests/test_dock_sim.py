@@ -56,6 +56,31 @@ def test_each_fault_fires_its_check_and_ends_stopped(spec, check):
         assert res.stopped
 
 
+@pytest.mark.parametrize("spec", ["robot_fault@0.3", "stall:x@0.0"])
+def test_the_bring_up_goes_through_the_safety_layer_and_a_fault_there_ends_the_trial(spec):
+    """Homing and the move to the start pose are the safety layer's checked homing and guarded move:
+    a device fault on the way is a recorded violation, and the planner never starts."""
+    res = run_simulation(DockConfig(), trials=1, seed=3, perception="oracle", faults=spec)[0]
+    assert res.outcome == "violation" and "robot_fault" in res.violations and not res.success
+    assert res.stage == "bring_up" and res.reason.startswith("bring-up:") and res.stage_times == {}
+
+
+def test_the_bring_up_ends_at_rest_on_the_start_pose():
+    from colibri_dock.clock import SimClock
+    from colibri_dock.robot.sim_robot import SimRobot
+    from colibri_dock.safety import SafetyLayer
+    from colibri_dock.sim.trial import TrialResult, _bring_up
+
+    clock = SimClock()
+    robot = SimRobot(clock=clock)
+    robot.connect()
+    safety = SafetyLayer(robot, DockConfig().safety, clock)
+    q_start = np.array([1.0, -2.0, 3.0, 0.05, -0.04])
+    assert _bring_up(safety, q_start, TrialResult(index=0, success=False, outcome="aborted"))
+    st = safety.state()
+    assert not st.moving and np.allclose(st.q, q_start, atol=0.02) and safety.counts() == {}
+
+
 def test_stale_perception_fault_is_stopped_by_the_safety_layer():
     res = run_simulation(DockConfig(), trials=1, seed=3, perception="oracle", faults="stale@2")[0]
     assert res.safety_events.get("stale:stale_perception", 0) > 0

@@ -215,11 +215,11 @@ class TrialRunner:
                              t_min_s=self.kin.min_time(spec.q_start, spec.q_docked))
         try:
             robot.connect()
-            robot.enable(True)
-            robot.home()
-            robot.move_to(spec.q_start)
-            robot.wait_idle(timeout_s=30.0)
+            # the bring-up as on the rig: every motion through the safety layer (checked homing, a
+            # guarded move at its guarded_move_speed_mm_s to the start pose, at rest on target)
             safety = make_safety(robot, cfg, clock)
+            if not _bring_up(safety, spec.q_start, result):
+                return result
             from colibri_dock.runtime import CommandExecutor, safety_violation_type
 
             Violation = safety_violation_type()
@@ -391,6 +391,25 @@ class TrialRunner:
             self._learned.close()
         if self._render_camera is not None:
             self._render_camera.close()
+
+
+def _bring_up(safety, q_start: np.ndarray, result: TrialResult) -> bool:
+    """Enable, the checked homing and a guarded move to the start pose at the layer's speed cap
+    (the simulation's bring-up is not what it measures); a violation on the way (a device fault,
+    a stall) ends the trial as the rig would: stopped, the check recorded. False then."""
+    from colibri_dock.safety import SafetyViolation
+
+    try:
+        safety.enable(True)
+        safety.home()
+        safety.guarded_move(q_start, v_max=safety.config.max_velocity_mm_s)
+        return True
+    except SafetyViolation as exc:
+        result.outcome = "violation"
+        result.reason = f"bring-up: {exc}"
+        result.violations.append(exc.check)
+        result.stage = "bring_up"
+        return False
 
 
 def capped_min_time(kin: Kinematics, q_from: np.ndarray, q_to: np.ndarray, v_tip: float, a_tip: float) -> float:
