@@ -331,7 +331,7 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
 
     from rich.console import Console
 
-    from colibri_core.camera import CalibrationFileError, CameraModel
+    from colibri_core.camera import CalibrationFileError, CameraModel, read_camera_optics
     from colibri_core.config import default_config_path, dump_config
     from colibri_core.kinematics import Kinematics
     from colibri_core.schemas import load_robot_config, load_trocar_config
@@ -366,6 +366,7 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
                                  else default_config_path("hand_eye.yaml"))
     try:
         cam_model = CameraModel.from_yaml(camera_file)
+        optics = read_camera_optics(camera_file)   # the lens (depth of field for the hub fit); None if not given
         T_tool_cam = load_transform_yaml(hand_eye_file)
         geometry = load_trocar_config(cfg.files.trocar)
         robot_cfg = load_robot_config(cfg.files.robot)
@@ -382,7 +383,7 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
     from colibri_dock.sim.trial import planner_limits
 
     percept, scene, spec = _run_perception(perception, cfg, cam_model, geometry, T_tool_cam, models_dir, kin,
-                                           camera, sim_camera)
+                                           camera, sim_camera, optics)
     logger = _open_run_log(log)
     try:  # before the robot is touched: a bad --view is a usage error
         extras = LoopExtras(view, label=f"run {camera}", record_to=frames_dir_for(log) if record_frames else None)
@@ -462,14 +463,16 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
         extras.close()
 
 
-def _run_perception(perception, cfg, cam_model, geometry, T_tool_cam, models_dir, kin, camera, sim_camera):
+def _run_perception(perception, cfg, cam_model, geometry, T_tool_cam, models_dir, kin, camera, sim_camera,
+                    optics=None):
     """The perception and, for ``--camera sim[:SEED[:INDEX]]``, the simulated scene and its trial
     (start pose), built before the robot is connected; bad input: one line, exit 2."""
     from colibri_dock.perception import make_perception
 
     try:
         percept = make_perception(perception, cam_model, geometry.trocar, cfg.perception,
-                                  models_dir=str(models_dir) if models_dir else None, T_tool_cam=T_tool_cam)
+                                  models_dir=str(models_dir) if models_dir else None, T_tool_cam=T_tool_cam,
+                                  optics=optics)
     except (FileNotFoundError, ValueError, RuntimeError, ImportError) as exc:
         _fail(f"perception {perception}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
     if not sim_camera:

@@ -52,6 +52,11 @@ class NoisyPerceptionConfig(StrictModel):
     axis_sigma_rad: float = Field(2.0 * DEG, ge=0)
     axis_outlier_prob: float = Field(0.02, ge=0, le=1)
     axis_outlier_rad: float = Field(25.0 * DEG, ge=0)
+    axis_bias_sigma_rad: float = Field(0.0, ge=0)    # a per-trial axis error (the learned axis errs per view)
+    rate_hz: float | None = Field(None, gt=0)         # estimates at this rate (the frames between are not
+    #                                                   processed); None: every camera frame
+    instrument_hides_mm: float = Field(0.0, ge=0)     # the TEP is missed while the instrument tip is this
+    #                                                   close to it (renders: from ~3 mm); 0: never hidden
     hub_sigma_px: float = Field(1.0, ge=0)           # noise on the hub ellipse's major axis
     hub_rel_sigma: float = Field(0.02, ge=0)          # ... relative, per frame (measured on renders: ~2 %)
     hub_bias_rel_sigma: float = Field(0.01, ge=0)     # ... a per-trial relative bias (left after hub_scale)
@@ -73,7 +78,7 @@ class NoisyPerceptionConfig(StrictModel):
 class LearnedPerceptionConfig(StrictModel):
     models_dir: str | None = None
     backend: Literal["auto", "onnx", "torch"] = "auto"
-    filter_frames: int = Field(7, ge=1, le=31)
+    filter_frames: int = Field(1, ge=1, le=31)      # 7: the paper's camera-frame filters (they lag a moving camera)
     axis_average: Literal["markley", "robust"] = "robust"
     min_confidence: float = Field(0.3, ge=0, le=1)
     measure_hub: bool = True                         # fit the hub in the image (monocular depth)
@@ -100,7 +105,7 @@ class PerceptionConfig(StrictModel):
     kind: Literal["oracle", "noisy", "learned"] = "noisy"
     noisy: NoisyPerceptionConfig = NoisyPerceptionConfig()
     learned: LearnedPerceptionConfig = LearnedPerceptionConfig()
-    stale_after_s: float = Field(0.2, gt=0)           # an estimate older than this is not used
+    stale_after_s: float = Field(0.3, gt=0)           # an estimate older than this is not used
 
 
 class DepthConfig(StrictModel):
@@ -121,6 +126,8 @@ class DepthConfig(StrictModel):
     max_along_std_mm: float = Field(0.1, gt=0)        # ray mode: depth std needed before the approach
     max_along_std_fused_mm: float = Field(0.0, ge=0)  # fused / hub: the same (probes if above); 0: never
     depth_window_s: float = Field(20.0, ge=0)         # keep older rays this long for the depth only (0: off)
+    point_motion_mm: float = Field(0.0, ge=0)         # the TEP moves this much (eye motion): floor of the rays'
+    #                                                   lateral std where they are fused with hub depths (0: off)
 
 
 class StageTimeouts(StrictModel):
@@ -216,6 +223,9 @@ class PlannerConfig(StrictModel):
     #                                                   insertion (no stop); false: stop at the TEP, then move
     pass_through_overshoot_sigma: float = Field(2.0, ge=0)  # stay on the ray this many depth stds past the TEP
     pass_through_overshoot_max_mm: float = Field(0.3, ge=0)   # ... at most this far
+    blind_finish_mm: float = Field(4.0, ge=0)         # aligned this close to the TEP, a lost TEP is the
+    #                                                   instrument hiding it: the approach goes on, blind, on the
+    #                                                   base-frame estimate (like the insertion); 0: pause instead
     limit_fraction: float = Field(0.97, gt=0, le=1)   # share of the safety layer's speed / step caps used
     accel_fraction: float = Field(0.9, gt=0, le=1)    # share of its acceleration caps used
     decel_mm_s2: float = Field(0.0, ge=0)             # > 0: brake like a trapezoid (sqrt(2 a x)) before the gain tail
@@ -248,8 +258,9 @@ class ContactConfig(StrictModel):
 class RenderLoopConfig(StrictModel):
     """``--perception render``: time and optics as the rig has them (``colibri_dock.sim.render_loop``)."""
 
-    latency_s: float | None = Field(None, ge=0)       # estimate reaches the planner this late; None: as long as
-    #                                                   the perception took on the frame (measured here)
+    latency_s: float | None = Field(0.1, ge=0)        # estimate reaches the planner this late (the tracking
+    #                                                   rate alone, ~10 Hz); None: as long as the perception took
+    #                                                   on the frame here (live, inflated by other load)
     latency_scale: float = Field(1.0, gt=0)           # x the measured time (< 1: a faster rig computer)
     exposure_s: float = Field(0.01, ge=0)             # motion blur over this exposure at the joint speeds; 0: off
     depth_of_field: bool = True                       # the camera file's f_number / focus_distance_mm / pixel_pitch_um

@@ -80,7 +80,8 @@ def hub_major_from_image(rgb: np.ndarray, camera: CameraModel, tep_px: np.ndarra
                          hub_diameter_mm: float, distance_range_mm: tuple[float, float] = (15.0, 120.0),
                          steps: int = 60, *, trocar=None, min_major_px: float = 12.0,
                          max_runner_up: float = 0.8, tep_search_px: float = 2.0, min_lumen_contrast: float = 0.3,
-                         min_edge_contrast: float = 0.1) -> tuple[float | None, float]:
+                         min_edge_contrast: float = 0.1, optics=None,
+                         max_blur_px: float = 9.0) -> tuple[float | None, float]:
     """Measure the hub's apparent size (major axis of the projected top rim, pixels of ``camera``).
 
     A model-based fit of the whole visible top of the trocar for each candidate distance ``rho``
@@ -96,6 +97,12 @@ def hub_major_from_image(rgb: np.ndarray, camera: CameraModel, tep_px: np.ndarra
     ``trocar``: a :class:`~colibri_core.schemas.TrocarGeometry` for the lumen / collar / chamfer
     (default: the 23G defaults; the hub diameter is always ``hub_diameter_mm``).
 
+    ``optics``: the lens (:class:`~colibri_core.camera.CameraOptics`, the camera file's optional
+    fields): after the coarse search the edges are probed half the depth-of-field blur disc at its
+    peak inside and outside (at least a pixel), so a defocused hub still shows its full edge steps;
+    a blur disc above ``max_blur_px`` is refused (on synthetic hubs at 1280x720 the size is within
+    2 % up to 8.6 px of blur, 6-13 % small at 10-12 px; without optics the fit refuses from ~7 px).
+
     The image is compared in linear intensity (sRGB decoded, a 3x3 median against fireflies and
     salt noise, a light blur) inside a region of interest around the TEP, so the cost does not
     grow with the frame size beyond the hub's own size.
@@ -110,7 +117,8 @@ def hub_major_from_image(rgb: np.ndarray, camera: CameraModel, tep_px: np.ndarra
     """
     fit = _fit_hub(rgb, camera, tep_px, axis_cam, hub_diameter_mm, distance_range_mm, steps, trocar=trocar,
                    min_major_px=min_major_px, max_runner_up=max_runner_up, tep_search_px=tep_search_px,
-                   min_lumen_contrast=min_lumen_contrast, min_edge_contrast=min_edge_contrast)
+                   min_lumen_contrast=min_lumen_contrast, min_edge_contrast=min_edge_contrast, optics=optics,
+                   max_blur_px=max_blur_px)
     return fit.major_px, fit.quality
 
 
@@ -195,11 +203,12 @@ class _EdgeImage:
 
 
 def _hub_scores(img: _EdgeImage, cam: CameraModel, rays: np.ndarray, rhos: np.ndarray, axis: np.ndarray,
-                edges: _HubEdges, radial: np.ndarray, delta_px: float = 1.0):
+                edges: _HubEdges, radial: np.ndarray, delta_px: float | np.ndarray = 1.0):
     """``(score, lumen, top, mu)`` (each (N,)) of the hub model with its TEP at ``rays[i] * rhos[i]``.
 
     ``radial``: (n, 3) unit vectors around the axis (``hub_rim_points`` of a unit circle). Each
-    model edge is probed ``delta_px`` inside and outside along its projected normal:
+    model edge is probed ``delta_px`` (a number, or one per candidate) inside and outside along its
+    projected normal:
 
     * lumen rim: outside minus inside (the lumen is dark), signed;
     * top face: its intensity ``mu`` is the median on a ring between the lumen and the rim; at its
@@ -219,7 +228,8 @@ def _hub_scores(img: _EdgeImage, cam: CameraModel, rays: np.ndarray, rhos: np.nd
     uv = cam.project(np.concatenate([p.reshape(-1, 3), q.reshape(-1, 3)]))
     uv_p, uv_q = uv[:N * 4 * n].reshape(N, 4 * n, 2), uv[N * 4 * n:].reshape(N, 3 * n, 2)
     nrm = uv_q - uv_p[:, :3 * n]
-    nrm *= delta_px / (np.linalg.norm(nrm, axis=-1, keepdims=True) + 1e-12)
+    delta = np.broadcast_to(np.asarray(delta_px, float), (N,))[:, None, None]
+    nrm *= delta / (np.linalg.norm(nrm, axis=-1, keepdims=True) + 1e-12)
     c = uv_p[:, :3 * n]
     vals = img.sample(np.stack([c - nrm, c + nrm, ], axis=0))       # (2, N, 3n): inside, outside
     mu = np.nanmedian(img.sample(uv_p[:, 3 * n:]), axis=1)[:, None]   # (N, 1)
@@ -236,7 +246,7 @@ def _hub_scores(img: _EdgeImage, cam: CameraModel, rays: np.ndarray, rhos: np.nd
 def _fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
              distance_range_mm=(15.0, 120.0), steps: int = 60, trocar=None, min_major_px: float = 12.0,
              max_runner_up: float = 0.8, tep_search_px: float = 2.0, min_lumen_contrast: float = 0.3,
-             min_edge_contrast: float = 0.1) -> _HubFit:
+             min_edge_contrast: float = 0.1, optics=None, max_blur_px: float = 9.0) -> _HubFit:
     """The fit behind :func:`hub_major_from_image`, with its diagnostics."""
     rgb = np.asarray(rgb)
     if rgb.dtype != np.uint8:
@@ -263,8 +273,10 @@ def _fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
     coarse_dirs = hub_rim_points(np.zeros(3), axis, 2.0, n=48)
     fine_dirs = hub_rim_points(np.zeros(3), axis, 2.0, n=96)
 
+    probe = [1.0]   # how far the edges are probed (px); set from the blur at the coarse peak
+
     def along(r: np.ndarray, rhos: np.ndarray, dirs: np.ndarray):
-        return _hub_scores(img, cam, np.repeat(r[None], len(rhos), 0), rhos, axis, edges, dirs)
+        return _hub_scores(img, cam, np.repeat(r[None], len(rhos), 0), rhos, axis, edges, dirs, probe[0])
 
     # coarse: log-spaced distances with the given TEP ray
     log_r = np.linspace(np.log(lo), np.log(hi), max(int(steps), 8))
@@ -275,12 +287,22 @@ def _fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
     peaks = [i for i in range(len(s)) if (i == 0 or s[i] >= s[i - 1]) and (i == len(s) - 1 or s[i] >= s[i + 1])]
     far = [s[i] for i in peaks if abs(log_r[i] - log_r[ib]) > np.log(1.2)]
     runner_up = float(max(far)) if far else 0.0
+    blur_px = 0.0 if optics is None else float(optics.blur_px(cam, ray[2] * rho))
+    if blur_px > max_blur_px:
+        return _HubFit(None, 0.0, f"defocused (blur disc {blur_px:.1f} px > {max_blur_px:g} at {rho:.1f} mm)",
+                       rho, float(s[ib]), runner_up)
+    if blur_px > 2.0:
+        # from here on, probe half the blur disc at the coarse peak's depth (one probe distance for
+        # every candidate keeps their scores comparable; the runner-up scaled alike)
+        probe[0] = 0.5 * blur_px
+        s_best = along(ray, np.array([rho]), coarse_dirs)[0][0]
+        runner_up *= s_best / max(float(s[ib]), 1e-12)
     # the TEP pixel at that distance (the networks' TEP is good to a pixel or two)
     if tep_search_px > 0:
         g = np.linspace(-tep_search_px, tep_search_px, 5)
         du, dv = np.meshgrid(g, g)
         rays = cam.unproject(tep_img[None] + np.stack([du.ravel(), dv.ravel()], 1))
-        sc = _hub_scores(img, cam, rays, np.full(len(rays), rho), axis, edges, coarse_dirs)[0]
+        sc = _hub_scores(img, cam, rays, np.full(len(rays), rho), axis, edges, coarse_dirs, probe[0])[0]
         ray = rays[int(np.argmax(sc))]
     # fine: around the coarse peak, parabolic interpolation of the best sample
     step = log_r[1] - log_r[0]
@@ -368,6 +390,11 @@ class TepPointEstimator:
     mean hub point of the window with the variance ``(rho hub_rel_sigma)^2 / N + (rho
     hub_bias_rel_sigma)^2``; 0: each frame's hub depth enters on its own (independent errors).
 
+    ``point_motion_mm`` > 0: the TEP moves (the eye pulses, breathes) by about this much, so the
+    rays' lateral std cannot fall below it; where hub depths enter, the ray information is scaled
+    to that floor (:meth:`_motion_floored`), which gives the ray depth its motion floor too
+    (without it a 0.1 mm eye motion on a 4 deg baseline made a "0.2 mm" ray depth 1.5 mm wrong).
+
     The consistency checks of the planner's pre-insertion gate read the two cues apart:
     :meth:`ray_only` (the rays alone), :meth:`hub_only` (the hub depths alone; kept in ``ray``
     mode too, where they do not enter the estimate) and :meth:`ray_spread_mm` (how far the kept
@@ -378,7 +405,7 @@ class TepPointEstimator:
                  hub_rel_sigma: float = 0.02, gate_sigma: float = 6.0, gate_min_mm: float = 0.15,
                  max_reject_run: int = 5, depth_window_s: float | None = None,
                  prior_distance_mm: float = 45.0, min_distance_mm: float = 10.0,
-                 hub_bias_rel_sigma: float = 0.0) -> None:
+                 hub_bias_rel_sigma: float = 0.0, point_motion_mm: float = 0.0) -> None:
         if mode not in ("ray", "hub", "fused"):
             raise ValueError(f"depth mode {mode!r}: expected ray, hub or fused")
         self.mode = mode
@@ -386,6 +413,7 @@ class TepPointEstimator:
         self.ray_sigma_rad = ray_sigma_rad
         self.hub_rel_sigma = hub_rel_sigma
         self.hub_bias_rel_sigma = float(hub_bias_rel_sigma)
+        self.point_motion_mm = float(point_motion_mm)
         self.gate_sigma = gate_sigma
         self.gate_min_mm = gate_min_mm
         self.max_reject_run = max_reject_run
@@ -520,28 +548,52 @@ class TepPointEstimator:
             self._A_old_h -= Ah0
             self._b_old_h -= bh0
 
+    def _with_old_depth(self, A: np.ndarray, b: np.ndarray, u_last: np.ndarray, ref: np.ndarray,
+                        prior_w: float, use_hub: bool) -> tuple[np.ndarray, np.ndarray]:
+        """The rays (and per-frame hub depths) that left the lateral window, as one measurement
+        along the newest ray: their depth, not their lateral position."""
+        A_old, b_old = (self._A_old + self._A_old_h, self._b_old + self._b_old_h) if use_hub else (
+            self._A_old, self._b_old)
+        try:
+            cov_old = _inv3(A_old + prior_w * np.eye(3))
+        except np.linalg.LinAlgError:
+            return A, b
+        p_old = cov_old @ (b_old + prior_w * ref)
+        w_along = 1.0 / max(float(u_last @ cov_old @ u_last), 1e-12)
+        uu = np.outer(u_last, u_last)
+        return A + w_along * uu, b + w_along * uu @ p_old
+
+    def _motion_floored(self, A: np.ndarray, b: np.ndarray, u_last: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The rays' information scaled down so that their lateral std is at least ``point_motion_mm``.
+
+        Triangulation assumes a still point; a trocar moving with the eye by ``m`` mm shifts every
+        ray by up to ``m`` at the point, and the bundle's depth by ``m`` times its geometric
+        dilution (depth std / lateral std), which averaging over frames does not remove. Scaling
+        the whole ray covariance by ``1 + m^2 / lateral_var`` keeps the lateral solution and gives
+        the depth its floor, so the fusion leans on the hub depth where the baseline is short."""
+        if self.point_motion_mm <= 0:
+            return A, b
+        try:
+            cov = _inv3(A)
+        except np.linalg.LinAlgError:
+            return A, b
+        lateral_var = 0.5 * max(float(np.trace(cov) - u_last @ cov @ u_last), 1e-12)
+        scale = 1.0 + self.point_motion_mm ** 2 / lateral_var
+        return A / scale, b / scale
+
     def _solve(self, u_last: np.ndarray, use_hub: bool = True) -> PointEstimate | None:
         ref = self._est.point if self._est is not None else self._prior_point
         prior_w = 1e-6  # keeps the system invertible while the rays are (nearly) parallel
         A = self._A + prior_w * np.eye(3)
         b = self._b + prior_w * ref
+        if self._old:
+            # the older rays' information along the newest ray only (their depth, not their lateral)
+            A, b = self._with_old_depth(A, b, u_last, ref, prior_w, use_hub)
+        if use_hub and (self._hub or np.any(self._A_h)):
+            A, b = self._motion_floored(A, b, u_last)
         if use_hub:
             A = A + self._A_h
             b = b + self._b_h
-        if self._old:
-            # the older rays' information along the newest ray only (their depth, not their lateral)
-            A_old, b_old = (self._A_old + self._A_old_h, self._b_old + self._b_old_h) if use_hub else (
-                self._A_old, self._b_old)
-            try:
-                cov_old = _inv3(A_old + prior_w * np.eye(3))
-            except np.linalg.LinAlgError:
-                cov_old = None
-            if cov_old is not None:
-                p_old = cov_old @ (b_old + prior_w * ref)
-                w_along = 1.0 / max(float(u_last @ cov_old @ u_last), 1e-12)
-                uu = np.outer(u_last, u_last)
-                A = A + w_along * uu
-                b = b + w_along * uu @ p_old
         if self._hub and use_hub:
             # the window's hub depths as one along-ray measurement with a bias floor
             n_h = len(self._hub)

@@ -104,7 +104,7 @@ class BaseFrameEstimates:
         d = self.cfg.depth
         return TepPointEstimator(mode=d.mode, window_s=d.window_s, ray_sigma_rad=d.ray_sigma_px / self.camera.fx,
                                  hub_rel_sigma=d.hub_rel_sigma, hub_bias_rel_sigma=d.hub_bias_rel_sigma,
-                                 depth_window_s=d.depth_window_s)
+                                 depth_window_s=d.depth_window_s, point_motion_mm=d.point_motion_mm)
 
     # ------------------------------------------------------------------ joints, frames
     def record_joints(self, now: float, q: np.ndarray) -> None:

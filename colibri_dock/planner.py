@@ -97,6 +97,8 @@ class StagedPlanner:
         self._insert_reference: dict | None = None
         self._insert_sent = False
         self._aligned = 0
+        self._remaining_mm = np.inf   # the approach's last remaining distance to the TEP
+        self._blind = False           # approaching on the base-frame estimate while the tool hides the TEP
         self._unreachable = 0
         self._stop_sent = False
         self.pauses = 0
@@ -280,6 +282,14 @@ class StagedPlanner:
             self.reason = reason
             self._stop_sent = False
 
+    def _may_go_blind(self) -> bool:
+        """The TEP is lost in the approach, aligned within ``blind_finish_mm`` of it with the depth
+        confirmed: the instrument tip, on the camera->TEP ray, hides the entry point. The approach
+        goes on towards the base-frame estimate (which needs no new frame) instead of pausing."""
+        pc = self.pc
+        return (self.stage == Stage.APPROACH and pc.blind_finish_mm > 0 and self._remaining_mm < pc.blind_finish_mm
+                and self._aligned >= pc.settle_cycles and self._depth_ok and not self.paused)
+
     def _converged(self, ok: bool) -> bool:
         self._settle = self._settle + 1 if ok else 0
         return self._settle >= self.pc.settle_cycles
@@ -312,7 +322,8 @@ class StagedPlanner:
             fresh = self._last_good_t is not None and now - self._last_good_t <= self.cfg.perception.stale_after_s
             if not fresh:
                 self._good_streak = 0  # resuming needs resume_frames new good frames
-            if self.stage != Stage.ACQUIRE:
+            self._blind = not fresh and self._may_go_blind()
+            if self.stage != Stage.ACQUIRE and not self._blind:
                 if not self.paused and not fresh:
                     self.paused = True
                     self.pauses += 1
@@ -441,7 +452,10 @@ class StagedPlanner:
             offset = self._xy_offset(q, tep)
             lateral = float(np.linalg.norm(offset))
             margin = pc.depth_margin_sigma * tep_est.along_std_mm
+            self._remaining_mm = x
             tel.update(remaining_mm=x, lateral_mm=lateral)
+            if self._blind:
+                tel["blind"] = True
             v_cap = self.v_tip_max if pc.use_depth_speed else pc.v_blind_mm_s
             near = x - margin < pc.near_mm
             if near:  # near (within the depth uncertainty): slow
@@ -452,7 +466,8 @@ class StagedPlanner:
             # tip goes no closer than the near zone's edge
             standoff = margin + pc.near_mm
             pending = self.gate is not None and not self._gate_passed
-            gate_now = not self._depth_ok or (self._aligned >= pc.settle_cycles and x - standoff < pc.gate.lead_mm)
+            gate_now = (not self._depth_ok or self._blind
+                        or (self._aligned >= pc.settle_cycles and x - standoff < pc.gate.lead_mm))
             if pending and gate_now:
                 if (failed := self._run_gate(now, q, p, d, tel)) is not None:
                     return failed
@@ -486,7 +501,11 @@ class StagedPlanner:
                 self._insert_sent = False
                 self._qdot_prev = np.zeros(5)
                 return PlanStep(self._stop(), self.stage, False, False, "", tel)
-            return PlanStep(self._velocity(qdot), self.stage, False, False, "", tel)
+            cmd = self._velocity(qdot)
+            if self._blind:
+                cmd.perception_time = None  # on the base-frame estimate, no newer frame to wait for
+            return PlanStep(cmd, self.stage, False, False, "blind: the instrument hides the TEP" if self._blind
+                            else "", tel)
 
         if self.stage == Stage.INSERT and pc.pass_through:
             if self._insert_target is None:  # converged at rest (not crossed while moving)

@@ -80,7 +80,8 @@ class SafetyConfig(StrictModel):
     * ``max_step_mm`` [0.3], ``max_step_rad`` [0.025]: per-cycle step |qdot| ttl of one command.
     * ``max_move_mm`` / ``max_move_rad`` [none]: per-axis distance of one ``move_to``.
     * ``max_ttl_s`` [0.1]: the longest TTL of a velocity command (at most 0.1 s).
-    * ``max_perception_age_s`` [0.25]: older perception -> stop instead of the command.
+    * ``max_perception_age_s`` [0.35]: older perception -> stop instead of the command (above the
+      planner's ``perception.stale_after_s``, 0.3: a 10 Hz perception's latency + period + a cycle).
     * ``max_insertion_depth_mm`` [8.0], ``inserted_lateral_tolerance_mm`` [0.3],
       ``inserted_tilt_tolerance_rad`` [0.05]: insertion limits relative to the reference.
     * ``rate_policy`` [stop]: ``stop`` makes rate caps (velocity, tip speed, acceleration, step)
@@ -108,7 +109,7 @@ class SafetyConfig(StrictModel):
     max_move_mm: float | None = Field(None, gt=0.0)
     max_move_rad: float | None = Field(None, gt=0.0)
     max_ttl_s: float = Field(0.1, gt=0.0, le=0.1)
-    max_perception_age_s: float = Field(0.25, gt=0.0, le=10.0)
+    max_perception_age_s: float = Field(0.35, gt=0.0, le=10.0)
     max_insertion_depth_mm: float = Field(8.0, ge=0.0, le=30.0)
     inserted_lateral_tolerance_mm: float = Field(0.3, gt=0.0, le=5.0)
     inserted_tilt_tolerance_rad: float = Field(0.05, gt=0.0, le=1.0)

@@ -193,3 +193,70 @@ def test_ray_spread_is_small_for_one_point_and_large_for_a_view_dependent_one():
     spread_good, n = good.ray_spread_mm()
     spread_bad, _ = bad.ray_spread_mm()
     assert n == 40 and spread_good < 0.02 and spread_bad > 0.3
+
+
+def _moving_point_run(point_motion_mm: float) -> tuple[float, float]:
+    """A TEP moving 0.1 mm with the eye, in phase with a 3 mm camera sweep (the worst case for
+    triangulation), hub depths 1 % biased on every 2nd frame: the fused depth error along the
+    newest ray and its claimed std."""
+    tep0, rng = np.array([0.0, 0.0, 10.0]), np.random.default_rng(5)
+    est = TepPointEstimator(mode="fused", window_s=1.0, depth_window_s=20.0, ray_sigma_rad=1.5e-3,
+                            hub_bias_rel_sigma=0.01, point_motion_mm=point_motion_mm)
+    for i in range(90):
+        t = i / 30
+        c = np.array([-1.5 + 3.0 * i / 89, 0.0, -35.0])
+        tep = tep0 + np.array([0.1 * np.sin(2 * np.pi * t / 6.0), 0.0, 0.0])
+        hub = float(np.linalg.norm(tep - c)) * 1.01 * (1 + rng.normal(0, 0.02)) if i % 2 == 0 else None
+        est.add(t, c, tep - c + rng.normal(0, 0.002, 3), distance=hub)
+    return float((est.estimate.point - tep) @ est.newest_ray), est.estimate.along_std_mm
+
+
+def test_point_motion_floor_keeps_eye_motion_out_of_the_fused_depth():
+    """The rays assume a still TEP; 0.1 mm of eye motion on a 4 deg baseline moves the ray depth by
+    ~1.5 mm (the 3 lumen pushes of the 200-trial run). With the floor the fusion leans on the hub
+    depth: its error is the hub's bias (~0.45 mm here), inside the claimed std."""
+    err_still, std_still = _moving_point_run(0.0)
+    err_floor, std_floor = _moving_point_run(0.1)
+    assert abs(err_still) > 2 * std_still            # without the floor: the motion shows up as depth, unclaimed
+    assert abs(err_floor) < 0.7 * abs(err_still)     # with it: the hub's own error (bias 0.45 + noise) ...
+    assert abs(err_floor) < 1.25 * std_floor         # ... and the std says so
+
+
+def _noisy_quiet(**kw) -> NoisyPerceptionConfig:
+    base = dict(latency_s=0.0, latency_jitter_s=0.0, dropout_prob=0.0, occlusion_rate_hz=0.0, outlier_prob=0.0,
+                axis_outlier_prob=0.0, tip_detect_prob=0.0)
+    return NoisyPerceptionConfig(**{**base, **kw})
+
+
+def _start_pose() -> np.ndarray:
+    T = make_T(np.eye(3), [1.0, 0.5, 45.0])
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    return T
+
+
+def test_noisy_axis_bias_is_one_rotation_per_trial():
+    """The learned axis errs per view, not per frame: ``axis_bias_sigma_rad`` turns every frame's
+    axis of a trial by the same rotation, drawn per trial with the configured spread."""
+    geo, T = load_trocar_config(), _start_pose()
+    cfg = _noisy_quiet(axis_sigma_rad=0.0, axis_bias_sigma_rad=np.radians(3.0))
+    from colibri_dock.perception.oracle import OraclePerception
+
+    true_axis = OraclePerception(CAM, geo.trocar).process(truth=FrameTruth(0.0, T, frame_index=0), now=0.0).axis_cam
+    errors = []
+    for seed in range(60):
+        p = NoisyPerception(CAM, geo.trocar, cfg, seed=seed)
+        axes = np.stack([p.process(truth=FrameTruth(i / 30, T, frame_index=i), now=i / 30).axis_cam for i in range(5)])
+        assert np.ptp(axes, axis=0).max() < 1e-12                   # the same error on every frame ...
+        errors.append(np.degrees(np.arccos(np.clip(axes[0] @ true_axis, -1, 1))))
+    assert 2.0 < np.median(errors) < 5.0                             # ... ~1.18 x 3 deg median over trials
+
+
+def test_noisy_rate_gives_estimates_at_the_perception_rate():
+    geo, T = load_trocar_config(), _start_pose()
+    p = NoisyPerception(CAM, geo.trocar, _noisy_quiet(rate_hz=10.0), seed=1)
+    got = [p.process(truth=FrameTruth(i / 30, T, frame_index=i), now=i / 30) for i in range(30)]
+    frames = [e.frame_index for e in got if e is not None]
+    assert frames == list(range(0, 30, 3))                           # every 3rd 30 Hz frame
+    every = NoisyPerception(CAM, geo.trocar, _noisy_quiet(), seed=1)
+    assert sum(every.process(truth=FrameTruth(i / 30, T, frame_index=i), now=i / 30) is not None
+               for i in range(30)) == 30

@@ -120,3 +120,37 @@ def test_rendered_docking_frames():
         assert major is None and quality == 0.0
     finally:
         r.close()
+
+
+def _defocused(rgb: np.ndarray, blur_px: float) -> np.ndarray:
+    """The image through a uniform blur disc of ``blur_px`` diameter (a defocused thin lens)."""
+    r = max(1, int(round(0.5 * blur_px)))
+    k = np.zeros((2 * r + 1, 2 * r + 1), np.float32)
+    cv2.circle(k, (r, r), r, 1.0, -1)
+    return cv2.filter2D(rgb, -1, k / k.sum())
+
+
+def test_defocused_hub_is_measured_with_the_optics_and_refused_beyond_the_cap():
+    """The camera file's lens (f/4, focused at 40 mm): at 46 mm the hub is an 8.6 px blur disc; the
+    plain fit loses the lumen's edge step, the fit that probes at the blur measures the size within
+    3 %; at 55 mm (18 px) it says the hub is defocused instead of guessing."""
+    from colibri_core.camera import read_camera_optics
+
+    optics = read_camera_optics(default_config_path("camera.yaml"))
+    axis = np.array([0.25, -0.35, -0.9]) / np.linalg.norm([0.25, -0.35, -0.9])
+    tep = np.array([2.0, -1.0, 46.0])
+    blur = float(optics.blur_px(CAM, tep[2]))
+    assert 7.0 < blur < 9.0
+    rgb = _defocused(_draw_hub(CAM, tep, axis), blur)
+    tep_px, truth = CAM.project(tep[None])[0], hub_major_px(CAM, tep, axis, 2.0)
+    assert hub_major_from_image(rgb, CAM, tep_px, axis, 2.0)[0] is None
+    major, quality = hub_major_from_image(rgb, CAM, tep_px, axis, 2.0, optics=optics)
+    assert major == pytest.approx(truth, rel=0.03) and quality > 0.2
+    far = np.array([2.0, -1.0, 55.0])
+    rgb_far = _defocused(_draw_hub(CAM, far, axis), float(optics.blur_px(CAM, far[2])))
+    assert hub_major_from_image(rgb_far, CAM, CAM.project(far[None])[0], axis, 2.0, optics=optics) == (None, 0.0)
+    # in focus the optics change nothing
+    near = np.array([2.0, -1.0, 40.0])
+    sharp, px40 = _draw_hub(CAM, near, axis), CAM.project(near[None])[0]
+    assert (hub_major_from_image(sharp, CAM, px40, axis, 2.0, optics=optics)
+            == hub_major_from_image(sharp, CAM, px40, axis, 2.0))

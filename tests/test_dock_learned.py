@@ -278,7 +278,7 @@ def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
 
     calls = []
 
-    def fake_fit(rgb, cam, tep, axis, trocar):
+    def fake_fit(rgb, cam, tep, axis, trocar, optics=None):
         calls.append(rgb.shape)
         return 40.0, 0.9   # major axis in the pixels of the (320-wide) frame
 
@@ -298,7 +298,7 @@ def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
     # and the camera in its pixels, and the result is scaled from there
     calls.clear()
     seen = []
-    monkeypatch.setattr(learned_mod, "_hub_major", lambda rgb, cam, tep, axis, trocar: (
+    monkeypatch.setattr(learned_mod, "_hub_major", lambda rgb, cam, tep, axis, trocar, optics=None: (
         seen.append((rgb.shape, cam.width, np.asarray(tep).copy())) or (80.0, 0.9)))
     p.reset()
     big = np.full((360, 640, 3), 40, np.uint8)

@@ -163,3 +163,18 @@ def test_runner_rejects_unknown_robot():
 
         TrialRunner(cfg, camera, geometry, robot_cfg, robot="warp").run(
             sample_trial(cfg.sim, Kinematics(robot_cfg), camera, geometry, T, seed=0, index=0))
+
+
+def test_instrument_hiding_the_tep_ends_the_approach_blind():
+    """Render trials lose the TEP from ~3 mm on: the instrument tip, on the camera->TEP ray, covers
+    it. Aligned with the depth confirmed, the approach goes on blind on the base-frame estimate
+    (the gate checked first); pausing instead waits for a TEP that stays hidden until it aborts."""
+    cfg = DockConfig()
+    cfg.perception.noisy.instrument_hides_mm = 3.0
+    blind = run_simulation(cfg, trials=3, seed=7, perception="noisy")
+    assert all(r.success and not r.violations for r in blind), [r.reason for r in blind]
+    assert all(r.safety_events.get("stale:stale_perception", 0) == 0 for r in blind)
+    assert all(any(e["ok"] for e in r.gate["events"]) for r in blind)     # the gate passed before the insertion
+    cfg.planner.blind_finish_mm = 0.0
+    paused = run_simulation(cfg, trials=1, seed=7, perception="noisy")[0]
+    assert not paused.success and "trocar lost" in paused.reason and paused.stopped

@@ -151,7 +151,7 @@ def test_stale_perception_commands_a_stop_not_the_velocity():
     layer.velocity(np.array([0.6, 0, 0, 0, 0]), 0.1, perception_time=clock.now())
     clock.advance(0.05)
     n = robot.device.executed_count
-    out = layer.velocity(np.array([1.2, 0, 0, 0, 0]), 0.1, perception_time=clock.now() - 0.3)
+    out = layer.velocity(np.array([1.2, 0, 0, 0, 0]), 0.1, perception_time=clock.now() - 0.4)
     assert np.all(out == 0)
     assert executed_verbs(robot, n) == ["STOP"]
     assert layer.counts() == {"stale:stale_perception": 1} and layer.violations == []

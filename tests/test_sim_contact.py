@@ -9,7 +9,9 @@ from blender_assets.instrument_dims import SHAFT_DIAMETER_MM, TIP_DIAMETER_MM
 from colibri_core.eye import T_eye_trocar
 from colibri_core.schemas import load_trocar_config
 from colibri_core.transforms import make_T
+from colibri_dock.config import DockConfig
 from colibri_dock.sim.contact import ContactMonitor, instrument_spheres
+from colibri_dock.sim.trial import run_simulation
 
 GEO = load_trocar_config()
 T_ET = T_eye_trocar(GEO.eye, GEO.trocar, meridian=0.3)   # the axis along the scleral normal
@@ -82,3 +84,18 @@ def test_clear_at_a_start_pose_and_not_at_a_touching_one():
     mon = ContactMonitor(GEO, T_ET)
     assert mon.clear_at(_pose([1.0, 2.0, 8.0]))
     assert not mon.clear_at(_pose([0.6, 0.0, -0.1]))
+
+
+@pytest.mark.parametrize("index", [85, 152])
+def test_eye_motion_pushes_the_lumen_wall_unless_the_rays_have_a_motion_floor(index):
+    """Two trials of the 200-trial benchmark (seed 2024) whose eye motion made the triangulated
+    depth ~1.5 mm wrong: the tip, on the camera ray at the wrong depth, went down the cannula 0.6 mm
+    off its axis (lumen_push): the contact model sees it. The rays' motion floor
+    (depth.point_motion_mm, off by default: it trusts a biased hub more, configs/dock/default.yaml)
+    keeps the fused depth on the hub's, and the same trial docks."""
+    cfg = DockConfig()
+    pushed = run_simulation(cfg, trials=1, seed=2024, perception="noisy", first_index=index)[0]
+    assert "lumen_push" in pushed.violations and pushed.contact["max_lumen_push_mm"] > 0.5
+    cfg.depth.point_motion_mm = 0.05
+    docked = run_simulation(cfg, trials=1, seed=2024, perception="noisy", first_index=index)[0]
+    assert docked.success and not docked.violations and docked.inside_lateral_max_mm < 0.25

@@ -10,10 +10,12 @@ __all__ = ["Estimate", "FrameTruth", "Perception", "make_perception"]
 
 
 def make_perception(kind: str, camera, trocar, config, models_dir=None, seed: int = 0,
-                    T_tool_cam=None) -> Perception:
+                    T_tool_cam=None, optics=None) -> Perception:
     """Build a perception of ``kind`` ``oracle`` | ``noisy`` | ``learned`` (``render`` in the
     simulation is ``learned`` fed by a render camera). ``T_tool_cam`` (the calibrated hand-eye)
-    lets the learned perception look for the instrument tip where the calibration predicts it."""
+    lets the learned perception look for the instrument tip where the calibration predicts it;
+    ``optics`` (the camera file's lens, ``colibri_core.camera.read_camera_optics``) lets its hub fit
+    allow for the depth of field."""
     if kind == "oracle":
         from colibri_dock.perception.oracle import OraclePerception
 
@@ -26,5 +28,5 @@ def make_perception(kind: str, camera, trocar, config, models_dir=None, seed: in
         from colibri_dock.perception.learned import LearnedPerception
 
         return LearnedPerception.from_config(camera, trocar, config.learned, models_dir=models_dir,
-                                             T_tool_cam=T_tool_cam)
+                                             T_tool_cam=T_tool_cam, optics=optics)
     raise ValueError(f"unknown perception {kind!r} (oracle, noisy, learned)")

@@ -32,12 +32,14 @@ class LearnedPerception(Perception):
     """The networks, the trocar model fit and the filters on one camera frame at a time.
 
     ``cfg`` is the ``perception.learned`` section (:class:`colibri_dock.config.LearnedPerceptionConfig`);
-    ``detector`` / ``regressor`` the loaded networks, ``tip_detector`` the optional instrument-tip finder."""
+    ``detector`` / ``regressor`` the loaded networks, ``tip_detector`` the optional instrument-tip finder;
+    ``optics`` the lens (:class:`colibri_core.camera.CameraOptics`, from the camera file): the hub fit
+    probes the edges at the depth of field's blur."""
 
     name = "learned"
 
     def __init__(self, camera: CameraModel, trocar: TrocarGeometry, detector, regressor, cfg=None,
-                 tip_detector=None) -> None:
+                 tip_detector=None, optics=None) -> None:
         from colibri_dock.config import LearnedPerceptionConfig
         from colibri_train.averaging import make_axis_filter
         from colibri_train.temporal import TepTemporalFilter
@@ -55,12 +57,13 @@ class LearnedPerception(Perception):
         self.tracking = bool(cfg.tracking) and hasattr(detector, "detect_roi")
         self.passes = {"full": 0, "roi": 0}
         self.tip_detector = tip_detector
+        self.optics = optics
         self.fit_counts = {"fit": 0, "net": 0}   # which one gave the axis, per frame with a TEP
         self.reset()
 
     @classmethod
     def from_config(cls, camera: CameraModel, trocar: TrocarGeometry, config, models_dir: str | None = None,
-                    T_tool_cam: np.ndarray | None = None):
+                    T_tool_cam: np.ndarray | None = None, optics=None):
         from colibri_train.model_files import resolve_models_dir
         from colibri_train.pose_runtime import AxisRegressor
         from colibri_train.runtime_tep import TepDetector
@@ -92,7 +95,7 @@ class LearnedPerception(Perception):
             # the window, given in the calibrated camera's pixels, as mm at the tip's depth (any frame size)
             tip_depth_mm = float(invert_T(np.asarray(T_tool_cam, float))[2, 3])
             tip = TipDetector(camera, T_tool_cam, search_radius_mm=config.tip_search_px * tip_depth_mm / camera.fx)
-        return cls(camera, trocar, detector, regressor, config, tip)
+        return cls(camera, trocar, detector, regressor, config, tip, optics=optics)
 
     def reset(self) -> None:
         self._tep_filter.reset()
@@ -243,7 +246,7 @@ class LearnedPerception(Perception):
         if lock is not None:
             dist = float(np.linalg.norm(lock.tep_cam_mm))
         else:
-            major, _ = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar)
+            major, _ = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar, self.optics)
             if major is None:
                 return None
             dist = hub_depth(cam_raw, tep_raw, axis, major, self.trocar.hub_diameter_mm)
@@ -259,12 +262,12 @@ class LearnedPerception(Perception):
         if not c.measure_hub or (self._hub_count - 1) % c.hub_every:
             return None
         t0 = time.perf_counter()
-        major, _score = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar)
+        major, _score = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar, self.optics)
         self.timings["hub_s"] = time.perf_counter() - t0
         return None if major is None else major * c.hub_scale
 
 
-def _hub_major(rgb, cam, tep, axis, trocar):
+def _hub_major(rgb, cam, tep, axis, trocar, optics=None):
     from colibri_dock.depth import hub_major_from_image
 
-    return hub_major_from_image(rgb, cam, tep, axis, trocar.hub_diameter_mm, trocar=trocar)
+    return hub_major_from_image(rgb, cam, tep, axis, trocar.hub_diameter_mm, trocar=trocar, optics=optics)

@@ -3,13 +3,17 @@
 Per frame: Gaussian TEP noise (``tep_sigma_px``) with occasional outliers, axis noise (a
 random rotation of ``axis_sigma_rad`` per component) with occasional axis outliers, noise on
 the hub ellipse size (pixels, relative, and a per-trial relative bias), single-frame dropouts,
-longer occlusions (Poisson starts, uniform durations) and a latency with jitter: an estimate of
+longer occlusions (Poisson starts, uniform durations), the instrument tip hiding the TEP near
+the end of the approach (``instrument_hides_mm``) and a latency with jitter: an estimate of
 the frame captured at ``t`` becomes available at ``t + latency``. Set the parameters from measured detector errors
 (``colibri-train eval``): ``tep_sigma_px`` from the robust std of the pixel error,
 ``outlier_prob`` from the failure rate (> 20 px), ``axis_sigma_rad`` from the median angle error
-(median of a 2D Rayleigh ~ 1.18 sigma). The instrument tip pixel is seen with probability
-``tip_detect_prob`` per frame, with Gaussian noise, occasional outliers and a per-trial bias
-(``tip_bias_sigma_px`` per image axis: what the tip detector's error leaves after averaging).
+(median of a 2D Rayleigh ~ 1.18 sigma), ``axis_bias_sigma_rad`` from the part of it that is
+systematic per view (a fixed rotation per trial, which no averaging removes), ``rate_hz`` from
+the perception's measured rate (the camera frames in between give no estimate). The instrument
+tip pixel is seen with probability ``tip_detect_prob`` per frame, with Gaussian noise,
+occasional outliers and a per-trial bias (``tip_bias_sigma_px`` per image axis: what the tip
+detector's error leaves after averaging).
 """
 
 from __future__ import annotations
@@ -37,6 +41,13 @@ def perturb_axis(axis: np.ndarray, sigma: float, rng: np.random.Generator) -> np
     return v / np.linalg.norm(v)
 
 
+def _rotated(axis: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
+    """``axis`` turned by the rotation vector ``rotvec`` (camera frame)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(rotvec).apply(np.asarray(axis, float))
+
+
 class NoisyPerception(Perception):
     name = "noisy"
 
@@ -60,6 +71,9 @@ class NoisyPerception(Perception):
         tip_bias = float(getattr(self.config, "tip_bias_sigma_px", 0.0))
         self.tip_bias_px = np.random.default_rng([self.seed, 8]).normal(0.0, tip_bias, 2) if tip_bias else np.zeros(2)
         self._tip_rng = np.random.default_rng([self.seed, 9])  # own stream: the other sequences stay as they were
+        axis_bias = float(getattr(self.config, "axis_bias_sigma_rad", 0.0))
+        self.axis_bias_rotvec = np.random.default_rng([self.seed, 10]).normal(0.0, axis_bias, 3) if axis_bias else None
+        self._next_frame_t = -np.inf   # rate_hz: the next capture time the perception is free
 
     def inject(self, wrong) -> None:
         """A wrong-but-confident perception under the noise (``oracle.WrongPerception``)."""
@@ -86,7 +100,8 @@ class NoisyPerception(Perception):
         outlier = rng.random() < c.outlier_prob
         if outlier:
             tep = tep + rng.normal(0.0, c.outlier_sigma_px, 2)
-        axis = perturb_axis(est.axis_cam, c.axis_sigma_rad, rng)
+        axis = est.axis_cam if self.axis_bias_rotvec is None else _rotated(est.axis_cam, self.axis_bias_rotvec)
+        axis = perturb_axis(axis, c.axis_sigma_rad, rng)
         if rng.random() < c.axis_outlier_prob:
             axis = perturb_axis(axis, c.axis_outlier_rad, rng)
         hub = None
@@ -109,11 +124,39 @@ class NoisyPerception(Perception):
                 if t >= self._occluded_until and rng.random() < 1.0 - np.exp(-c.occlusion_rate_hz * dt):
                     self._occluded_until = t + rng.uniform(*c.occlusion_duration_s)
             self._last_t = t
-            est = self._corrupt(self.oracle.truth_estimate(truth))
+            if not self._takes_frame(t):
+                return self._deliver(now)
+            est = self._hidden_by_instrument(self._corrupt(self.oracle.truth_estimate(truth)), truth)
             ready = t + max(0.0, c.latency_s + rng.normal(0.0, c.latency_jitter_s))
             ready = max(ready, self._last_ready)  # results come out in order
             self._last_ready = ready
             self._queue.append((ready, est))
+        return self._deliver(now)
+
+    def _hidden_by_instrument(self, est: Estimate, truth: FrameTruth) -> Estimate:
+        """``instrument_hides_mm``: the tip, on the camera->TEP ray near the end of the approach,
+        covers the entry point (the tip itself stays visible)."""
+        hides = float(getattr(self.config, "instrument_hides_mm", 0.0))
+        if not est.found or hides <= 0 or truth.T_cam_tool is None:
+            return est
+        if np.linalg.norm(truth.T_cam_tool[:3, 3] - truth.T_cam_trocar[:3, 3]) >= hides:
+            return est
+        miss = Estimate.missing(est.timestamp, est.frame_index, reason="instrument")
+        miss.tip_px = est.tip_px
+        return miss
+
+    def _takes_frame(self, t: float) -> bool:
+        """``rate_hz``: a frame is processed only once the previous one is done (1 / rate later)."""
+        rate = getattr(self.config, "rate_hz", None)
+        if rate is None:
+            return True
+        if t < self._next_frame_t - 1e-9:
+            return False
+        self._next_frame_t = t + 1.0 / rate
+        return True
+
+    def _deliver(self, now: float | None) -> Estimate | None:
+        """The newest estimate whose latency has passed (None: nothing new)."""
         now = self._last_t if now is None else now
         out = None
         while self._queue and self._queue[0][0] <= now + 1e-9:

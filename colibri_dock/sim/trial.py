@@ -162,13 +162,23 @@ class TrialRunner:
             if self._learned is None:
                 # every trial's calibrated hand-eye is the same nominal one (the truth differs)
                 self._learned = make_perception("learned", self.camera, self.geometry.trocar, self.cfg.perception,
-                                                models_dir=self.models_dir, T_tool_cam=spec.T_tool_cam_calib)
+                                                models_dir=self.models_dir, T_tool_cam=spec.T_tool_cam_calib,
+                                                optics=self._optics())
             self._learned.reset()
             return self._learned
         perception = make_perception(self.perception_kind, self.camera, self.geometry.trocar, self.cfg.perception,
                                      seed=int(spec.seed) * 100003 + spec.index)
         perception.inject(self.faults.wrong_perception(spec.seed, spec.index))
         return perception
+
+    def _optics(self):
+        """The camera file's lens when the renders have its depth of field (else None: sharp)."""
+        if self.perception_kind != "render" or not self.cfg.sim.render.depth_of_field:
+            return None
+        from colibri_core.camera import read_camera_optics
+        from colibri_core.config import default_config_path
+
+        return read_camera_optics(self.cfg.files.camera or default_config_path("camera.yaml"))
 
     def _renderer(self):
         if self._render_camera is None:
@@ -177,11 +187,7 @@ class TrialRunner:
             # render_options["fovea"]: a cameras.foveated.FoveaConfig (default: foveated frames)
             self._render_camera = FoveatedRenderCamera(self.camera, **self.render_options)
             if self.cfg.sim.render.depth_of_field:
-                from colibri_core.camera import read_camera_optics
-                from colibri_core.config import default_config_path
-
-                self._render_camera.set_optics(read_camera_optics(self.cfg.files.camera
-                                                                  or default_config_path("camera.yaml")))
+                self._render_camera.set_optics(self._optics())
         return self._render_camera
 
     def _render_perceive(self, perception, delay: PerceptionDelay, spec: TrialSpec, T_cam_trocar: np.ndarray,

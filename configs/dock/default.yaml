@@ -16,7 +16,8 @@ control:
 
 perception:
   kind: noisy             # oracle | noisy | learned (run: learned on a real camera, with --models or the shipped models)
-  stale_after_s: 0.2      # an estimate older than this does not count as "seeing the trocar"
+  stale_after_s: 0.3      # an estimate older than this does not count as "seeing the trocar" (> latency +
+  #                         frame period + a cycle of a 10 Hz perception; < safety.max_perception_age_s)
   noisy:                  # oracle + error model; set from `colibri-train eval` numbers
     tep_sigma_px: 1.0     # per-axis TEP noise
     outlier_prob: 0.02    # fraction of TEP outliers ...
@@ -40,7 +41,9 @@ perception:
   learned:
     models_dir: null      # output of `colibri-train export` (--models overrides); null: the shipped models/
     backend: auto         # auto | onnx | torch
-    filter_frames: 7      # the paper's 7-frame TEP filter and axis average
+    filter_frames: 1      # 7: the paper's 7-frame TEP filter and axis average, in the camera frame: on a
+    #                       moving camera they lag (40 px on renders while aligning); the planner fuses
+    #                       the per-frame estimates in the base frame at their capture poses instead
     axis_average: robust  # markley (the paper) | robust (outlier-rejecting axis mean)
     min_confidence: 0.3
     measure_hub: true     # fit the hub in the image (monocular depth; 1.3-1.6 % median error on renders)
@@ -74,6 +77,12 @@ depth:
   max_along_std_mm: 0.1   # ray mode: depth std needed before the approach (else a sideways probe)
   max_along_std_fused_mm: 0.0  # fused / hub: the same (0: never probe; 0.2 fixes the worst hub biases but costs ~1 s)
   depth_window_s: 20.0    # older rays kept this long, for the depth (along the newest ray) only; 0: off
+  point_motion_mm: 0.0    # > 0: the TEP moves this much with the eye, the rays' lateral std floor where fused
+  #                         with hub depths (triangulation assumes a still point: 0.1 mm of eye motion on a
+  #                         4 deg baseline put the ray depth 1.5 mm off). It trades that error for trusting a
+  #                         biased hub more; 200 noisy trials: 0 -> 3 lumen pushes, 0.05 -> 2 hub / collar
+  #                         contacts (0.07-0.09 mm), 0.1 -> 2 (0.12-0.14 mm), and it defeats the fused-mode
+  #                         parallax probe (max_along_std_fused_mm). Off until a depth cue free of both
 
 planner:
   acquire_frames: 3       # good frames before moving
@@ -111,6 +120,9 @@ planner:
   #                           (velocity on the tool-Z joint); false: stop at the TEP, then a pure-Z move
   pass_through_overshoot_sigma: 2.0  # stay on the camera->TEP ray this many depth stds past the estimated TEP ...
   pass_through_overshoot_max_mm: 0.3  # ... at most this far, before the tool-Z insertion takes over
+  blind_finish_mm: 4.0      # aligned this close, a lost TEP is the instrument tip hiding it (it is on the
+  #                           camera->TEP ray): the approach goes on blind on the base-frame estimate, the
+  #                           gate checked first (renders: the TEP is lost from ~3 mm); 0: pause instead
   limit_fraction: 0.97      # share of the safety layer's joint-speed, step and tip-speed caps used
   accel_fraction: 0.9       # share of its acceleration caps used
   decel_mm_s2: 0.0        # > 0: trapezoid-like braking sqrt(2 a x) where faster than the gain's tail
@@ -163,6 +175,14 @@ sim:                      # randomized trials
     max_lumen_push_mm: 0.5  # inside the lumen, reaching this far past its wall is allowed (the eye gives); beyond: a violation
     tolerance_mm: 0.0     # outside the lumen any overlap beyond this is a violation (eye_contact / trocar_contact)
     shaft_mm: 30.0        # shaft length checked behind the tip
+  render:                 # --perception render: time and optics as the rig has them (colibri_dock/sim/render_loop.py)
+    latency_s: 0.1        # capture -> estimate, and one frame per this long: the learned perception's tracking
+    #                       time alone at 1280x720 on 2 cores (~10 Hz, BENCHMARKS.md); null: the time it takes
+    #                       here, live (inflated by whatever else runs on this machine)
+    latency_scale: 1.0    # with latency_s null: x the live time (< 1: a faster rig computer)
+    exposure_s: 0.01      # motion blur over this exposure at the joint speeds; 0: off
+    depth_of_field: true  # the camera file's f_number / focus_distance_mm / pixel_pitch_um (the hub fit knows them)
+    instrument: true      # the instrument in the frames (it occludes the trocar)
 
 safety: {}                # colibri_dock.safety.SafetyConfig (issue 6); empty = its defaults
 
