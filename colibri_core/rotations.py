@@ -36,6 +36,20 @@ def _stack_columns(cols):
     return np.stack(cols, axis=-1)
 
 
+# ----------------------------------------------------------------------------- bases
+
+
+def perpendicular_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors ``(e1, e2)`` perpendicular to the unit ``axis`` and to each other
+    (``e1 = axis x helper``, ``e2 = axis x e1``; the helper is +X unless ``axis`` is near it, then
+    +Y). ``axis`` must be unit length (not normalized here, so callers get bit-identical results)."""
+    a = np.asarray(axis, dtype=float)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(a, helper)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(a, e1)
+
+
 # ----------------------------------------------------------------------------- 6D representation
 
 
@@ -122,9 +136,7 @@ def rotation_between(a, b) -> np.ndarray:
     if s < 1e-15:
         if c > 0:
             return np.eye(3)
-        helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        k, s = np.cross(a, helper), 1.0
-        k = k / np.linalg.norm(k)
+        k = perpendicular_basis(a)[0]
         return Rotation.from_rotvec(k * np.pi).as_matrix()
     return Rotation.from_rotvec(k / s * np.arctan2(s, c)).as_matrix()
 

@@ -23,15 +23,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from colibri_core.camera import CameraModel
+from colibri_core.rotations import perpendicular_basis
 
 
 def _perp_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     a = np.asarray(axis, float)
-    a = a / np.linalg.norm(a)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(a, helper)
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(a, e1)
+    return perpendicular_basis(a / np.linalg.norm(a))
 
 
 _RIM_CACHE: dict[int, tuple[np.ndarray, np.ndarray]] = {}

@@ -23,6 +23,7 @@ from collections import deque
 import numpy as np
 
 from colibri_core.camera import CameraModel
+from colibri_core.rotations import perpendicular_basis
 from colibri_core.schemas import TrocarGeometry
 from colibri_dock.perception.base import Estimate, FrameTruth, Perception
 from colibri_dock.perception.oracle import OraclePerception
@@ -32,10 +33,7 @@ def perturb_axis(axis: np.ndarray, sigma: float, rng: np.random.Generator) -> np
     """Rotate a unit axis by a small random rotation perpendicular to it (``sigma`` rad per
     tangent component)."""
     a = np.asarray(axis, float)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    t1 = np.cross(a, helper)
-    t1 /= np.linalg.norm(t1)
-    t2 = np.cross(a, t1)
+    t1, t2 = perpendicular_basis(a)
     d = rng.normal(0.0, sigma, 2)
     v = a + np.tan(d[0]) * t1 + np.tan(d[1]) * t2
     return v / np.linalg.norm(v)

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from colibri_core.camera import CameraModel
 from colibri_core.eye import T_eye_trocar
 from colibri_core.kinematics import Kinematics
-from colibri_core.rotations import rotation_from_axis
+from colibri_core.rotations import perpendicular_basis, rotation_from_axis
 from colibri_core.schemas import TrocarEyeConfig
 from colibri_core.transforms import invert_T, make_T
 from colibri_dock.config import SimConfig
@@ -63,10 +63,7 @@ class TrialSpec:
 
 
 def _random_unit_perp(axis: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    t1 = np.cross(axis, helper)
-    t1 /= np.linalg.norm(t1)
-    t2 = np.cross(axis, t1)
+    t1, t2 = perpendicular_basis(axis)
     phi = rng.uniform(0, 2 * np.pi)
     return np.cos(phi) * t1 + np.sin(phi) * t2
 
