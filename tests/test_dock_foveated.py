@@ -114,7 +114,8 @@ def _perception(world, models):
     from colibri_dock.perception import make_perception
 
     cfg = world["cfg"].perception.model_copy(deep=True)
-    cfg.learned.min_confidence = 0.0   # untrained: every peak counts, so it tracks (ROI windows)
+    cfg.learned.min_confidence = 0.0   # untrained: every peak counts, so it tracks (ROI windows) ...
+    cfg.learned.filter_frames = 7      # ... around a filtered TEP (the raw peaks of an untrained net jump)
     cfg.learned.backend = "onnx"
     return make_perception("learned", world["camera"], world["geometry"].trocar, cfg, models_dir=str(models),
                            T_tool_cam=world["spec"].T_tool_cam_calib)
