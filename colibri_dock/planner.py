@@ -97,7 +97,8 @@ class StagedPlanner:
         self._insert_reference: dict | None = None
         self._insert_sent = False
         self._aligned = 0
-        self._remaining_mm = np.inf   # the approach's last remaining distance to the TEP
+        self._remaining_mm = np.inf   # the approach's last remaining distance to the TEP ...
+        self._on_ray = False          # ... and whether the tip was on the ray and the axis aligned (align tolerances)
         self._blind = False           # approaching on the base-frame estimate while the tool hides the TEP
         self._unreachable = 0
         self._stop_sent = False
@@ -283,12 +284,13 @@ class StagedPlanner:
             self._stop_sent = False
 
     def _may_go_blind(self) -> bool:
-        """The TEP is lost in the approach, aligned within ``blind_finish_mm`` of it with the depth
-        confirmed: the instrument tip, on the camera->TEP ray, hides the entry point. The approach
-        goes on towards the base-frame estimate (which needs no new frame) instead of pausing."""
+        """The TEP is lost in the approach within ``blind_finish_mm`` of it, the tip on the ray and the
+        axis within the alignment tolerances, the depth confirmed: the instrument tip, on the
+        camera->TEP ray, hides the entry point. The approach goes on towards the base-frame estimate
+        (which needs no new frame) instead of pausing."""
         pc = self.pc
         return (self.stage == Stage.APPROACH and pc.blind_finish_mm > 0 and self._remaining_mm < pc.blind_finish_mm
-                and self._aligned >= pc.settle_cycles and self._depth_ok and not self.paused)
+                and self._on_ray and self._depth_ok and not self.paused)
 
     def _converged(self, ok: bool) -> bool:
         self._settle = self._settle + 1 if ok else 0
@@ -453,6 +455,7 @@ class StagedPlanner:
             lateral = float(np.linalg.norm(offset))
             margin = pc.depth_margin_sigma * tep_est.along_std_mm
             self._remaining_mm = x
+            self._on_ray = lateral < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad
             tel.update(remaining_mm=x, lateral_mm=lateral)
             if self._blind:
                 tel["blind"] = True
