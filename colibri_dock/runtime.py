@@ -33,16 +33,24 @@ class CommandExecutor:
 
     def _shape(self, qdot: np.ndarray, ttl: float) -> np.ndarray:
         """Limit the change from the velocity still in effect to the safety layer's acceleration
-        caps over the time actually elapsed since the last command (real-time loops jitter)."""
+        caps over the time actually elapsed since the last command (real-time loops jitter).
+
+        The velocity in effect and its time are the safety layer's own
+        (``SafetyLayer.velocity_in_effect``): its check reads the clock after this one, so the time
+        it measures is never shorter than the one shaped for. (Shaping against this executor's own
+        send times made a host preempted between the two reads look like a 1.04x acceleration.)"""
         a_cap = getattr(self.safety, "a_cap", None)
         clock = getattr(self.safety, "clock", None)
         if a_cap is None or clock is None:
             return qdot
         min_dt = float(getattr(getattr(self.safety, "config", None), "accel_min_dt_s", 0.02))
+        in_effect_of = getattr(self.safety, "velocity_in_effect", None)
+        last_qdot, last_t, last_ttl = (in_effect_of() if in_effect_of is not None
+                                       else (self._last_qdot, self._last_t, self._last_ttl))
         now = clock.now()
-        in_effect = now <= self._last_t + self._last_ttl
-        prev = self._last_qdot if in_effect else np.zeros(5)
-        dt = max(now - self._last_t, min_dt) if in_effect else min_dt
+        in_effect = now <= last_t + last_ttl
+        prev = last_qdot if in_effect else np.zeros(5)
+        dt = max(now - last_t, min_dt) if in_effect else min_dt
         dv = qdot - prev
         r = float(np.max(np.abs(dv) / (self.accel_margin * np.asarray(a_cap) * dt)))
         if r > 1.0:

@@ -462,6 +462,11 @@ class SafetyLayer:
         self._prev_qdot, self._prev_t, self._prev_ttl = np.zeros(5), self.clock.now(), 0.0
         return v
 
+    def velocity_in_effect(self) -> tuple[np.ndarray, float, float]:
+        """``(qdot, t, ttl_s)`` of the last velocity this layer passed (zeros after a stop or move),
+        on its own clock: what the acceleration check of the next command compares against."""
+        return self._prev_qdot.copy(), float(self._prev_t), float(self._prev_ttl)
+
     def stop(self) -> None:
         """Controlled stop (always allowed)."""
         self.last_state = None

@@ -287,3 +287,30 @@ def test_homing_is_checked_before_home():
     layer = SafetyLayer(robot, SafetyConfig(), clock)
     layer.home()
     assert robot.state().homed
+
+
+def test_executor_shapes_against_the_safety_layers_clock_so_a_preempted_host_is_no_false_stop():
+    """The executor shapes each velocity to the acceleration cap, the safety layer checks it a
+    moment later on the same clock. A host preempted between the two reads on one cycle (6 ms
+    here) made the next cycle's time look shorter to the safety layer than to the executor: an
+    'acceleration 1.10x the cap' stop under load. Shaped against the layer's own record, every
+    command of a full-speed ramp passes."""
+    from colibri_dock.planner import Command
+    from colibri_dock.runtime import CommandExecutor
+
+    robot, layer, clock = make()
+    executor = CommandExecutor(layer, ttl_s=0.07)
+    checked = layer.velocity
+
+    def preempted_once(*args, **kwargs):
+        if not getattr(preempted_once, "done", False) and clock.now() > 0.03:
+            preempted_once.done = True
+            clock.advance(0.006)         # the host is preempted after the executor read the clock
+        return checked(*args, **kwargs)
+
+    layer.velocity = preempted_once
+    for _ in range(12):                  # ask for full speed at once: the executor ramps at the cap
+        executor.execute(Command("velocity", qdot=np.array([4.0, 0.0, 0.0, 0.0, 0.0])))
+        clock.advance(1 / 30)
+    assert layer.violations == [] and executor.shaped >= 3   # (the old executor: "acceleration 1.06x the cap")
+    assert layer.velocity_in_effect()[0][0] > 3.0
