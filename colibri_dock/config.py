@@ -55,8 +55,8 @@ class NoisyPerceptionConfig(StrictModel):
     axis_bias_sigma_rad: float = Field(0.0, ge=0)    # a per-trial axis error (the learned axis errs per view)
     rate_hz: float | None = Field(None, gt=0)         # estimates at this rate (the frames between are not
     #                                                   processed); None: every camera frame
-    instrument_hides_mm: float = Field(0.0, ge=0)     # the TEP is missed while the instrument tip is this
-    #                                                   close to it (renders: from ~3 mm); 0: never hidden
+    instrument_hides_px: float = Field(0.0, ge=0)     # the TEP is missed while the instrument tip's pixel is
+    #                                                   this close to it (renders: 8 px); 0: never hidden
     hub_sigma_px: float = Field(1.0, ge=0)           # noise on the hub ellipse's major axis
     hub_rel_sigma: float = Field(0.02, ge=0)          # ... relative, per frame (measured on renders: ~2 %)
     hub_bias_rel_sigma: float = Field(0.01, ge=0)     # ... a per-trial relative bias (left after hub_scale)
@@ -223,9 +223,9 @@ class PlannerConfig(StrictModel):
     #                                                   insertion (no stop); false: stop at the TEP, then move
     pass_through_overshoot_sigma: float = Field(2.0, ge=0)  # stay on the ray this many depth stds past the TEP
     pass_through_overshoot_max_mm: float = Field(0.3, ge=0)   # ... at most this far
-    blind_finish_mm: float = Field(4.0, ge=0)         # aligned this close to the TEP, a lost TEP is the
-    #                                                   instrument hiding it: the approach goes on, blind, on the
-    #                                                   base-frame estimate (like the insertion); 0: pause instead
+    blind_finish_mm: float = Field(12.0, ge=0)        # within this of the TEP, on the ray, a lost TEP is the
+    #                                                   instrument tip hiding it: align-xy / the approach go on,
+    #                                                   blind, on the base-frame estimate; 0: pause instead
     limit_fraction: float = Field(0.97, gt=0, le=1)   # share of the safety layer's speed / step caps used
     accel_fraction: float = Field(0.9, gt=0, le=1)    # share of its acceleration caps used
     decel_mm_s2: float = Field(0.0, ge=0)             # > 0: brake like a trapezoid (sqrt(2 a x)) before the gain tail

@@ -78,7 +78,7 @@ def hub_major_from_image(rgb: np.ndarray, camera: CameraModel, tep_px: np.ndarra
                          steps: int = 60, *, trocar=None, min_major_px: float = 12.0,
                          max_runner_up: float = 0.8, tep_search_px: float = 2.0, min_lumen_contrast: float = 0.3,
                          min_edge_contrast: float = 0.1, optics=None,
-                         max_blur_px: float = 9.0) -> tuple[float | None, float]:
+                         max_blur_px: float = 7.0) -> tuple[float | None, float]:
     """Measure the hub's apparent size (major axis of the projected top rim, pixels of ``camera``).
 
     A model-based fit of the whole visible top of the trocar for each candidate distance ``rho``
@@ -97,8 +97,11 @@ def hub_major_from_image(rgb: np.ndarray, camera: CameraModel, tep_px: np.ndarra
     ``optics``: the lens (:class:`~colibri_core.camera.CameraOptics`, the camera file's optional
     fields): after the coarse search the edges are probed half the depth-of-field blur disc at its
     peak inside and outside (at least a pixel), so a defocused hub still shows its full edge steps;
-    a blur disc above ``max_blur_px`` is refused (on synthetic hubs at 1280x720 the size is within
-    2 % up to 8.6 px of blur, 6-13 % small at 10-12 px; without optics the fit refuses from ~7 px).
+    a blur disc above ``max_blur_px`` at the fit's own distance is refused ("defocused"). Synthetic
+    hubs at 1280x720: within 1.5 % up to 7.3 px of blur, where the plain fit refuses ("no dark
+    lumen"); in render-in-the-loop trials the sizes were within +-1 % (median) up to 8 px of true
+    blur, +3.5 % at 8-10 px and +6 % beyond (a too-large fit thinks itself nearer, less blurred):
+    hence the 7 px cap.
 
     The image is compared in linear intensity (sRGB decoded, a 3x3 median against fireflies and
     salt noise, a light blur) inside a region of interest around the TEP, so the cost does not
@@ -112,7 +115,7 @@ def hub_major_from_image(rgb: np.ndarray, camera: CameraModel, tep_px: np.ndarra
     scores more than ``max_runner_up`` of the best). ``quality`` in [0, 1] (0 when rejected) is
     the best peak's dominance ``1 - runner_up / best``.
     """
-    fit = _fit_hub(rgb, camera, tep_px, axis_cam, hub_diameter_mm, distance_range_mm, steps, trocar=trocar,
+    fit = fit_hub(rgb, camera, tep_px, axis_cam, hub_diameter_mm, distance_range_mm, steps, trocar=trocar,
                    min_major_px=min_major_px, max_runner_up=max_runner_up, tep_search_px=tep_search_px,
                    min_lumen_contrast=min_lumen_contrast, min_edge_contrast=min_edge_contrast, optics=optics,
                    max_blur_px=max_blur_px)
@@ -240,11 +243,12 @@ def _hub_scores(img: _EdgeImage, cam: CameraModel, rays: np.ndarray, rhos: np.nd
     return score, lumen, top, np.nan_to_num(mu[:, 0])
 
 
-def _fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
+def fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
              distance_range_mm=(15.0, 120.0), steps: int = 60, trocar=None, min_major_px: float = 12.0,
              max_runner_up: float = 0.8, tep_search_px: float = 2.0, min_lumen_contrast: float = 0.3,
-             min_edge_contrast: float = 0.1, optics=None, max_blur_px: float = 9.0) -> _HubFit:
-    """The fit behind :func:`hub_major_from_image`, with its diagnostics."""
+             min_edge_contrast: float = 0.1, optics=None, max_blur_px: float = 7.0) -> _HubFit:
+    """The fit behind :func:`hub_major_from_image`, with its diagnostics (``reason``: why it was
+    refused, e.g. ``defocused ...``)."""
     rgb = np.asarray(rgb)
     if rgb.dtype != np.uint8:
         rgb = np.clip(rgb, 0, 255).astype(np.uint8)
@@ -330,6 +334,9 @@ def _fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
     if fit.major_px is not None:
         fit.quality = float(np.clip(1.0 - runner_up / best, 0.0, 1.0))
     return fit
+
+
+_fit_hub = fit_hub   # the name the benchmarks use
 
 
 # ----------------------------------------------------------------------------- fusion

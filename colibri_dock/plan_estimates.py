@@ -18,6 +18,7 @@ from colibri_core.camera import CameraModel
 from colibri_core.kinematics import Kinematics
 from colibri_core.rotations import angle_between_axes, robust_axis_mean
 from colibri_core.schemas import TrocarGeometry
+from colibri_core.transforms import invert_T
 from colibri_dock.config import DockConfig
 from colibri_dock.depth import TepPointEstimator, hub_depth
 from colibri_dock.perception.base import Estimate
@@ -96,6 +97,7 @@ class BaseFrameEstimates:
         self.hand_eye_stage: str | None = None  # the stage of the last correction
         self.rejected_frames = 0     # estimates the depth estimator refused (recounted on a correction)
         self.hub_depths = 0          # monocular depths in use (0: triangulated only; recounted on a correction)
+        self.hub_defocused = 0       # good frames whose hub fit refused a defocused hub (no evidence either way)
         self.recent: deque[tuple[float, np.ndarray, np.ndarray | None]] = deque(maxlen=64)  # (t, tep_px, tip_px)
         self.views = AxisViews()                 # every axis seen since the acquire, with its ray (the gate)
         self.seen_axes: deque[np.ndarray] = deque(maxlen=max(1, config.planner.axis_window))  # outliers included
@@ -127,6 +129,21 @@ class BaseFrameEstimates:
 
     def T_base_cam(self, q: np.ndarray) -> np.ndarray:
         return self.kin.forward(q) @ self.T_tool_cam
+
+    def tep_hidden(self) -> bool:
+        """No good frame within ``perception.stale_after_s`` of the newest joints (e.g. the
+        instrument tip covers the TEP)."""
+        if not self._q_hist:
+            return False
+        return not self.recent or self._q_hist[-1][0] - self.recent[-1][0] > self.cfg.perception.stale_after_s
+
+    def tep_px_now(self) -> np.ndarray | None:
+        """The TEP estimate projected into the camera at the newest joints (None without one)."""
+        est = self.points.estimate
+        if est is None or not self._q_hist:
+            return None
+        T_cam_base = invert_T(self.T_base_cam(self._q_hist[-1][1]))
+        return self.camera.project((T_cam_base[:3, :3] @ est.point + T_cam_base[:3, 3])[None])[0]
 
     # ------------------------------------------------------------------ estimates
     @property
@@ -162,6 +179,8 @@ class BaseFrameEstimates:
         if not good:
             return False
         q_f = self.q_at(est.timestamp)
+        if str((est.extra or {}).get("hub_refused", "")).startswith("defocused"):
+            self.hub_defocused += 1
         self.recent.append((est.timestamp, np.asarray(est.tep_px, float),
                             None if est.tip_px is None else np.asarray(est.tip_px, float)))
         ok = self._place(est.timestamp, q_f, est)
@@ -234,6 +253,7 @@ class BaseFrameEstimates:
         self.views.clear()
         self.seen_axes.clear()
         self.hub_depths = 0
+        self.hub_defocused = 0
 
     # ------------------------------------------------------------------ hand-eye
     def wants_tip(self, stage: Stage) -> bool:

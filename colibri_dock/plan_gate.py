@@ -108,9 +108,12 @@ class InsertionGate:
             if not c.require_hub and n_hub == 0:
                 return CONFIRMED, ""
             frames = len(est.views.rays)
-            state = CONTRADICTED if frames >= c.hub_within_frames else WAITING
-            return state, (f"no hub measured around the detected TEP ({n_hub} hub sizes in {frames} frames, need "
-                           f"{c.min_hub}): the detection is not confirmed by the trocar's shape")
+            # frames whose hub fit saw a defocused hub are no evidence against it: closer, it focuses
+            focused = frames - est.hub_defocused * est.cfg.perception.learned.hub_every
+            state = CONTRADICTED if focused >= c.hub_within_frames else WAITING
+            defocus = f", {est.hub_defocused} defocused" if est.hub_defocused else ""
+            return state, (f"no hub measured around the detected TEP ({n_hub} hub sizes in {frames} frames"
+                           f"{defocus}, need {c.min_hub}): the detection is not confirmed by the trocar's shape")
         std = np.inf if ray is None else ray.along_std_mm
         values["ray_depth_std_mm"] = std
         if std > c.max_ray_std_mm:
@@ -126,11 +129,18 @@ class InsertionGate:
         return CONFIRMED, ""
 
     def tip(self, est: BaseFrameEstimates, values: dict) -> str | None:
+        """The seen tip against the latest TEP detections; while the TEP is hidden (the tip covers
+        it), against the TEP estimate projected into the current view (the tip is fixed in the
+        image, so its sightings from before still hold)."""
         seen = seen_tip_px(est)
         recent = list(est.recent)[-self.cfg.tip_frames:]
         if seen is None or not recent:
             return None
-        tep_px = np.median(np.stack([p for _, p, _ in recent]), axis=0)
+        hidden = est.tep_hidden()
+        tep_px = est.tep_px_now() if hidden else np.median(np.stack([p for _, p, _ in recent]), axis=0)
+        if tep_px is None:
+            return None
+        values["tep_hidden"] = hidden
         offset_px = float(np.linalg.norm(tep_px - seen))
         tip_depth = float(invert_T(est.T_tool_cam)[2, 3])
         limit_px = self.cfg.max_tip_offset_mm * est.camera.fx / tip_depth

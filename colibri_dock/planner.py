@@ -31,7 +31,7 @@ from colibri_core.transforms import make_T
 from colibri_dock.config import DockConfig
 from colibri_dock.perception.base import Estimate
 from colibri_dock.plan_estimates import TIP_STAGES, BaseFrameEstimates
-from colibri_dock.plan_gate import CONFIRMED, CONTRADICTED, InsertionGate
+from colibri_dock.plan_gate import CONFIRMED, CONTRADICTED, WAITING, InsertionGate
 from colibri_dock.plan_types import MOTION_STAGES, Command, PlanStep, Stage, adaptive_gain, rotate_towards
 
 __all__ = ["MOTION_STAGES", "TIP_STAGES", "Command", "PlanStep", "Stage", "StagedPlanner", "adaptive_gain"]
@@ -110,6 +110,7 @@ class StagedPlanner:
         self.gate_failures = 0
         self._gate_passed = False
         self._depth_ok = self.gate is None   # the gate's depth cross-check holds (updated every cycle)
+        self._hub_pending = False   # ... it waits for a hub size the depth of field hid so far
         self._retreat_target: np.ndarray | None = None
 
     # ------------------------------------------------------------------ what the planner knows
@@ -284,13 +285,24 @@ class StagedPlanner:
             self._stop_sent = False
 
     def _may_go_blind(self) -> bool:
-        """The TEP is lost in the approach within ``blind_finish_mm`` of it, the tip on the ray and the
-        axis within the alignment tolerances, the depth confirmed: the instrument tip, on the
-        camera->TEP ray, hides the entry point. The approach goes on towards the base-frame estimate
+        """The TEP is lost in align-xy or the approach within ``blind_finish_mm`` of it, the tip on the
+        ray and the axis within the alignment tolerances, the depth confirmed: the instrument tip, on
+        the camera->TEP ray, hides the entry point (renders: 95 % of the misses had the tip within
+        10 px of the TEP, none beyond 15 px). The motion goes on towards the base-frame estimate
         (which needs no new frame) instead of pausing."""
         pc = self.pc
-        return (self.stage == Stage.APPROACH and pc.blind_finish_mm > 0 and self._remaining_mm < pc.blind_finish_mm
-                and self._on_ray and self._depth_ok and not self.paused)
+        return (self.stage in (Stage.ALIGN_XY, Stage.APPROACH) and pc.blind_finish_mm > 0
+                and self._remaining_mm < pc.blind_finish_mm and self._on_ray and self._depth_ok and not self.paused)
+
+    def _moving_step(self, qdot: np.ndarray, tel: dict) -> PlanStep:
+        """The velocity command of an aligning / approaching cycle; blind, it claims no perception time
+        (it rests on the base-frame estimate, no newer frame to wait for), like the insertion."""
+        cmd = self._velocity(qdot)
+        if self._blind:
+            cmd.perception_time = None
+            tel["blind"] = True
+        why = "blind: the instrument hides the TEP" if self._blind else ""
+        return PlanStep(cmd, self.stage, False, False, why, tel)
 
     def _converged(self, ok: bool) -> bool:
         self._settle = self._settle + 1 if ok else 0
@@ -438,12 +450,15 @@ class StagedPlanner:
             else:
                 v = self._velocity_to(offset)
             qdot = self._servo(q, self._cap(v, self.v_tip_max), d_target, pc.w_max_rad_s)
-            ok = lateral < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad and not need_parallax
+            self._remaining_mm = tel.get("remaining_mm", np.inf)
+            self._on_ray = lateral < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad
+            # a hub the depth of field blurred: aligned, the overlap approach closes in until it focuses
+            ok = self._on_ray and not need_parallax and not self._hub_pending
             if self._converged(ok):
                 if self._check_reach(tep_est, axis, force=True):
                     return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
                 self._enter(Stage.APPROACH, now)
-            return PlanStep(self._velocity(qdot), self.stage, False, False, "", tel)
+            return self._moving_step(qdot, tel)
 
         if self.stage == Stage.APPROACH:
             tep = tep_est.point
@@ -457,8 +472,6 @@ class StagedPlanner:
             self._remaining_mm = x
             self._on_ray = lateral < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad
             tel.update(remaining_mm=x, lateral_mm=lateral)
-            if self._blind:
-                tel["blind"] = True
             v_cap = self.v_tip_max if pc.use_depth_speed else pc.v_blind_mm_s
             near = x - margin < pc.near_mm
             if near:  # near (within the depth uncertainty): slow
@@ -504,11 +517,7 @@ class StagedPlanner:
                 self._insert_sent = False
                 self._qdot_prev = np.zeros(5)
                 return PlanStep(self._stop(), self.stage, False, False, "", tel)
-            cmd = self._velocity(qdot)
-            if self._blind:
-                cmd.perception_time = None  # on the base-frame estimate, no newer frame to wait for
-            return PlanStep(cmd, self.stage, False, False, "blind: the instrument hides the TEP" if self._blind
-                            else "", tel)
+            return self._moving_step(qdot, tel)
 
         if self.stage == Stage.INSERT and pc.pass_through:
             if self._insert_target is None:  # converged at rest (not crossed while moving)
@@ -559,6 +568,8 @@ class StagedPlanner:
         values: dict = {}
         state, why = self.gate.watch(self.estimates, values)
         self._depth_ok = state == CONFIRMED
+        self._hub_pending = (state == WAITING and values.get("hub_depths", 0) < self.pc.gate.min_hub
+                             and self.estimates.hub_defocused > 0)
         tel["depth_check"] = state
         if state != CONTRADICTED:
             return None

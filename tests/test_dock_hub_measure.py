@@ -131,16 +131,16 @@ def _defocused(rgb: np.ndarray, blur_px: float) -> np.ndarray:
 
 
 def test_defocused_hub_is_measured_with_the_optics_and_refused_beyond_the_cap():
-    """The camera file's lens (f/4, focused at 40 mm): at 46 mm the hub is an 8.6 px blur disc; the
+    """The camera file's lens (f/4, focused at 40 mm): at 45 mm the hub is a 7.3 px blur disc; the
     plain fit loses the lumen's edge step, the fit that probes at the blur measures the size within
     3 %; at 55 mm (18 px) it says the hub is defocused instead of guessing."""
     from colibri_core.camera import read_camera_optics
 
     optics = read_camera_optics(default_config_path("camera.yaml"))
     axis = np.array([0.25, -0.35, -0.9]) / np.linalg.norm([0.25, -0.35, -0.9])
-    tep = np.array([2.0, -1.0, 46.0])
+    tep = np.array([2.0, -1.0, 45.0])
     blur = float(optics.blur_px(CAM, tep[2]))
-    assert 7.0 < blur < 9.0
+    assert 7.0 < blur < 8.0
     rgb = _defocused(_draw_hub(CAM, tep, axis), blur)
     tep_px, truth = CAM.project(tep[None])[0], hub_major_px(CAM, tep, axis, 2.0)
     assert hub_major_from_image(rgb, CAM, tep_px, axis, 2.0)[0] is None
@@ -149,6 +149,9 @@ def test_defocused_hub_is_measured_with_the_optics_and_refused_beyond_the_cap():
     far = np.array([2.0, -1.0, 55.0])
     rgb_far = _defocused(_draw_hub(CAM, far, axis), float(optics.blur_px(CAM, far[2])))
     assert hub_major_from_image(rgb_far, CAM, CAM.project(far[None])[0], axis, 2.0, optics=optics) == (None, 0.0)
+    from colibri_dock.depth import fit_hub
+
+    assert fit_hub(rgb_far, CAM, CAM.project(far[None])[0], axis, 2.0, optics=optics).reason.startswith("defocused")
     # in focus the optics change nothing
     near = np.array([2.0, -1.0, 40.0])
     sharp, px40 = _draw_hub(CAM, near, axis), CAM.project(near[None])[0]

@@ -280,7 +280,7 @@ def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
 
     def fake_fit(rgb, cam, tep, axis, trocar, optics=None):
         calls.append(rgb.shape)
-        return 40.0, 0.9   # major axis in the pixels of the (320-wide) frame
+        return 40.0, 0.9, ""   # major axis in the pixels of the (320-wide) frame, quality, no refusal
 
     monkeypatch.setattr(learned_mod, "_hub_major", fake_fit)
     camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
@@ -299,7 +299,7 @@ def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
     calls.clear()
     seen = []
     monkeypatch.setattr(learned_mod, "_hub_major", lambda rgb, cam, tep, axis, trocar, optics=None: (
-        seen.append((rgb.shape, cam.width, np.asarray(tep).copy())) or (80.0, 0.9)))
+        seen.append((rgb.shape, cam.width, np.asarray(tep).copy())) or (80.0, 0.9, "")))
     p.reset()
     big = np.full((360, 640, 3), 40, np.uint8)
     big[178:184, 298:304] = (255, 40, 40)   # the 320x180 spot at (150, 90) at twice the size

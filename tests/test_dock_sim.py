@@ -84,7 +84,10 @@ def test_the_bring_up_ends_at_rest_on_the_start_pose():
 def test_stale_perception_fault_is_stopped_by_the_safety_layer():
     res = run_simulation(DockConfig(), trials=1, seed=3, perception="oracle", faults="stale@2")[0]
     assert res.safety_events.get("stale:stale_perception", 0) > 0
-    assert res.stage == "aborted" and "lost" in res.reason and res.stopped and not res.success
+    # the planner pauses ("trocar lost") or, on the ray, goes on blind, but the faulty loop keeps
+    # re-sending the stale command, which the safety layer keeps stopping: no motion until a timeout
+    assert res.stage == "aborted" and ("lost" in res.reason or "timed out" in res.reason)
+    assert res.stopped and not res.success and not res.violations
 
 
 def test_fault_spec_errors_are_one_line():
@@ -166,11 +169,12 @@ def test_runner_rejects_unknown_robot():
 
 
 def test_instrument_hiding_the_tep_ends_the_approach_blind():
-    """Render trials lose the TEP from ~3 mm on: the instrument tip, on the camera->TEP ray, covers
-    it. Aligned with the depth confirmed, the approach goes on blind on the base-frame estimate
-    (the gate checked first); pausing instead waits for a TEP that stays hidden until it aborts."""
+    """Render trials lose the TEP once the instrument tip's pixel comes within ~10 px of it: the
+    tip, on the camera->TEP ray, covers it. On the ray with the depth confirmed, the motion goes on
+    blind on the base-frame estimate (the gate checked first); pausing instead waits for a TEP that
+    stays hidden until it aborts."""
     cfg = DockConfig()
-    cfg.perception.noisy.instrument_hides_mm = 3.0
+    cfg.perception.noisy.instrument_hides_px = 8.0
     blind = run_simulation(cfg, trials=3, seed=7, perception="noisy")
     assert all(r.success and not r.violations for r in blind), [r.reason for r in blind]
     assert all(r.safety_events.get("stale:stale_perception", 0) == 0 for r in blind)

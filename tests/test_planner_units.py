@@ -155,7 +155,9 @@ def test_approach_keeps_tip_projection_on_tep_projection():
 
 
 def test_pause_when_lost_and_resume_after_good_frames():
-    loop = Loop()
+    cfg = DockConfig()
+    cfg.planner.blind_finish_mm = 0.0   # on the ray a lost TEP is the tip hiding it (the blind finish's test)
+    loop = Loop(cfg)
     loop.run_until(Stage.APPROACH)
     loop.hidden = True
     for _ in range(int(0.5 / loop.dt)):
@@ -498,3 +500,37 @@ def test_the_tip_seen_off_the_detected_tep_fails_the_gate():
     corrected = Loop(DockConfig(), T_calib=T_off)
     corrected.run_until(Stage.DONE, max_s=40.0)
     assert corrected.planner.stage == Stage.DONE and corrected.planner.gate_events[-1]["ok"]
+
+
+def _defocused_far(loop, distance_mm: float, say_why: bool = True) -> None:
+    """The loop's oracle loses the hub size while the TEP is farther than ``distance_mm`` from the
+    camera (a hub the depth of field blurs), saying why (``hub_refused``) unless ``say_why`` is off."""
+    process = loop.oracle.process
+
+    def blurred(*args, **kwargs):
+        est = process(*args, **kwargs)
+        if est is not None and est.found and np.linalg.norm(kwargs["truth"].T_cam_trocar[:3, 3]) > distance_mm:
+            est.hub_major_px = None
+            est.extra = {**(est.extra or {}), "hub_refused": "defocused (blur disc 12 px > 9)" if say_why else ""}
+        return est
+
+    loop.oracle.process = blurred
+
+
+def test_a_hub_blurred_by_the_depth_of_field_is_waited_for_while_the_tip_closes_in():
+    """From the start the hub is out of focus (no size beyond 44 mm from the camera): the gate does
+    not count those frames against the detection, align-xy does not hand over to the approach, and
+    the overlap approach closes in until the hub focuses; then it docks without a retreat. The same
+    frames without the reason are a detection the trocar's shape never confirmed: refused."""
+    loop = Loop()
+    d0 = np.linalg.norm((invert_T(KIN.forward(loop.q) @ T_TOOL_CAM) @ loop.T_bt)[:3, 3])
+    assert d0 > 45.0                                    # the start is out of focus
+    _defocused_far(loop, 44.0)
+    loop.run_until(Stage.DONE, max_s=40.0)
+    assert loop.planner.stage == Stage.DONE and Stage.RETREAT not in loop.transitions
+    assert loop.planner.estimates.hub_depths > 0 and loop.planner.estimates.hub_defocused > 0
+    silent = Loop()
+    silent.cfg.planner.gate.max_retries = 0
+    _defocused_far(silent, 44.0, say_why=False)
+    silent.run_until(Stage.ABORTED, max_s=40.0)
+    assert silent.planner.stage == Stage.ABORTED and "no hub measured" in silent.planner.reason

@@ -17,4 +17,4 @@ perception:
     latency_s: 0.1            # capture -> estimate: the tracking rate at 1280x720 (~10 Hz, 2 cores, alone)
     latency_jitter_s: 0.02
     rate_hz: 10.0             # one estimate per 100 ms; the camera frames in between are not processed
-    instrument_hides_mm: 3.5  # render trials: the TEP is lost once the tip is ~3.5 mm from it (on its ray)
+    instrument_hides_px: 8.0  # render trials: the TEP is lost once the tip's pixel is within ~8 px of it

@@ -109,6 +109,7 @@ class LearnedPerception(Perception):
         self._fit_lock = None     # the last accepted model fit (seeds the next frame's)
         self._fit_count = 0
         self._fit_age = 1 << 30   # frames since the last accepted fit
+        self._hub_refused = ""    # why the hub-size fit refused on this frame ("" when it did not run or measured)
 
     def want_tip(self, wanted: bool) -> None:
         self._tip_wanted = bool(wanted)
@@ -165,6 +166,7 @@ class LearnedPerception(Perception):
         # the measurement of this frame, in the pixels of the frame as captured
         scale = np.array([raw.shape[1] / rgb.shape[1], raw.shape[0] / rgb.shape[0]])
         cam_raw = self._camera_for(raw)
+        self._hub_refused = ""
         meas = self._measure(raw, rgb, cam_raw, (np.asarray(det.tep_px, float) + 0.5) * scale - 0.5)
         tep = self._tep_filter.update(meas["tep_px"])
         # a fit held within the filter's window outranks the network: its frames keep the window's fits
@@ -177,7 +179,7 @@ class LearnedPerception(Perception):
         # report pixels in the calibrated camera's resolution
         s = np.array([self.camera.width / raw.shape[1], self.camera.height / raw.shape[0]])
         hub = None if meas["hub_major_px"] is None else meas["hub_major_px"] * s[0]
-        extra = {"timings": dict(self.timings), "axis_source": meas["source"],
+        extra = {"timings": dict(self.timings), "axis_source": meas["source"], "hub_refused": self._hub_refused,
                  "detector_tep_px": (meas["detector_tep_px"] + 0.5) * s - 0.5,
                  "net_axis_cam": None if meas["net"] is None else np.asarray(meas["net"].axis_cam, float)}
         if meas["fit"] is not None:
@@ -246,7 +248,7 @@ class LearnedPerception(Perception):
         if lock is not None:
             dist = float(np.linalg.norm(lock.tep_cam_mm))
         else:
-            major, _ = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar, self.optics)
+            major, _, self._hub_refused = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar, self.optics)
             if major is None:
                 return None
             dist = hub_depth(cam_raw, tep_raw, axis, major, self.trocar.hub_diameter_mm)
@@ -262,12 +264,14 @@ class LearnedPerception(Perception):
         if not c.measure_hub or (self._hub_count - 1) % c.hub_every:
             return None
         t0 = time.perf_counter()
-        major, _score = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar, self.optics)
+        major, _score, self._hub_refused = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar, self.optics)
         self.timings["hub_s"] = time.perf_counter() - t0
         return None if major is None else major * c.hub_scale
 
 
-def _hub_major(rgb, cam, tep, axis, trocar, optics=None):
-    from colibri_dock.depth import hub_major_from_image
+def _hub_major(rgb, cam, tep, axis, trocar, optics=None) -> tuple[float | None, float, str]:
+    """``(major px or None, quality, why refused or "")`` of the hub-size fit."""
+    from colibri_dock.depth import fit_hub
 
-    return hub_major_from_image(rgb, cam, tep, axis, trocar.hub_diameter_mm, trocar=trocar, optics=optics)
+    fit = fit_hub(rgb, cam, tep, axis, trocar.hub_diameter_mm, trocar=trocar, optics=optics)
+    return fit.major_px, fit.quality, fit.reason

@@ -4,7 +4,7 @@ Per frame: Gaussian TEP noise (``tep_sigma_px``) with occasional outliers, axis 
 random rotation of ``axis_sigma_rad`` per component) with occasional axis outliers, noise on
 the hub ellipse size (pixels, relative, and a per-trial relative bias), single-frame dropouts,
 longer occlusions (Poisson starts, uniform durations), the instrument tip hiding the TEP near
-the end of the approach (``instrument_hides_mm``) and a latency with jitter: an estimate of
+the end of the alignment (``instrument_hides_px``) and a latency with jitter: an estimate of
 the frame captured at ``t`` becomes available at ``t + latency``. Set the parameters from measured detector errors
 (``colibri-train eval``): ``tep_sigma_px`` from the robust std of the pixel error,
 ``outlier_prob`` from the failure rate (> 20 px), ``axis_sigma_rad`` from the median angle error
@@ -132,12 +132,13 @@ class NoisyPerception(Perception):
         return self._deliver(now)
 
     def _hidden_by_instrument(self, est: Estimate, truth: FrameTruth) -> Estimate:
-        """``instrument_hides_mm``: the tip, on the camera->TEP ray near the end of the approach,
-        covers the entry point (the tip itself stays visible)."""
-        hides = float(getattr(self.config, "instrument_hides_mm", 0.0))
+        """``instrument_hides_px``: the tip, on the camera->TEP ray once aligned, covers the entry
+        point (the tip itself stays visible)."""
+        hides = float(getattr(self.config, "instrument_hides_px", 0.0))
         if not est.found or hides <= 0 or truth.T_cam_tool is None:
             return est
-        if np.linalg.norm(truth.T_cam_tool[:3, 3] - truth.T_cam_trocar[:3, 3]) >= hides:
+        px = self.camera.project(np.stack([truth.T_cam_tool[:3, 3], truth.T_cam_trocar[:3, 3]]))
+        if np.linalg.norm(px[0] - px[1]) >= hides:
             return est
         miss = Estimate.missing(est.timestamp, est.frame_index, reason="instrument")
         miss.tip_px = est.tip_px

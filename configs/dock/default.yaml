@@ -120,10 +120,10 @@ planner:
   #                           (velocity on the tool-Z joint); false: stop at the TEP, then a pure-Z move
   pass_through_overshoot_sigma: 2.0  # stay on the camera->TEP ray this many depth stds past the estimated TEP ...
   pass_through_overshoot_max_mm: 0.3  # ... at most this far, before the tool-Z insertion takes over
-  blind_finish_mm: 4.0      # this close, the tip on the ray (xy_tol_mm) and the axis within axis_tol_rad, a
-  #                           lost TEP is the instrument tip hiding it (it is on the camera->TEP ray): the
-  #                           approach goes on blind on the base-frame estimate, the gate checked first
-  #                           (renders: the TEP is lost from ~3.5 mm); 0: pause instead
+  blind_finish_mm: 12.0     # within this of the TEP, the tip on the ray (xy_tol_mm) and the axis within
+  #                           axis_tol_rad, a lost TEP is the instrument tip hiding it (render trials: 95 % of
+  #                           the misses had the tip within 10 px of the TEP): align-xy / the approach go on
+  #                           blind on the base-frame estimate, the gate checked first; 0: pause instead
   limit_fraction: 0.97      # share of the safety layer's joint-speed, step and tip-speed caps used
   accel_fraction: 0.9       # share of its acceleration caps used
   decel_mm_s2: 0.0        # > 0: trapezoid-like braking sqrt(2 a x) where faster than the gain's tail

@@ -1,0 +1,182 @@
+"""Re-fit the noisy perception to what the learned perception did in render-in-the-loop trials
+(issue 14.4): read the per-trial logs of `colibri-dock sim --perception render --log-dir DIR`,
+compare every estimate with the simulator's truth at its capture pose, and print the measured
+error model as a `perception.noisy` overlay (YAML) with the figures behind each value.
+
+    .venv/bin/python benchmarks/dock_refit_noisy.py --logs DIR [--yaml OUT.yaml] [--json OUT.json]
+
+Per estimate: the TEP pixel error (the true TEP projected with the trial's true hand-eye at the
+capture joints), the axis error (camera frame), the hub size relative to the exact projection;
+misses split into "hidden" (the instrument tip's pixel within `--hidden-px` of the TEP's: the noisy model's
+`instrument_hides_px`) and the rest (`dropout_prob`). The axis error is split into a per-trial
+mean rotation (`axis_bias_sigma_rad`) and the scatter around it (`axis_sigma_rad`), the hub's
+likewise (`hub_bias_rel_sigma`, `hub_rel_sigma`). Latency and rate come from the render loop's
+config (`sim.render.latency_s`), not from the logs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def _trial_truth(header: dict, cfg, camera, geometry, kin, T_tool_cam):
+    from colibri_dock.sim.world import sample_trial
+
+    t = header["trial"]
+    return sample_trial(cfg.sim, kin, camera, geometry, T_tool_cam, seed=int(t["seed"]), index=int(t["index"]))
+
+
+def _frames(path: Path):
+    """(header, {frame index: cycle row}, [cycle rows with a new estimate])."""
+    header, by_frame, with_est, seen = None, {}, [], set()
+    for line in path.open():
+        row = json.loads(line)
+        if row.get("type") == "header":
+            header = row
+        elif row.get("type") == "cycle":
+            if row.get("frame") is not None:
+                by_frame.setdefault(row["frame"], row)
+            est = row.get("estimate")
+            if est and est.get("frame") is not None and est["frame"] not in seen:
+                seen.add(est["frame"])
+                with_est.append(row)
+    return header, by_frame, with_est
+
+
+def measure(log_dir: Path, hidden_px: float) -> dict:
+    from colibri_core.kinematics import Kinematics
+    from colibri_core.transforms import invert_T
+    from colibri_dock.config import DockConfig
+    from colibri_dock.depth import hub_major_px
+    from colibri_dock.sim.trial import load_sim_setup
+
+    cfg = DockConfig()
+    camera, geometry, robot_cfg, T_tool_cam = load_sim_setup(cfg)
+    kin = Kinematics(robot_cfg)
+    px_err, misses, hidden, n_frames, trials = [], 0, 0, 0, []
+    for path in sorted(log_dir.glob("trial_*.jsonl")):
+        header, by_frame, rows = _frames(path)
+        spec = _trial_truth(header, cfg, camera, geometry, kin, T_tool_cam)
+        axes, hubs = [], []
+        for row in rows:
+            est = row["estimate"]
+            cap = by_frame.get(est["frame"])
+            if cap is None or "truth" not in cap:
+                continue
+            n_frames += 1
+            T_base_cam = kin.forward(np.asarray(cap["q"], float)) @ spec.T_tool_cam_true
+            T_cam_base = invert_T(T_base_cam)
+            tep_cam = (T_cam_base @ np.r_[cap["truth"]["tep_base"], 1.0])[:3]
+            axis_cam = T_cam_base[:3, :3] @ np.asarray(cap["truth"]["axis_base"], float)
+            tip_cam = invert_T(spec.T_tool_cam_true)[:3, 3]
+            if not est.get("found"):
+                near = np.linalg.norm(camera.project(tip_cam[None])[0] - camera.project(tep_cam[None])[0]) < hidden_px
+                hidden += int(near)
+                misses += int(not near)
+                continue
+            px_err.append(np.asarray(est["tep_px"], float) - camera.project(tep_cam[None])[0])
+            a = np.asarray(est["axis_cam"], float)
+            axes.append((a / np.linalg.norm(a), axis_cam))
+            if est.get("hub_major_px"):
+                true_major = hub_major_px(camera, tep_cam, axis_cam, geometry.trocar.hub_diameter_mm)
+                hubs.append(est["hub_major_px"] / true_major)
+        trials.append({"index": header["trial"]["index"], "axes": axes, "hubs": hubs})
+    return _summarize(np.asarray(px_err).reshape(-1, 2), misses, hidden, n_frames, trials)
+
+
+def _axis_split(trials: list[dict]) -> tuple[float, float, list[float]]:
+    """Per-trial mean axis error (tangent components, rad) and the scatter around it."""
+    from colibri_core.rotations import perpendicular_basis
+
+    biases, scatter, angles = [], [], []
+    for t in trials:
+        if len(t["axes"]) < 3:
+            continue
+        d = []
+        for est, true in t["axes"]:
+            e1, e2 = perpendicular_basis(true / np.linalg.norm(true))
+            d.append([est @ e1, est @ e2])
+            angles.append(float(np.degrees(np.arccos(np.clip(est @ true, -1, 1)))))
+        d = np.asarray(d)
+        biases.append(d.mean(axis=0))
+        scatter.append(d - d.mean(axis=0))
+    b = np.asarray(biases)
+    s = np.concatenate(scatter) if scatter else np.zeros((0, 2))
+    return _rms(b), _rms(s), angles
+
+
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(x ** 2))) if len(x) else 0.0
+
+
+def _summarize(px: np.ndarray, misses: int, hidden: int, n_frames: int, trials: list[dict]) -> dict:
+    r = np.linalg.norm(px, axis=1)
+    inl = px[r <= 20.0]
+    mad = 1.4826 * np.median(np.abs(inl - np.median(inl, axis=0)), axis=0) if len(inl) else np.zeros(2)
+    bias_rad, frame_rad, angles = _axis_split(trials)
+    hub_bias = [np.mean(t["hubs"]) - 1.0 for t in trials if len(t["hubs"]) >= 3]
+    hub_frame = np.concatenate([np.asarray(t["hubs"]) - np.mean(t["hubs"]) for t in trials if len(t["hubs"]) >= 3]) \
+        if hub_bias else np.zeros(0)
+    found = len(r)
+    seen = n_frames - hidden
+    return {
+        "frames": n_frames, "found": found, "hidden_by_instrument": hidden, "missed_otherwise": misses,
+        "tep_px_median": float(np.median(r)) if found else None,
+        "tep_sigma_px": float(np.mean(mad)), "outlier_prob": float(np.mean(r > 20.0)) if found else 0.0,
+        "dropout_prob": misses / seen if seen else 0.0,
+        "axis_deg_median": float(np.median(angles)) if angles else None,
+        "axis_bias_sigma_rad": bias_rad, "axis_sigma_rad": frame_rad,
+        "hub_frames": int(sum(len(t["hubs"]) for t in trials)),
+        "hub_bias_rel_sigma": float(np.sqrt(np.mean(np.square(hub_bias)))) if hub_bias else 0.0,
+        "hub_bias_rel_mean": float(np.mean(hub_bias)) if hub_bias else 0.0,
+        "hub_rel_sigma": float(np.std(hub_frame)) if len(hub_frame) else 0.0,
+        "trials": len(trials),
+    }
+
+
+def to_yaml(m: dict, latency_s: float, hidden_px: float) -> str:
+    lines = ["# perception.noisy re-fitted by benchmarks/dock_refit_noisy.py from "
+             f"{m['trials']} render trials ({m['frames']} estimates)", "perception:", "  noisy:"]
+    vals = [("tep_sigma_px", m["tep_sigma_px"], f"robust std per axis; median error {m['tep_px_median']:.2f} px"),
+            ("outlier_prob", m["outlier_prob"], "found > 20 px off"),
+            ("dropout_prob", m["dropout_prob"], f"{m['missed_otherwise']} misses not hidden by the instrument"),
+            ("axis_sigma_rad", m["axis_sigma_rad"], "per frame, around the trial's mean"),
+            ("axis_bias_sigma_rad", m["axis_bias_sigma_rad"],
+             f"per trial; median error {m['axis_deg_median']:.2f} deg"),
+            ("axis_outlier_prob", 0.0, "in the scatter above"),
+            ("hub_rel_sigma", m["hub_rel_sigma"], f"{m['hub_frames']} hub sizes"),
+            ("hub_bias_rel_sigma", m["hub_bias_rel_sigma"], f"mean bias {m['hub_bias_rel_mean']:+.4f}"),
+            ("hub_sigma_px", 0.0, "in the relative terms"),
+            ("latency_s", latency_s, "sim.render.latency_s"), ("latency_jitter_s", 0.0, "fixed in the render loop"),
+            ("rate_hz", 1.0 / latency_s, "one estimate per latency"),
+            ("instrument_hides_px", hidden_px, f"{m['hidden_by_instrument']} estimates hidden")]
+    lines += [f"    {k}: {v:.4g}   # {why}" for k, v, why in vals]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--logs", type=Path, required=True)
+    ap.add_argument("--hidden-px", type=float, default=8.0)
+    ap.add_argument("--yaml", type=Path)
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    from colibri_dock.config import DockConfig
+
+    m = measure(args.logs, args.hidden_px)
+    latency = DockConfig().sim.render.latency_s or 0.1
+    text = to_yaml(m, latency, args.hidden_px)
+    print(json.dumps(m, indent=1))
+    print(text)
+    if args.yaml:
+        args.yaml.write_text(text)
+    if args.json:
+        args.json.write_text(json.dumps(m, indent=1))
+
+
+if __name__ == "__main__":
+    main()
