@@ -100,8 +100,10 @@ def hub_major_from_image(rgb: np.ndarray, camera: CameraModel, tep_px: np.ndarra
     a blur disc above ``max_blur_px`` at the fit's own distance is refused ("defocused"). Synthetic
     hubs at 1280x720: within 1.5 % up to 7.3 px of blur, where the plain fit refuses ("no dark
     lumen"); in render-in-the-loop trials the sizes were within +-1 % (median) up to 8 px of true
-    blur, +3.5 % at 8-10 px and +6 % beyond (a too-large fit thinks itself nearer, less blurred):
-    hence the 7 px cap.
+    blur, +2.6 % at 8-10 px and +6 % beyond (a too-large fit thinks itself nearer, less blurred,
+    and passes the cap). A 5 px cap (tried on 4 of those trials) moved one insertion closer to the
+    lumen centre (0.21 -> 0.12 mm) and another farther (0.37 -> 0.52 mm, its rays' depth was off):
+    the cap stays at 7 px; the depth tails need a better cue than either.
 
     The image is compared in linear intensity (sRGB decoded, a 3x3 median against fireflies and
     salt noise, a light blur) inside a region of interest around the TEP, so the cost does not

@@ -65,10 +65,9 @@ import json, sys
 for t in json.load(open(sys.argv[1]))["trials"]:
     print(f"  trial {t['index']}: {t['outcome']} ({t['reason'] or 'docked'}); safety violations {len(t['violations'])}")
 PY
-echo "(each estimate reaches the planner as late as the perception took on this CPU, 0.3-1 s: older than"
-echo " perception.stale_after_s (0.2 s), so it never counts as seeing the trocar, and the safety layer would"
-echo " stop any command on perception older than 0.25 s. Docking from pixels needs the perception at rig"
-echo " rate: BENCHMARKS.md, render-in-the-loop)"
+echo "(each estimate reaches the planner 0.1 s after its frame, the tracking rate alone: sim.render.latency_s;"
+echo " depth of field, motion blur, eye motion and the instrument are in the frames. 40 such trials docked"
+echo " 27/40 with 2 hub contacts: BENCHMARKS.md, Docking from rendered frames)"
 t_shipped=$(( $(date +%s) - t_start ))
 echo "(part A took ${t_shipped} s)"
 if [[ "$CHAIN" == 0 ]]; then exit 0; fi
