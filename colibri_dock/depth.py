@@ -276,10 +276,9 @@ def fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
     coarse_dirs = hub_rim_points(np.zeros(3), axis, 2.0, n=48)
     fine_dirs = hub_rim_points(np.zeros(3), axis, 2.0, n=96)
 
-    probe = [1.0]   # how far the edges are probed (px); set from the blur at the coarse peak
-
-    def along(r: np.ndarray, rhos: np.ndarray, dirs: np.ndarray):
-        return _hub_scores(img, cam, np.repeat(r[None], len(rhos), 0), rhos, axis, edges, dirs, probe[0])
+    def along(r: np.ndarray, rhos: np.ndarray, dirs: np.ndarray, probe_px: float = 1.0):
+        """Scores along the ray ``r``; the edges probed ``probe_px`` inside and outside."""
+        return _hub_scores(img, cam, np.repeat(r[None], len(rhos), 0), rhos, axis, edges, dirs, probe_px)
 
     # coarse: log-spaced distances with the given TEP ray
     log_r = np.linspace(np.log(lo), np.log(hi), max(int(steps), 8))
@@ -291,26 +290,27 @@ def fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
     far = [s[i] for i in peaks if abs(log_r[i] - log_r[ib]) > np.log(1.2)]
     runner_up = float(max(far)) if far else 0.0
     blur_px = 0.0 if optics is None else float(optics.blur_px(cam, ray[2] * rho))
+    probe_px = 1.0   # how far the edges are probed (px): half the blur disc at the coarse peak
     if blur_px > max_blur_px:
         return _HubFit(None, 0.0, f"defocused (blur disc {blur_px:.1f} px > {max_blur_px:g} at {rho:.1f} mm)",
                        rho, float(s[ib]), runner_up)
     if blur_px > 2.0:
         # from here on, probe half the blur disc at the coarse peak's depth (one probe distance for
         # every candidate keeps their scores comparable; the runner-up scaled alike)
-        probe[0] = 0.5 * blur_px
-        s_best = along(ray, np.array([rho]), coarse_dirs)[0][0]
+        probe_px = 0.5 * blur_px
+        s_best = along(ray, np.array([rho]), coarse_dirs, probe_px)[0][0]
         runner_up *= s_best / max(float(s[ib]), 1e-12)
     # the TEP pixel at that distance (the networks' TEP is good to a pixel or two)
     if tep_search_px > 0:
         g = np.linspace(-tep_search_px, tep_search_px, 5)
         du, dv = np.meshgrid(g, g)
         rays = cam.unproject(tep_img[None] + np.stack([du.ravel(), dv.ravel()], 1))
-        sc = _hub_scores(img, cam, rays, np.full(len(rays), rho), axis, edges, coarse_dirs, probe[0])[0]
+        sc = _hub_scores(img, cam, rays, np.full(len(rays), rho), axis, edges, coarse_dirs, probe_px)[0]
         ray = rays[int(np.argmax(sc))]
     # fine: around the coarse peak, parabolic interpolation of the best sample
     step = log_r[1] - log_r[0]
     fine = np.linspace(np.log(rho) - 1.5 * step, np.log(rho) + 1.5 * step, 21)
-    sf, lf, tf, mf = along(ray, np.exp(fine), fine_dirs)
+    sf, lf, tf, mf = along(ray, np.exp(fine), fine_dirs, probe_px)
     j = int(np.argmax(sf))
     x = fine[j]
     if 0 < j < len(fine) - 1:
