@@ -83,8 +83,9 @@ class LearnedPerceptionConfig(StrictModel):
     min_confidence: float = Field(0.3, ge=0, le=1)
     measure_hub: bool = True                         # fit the hub in the image (monocular depth)
     hub_every: int = Field(2, ge=1)                  # fit the hub on every N-th frame (~20-35 ms per fit)
-    hub_scale: float = Field(0.985, gt=0)            # x the measured major axis: the fit's bias on renders
-    #                                                  (+1.5 %, benchmarks/results/dock_hub.md); recalibrate
+    hub_scale: float = Field(1.0, gt=0)              # x the measured major axis: the fit's bias (1280x720 renders,
+    #                                                  the camera lens: -0.7 % median, benchmarks/dock_hub_blur.py;
+    #                                                  0.985 before, from 640x360 sharp renders); recalibrate on the rig
     tracking: bool = True                            # after a detection: detector on an ROI around the last TEP
     tracking_roi_px: int = Field(256, ge=32)         # ROI side (full-resolution pixels)
     tracking_full_every: int = Field(30, ge=1)       # a whole-frame pass at least every N frames
@@ -212,6 +213,9 @@ class PlannerConfig(StrictModel):
     gate: GateConfig = GateConfig()
     combine_alignment: bool = False                   # align axis and XY in one stage
     probe_mm: float = Field(4.0, ge=0)                # sideways probe for parallax (ray mode)
+    hub_standoff_mm: float = Field(1.5, ge=0)         # while the gate waits for a focused hub size, align-xy keeps
+    #                                                   the tip this far beside the camera->TEP ray, across the
+    #                                                   shaft's image, so the instrument does not hide the hub; 0: off
     gain_rot: float = Field(8.0, gt=0)                # 1/s on the axis angle
     gain_lateral: float = Field(6.0, gt=0)            # 1/s on the tip-to-ray offset while approaching
     depth_margin_sigma: float = Field(2.0, ge=0)      # approach stops this many depth stds short

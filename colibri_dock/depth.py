@@ -25,6 +25,8 @@ import numpy as np
 from colibri_core.camera import CameraModel
 from colibri_core.rotations import perpendicular_basis
 
+DEFAULT_MAX_BLUR_PX = 7.0   # the hub fit's cap on the blur disc (a larger one biases the size)
+
 
 def _perp_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     a = np.asarray(axis, float)
@@ -78,7 +80,7 @@ def hub_major_from_image(rgb: np.ndarray, camera: CameraModel, tep_px: np.ndarra
                          steps: int = 60, *, trocar=None, min_major_px: float = 12.0,
                          max_runner_up: float = 0.8, tep_search_px: float = 2.0, min_lumen_contrast: float = 0.3,
                          min_edge_contrast: float = 0.1, optics=None,
-                         max_blur_px: float = 7.0) -> tuple[float | None, float]:
+                         max_blur_px: float = DEFAULT_MAX_BLUR_PX) -> tuple[float | None, float]:
     """Measure the hub's apparent size (major axis of the projected top rim, pixels of ``camera``).
 
     A model-based fit of the whole visible top of the trocar for each candidate distance ``rho``
@@ -97,13 +99,14 @@ def hub_major_from_image(rgb: np.ndarray, camera: CameraModel, tep_px: np.ndarra
     ``optics``: the lens (:class:`~colibri_core.camera.CameraOptics`, the camera file's optional
     fields): after the coarse search the edges are probed half the depth-of-field blur disc at its
     peak inside and outside (at least a pixel), so a defocused hub still shows its full edge steps;
-    a blur disc above ``max_blur_px`` at the fit's own distance is refused ("defocused"). Synthetic
-    hubs at 1280x720: within 1.5 % up to 7.3 px of blur, where the plain fit refuses ("no dark
-    lumen"); in render-in-the-loop trials the sizes were within +-1 % (median) up to 8 px of true
-    blur, +2.6 % at 8-10 px and +6 % beyond (a too-large fit thinks itself nearer, less blurred,
-    and passes the cap). A 5 px cap (tried on 4 of those trials) moved one insertion closer to the
-    lumen centre (0.21 -> 0.12 mm) and another farther (0.37 -> 0.52 mm, its rays' depth was off):
-    the cap stays at 7 px; the depth tails need a better cue than either.
+    a blur disc above ``max_blur_px`` is refused ("defocused"): the larger of the optics' disc at
+    the fitted depth and the one measured from the image, the rise across the fitted lumen rim
+    (:func:`hub_edge_blur_px`; with or without ``optics``). The size alone cannot say: on static
+    Cycles renders with the camera file's lens (``benchmarks/dock_hub_blur.py``, true TEP and axis)
+    the sizes are within +1.2 % (median) up to a 6 px disc and +6-10 % from 8.6 px on, and a fit
+    that large thinks itself nearer, where the optics predict under 7 px; the rim's rise tells the
+    two apart (2.6-3.2 px at a 6 px disc, 3.5-4.5 px at 8.6 px with 1.5 px / 3 deg seed errors).
+    Synthetic (uniformly blurred) hubs at 1280x720: within 1.5 % up to a 7.3 px disc.
 
     The image is compared in linear intensity (sRGB decoded, a 3x3 median against fireflies and
     salt noise, a light blur) inside a region of interest around the TEP, so the cost does not
@@ -137,6 +140,8 @@ class _HubFit:
     lumen_contrast: float = 0.0        # lumen edge step / the top face's intensity (linear)
     edge_contrast: float = 0.0         # top face edge term / the top face's intensity
     tep_px: np.ndarray | None = None   # refined TEP pixel (camera pixels)
+    blur_px: float = float("nan")      # blur disc at the fit (px of the image): the larger of the one
+    #                                    measured across the lumen rim and the optics' at the fitted depth
 
 
 @dataclass(frozen=True)
@@ -187,6 +192,7 @@ class _EdgeImage:
         gray = cv2.cvtColor(roi, cv2.COLOR_RGB2GRAY)
         gray = cv2.medianBlur(gray, 3)  # renders' fireflies, sensor salt noise
         gray = _SRGB_TO_LINEAR[gray]    # edges where the coverage is half (sRGB would shrink dark discs)
+        self.sigma = float(sigma)
         self.gray = cv2.GaussianBlur(gray, (0, 0), sigma)
 
     def sample(self, uv: np.ndarray) -> np.ndarray:
@@ -245,10 +251,64 @@ def _hub_scores(img: _EdgeImage, cam: CameraModel, rays: np.ndarray, rhos: np.nd
     return score, lumen, top, np.nan_to_num(mu[:, 0])
 
 
+# the lumen rim's 20-80 % rise (px) is sqrt(w0^2 + (k b)^2) for a blur disc of diameter b; w0^2 =
+# (1.683 sigma)^2 (the edge image's Gaussian) + 0.85^2 (the pixel footprint); k measured on Cycles
+# renders with the camera file's depth of field, 0 to 15 px (benchmarks/dock_hub_blur.py; a straight
+# edge would give 0.49, the lumen's curvature and the +-8 px profile less)
+_EDGE_RISE_PER_BLUR = 0.42
+_EDGE_RISE_PIXEL = 0.85
+
+
+def _lumen_edge_width(img: _EdgeImage, cam: CameraModel, tep: np.ndarray, axis: np.ndarray, edges: _HubEdges,
+                      n: int = 64, reach_px: float = 8.0) -> float:
+    """Median 20-80 % rise (px) of the intensity across the lumen rim of the hub model at ``tep``
+    (camera frame), each profile normalised by its own dark / bright ends; NaN with fewer than
+    ``n // 4`` profiles that show the step."""
+    e = hub_rim_points(np.zeros(3), axis, 2.0, n=n)
+    p = tep + edges.lumen_r * e
+    uv = cam.project(p)
+    nrm = cam.project(p + 0.02 * e) - uv
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
+    s = np.linspace(-reach_px, reach_px, int(4 * reach_px) + 1)
+    prof = img.sample(uv[:, None] + s[None, :, None] * nrm[:, None])      # (n, m): inside -> outside
+    k = max(2, len(s) // 6)
+    lo, hi = np.median(prof[:, :k], axis=1), np.median(prof[:, -k:], axis=1)
+    ok = np.all(np.isfinite(prof), axis=1) & (hi - lo >= 4.0)
+    if ok.sum() < n // 4:
+        return float("nan")
+    f = np.maximum.accumulate((prof[ok] - lo[ok, None]) / (hi - lo)[ok, None], axis=1)
+    rise = [np.interp(0.8, fi, s) - np.interp(0.2, fi, s) for fi in f]
+    return float(np.median(rise))
+
+
+def _blur_from_edge_width(width_px: float, sigma: float) -> float:
+    """The blur disc diameter (px) that widens the lumen rim's rise to ``width_px`` (0 if sharper)."""
+    w0_sq = (1.683 * sigma) ** 2 + _EDGE_RISE_PIXEL ** 2
+    return float(np.sqrt(max(width_px ** 2 - w0_sq, 0.0)) / _EDGE_RISE_PER_BLUR)
+
+
+def hub_edge_blur_px(rgb, camera: CameraModel, tep_cam, axis_cam, hub_diameter_mm: float, trocar=None) -> float:
+    """The blur disc (px of ``rgb``) measured from the image: the rise across the lumen rim of the hub
+    at ``tep_cam`` / ``axis_cam`` (camera frame, mm); NaN where the rim shows no step. What the size
+    cannot tell: a defocused hub looks bigger (+6-10 % on renders past an 8 px disc), so the depth
+    its size implies is nearer, where the optics predict a sharp image."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim == 2:
+        rgb = np.repeat(rgb[..., None], 3, axis=2)
+    H, W = rgb.shape[:2]
+    cam = camera if (camera.width, camera.height) == (W, H) else camera.scaled(W, H)
+    tep = np.asarray(tep_cam, float)
+    axis = np.asarray(axis_cam, float) / np.linalg.norm(axis_cam)
+    edges = _hub_edges(hub_diameter_mm, trocar)
+    half = int(np.ceil(cam.fx * edges.lumen_r / max(tep[2], 1.0) + 12))
+    img = _EdgeImage(np.clip(rgb, 0, 255).astype(np.uint8), cam.project(tep[None])[0], half)
+    return _blur_from_edge_width(_lumen_edge_width(img, cam, tep, axis, edges), img.sigma)
+
+
 def fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
              distance_range_mm=(15.0, 120.0), steps: int = 60, trocar=None, min_major_px: float = 12.0,
              max_runner_up: float = 0.8, tep_search_px: float = 2.0, min_lumen_contrast: float = 0.3,
-             min_edge_contrast: float = 0.1, optics=None, max_blur_px: float = 7.0) -> _HubFit:
+             min_edge_contrast: float = 0.1, optics=None, max_blur_px: float = DEFAULT_MAX_BLUR_PX) -> _HubFit:
     """The fit behind :func:`hub_major_from_image`, with its diagnostics (``reason``: why it was
     refused, e.g. ``defocused ...``)."""
     rgb = np.asarray(rgb)
@@ -323,10 +383,18 @@ def fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
     fit = _HubFit(major_img * camera.width / W, 0.0, "", rho, best, runner_up, lumen / mu, top / mu,
                   camera.project((ray * rho)[None])[0])
     uv = cam.project(hub_rim_points(ray * rho, axis, 2.0 * edges.collar_r, n=24))
+    blur_edge = _blur_from_edge_width(_lumen_edge_width(img, cam, ray * rho, axis, edges), img.sigma)
+    blur_fit = 0.0 if optics is None else float(optics.blur_px(cam, ray[2] * rho))
+    fit.blur_px = float(np.nanmax([blur_edge, blur_fit]))
     if not cam.in_image(uv, 1.0).all():
         fit.major_px, fit.reason = None, "the hub is not inside the image"
     elif major_img < min_major_px:
         fit.major_px, fit.reason = None, f"the hub is too small ({major_img:.1f} px < {min_major_px:g})"
+    elif fit.blur_px > max_blur_px:
+        # the size of a defocused hub is biased (bigger), and so is the depth the optics' blur is
+        # computed at: the rim's own blur decides
+        fit.major_px, fit.reason = None, (f"defocused (blur disc {fit.blur_px:.1f} px > {max_blur_px:g}: "
+                                          f"{blur_edge:.1f} px at the lumen rim, {blur_fit:.1f} px at {rho:.1f} mm)")
     elif lumen < min_lumen_contrast * mu:
         fit.major_px, fit.reason = None, f"no dark lumen (edge contrast {lumen / mu:.2f} of the top face)"
     elif top < min_edge_contrast * mu:
@@ -381,8 +449,10 @@ class TepPointEstimator:
     equations with a lateral weight ``1 / (rho * ray_sigma_rad)^2`` (``rho`` its distance) and,
     with a hub distance, an along-ray weight ``1 / (distance * hub_rel_sigma)^2``. Measurements
     older than ``window_s`` are forgotten (running sums, O(1) per frame); a ray that misses the
-    current estimate by more than ``gate_sigma`` lateral stds (at least ``gate_min_mm``) is
-    rejected as an outlier and counted in ``rejected``; ``max_reject_run`` consecutive
+    current estimate by more than ``gate_sigma`` stds (at least ``gate_min_mm``; the ray's lateral
+    std and the estimate's own in the direction of the miss, so an estimate whose depth is not yet
+    known gates only across its ray) is rejected as an outlier and counted in ``rejected``;
+    ``max_reject_run`` consecutive
     rejections restart the estimate (it was poisoned by an early outlier, or the trocar moved).
 
     ``depth_window_s`` (> ``window_s``) keeps the measurements that left the lateral window for
@@ -457,8 +527,13 @@ class TepPointEstimator:
             return False
         w = est.point - o
         along = float(w @ u)
-        lateral = float(np.linalg.norm(w - along * u))
-        if lateral <= max(self.gate_min_mm, self.gate_sigma * max(along, 1.0) * self.ray_sigma_rad):
+        miss = w - along * u
+        lateral = float(np.linalg.norm(miss))
+        # the estimate's own uncertainty in the direction it is missed by: a depth not yet known (no hub
+        # size, no parallax) is no reason to reject a ray that sees the point from another angle
+        m = miss / max(lateral, 1e-12)
+        var = (max(along, 1.0) * self.ray_sigma_rad) ** 2 + max(float(m @ est.cov @ m), 0.0)
+        if lateral <= max(self.gate_min_mm, self.gate_sigma * np.sqrt(var)):
             self._reject_run = 0
             return False
         self.rejected += 1

@@ -228,13 +228,13 @@ class StagedPlanner:
             v = max(v, np.sqrt(2.0 * pc.decel_mm_s2 * max(x - pc.approach_tol_mm, 0.0)))
         return float(min(v_cap, v))
 
-    def _overlap_velocity(self, q: np.ndarray, tep_est, tel: dict) -> np.ndarray:
+    def _overlap_velocity(self, q: np.ndarray, tep_est, tel: dict, offset: np.ndarray | None = None) -> np.ndarray:
         """Tip velocity while aligning with ``overlap_approach``: towards the camera->TEP ray
-        (in the tool's XY plane) plus a move along the ray that grows as the axis and the
-        lateral offset converge, never closer than ``overlap_standoff_mm`` + the depth margin."""
+        (in the tool's XY plane; or by ``offset``) plus a move along the ray that grows as the axis
+        and the lateral offset converge, never closer than ``overlap_standoff_mm`` + the depth margin."""
         pc = self.pc
         p = self.kin.forward(q)[:3, 3]
-        offset = self._xy_offset(q, tep_est.point)
+        offset = self._xy_offset(q, tep_est.point) if offset is None else offset
         lateral = float(np.linalg.norm(offset))
         w = p - self.T_base_cam(q)[:3, 3]
         w_hat = w / np.linalg.norm(w)
@@ -421,9 +421,12 @@ class StagedPlanner:
             return PlanStep(self._velocity(qdot), self.stage, False, False, "", tel)
 
         if self.stage == Stage.ALIGN_XY:
-            offset = self._xy_offset(q, tep_est.point)
+            on_ray_offset = self._xy_offset(q, tep_est.point)
+            lateral_ray = float(np.linalg.norm(on_ray_offset))
+            # waiting for a focused hub: beside the ray, so that the instrument does not hide it
+            offset = on_ray_offset + self._hub_standoff(q, tep_est.point, on_ray_offset)
             lateral = float(np.linalg.norm(offset))
-            tel["lateral_mm"] = lateral
+            tel["lateral_mm"] = lateral_ray
             # triangulated depth only (ray mode, or no hub measurements, e.g. learned perception
             # with measure_hub off): wait for enough parallax
             ray_only = self.cfg.depth.mode == "ray" or self.hub_depths == 0
@@ -446,12 +449,13 @@ class StagedPlanner:
                     self._probe = None
                 v = self._velocity_to(e)
             elif pc.overlap_approach:
-                v = self._overlap_velocity(q, tep_est, tel)
+                v = self._overlap_velocity(q, tep_est, tel, offset)
+                tel["lateral_mm"] = lateral_ray
             else:
                 v = self._velocity_to(offset)
             qdot = self._servo(q, self._cap(v, self.v_tip_max), d_target, pc.w_max_rad_s)
             self._remaining_mm = tel.get("remaining_mm", np.inf)
-            self._on_ray = lateral < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad
+            self._on_ray = lateral_ray < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad
             # a hub the depth of field blurred: aligned, the overlap approach closes in until it focuses
             ok = self._on_ray and not need_parallax and not self._hub_pending
             if self._converged(ok):
@@ -713,6 +717,19 @@ class StagedPlanner:
         w = p - c
         s = float((tep - p) @ d) / float(w @ d)
         return tep - s * w - p
+
+    def _hub_standoff(self, q: np.ndarray, tep: np.ndarray, on_ray_offset: np.ndarray) -> np.ndarray:
+        """While the gate waits for a focused hub (``_hub_pending``): ``hub_standoff_mm`` beside the
+        camera->TEP ray, across the plane of the tool axis and that ray (the shaft's image runs in
+        it, so it stays off the hub), on the side the tip is already on; else zero."""
+        if not self._hub_pending or self.pc.hub_standoff_mm <= 0:
+            return np.zeros(3)
+        T = self.kin.forward(q)
+        d, c = T[:3, 2], self.T_base_cam(q)[:3, 3]
+        side = np.cross(d, tep - c)
+        side /= np.linalg.norm(side) + 1e-12
+        sign = -1.0 if float(on_ray_offset @ side) > 0 else 1.0   # the ray on the +side: the tip stays on the -side
+        return sign * self.pc.hub_standoff_mm * side
 
     def _xy_ok(self, q: np.ndarray, tep_est) -> bool:
         return float(np.linalg.norm(self._xy_offset(q, tep_est.point))) < self.pc.xy_tol_mm

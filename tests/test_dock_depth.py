@@ -52,6 +52,27 @@ def test_ray_triangulation_needs_baseline_and_gates_outliers():
     assert np.linalg.norm(fused.estimate.point - tep) < 0.3 and fused.estimate.along_std_mm < 0.2
 
 
+def test_a_depth_not_yet_known_gates_only_across_the_rays():
+    """No hub size, rays from one direction: the estimate sits at the prior distance on the ray. A
+    camera that turns sees the TEP from another angle; its ray misses that guess by millimetres yet
+    is the measurement that fixes the depth (renders: every frame of a defocused start was rejected,
+    5 at a time, and the planner paused). A ray off the point across the known direction is still
+    an outlier."""
+    tep = np.array([1.0, -2.0, 10.0])
+    est = TepPointEstimator(mode="fused", ray_sigma_rad=1e-3, prior_distance_mm=40.0)
+    c0 = np.array([0.0, 0.0, -35.0])
+    for i in range(6):
+        assert est.add(i * 0.1, c0, tep - c0)
+    assert est.estimate.along_std_mm > 5.0
+    # 10 deg around the TEP: the new ray passes ~1 mm from the prior-distance guess
+    c1 = tep + 45.0 * np.array([np.sin(0.17), 0.0, -np.cos(0.17)])
+    assert est.add(0.6, c1, tep - c1) and est.rejected == 0
+    assert np.linalg.norm(est.estimate.point - tep) < 0.05
+    # now known: a ray 1 mm beside the point is rejected
+    assert not est.add(0.7, c1, tep + np.array([0.0, 1.0, 0.0]) - c1)
+    assert est.rejected == 1
+
+
 def test_window_forgets_old_rays_so_a_moved_trocar_is_followed():
     est = TepPointEstimator(mode="fused", window_s=1.0)
     c = np.array([0.0, 0.0, -35.0])

@@ -534,3 +534,40 @@ def test_a_hub_blurred_by_the_depth_of_field_is_waited_for_while_the_tip_closes_
     _defocused_far(silent, 44.0, say_why=False)
     silent.run_until(Stage.ABORTED, max_s=40.0)
     assert silent.planner.stage == Stage.ABORTED and "no hub measured" in silent.planner.reason
+
+
+def _hidden_by_the_tip(loop, radius_px: float = 30.0) -> None:
+    """The loop's oracle misses the TEP while the instrument tip's image is within ``radius_px`` of
+    it (the shaft covers the lumen, as on renders)."""
+    from colibri_dock.perception.base import Estimate
+
+    process = loop.oracle.process
+    tip_px = CAM.project(invert_T(T_TOOL_CAM)[:3, 3][None])[0]
+
+    def occluded(*args, **kwargs):
+        est = process(*args, **kwargs)
+        tep_px = CAM.project(kwargs["truth"].T_cam_trocar[:3, 3][None])[0]
+        if est is not None and est.found and np.linalg.norm(tep_px - tip_px) < radius_px:
+            return Estimate.missing(est.timestamp, est.frame_index, reason="not_found")
+        return est
+
+    loop.oracle.process = occluded
+
+
+@pytest.mark.parametrize("standoff_mm", [1.5, 0.0])
+def test_align_xy_keeps_the_tip_beside_the_ray_until_a_focused_hub_confirms_the_depth(standoff_mm):
+    """Defocused far, hidden by the tip on the ray: aligned on the ray before the hub focused, the
+    tip hides the TEP and the depth is never confirmed (renders: 'trocar lost in align-xy'). With
+    the standoff align-xy waits beside the ray, the hub focuses, the gate confirms, it docks."""
+    cfg = DockConfig()
+    cfg.planner.hub_standoff_mm = standoff_mm
+    loop = Loop(cfg)
+    loop.T_bt, loop.q = _world(10.0, dist=14.0)        # the tip 14 mm out: the hub focuses late
+    _defocused_far(loop, 44.0)
+    _hidden_by_the_tip(loop)
+    loop.run_until(Stage.DONE, max_s=40.0)
+    if standoff_mm > 0:
+        assert loop.planner.stage == Stage.DONE, loop.planner.reason
+        assert loop.planner.estimates.hub_depths > 0
+    else:
+        assert loop.planner.stage == Stage.ABORTED and "lost" in loop.planner.reason

@@ -218,7 +218,7 @@ class LearnedPerception(Perception):
             self._fit_lock = fit
             self.fit_counts["fit"] += 1
             return {"tep_px": np.asarray(fit.tep_px, float), "axis_cam": np.asarray(fit.axis_cam, float),
-                    "axis_conf": float(max(fit.confidence, 0.5)), "hub_major_px": fit.hub_major_px,
+                    "axis_conf": float(max(fit.confidence, 0.5)), "hub_major_px": self._focused_size(raw, cam_raw, fit),
                     "source": "fit", "fit": fit, "net": net, "detector_tep_px": tep_raw}
         self._fit_lock = None
         if net is None:   # the fit was seeded by the last one and failed: the network after all
@@ -256,6 +256,22 @@ class LearnedPerception(Perception):
                          refine_only=net is None)
         self.timings["fit_s"] = time.perf_counter() - t0
         return fit
+
+    def _focused_size(self, raw, cam_raw: CameraModel, fit) -> float | None:
+        """The model fit's hub size, None where the hub is defocused (its size is biased: the blur at
+        the lumen rim or the optics' at the fitted depth above the hub fit's cap)."""
+        from colibri_dock.depth import DEFAULT_MAX_BLUR_PX, hub_edge_blur_px
+
+        if fit.hub_major_px is None:
+            return None
+        tep, axis = np.asarray(fit.tep_cam_mm, float), np.asarray(fit.axis_cam, float)
+        blur = hub_edge_blur_px(raw, cam_raw, tep, axis, self.trocar.hub_diameter_mm, self.trocar)
+        if self.optics is not None:
+            blur = float(np.nanmax([blur, float(self.optics.blur_px(cam_raw, tep[2]))]))
+        if blur > DEFAULT_MAX_BLUR_PX:
+            self._hub_refused = f"defocused (blur disc {blur:.1f} px > {DEFAULT_MAX_BLUR_PX:g} at the model fit)"
+            return None
+        return fit.hub_major_px
 
     def _hub_size(self, raw, cam_raw: CameraModel, tep_raw: np.ndarray, axis: np.ndarray) -> float | None:
         """The hub's apparent diameter (pixels of ``raw``) by the hub fit, on every ``hub_every``-th frame."""
