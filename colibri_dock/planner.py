@@ -428,8 +428,9 @@ class StagedPlanner:
             lateral = float(np.linalg.norm(offset))
             tel["lateral_mm"] = lateral_ray
             # triangulated depth only (ray mode, or no hub measurements, e.g. learned perception
-            # with measure_hub off): wait for enough parallax
-            ray_only = self.cfg.depth.mode == "ray" or self.hub_depths == 0
+            # with measure_hub off): wait for enough parallax; not while a hub the depth of field
+            # blurred is waited for (closing in, beside the ray, focuses it)
+            ray_only = self.cfg.depth.mode == "ray" or (self.hub_depths == 0 and not self._hub_pending)
             need_std = self.cfg.depth.max_along_std_mm if ray_only else self.cfg.depth.max_along_std_fused_mm
             depth_parallax = need_std > 0 and tep_est.along_std_mm > need_std
             need_parallax = depth_parallax or self._gate_needs_parallax()
