@@ -48,7 +48,7 @@ perception:
     min_confidence: 0.3
     measure_hub: true     # fit the hub in the image (monocular depth; 1.3-1.6 % median error on renders)
     hub_every: 2          # ... on every N-th frame with a TEP (a fit costs ~20-35 ms at 1280x720; 1: every frame)
-    hub_scale: 0.985      # x the measured major axis: removes the fit's +1.5 % bias on renders; recalibrate on the rig
+    hub_scale: 1.0        # x the measured major axis: the fit's bias (1280x720 renders with this camera's lens: -0.7 %); recalibrate on the rig
     tracking: true        # after a detection: the detector runs on an ROI around the last filtered TEP ...
     tracking_roi_px: 128  # ... of this side (full-resolution pixels: the shipped detector's fine crop) ...
     tracking_full_every: 30   # ... with a whole-frame pass at least every N frames (and whenever the ROI loses it)
@@ -110,6 +110,7 @@ planner:
   abort_lost_s: 3.0       # lost longer -> abort (commanded stop)
   combine_alignment: false  # true: align axis and XY in one stage
   probe_mm: 4.0           # ray mode: sideways probe for parallax
+  hub_standoff_mm: 1.5    # while the gate waits for a focused hub: align-xy keeps the tip this far beside the ray
   gain_rot: 8.0           # 1/s on the axis angle
   gain_lateral: 6.0       # 1/s on the tip-to-ray offset during the approach
   overlap_approach: true  # move along the camera->TEP ray already while aligning (axis, XY) ...
