@@ -17,8 +17,9 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-## The main job on embedded defaults: render a small dataset (+ contact sheet, verify), a short
-## CPU training of both networks, ONNX export, evaluation, and closed-loop docking simulations.
+## The main job on embedded defaults: A. the shipped models (sha256 check, the learned perception on
+## fresh 1280x720 renders, docking from rendered frames); B. a chain check (render a small dataset,
+## a short CPU training of both networks, ONNX export, evaluation, noisy docking simulations).
 demo: $(STAMP)
 	PATH="$(abspath $(BIN)):$$PATH" OUT=$(OUT) scripts/demo.sh
 

@@ -1,7 +1,7 @@
 """Perception: from a camera frame (or the simulator's truth) to a trocar estimate.
 
 ``base.Estimate`` is what the planner consumes; ``oracle`` (simulator truth), ``noisy``
-(oracle + error model) and ``learned`` (the exported networks with the 7-frame filters).
+(oracle + error model) and ``learned`` (the exported networks, the trocar model fit, the hub fit).
 """
 
 from colibri_dock.perception.base import Estimate, FrameTruth, Perception

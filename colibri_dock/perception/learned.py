@@ -1,5 +1,5 @@
-"""Learned perception: the exported networks (issues 4/5), the trocar model fit and the paper's
-7-frame filters.
+"""Learned perception: the exported networks (issues 4/5), the trocar model fit and temporal filters
+(the paper's 7 frames; ``filter_frames`` 1 by default: on a moving camera they lagged by up to 40 px).
 
 detector (``colibri_train.runtime_tep.TepDetector``) -> crop around the TEP -> axis regressor
 (``colibri_train.pose_runtime.AxisRegressor``) -> the trocar model fitted to the frame as captured,

@@ -9,11 +9,13 @@ every 20 ms even while a reply is lost; the link is lost after ``link_loss_after
 consecutive failed attempts -> ``RobotError("LINK")``, a best-effort ``STOP``, and ``state()``
 reports FAULT (``fault_reason`` ``LINK: ...``) until ``clear()`` gets a ``CLR`` through.
 
-Heartbeat: its own thread (independent of perception and planner) sends ``PING`` whenever no
-frame went out for ``heartbeat_ms`` (10) while connected, so the device watchdog fires only
-when this process stops talking. It sleeps until the next heartbeat is due, asks for real-time
-scheduling (``SCHED_FIFO``; best effort, ``heartbeat_priority`` says what it got) so that busy
-cores do not delay it, and shares the one-request-outstanding lock with every other call.
+Heartbeat (``LinkConfig.heartbeat: thread``; the default ``process`` runs the link in a process
+of its own, :mod:`colibri_dock.robot.client`): its own thread (independent of perception and
+planner) sends ``PING`` whenever no frame went out for ``heartbeat_ms`` (10) while connected, so
+the device watchdog fires only when this process stops talking. It sleeps until the next
+heartbeat is due, asks for real-time scheduling (``SCHED_FIFO``; best effort,
+``heartbeat_priority`` says what it got) so that busy cores do not delay it, and shares the
+one-request-outstanding lock with every other call.
 ``client.tx_gaps`` records the gaps between frames sent (:class:`TxGapStats`).
 """
 
