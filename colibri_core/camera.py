@@ -37,6 +37,16 @@ class BlenderCameraParams:
     sensor_fit: str = "HORIZONTAL"
 
 
+def rescale_px(uv, scale, inverse: bool = False) -> np.ndarray:
+    """Pixel coordinates ``uv`` (any shape ending in u, v; or one coordinate) of an image in the
+    same image resized by ``scale`` (new size / old size: a number, or per axis ``(sx, sy)``),
+    with pixel centres at integers (CONVENTIONS.md): ``(uv + 0.5) * scale - 0.5``. ``inverse``:
+    from the resized image back, ``(uv + 0.5) / scale - 0.5``. The one place this mapping lives."""
+    uv = np.asarray(uv, dtype=float)
+    scale = np.asarray(scale, dtype=float)
+    return (uv + 0.5) / scale - 0.5 if inverse else (uv + 0.5) * scale - 0.5
+
+
 SKEW_TOLERANCE = 1e-6  # |K[0,1]| / fx below this is rounding, read as 0
 
 
@@ -169,8 +179,7 @@ class CameraModel:
         K[0, 0] *= sx
         K[1, 1] *= sy
         K[0, 1] *= sx
-        K[0, 2] = (self.cx + 0.5) * sx - 0.5
-        K[1, 2] = (self.cy + 0.5) * sy - 0.5
+        K[:2, 2] = rescale_px((self.cx, self.cy), (sx, sy))
         return CameraModel(K, width, height, self.dist.copy())
 
     # -- Blender

@@ -1,7 +1,8 @@
 """``colibri-dock calibrate``: camera intrinsics (ChArUco), eye-in-hand hand-eye, recording a
 calibration set with the robot, and synthetic calibration sets with known truth.
 
-Every command imports its backend lazily; bad input ends with one ``error:`` line (exit 2).
+Every command imports its backend lazily; bad input ends with one ``error:`` line (exit 2), a
+robot / camera failure while recording with one line and exit 1, Ctrl-C with exit 130.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 import typer
+
+from colibri_core.cli_errors import exc_line, interrupted, runtime_failure, usage_error
 
 BOARD_HELP = "ChArUco board: charuco:COLSxROWS:SQUARE_MM:MARKER_MM:DICT (e.g. charuco:11x7:2.5:1.8:DICT_4X4_50)"
 DEFAULT_BOARD = "charuco:11x7:2.5:1.8:DICT_4X4_50"
@@ -24,13 +27,9 @@ def register(app: typer.Typer) -> None:
     app.add_typer(calibrate_app, name="calibrate")
 
 
-def _fail(message: str) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
-
-
 def _run(fn: Callable[[], None]) -> None:
-    """Run a command body; known input errors become one ``error:`` line and exit code 2."""
+    """Run a command body; known input errors become one ``error:`` line and exit code 2, a
+    robot / camera / recording failure one line and exit code 1."""
     from colibri_core.camera import CalibrationFileError
     from colibri_core.config import ConfigError
     from colibri_dock.calibration.board import BoardSpecError
@@ -43,11 +42,17 @@ def _run(fn: Callable[[], None]) -> None:
 
     try:
         fn()
-    except (BoardSpecError, CalibrationError, CalibrationFileError, ConfigError, PoseFileError, RecordError,
-            SyntheticSetError, CameraError, RobotError, FileNotFoundError) as exc:
-        _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+    except (BoardSpecError, CalibrationError, CalibrationFileError, ConfigError, PoseFileError,
+            SyntheticSetError, FileNotFoundError) as exc:
+        usage_error(exc_line(exc))
     except ValueError as exc:  # e.g. load_transform_yaml on a bad file, pose limits
-        _fail(str(exc).splitlines()[0])
+        usage_error(exc_line(exc))
+    except RecordError as exc:
+        if exc.__cause__ is not None:  # "recording stopped at pose N": a failure while recording
+            runtime_failure(exc_line(exc))
+        usage_error(exc_line(exc))  # refused before the robot moved: the --out folder, the pose set
+    except (CameraError, RobotError) as exc:  # the robot / camera failed (connecting, recording)
+        runtime_failure(exc_line(exc))
 
 
 def _board(spec: str):
@@ -87,7 +92,7 @@ def camera_cmd(
 
         spec = _board(board)
         if tangential not in ("auto", "estimate", "zero"):
-            _fail(f"--tangential {tangential!r}: expected auto, estimate or zero")
+            usage_error(f"--tangential {tangential!r}: expected auto, estimate or zero")
         from colibri_core.paths import check_output_file
 
         check_output_file(out, "--out")
@@ -254,13 +259,16 @@ def record_cmd(
                              distance_mm=distance_mm, z_range_mm=(-z_range_mm, z_range_mm), seed=seed)
         synthetic = camera == "synthetic"
         if synthetic and port != "sim":
-            raise RecordError("--camera synthetic renders from the simulated robot: use it with --port sim")
+            usage_error("--camera synthetic renders from the simulated robot: use it with --port sim")
         clock = None
         if port == "sim":
             from colibri_dock.clock import SimClock
 
             clock = SimClock()
-        robot = open_robot(port, config=cfg, clock=clock)
+        try:
+            robot = open_robot(port, config=cfg, clock=clock)
+        except RecordError as exc:  # the serial driver is not available here
+            runtime_failure(exc_line(exc))
         try:
             if synthetic:
                 from colibri_dock.calibration.synthetic import (
@@ -276,7 +284,10 @@ def record_cmd(
                 cam = SyntheticBoardCamera(robot.true_tool_pose, BoardRenderer(spec, cam_model, None, distance_mm),
                                            T_tool_cam, T_base_board, clock)
             else:
-                cam = open_record_camera(camera, width, height)
+                try:
+                    cam = open_record_camera(camera, width, height)
+                except RecordError as exc:  # the camera cannot be opened
+                    runtime_failure(exc_line(exc))
             meta = {"port": port, "camera": camera, "distance_mm": distance_mm, "board": board}
 
             def progress(i: int, n: int, rec) -> None:
@@ -289,6 +300,8 @@ def record_cmd(
                                          progress=progress)
                 if synthetic:
                     write_truth(out, cam_model, T_tool_cam, T_base_board, {"board": str(spec), "source": "record"})
+            except KeyboardInterrupt:  # the robot was stopped, its drives are off
+                interrupted(f"interrupted (Ctrl-C): the views recorded so far are kept in {out} (run again to resume)")
             finally:
                 cam.close()
         finally:

@@ -9,12 +9,19 @@ from pathlib import Path
 
 import typer
 
+from colibri_core.cli_errors import (
+    EXIT_FAILURE,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    exc_line,
+    exit_with,
+    interrupted,
+    print_error,
+    runtime_failure,
+    usage_error,
+)
+
 PERCEPTIONS = ("oracle", "noisy", "render")
-
-
-def _fail(message: str, code: int = 2) -> None:
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(code)
 
 
 def _load_config(path: Path | None, depth: str | None = None, depth_speed: bool | None = None):
@@ -29,7 +36,7 @@ def _load_config(path: Path | None, depth: str | None = None, depth_speed: bool 
     try:
         return load_dock_config(path, overrides or None)
     except ConfigError as exc:
-        _fail(str(exc))
+        usage_error(str(exc))
 
 
 def _shipped_models() -> Path:
@@ -39,7 +46,7 @@ def _shipped_models() -> Path:
     try:
         return shipped_models_dir()
     except ModelFilesError as exc:
-        _fail(str(exc))
+        usage_error(str(exc))
 
 
 def _check_writable(path: Path, flag: str, folder: bool = False) -> None:
@@ -49,7 +56,7 @@ def _check_writable(path: Path, flag: str, folder: bool = False) -> None:
     try:
         (check_output_dir if folder else check_output_file)(path, flag)
     except OutputPathError as exc:
-        _fail(str(exc))
+        usage_error(str(exc))
 
 
 def _trial_stream_path(json_out: Path) -> Path:
@@ -67,7 +74,7 @@ def _open_trial_stream(json_out: Path | None):
         path.parent.mkdir(parents=True, exist_ok=True)
         return path.open("w", encoding="utf-8")
     except OSError as exc:
-        _fail(f"--json {json_out}: cannot write {path} ({exc.strerror or exc})")
+        usage_error(f"--json {json_out}: cannot write {path} ({exc.strerror or exc})")
 
 
 def sim(
@@ -117,40 +124,40 @@ def sim(
     from colibri_dock.sim.trial import run_simulation
 
     if perception not in PERCEPTIONS:
-        _fail(f"--perception {perception!r}: expected one of {', '.join(PERCEPTIONS)}")
+        usage_error(f"--perception {perception!r}: expected one of {', '.join(PERCEPTIONS)}")
     if robot not in ("inproc", "serial"):
-        _fail(f"--robot {robot!r}: expected inproc or serial")
+        usage_error(f"--robot {robot!r}: expected inproc or serial")
     if depth is not None and depth not in ("ray", "hub", "fused"):
-        _fail(f"--depth {depth!r}: expected ray, hub or fused")
+        usage_error(f"--depth {depth!r}: expected ray, hub or fused")
     try:
         DockFaults.parse(faults)
     except FaultSpecError as exc:
-        _fail(str(exc))
+        usage_error(str(exc))
     cfg = _load_config(config, depth, depth_speed)
     render_options = {}
     if perception == "render":
         if models is None and cfg.perception.learned.models_dir is None:
             models = _shipped_models()
         if models is not None and not models.is_dir():
-            _fail(f"--models {models}: not a folder")
+            usage_error(f"--models {models}: not a folder")
         try:
             w, h = (int(x) for x in render_size.lower().split("x"))
         except ValueError:
-            _fail(f"--render-size {render_size!r}: expected WxH, e.g. 320x180")
+            usage_error(f"--render-size {render_size!r}: expected WxH, e.g. 320x180")
         if render_mode not in ("foveated", "full"):
-            _fail(f"--render-mode {render_mode!r}: expected foveated or full")
+            usage_error(f"--render-mode {render_mode!r}: expected foveated or full")
         from colibri_dock.cameras.foveated import FoveaConfig
 
         fovea = FoveaConfig() if render_mode == "foveated" else FoveaConfig(mode="full", skip_stages=[], reuse_px=0.0)
         if render_reuse_px is not None:
             fovea.reuse_px = render_reuse_px
         if render_mode == "foveated" and (w % fovea.coarse_factor or h % fovea.coarse_factor):
-            _fail(f"--render-size {render_size}: a foveated render needs a size divisible by {fovea.coarse_factor} "
-                  "(or --render-mode full)")
+            usage_error(f"--render-size {render_size}: a foveated render needs a size divisible by "
+                        f"{fovea.coarse_factor} (or --render-mode full)")
         render_options = {"width": w, "height": h, "samples": render_samples, "engine": render_engine,
                           "fovea": fovea}
     if record_frames and log_dir is None:
-        _fail("--record-frames needs --log-dir (the frames go beside the trial logs)")
+        usage_error("--record-frames needs --log-dir (the frames go beside the trial logs)")
     stream = _open_trial_stream(json_out)  # every output checked before the first trial
     for folder, flag in ((plots, "--plots"), (log_dir, "--log-dir")):
         if folder is not None:
@@ -161,17 +168,18 @@ def sim(
         extras = LoopExtras(view, pace=view_speed, label=f"sim seed {seed}",
                             record_to=sim_frames_folder(log_dir) if record_frames else None)
     except ValueError as exc:
-        _fail(str(exc))
+        usage_error(str(exc))
     console = Console(stderr=True)
-    ok = 0
+    ok = finished = 0
     from colibri_core.progress import progress_bar
 
     with progress_bar("sim", "{task.fields[info]}", console=console, transient=True) as bar:
         task = bar.add_task("sim", total=trials, info="")
 
         def progress(i, res):
-            nonlocal ok
+            nonlocal ok, finished
             ok += int(res.success)
+            finished += 1
             if stream is not None:  # each trial on disk as it finishes
                 stream.write(json.dumps(res.to_json(), default=json_default) + "\n")
                 stream.flush()
@@ -182,8 +190,13 @@ def sim(
                                      models_dir=str(models) if models else None, log_dir=log_dir,
                                      render_options=render_options, progress=progress, first_index=first,
                                      observer=extras.observer)
-        except (FileNotFoundError, ValueError, RuntimeError, ImportError) as exc:
-            _fail(str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        except (FileNotFoundError, ValueError) as exc:  # models, config: bad input
+            usage_error(exc_line(exc))
+        except (RuntimeError, ImportError) as exc:  # a render / backend failure while running
+            runtime_failure(exc_line(exc))
+        except KeyboardInterrupt:  # the finished trials are kept (stream, logs)
+            kept = f"; each finished trial is in {_trial_stream_path(json_out)}" if json_out is not None else ""
+            interrupted(f"interrupted (Ctrl-C) after {finished} trial(s){kept}")
         finally:
             extras.close()
             if stream is not None:
@@ -201,7 +214,7 @@ def sim(
                 "trials": trials, "seed": seed, "perception": perception, "robot": robot, "faults": faults,
                 "first": first, "config": cfg.model_dump(mode="json")}, "trials": [r.to_json() for r in results]})
         except (OSError, ValueError) as exc:
-            _fail(f"--json {json_out}: not written ({exc}); every trial is in {_trial_stream_path(json_out)}", 1)
+            runtime_failure(f"--json {json_out}: not written ({exc}); every trial is in {_trial_stream_path(json_out)}")
     if plots is not None:
         for p in plot_summary(results, plots):
             console.print(f"wrote {p}")
@@ -224,7 +237,7 @@ def replay(
     try:
         run = load_run(log)
     except LogFormatError as exc:
-        _fail(str(exc))
+        usage_error(str(exc))
     for line in run["skipped"][:5]:
         typer.echo(f"warning: {line}", err=True)
     if len(run["skipped"]) > 5:
@@ -238,8 +251,10 @@ def replay(
     try:
         for line in replay_outputs(run, video, frames, sheet, video_width):
             typer.echo(line)
-    except (LogFormatError, RuntimeError, OSError, ValueError) as exc:
-        _fail(str(exc).splitlines()[0], 1)
+    except ValueError as exc:  # LogFormatError included: the log / frames cannot make these outputs
+        usage_error(exc_line(exc))
+    except (RuntimeError, OSError) as exc:  # writing the video / sheet failed
+        runtime_failure(exc_line(exc))
 
 
 def _run_log_path(log: Path | None) -> Path:
@@ -249,7 +264,7 @@ def _run_log_path(log: Path | None) -> Path:
     if log is None:
         log = Path("runs") / f"dock_{dt.datetime.now():%Y%m%d_%H%M%S}.jsonl"
     if log.exists():
-        _fail(f"--log {log}: exists (logs are never overwritten)")
+        usage_error(f"--log {log}: exists (logs are never overwritten)")
     _check_writable(log, "--log")
     return log
 
@@ -261,7 +276,7 @@ def _open_run_log(log: Path):
     try:
         return JsonlLogger(log)
     except OSError as exc:
-        _fail(f"--log {log}: cannot write it ({exc.strerror or exc})")
+        usage_error(f"--log {log}: cannot write it ({exc.strerror or exc})")
 
 
 def _preflight(robot, home: bool, logger, console) -> str | None:
@@ -318,10 +333,10 @@ def run(
             code = _run_rig(port, camera, config, models, calib, hand_eye, perception, log, assume_enabled, home,
                             max_time, view, record_frames)
     except KeyboardInterrupt as exc:  # before the robot was connected: nothing moved
-        _fail(f"interrupted ({'SIGTERM' if isinstance(exc, Terminated) else 'Ctrl-C'}) before the robot "
-              f"was connected", 130)
+        interrupted(f"interrupted ({'SIGTERM' if isinstance(exc, Terminated) else 'Ctrl-C'}) before the robot "
+                    f"was connected")
     if code:
-        raise typer.Exit(code)
+        exit_with(code)
 
 
 def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, assume_enabled, home, max_time,
@@ -346,21 +361,21 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
     cfg = _load_config(config)
     operator = OperatorEnable(assume_enabled=assume_enabled)
     if not operator.tty and not assume_enabled:
-        _fail("no terminal for the operator enable (SPACE): refusing to move; pass --assume-enabled to allow it")
+        usage_error("no terminal for the operator enable (SPACE): refusing to move; pass --assume-enabled to allow it")
     sim_camera = camera == "sim" or camera.startswith("sim:")
     if perception not in ("auto", "learned", "oracle", "noisy"):
-        _fail(f"--perception {perception!r}: expected auto, learned, oracle or noisy")
+        usage_error(f"--perception {perception!r}: expected auto, learned, oracle or noisy")
     models_dir = models or (Path(cfg.perception.learned.models_dir) if cfg.perception.learned.models_dir else None)
     if models_dir is None and (perception == "learned" or (perception == "auto" and not sim_camera)):
         models_dir = _shipped_models()   # (the simulated camera keeps its modelled perception unless asked)
     if perception == "auto":
         perception = "learned" if models_dir is not None else ("noisy" if sim_camera else "")
         if not perception:
-            _fail("no models: pass --models DIR (colibri-train export), or use --camera sim with oracle/noisy")
+            usage_error("no models: pass --models DIR (colibri-train export), or use --camera sim with oracle/noisy")
     if perception in ("oracle", "noisy") and not sim_camera:
-        _fail(f"--perception {perception} needs the simulator's truth: use --camera sim[:SEED[:INDEX]]")
+        usage_error(f"--perception {perception} needs the simulator's truth: use --camera sim[:SEED[:INDEX]]")
     if perception == "learned" and (models_dir is None or not models_dir.is_dir()):
-        _fail(f"--models {models_dir}: not a folder of exported models")
+        usage_error(f"--models {models_dir}: not a folder of exported models")
     camera_file = calib or (Path(cfg.files.camera) if cfg.files.camera else default_config_path("camera.yaml"))
     hand_eye_file = hand_eye or (Path(cfg.files.hand_eye) if cfg.files.hand_eye
                                  else default_config_path("hand_eye.yaml"))
@@ -371,7 +386,7 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
         geometry = load_trocar_config(cfg.files.trocar)
         robot_cfg = load_robot_config(cfg.files.robot)
     except (CalibrationFileError, FileNotFoundError, ValueError) as exc:
-        _fail(str(exc))
+        usage_error(str(exc))
     log = _run_log_path(log)
     from colibri_dock.view.cli import LoopExtras
     from colibri_dock.view.recorder import frames_dir_for
@@ -389,7 +404,7 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
         extras = LoopExtras(view, label=f"run {camera}", record_to=frames_dir_for(log) if record_frames else None)
     except ValueError as exc:
         logger.close()
-        _fail(str(exc))
+        usage_error(str(exc))
     logger.header("run", dump_config(cfg), port=port, camera=camera, perception=perception,
                   models_dir=str(models_dir) if models_dir else None,
                   calibration={"camera_file": str(camera_file), "camera_sha256": file_sha256(camera_file),
@@ -404,17 +419,17 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
         logger.close()
         extras.close()
         robot.close()
-        _fail(f"--port {port}: {exc}")
+        runtime_failure(f"--port {port}: {exc}")
     logger.event(0.0, "robot", "connected", info=robot.info.__dict__ if robot.info else None,
                  watchdog_ms=cfg.robot_link.watchdog_ms)
     source = runtime = None
-    outcome, reason, code = "refused", "", 1
+    outcome, reason, code = "refused", "", EXIT_FAILURE
     try:
         refusal = _preflight(robot, home, logger, console)
         if refusal:
             reason = refusal
-            typer.echo(f"error: {refusal}", err=True)
-            return 1
+            print_error(refusal)
+            return EXIT_FAILURE
         safety = SafetyLayer(robot, cfg.safety, robot.clock)
         if not sim_camera:
             from colibri_dock.cameras import open_camera
@@ -437,18 +452,18 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
                              bring_up=BringUp(home=home, q_start=None if spec is None else spec.q_start))
         outcome = runtime.run()
         reason = runtime.reason
-        code = 0 if outcome == "docked" else 130 if outcome == "interrupted" else 1
+        code = EXIT_OK if outcome == "docked" else EXIT_INTERRUPTED if outcome == "interrupted" else EXIT_FAILURE
         console.print("")
         typer.echo(f"{outcome}: {runtime.reason} ({runtime.cycles} cycles, log {log})")
         return code
     except KeyboardInterrupt as exc:  # outside the loop (preflight, camera): nothing moved
         outcome, reason = "interrupted", "SIGTERM" if isinstance(exc, Terminated) else "Ctrl-C"
         typer.echo(f"interrupted: {reason} (log {log})", err=True)
-        return 130
+        return EXIT_INTERRUPTED
     except (RobotError, OSError, ValueError, RuntimeError) as exc:
         outcome, reason = "error", f"{type(exc).__name__}: {exc}"
-        typer.echo(f"error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", err=True)
-        return 1
+        print_error(exc_line(exc))
+        return EXIT_FAILURE
     finally:
         if source is not None:
             source.close()
@@ -466,15 +481,18 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
 def _run_perception(perception, cfg, cam_model, geometry, T_tool_cam, models_dir, kin, camera, sim_camera,
                     optics=None):
     """The perception and, for ``--camera sim[:SEED[:INDEX]]``, the simulated scene and its trial
-    (start pose), built before the robot is connected; bad input: one line, exit 2."""
+    (start pose), built before the robot is connected; bad input: one line, exit 2 (a backend
+    that cannot run here: exit 1)."""
     from colibri_dock.perception import make_perception
 
     try:
         percept = make_perception(perception, cam_model, geometry.trocar, cfg.perception,
                                   models_dir=str(models_dir) if models_dir else None, T_tool_cam=T_tool_cam,
                                   optics=optics)
-    except (FileNotFoundError, ValueError, RuntimeError, ImportError) as exc:
-        _fail(f"perception {perception}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+    except (FileNotFoundError, ValueError) as exc:  # the models folder, the config
+        usage_error(f"perception {perception}: {exc_line(exc)}")
+    except (RuntimeError, ImportError) as exc:  # the backend (onnxruntime) cannot run here
+        runtime_failure(f"perception {perception}: {exc_line(exc)}")
     if not sim_camera:
         return percept, None, None
     from colibri_dock.clock import WallClock
@@ -486,11 +504,11 @@ def _run_perception(perception, cfg, cam_model, geometry, T_tool_cam, models_dir
         seed = int(parts[1]) if len(parts) > 1 and parts[1] else 0
         index = int(parts[2]) if len(parts) > 2 and parts[2] else 0
     except ValueError:
-        _fail(f"--camera {camera!r}: expected sim[:SEED[:INDEX]] with integer SEED and INDEX")
+        usage_error(f"--camera {camera!r}: expected sim[:SEED[:INDEX]] with integer SEED and INDEX")
     try:
         spec = sample_trial(cfg.sim, kin, cam_model, geometry, T_tool_cam, seed=seed, index=index)
     except (ValueError, RuntimeError) as exc:
-        _fail(f"--camera {camera}: {str(exc).splitlines()[0]}")
+        usage_error(f"--camera {camera}: {exc_line(exc)}")
     render = None
     if perception == "learned":
         from colibri_dock.cameras.render_camera import RenderCamera

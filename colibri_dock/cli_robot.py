@@ -10,13 +10,10 @@ from pathlib import Path
 
 import typer
 
+from colibri_core.cli_errors import EXIT_FAILURE, EXIT_INTERRUPTED, exit_with, print_error, runtime_failure, usage_error
+
 robot_app = typer.Typer(no_args_is_help=True, add_completion=False,
                         help="Bench bring-up of the robot over its serial protocol (docs/protocol.md).")
-
-
-def _fail(msg: str, code: int = 1):
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code)
 
 
 def _load_robot_config(path: Path | None):
@@ -26,7 +23,7 @@ def _load_robot_config(path: Path | None):
     try:
         return load_robot_config(path)
     except ConfigError as exc:
-        _fail(str(exc), 2)
+        usage_error(str(exc))
 
 
 def sim_robot(
@@ -59,7 +56,7 @@ def sim_robot(
     from colibri_dock.robot.sim_server import SimRobotServer
 
     if pty and tcp:
-        _fail("give --pty or --tcp HOST:PORT, not both", 2)
+        usage_error("give --pty or --tcp HOST:PORT, not both")
     cfg = _load_robot_config(config)
     try:
         faults = FaultConfig(drop_p=drop, corrupt_p=corrupt, delay_ms=delay_ms, stall_axis=stall_axis,
@@ -68,17 +65,17 @@ def sim_robot(
                              link_down_for_s=link_down_for_s, fail_verbs=list(fail_verb),
                              fail_p=fail_p, fail_code=fail_code, seed=seed)
     except ValidationError as exc:
-        _fail(format_validation_error(exc, "sim-robot flags"), 2)
+        usage_error(format_validation_error(exc, "sim-robot flags"))
     host, port = "127.0.0.1", 0
     if tcp:
         h, sep, p = tcp.rpartition(":")
         if not sep or not h or not p.isdigit() or not 0 <= int(p) <= 65535:
-            _fail(f"--tcp {tcp!r}: expected HOST:PORT, e.g. 127.0.0.1:5555", 2)
+            usage_error(f"--tcp {tcp!r}: expected HOST:PORT, e.g. 127.0.0.1:5555")
         host, port = h, int(p)
     try:
         server = SimRobotServer("tcp" if tcp else "pty", host, port, cfg, faults)
     except OSError as exc:
-        _fail(f"cannot serve on {tcp or 'a pty'}: {exc}", 1)
+        runtime_failure(f"cannot serve on {tcp or 'a pty'}: {exc}")
 
     def _on_signal(signum, frame):
         server.stop()
@@ -105,7 +102,7 @@ def _connect(port: str, config: Path | None, timeout_ms: float, retries: int):
         robot.connect()
     except RobotError as exc:
         robot.close()
-        _fail(f"{port}: {exc}")
+        runtime_failure(f"{port}: {exc}")
     return robot
 
 
@@ -130,7 +127,7 @@ def _run(port, config, timeout_ms, retries, action, enables: bool = False):
     clear_hint = " (run `colibri-dock robot clear`, then `robot home`)"
     hints = {"NOTHOMED": home_hint, "not_ready": home_hint, "FAULT": clear_hint, "robot_fault": clear_hint}
     with sigterm_as_interrupt():
-        robot, failure, code = None, None, 1
+        robot, failure, code = None, None, EXIT_FAILURE
         try:
             robot = _connect(port, config, timeout_ms, retries)
             return action(robot)
@@ -139,16 +136,16 @@ def _run(port, config, timeout_ms, retries, action, enables: bool = False):
         except (SafetyViolation, MotionStopped) as exc:
             failure = f"{exc}{hints.get(getattr(exc, 'check', ''), '')}"
         except KeyboardInterrupt as exc:
-            failure, code = f"interrupted ({'SIGTERM' if isinstance(exc, Terminated) else 'Ctrl-C'})", 130
+            failure, code = f"interrupted ({'SIGTERM' if isinstance(exc, Terminated) else 'Ctrl-C'})", EXIT_INTERRUPTED
         finally:
             if failure is not None:
-                typer.echo(f"error: {failure}", err=True)
+                print_error(failure)
             if robot is not None:
                 if enables:
                     typer.echo(str(drives_off(robot, watchdog_s=robot.watchdog_s)), err=True)
                 robot.close()
             if failure is not None:
-                raise typer.Exit(code)
+                exit_with(code)
 
 
 def _safety(robot, dock_config: Path | None):
@@ -162,7 +159,7 @@ def _safety(robot, dock_config: Path | None):
     try:
         cfg = load_dock_config(dock_config)
     except ConfigError as exc:
-        _fail(str(exc), 2)
+        usage_error(str(exc))
     safety = SafetyLayer(robot, cfg.safety, robot.clock)
     st = safety.state()
     if st.fault or st.estop:
@@ -251,11 +248,11 @@ def move(port: str = _PORT, config: Path = _CONFIG, timeout_ms: float = _TIMEOUT
 
     given = [x, y, z, None if a_deg is None else math.radians(a_deg), None if b_deg is None else math.radians(b_deg)]
     if all(v is None for v in given):
-        _fail("give at least one of --x --y --z --a-deg --b-deg", 2)
+        usage_error("give at least one of --x --y --z --a-deg --b-deg")
     if not all(v is None or math.isfinite(v) for v in given):
-        _fail("--x --y --z --a-deg --b-deg must be finite numbers", 2)
+        usage_error("--x --y --z --a-deg --b-deg must be finite numbers")
     if speed is not None and not (math.isfinite(speed) and speed > 0):
-        _fail(f"--speed must be a finite number > 0 mm/s, got {speed}", 2)
+        usage_error(f"--speed must be a finite number > 0 mm/s, got {speed}")
 
     def action(robot):
         safety = _safety(robot, dock_config)
@@ -303,19 +300,19 @@ def raw(verb: str = typer.Argument(..., help="Protocol verb, e.g. STAT? or WDG (
 
     tokens = verb.split() + list(args or [])
     if not tokens:
-        _fail("give a protocol verb, e.g. STAT?", 2)
+        usage_error("give a protocol verb, e.g. STAT?")
     name, ints = tokens[0].upper(), []
     if name not in P.VERBS:
-        _fail(f"unknown verb {tokens[0]!r} (protocol 1.0: {' '.join(P.VERBS)})", 2)
+        usage_error(f"unknown verb {tokens[0]!r} (protocol 1.0: {' '.join(P.VERBS)})")
     for a in tokens[1:]:
         v = P.parse_int(a)
         if v is None:
-            _fail(f"argument {a!r} is not an integer", 2)
+            usage_error(f"argument {a!r} is not an integer")
         ints.append(v)
     refused = _RAW_REFUSED.get(name) or (_RAW_REFUSED["ENA 1"] if name == "ENA" and ints[:1] == [1] else None)
     if refused:
-        _fail(f"`robot raw {' '.join(tokens)}` would move the robot (or leave it enabled) outside the safety "
-              f"layer: use `{refused}`", 2)
+        usage_error(f"`robot raw {' '.join(tokens)}` would move the robot (or leave it enabled) outside the "
+                    f"safety layer: use `{refused}`")
     vals = _run(port, config, timeout_ms, retries, lambda r: r.request(name, *ints))
     typer.echo(" ".join(["OK", *vals]))
 

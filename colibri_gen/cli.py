@@ -6,13 +6,10 @@ from pathlib import Path
 
 import typer
 
+from colibri_core.cli_errors import EXIT_FAILURE, EXIT_INTERRUPTED, exit_with, runtime_failure, usage_error
+
 app = typer.Typer(no_args_is_help=True, add_completion=False,
                   help="Render labelled synthetic trocar datasets with Blender.")
-
-
-def _fail(msg: str, code: int = 2) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code)
 
 
 def _known_errors():
@@ -66,21 +63,25 @@ def render(
     try:
         cfg = load_gen_config(config, ov)
         ids = select_frames(cfg.count, parse_shard(shard), parse_frames(frames, cfg.count))
-        summary = run_render(cfg, out, ids, resume=resume, progress=not quiet)
     except _known_errors() as exc:
-        _fail(str(exc))
-        return
+        usage_error(str(exc))
+    try:
+        summary = run_render(cfg, out, ids, resume=resume, progress=not quiet)
+    except RuntimeError as exc:  # RenderError (the workers could not start) and Blender failures
+        runtime_failure(str(exc))
+    except _known_errors() as exc:  # refused before anything is written
+        usage_error(str(exc))
     for line in summary.crashes:
         typer.echo(f"worker problem: {line}", err=True)
     msg = (f"{out}: {summary.written} frame(s) written, {summary.skipped} already present"
            f" ({summary.seconds:.1f} s)")
     if summary.interrupted:
         typer.echo(f"{msg}; interrupted - finished frames are intact, rerun with --resume", err=True)
-        raise typer.Exit(130)
+        exit_with(EXIT_INTERRUPTED)
     if summary.failed:
         ids_txt = ", ".join(str(i) for i in sorted(summary.failed))
         typer.echo(f"{msg}; FAILED frames (rerun with --resume to retry): {ids_txt}", err=True)
-        raise typer.Exit(1)
+        exit_with(EXIT_FAILURE)
     typer.echo(msg)
 
 
@@ -98,8 +99,7 @@ def preview(
     try:
         n = contact_sheet(dataset, out, count, cols, tile_width)
     except _known_errors() as exc:
-        _fail(str(exc))
-        return
+        usage_error(str(exc))
     typer.echo(f"{out}: {n} frame(s)")
 
 
@@ -111,8 +111,7 @@ def verify(dataset: Path = typer.Argument(..., help="dataset folder")) -> None:
     try:
         problems = verify_dataset(dataset)
     except _known_errors() as exc:
-        _fail(str(exc))
-        return
+        usage_error(str(exc))
     if problems:
         for key in sorted(problems, key=lambda k: (isinstance(k, str), k)):
             where = f"frame {key}" if isinstance(key, int) else key
@@ -120,7 +119,7 @@ def verify(dataset: Path = typer.Argument(..., help="dataset folder")) -> None:
                 typer.echo(f"{where}: {p}")
         n = sum(isinstance(k, int) for k in problems)
         typer.echo(f"{dataset}: {n} bad frame(s)", err=True)
-        raise typer.Exit(1)
+        exit_with(EXIT_FAILURE)
     from colibri_core.dataset import read_labels
 
     typer.echo(f"{dataset}: OK ({len(read_labels(dataset))} frames)")
@@ -135,8 +134,7 @@ def export_bop_cmd(dataset: Path = typer.Argument(...), out: Path = typer.Argume
     try:
         n = export_bop(dataset, out, split)
     except _known_errors() as exc:
-        _fail(str(exc))
-        return
+        usage_error(str(exc))
     typer.echo(f"{out}: {n} frame(s) exported")
 
 
@@ -149,6 +147,5 @@ def merge(out: Path = typer.Argument(..., help="new folder"),
     try:
         n = merge_datasets(out, sources)
     except _known_errors() as exc:
-        _fail(str(exc))
-        return
+        usage_error(str(exc))
     typer.echo(f"{out}: {n} frame(s)")

@@ -9,35 +9,31 @@ from pathlib import Path
 
 import typer
 
+from colibri_core.cli_errors import exc_line, interrupted, runtime_failure, usage_error
 from colibri_core.jsonio import json_default
-
-POSE_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, KeyError)
-
-
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(1)
-
-
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip() or type(exc).__name__
-    if isinstance(exc, KeyError):
-        text = f"missing key {text}"
-    return text.splitlines()[0]
 
 
 def _run(fn, *args, **kwargs):
-    """Call ``fn``; any expected error becomes one ``error: ...`` line and exit 1."""
+    """Call ``fn``; any expected error becomes one ``error: ...`` line: bad input (a config,
+    dataset, checkpoint or missing file; a run refused before training) exit 2, an interrupted
+    run 130, a failure while running (torch / onnxruntime, writing) 1."""
     try:
         return fn(*args, **kwargs)
     except typer.Exit:
         raise
     except KeyboardInterrupt:
-        _fail("interrupted")
-    except POSE_ERRORS as exc:
-        _fail(_one_line(exc))
-    except RuntimeError as exc:  # TrainError, TrainInterrupted, torch / onnxruntime failures
-        _fail(_one_line(exc))
+        interrupted("interrupted")
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        usage_error(exc_line(exc))
+    except OSError as exc:
+        runtime_failure(exc_line(exc))
+    except RuntimeError as exc:
+        engine = sys.modules.get("colibri_train.engine")  # not imported: exc is no TrainError
+        if engine is not None and isinstance(exc, engine.TrainInterrupted):  # last.pt saved: --resume
+            interrupted(exc_line(exc))
+        if engine is not None and isinstance(exc, engine.TrainError):  # refused before training
+            usage_error(exc_line(exc))
+        runtime_failure(exc_line(exc))  # torch / onnxruntime failures
 
 
 def _pct(x) -> str:
@@ -134,7 +130,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         else:
             cfg = _run(load_pose_config, config, overrides)
         if not cfg.data:
-            _fail("no training data: pass --data DIR")
+            usage_error("no training data: pass --data DIR")
         if init is not None:
             from colibri_train.model_files import resolve_models_dir
 
@@ -221,7 +217,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
                  plots: Path | None, device: str, window: int, sequence_key: str | None,
                  consecutive: bool = False) -> None:
         if not data:
-            _fail("the two-stage evaluation needs --data DIR (and --tep / --pose; default: the shipped models)")
+            usage_error("the two-stage evaluation needs --data DIR (and --tep / --pose; default: the shipped models)")
         from colibri_train.model_files import resolve_models_dir
         from colibri_train.pipeline_eval import evaluate_pipeline, write_pipeline_plots
 
@@ -268,7 +264,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         with the 7-frame filters). Without --tep / --pose / --ckpt: the shipped models."""
         if ctx.invoked_subcommand is not None:
             if tep is not None or pose is not None:
-                _fail(f"--tep/--pose belong to the two-stage evaluation, not to 'eval {ctx.invoked_subcommand}'")
+                usage_error(f"--tep/--pose belong to the two-stage evaluation, not to 'eval {ctx.invoked_subcommand}'")
             return
         if tep is None and pose is None and not data:
             typer.echo(ctx.get_help())

@@ -1,7 +1,8 @@
 """``colibri-train tep | import-coco | extract-frames | export | eval tep``.
 
 Heavy imports (torch, smp, onnx) happen inside the commands, so ``colibri-train --help`` is fast.
-Every expected failure ends with one ``error: ...`` line on stderr and a non-zero exit code.
+Every expected failure ends with one ``error: ...`` line on stderr: exit 2 for bad input, 1 for a
+failure while running, 130 when interrupted (``colibri_core.cli_errors``).
 """
 
 from __future__ import annotations
@@ -12,10 +13,7 @@ from pathlib import Path
 
 import typer
 
-
-def _fail(msg: str, code: int = 2) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code)
+from colibri_core.cli_errors import exc_line, interrupted, runtime_failure, usage_error
 
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
@@ -36,20 +34,15 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
     return tuple(errs)
 
 
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
-
-
 def _parse_size(text: str | None, flag: str) -> list[int] | None:
     if text is None:
         return None
     try:
         w, h = (int(x) for x in text.lower().split("x"))
     except ValueError:
-        _fail(f"{flag} {text!r}: expected WxH, e.g. 320x320")
+        usage_error(f"{flag} {text!r}: expected WxH, e.g. 320x320")
     if w < 8 or h < 8:
-        _fail(f"{flag} {text!r}: both sides must be >= 8 px")
+        usage_error(f"{flag} {text!r}: both sides must be >= 8 px")
     return [w, h]
 
 
@@ -59,7 +52,7 @@ def _parse_sets(items: list[str]) -> dict:
     out: dict = {}
     for item in items:
         if "=" not in item:
-            _fail(f"--set {item!r}: expected KEY=VALUE, e.g. augment.p_blur=0.5")
+            usage_error(f"--set {item!r}: expected KEY=VALUE, e.g. augment.p_blur=0.5")
         key, raw = item.split("=", 1)
         try:
             value = yaml.safe_load(raw)
@@ -172,7 +165,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
                     _deep(ov, ("augment", "enabled"), False)
                 cfg = load_config(config or default_config_path("train/tep.yaml"), TepConfig, ov)
                 if not cfg.data.train:
-                    _fail("no training data: pass --data DIR (or data.train in the config)")
+                    usage_error("no training data: pass --data DIR (or data.train in the config)")
             cfg = resolve_paths(cfg)
             if device == "cpu":
                 torch.set_num_threads(max(1, torch.get_num_threads()))
@@ -188,12 +181,16 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
             typer.echo(f"tep: {n_tr} training / {n_val} validation frames, model {cfg.model.encoder} U-Net, "
                        f"loss {cfg.loss}, sigma {cfg.target.sigma} px, run {out}", err=True)
             result = train(task, opts)
-        except TrainInterrupted as exc:
-            _fail(str(exc), 130)
-        except errs as exc:
-            _fail(_one_line(exc))
+        except TrainInterrupted as exc:  # last.pt saved: continue with --resume
+            interrupted(str(exc))
+        except errs as exc:  # TrainError included: the run refused before training (folder, config, device)
+            usage_error(exc_line(exc))
         except yaml.YAMLError as exc:
-            _fail(f"config: {_one_line(exc)}")
+            usage_error(f"config: {exc_line(exc)}")
+        except typer.Exit:  # usage_error() above: typer.Exit is a RuntimeError, let it through
+            raise
+        except RuntimeError as exc:  # torch failing while training (e.g. CUDA out of memory)
+            runtime_failure(exc_line(exc))
         typer.echo(json.dumps({k: v for k, v in result.items() if not isinstance(v, dict)}, indent=1))
 
     @app.command("import-coco")
@@ -218,7 +215,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
             summary = import_coco(annotations, images_dir, out, offset=offset, category=category, keypoint=keypoint,
                                   v0=v0, unannotated=unannotated, camera=camera, heatmaps=heatmaps, resume=resume)
         except _expected_errors() as exc:
-            _fail(_one_line(exc))
+            usage_error(exc_line(exc))
         if summary["camera_nominal"]:
             typer.echo("note: no --camera given; dataset.json holds nominal intrinsics", err=True)
         typer.echo(json.dumps(summary))
@@ -237,7 +234,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         try:
             summary = extract_frames(video, out, every=every, start=start, max_frames=max_frames)
         except _expected_errors() as exc:
-            _fail(_one_line(exc))
+            usage_error(exc_line(exc))
         typer.echo(json.dumps(summary))
 
     @app.command("export")
@@ -271,7 +268,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
     ) -> None:
         """Export ONNX models, models.json (hashes, provenance) and MODEL_CARD.md for the runtime."""
         if tep is None and pose is None:
-            _fail("nothing to export: pass --tep CKPT and/or --pose CKPT")
+            usage_error("nothing to export: pass --tep CKPT and/or --pose CKPT")
         crop_wh = _parse_size(crop, "--crop")
         errs = _expected_errors()
         try:
@@ -284,11 +281,11 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
                                  tolerance=PrecisionTolerance(tep_px=fp16_max_tep_px, axis_deg=fp16_max_axis_deg))
             meta = export_models(opts, say=lambda msg: typer.echo(msg, err=True))
         except KeyboardInterrupt:
-            _fail(f"interrupted: {out} is as it was", 130)
+            interrupted(f"interrupted: {out} is as it was")
         except errs as exc:
-            _fail(_one_line(exc))
+            usage_error(exc_line(exc))
         except (RuntimeError, OSError) as exc:
-            _fail(_one_line(exc), 1)
+            runtime_failure(exc_line(exc))
         _print_export(out, meta)
 
     @app.command("verify-models")
@@ -296,13 +293,17 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         models: Path = typer.Argument(None, help="Export folder (default: the shipped models)."),
     ) -> None:
         """Check every file of an export folder against the sha256 in its models.json."""
-        from colibri_train.model_files import ModelFilesError, resolve_models_dir, verify_models_dir
+        from colibri_train.model_files import ModelFilesError, read_models_json, resolve_models_dir, verify_models_dir
 
         try:
             d = resolve_models_dir(models)
+            read_models_json(d)
+        except ModelFilesError as exc:  # not an export folder (or no shipped models): bad input
+            usage_error(exc_line(exc))
+        try:
             hashes = verify_models_dir(d)
-        except ModelFilesError as exc:
-            _fail(_one_line(exc), 1)
+        except ModelFilesError as exc:  # the check failed: a file is missing or changed
+            runtime_failure(exc_line(exc))
         for name, sha in hashes.items():
             typer.echo(f"ok  {d / name}  {sha}")
 
@@ -348,7 +349,9 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
                     plot_error_hist(err, plots / f"tep_error_hist_{d}.png", title=f"TEP error ({d})")
                     plot_worst_frames(res, d, plots / f"tep_worst_{d}.png")
         except errs as exc:
-            _fail(_one_line(exc))
+            usage_error(exc_line(exc))
+        except (RuntimeError, OSError) as exc:  # torch / onnxruntime failing, a plot not written
+            runtime_failure(exc_line(exc))
         _print_table(res)
 
 

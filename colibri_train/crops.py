@@ -22,7 +22,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from colibri_core.camera import CameraModel
+from colibri_core.camera import CameraModel, rescale_px
 from colibri_core.rotations import rotation_from_axis
 
 # ImageNet statistics (what a torchvision ResNet backbone expects), RGB order, on [0, 1] input;
@@ -111,7 +111,7 @@ def extract_crop(image: np.ndarray, centre_px: np.ndarray, size_px: float, input
         h = (int(np.ceil(c[1] + half)) - y0) // f * f + f
         window = _padded_window(img, x0, y0, w, h)
         src = cv2.resize(window, (w // f, h // f), interpolation=cv2.INTER_AREA)
-        c = (c - np.array([x0, y0]) + 0.5) / f - 0.5
+        c = rescale_px(c - np.array([x0, y0]), f, inverse=True)
         A = crop_affine(c, float(size_px) / f, n)
     else:
         src = img

@@ -72,6 +72,7 @@ def plot_worst_frames(result: dict, decoder: str, path: str | Path, count: int =
     import cv2
 
     from colibri_core import overlay
+    from colibri_core.camera import rescale_px
     from colibri_core.dataset import Dataset, write_png
 
     rows = [r for r in result["frames"] if r.get("gt_px") is not None]
@@ -91,11 +92,11 @@ def plot_worst_frames(result: dict, decoder: str, path: str | Path, count: int =
         img = np.ascontiguousarray(ds.image(label).copy())
         s = tile_width / img.shape[1]
         img = cv2.resize(img, (tile_width, int(round(img.shape[0] * s))), interpolation=cv2.INTER_AREA)
-        gt = (np.asarray(r["gt_px"], float) + 0.5) * s - 0.5  # OpenCV pixel centres under a resize
+        gt = rescale_px(r["gt_px"], s)  # OpenCV pixel centres under a resize
         pred = r.get(f"{decoder}_px")
         overlay.draw_tep(img, gt, overlay.GROUND_TRUTH, thickness=1)
         if pred is not None:
-            pred = (np.asarray(pred, float) + 0.5) * s - 0.5
+            pred = rescale_px(pred, s)
             overlay.draw_link(img, gt, pred, overlay.PREDICTION, thickness=1)
             overlay.draw_tep(img, pred, overlay.PREDICTION, thickness=1)
         err = error(r)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from colibri_core.camera import rescale_px
 from colibri_train.decode import DecoderSettings, decode
 from colibri_train.model_files import (
     MODELS_JSON,
@@ -233,7 +234,7 @@ class TepDetector:
         if tep_c is None:
             full = np.zeros((h, w), np.float32) if self.return_heatmap else None
             return TepResult(None, conf_c, full, False, None, {"coarse": t1 - t0, "total": t1 - t0})
-        tep_c = (tep_c + 0.5) * np.array([w / ws, h / hs]) - 0.5
+        tep_c = rescale_px(tep_c, (w / ws, h / hs))
         tep, conf, full = self._window(img, tep_c, self.crop_size)
         t2 = time.perf_counter()
         if tep is None and self.coarse_fallback:  # the coarse peak was not the TEP: the whole frame

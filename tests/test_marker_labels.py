@@ -152,13 +152,13 @@ def test_label_marker_cli_and_its_errors(tmp_path):
         ([*base, "--out", str(tmp_path / "o4"), "--dictionary", "DICT_9X9_1"], "unknown ArUco dictionary"),
     ):
         r = runner.invoke(app, args)
-        assert r.exit_code != 0
+        assert r.exit_code == 2, r.output
         assert msg in r.output, r.output
         assert "Traceback" not in r.output
     bad_video = tmp_path / "broken.mp4"
     bad_video.write_bytes(b"not a video at all")
     r = runner.invoke(app, ["label-marker", str(bad_video), *base[2:], "--out", str(tmp_path / "o5")])
-    assert r.exit_code != 0 and "not a readable video" in r.output
+    assert r.exit_code == 2 and "not a readable video" in r.output
 
 
 def test_label_marker_reads_a_video(tmp_path):

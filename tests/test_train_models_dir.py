@@ -79,7 +79,7 @@ def test_no_shipped_models_is_one_line_everywhere(shipped, tmp_path, monkeypatch
                                           "--log", str(tmp_path / "x.jsonl")])]
     for r in runs:
         lines = r.output.strip().splitlines()
-        assert r.exit_code in (1, 2) and len(lines) == 1 and "no shipped models" in lines[0], r.output
+        assert r.exit_code == 2 and len(lines) == 1 and "no shipped models" in lines[0], r.output
     assert not (tmp_path / "x.jsonl").exists()
 
 

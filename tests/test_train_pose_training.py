@@ -100,7 +100,7 @@ def test_fine_tune_with_init_and_resume_through_the_cli(trained_run, pose_data, 
     assert "best val mean error" in r.output
     # a second start without --resume is refused, nothing overwritten
     r = runner.invoke(app, [*args, "--steps", "3"])
-    assert r.exit_code != 0 and "already holds a training run" in r.output
+    assert r.exit_code == 2 and "already holds a training run" in r.output
     r = runner.invoke(app, ["pose", "--out", str(run), "--resume", "--steps", "3", "--val-every", "3"])
     assert r.exit_code == 0, r.output
     from colibri_train.checkpoint import load_checkpoint
@@ -191,9 +191,9 @@ def test_two_stage_cli_with_a_real_tep_checkpoint(trained_run, tmp_path):
     # the same through `eval pipeline`; and the checkpoints swapped give one clear line
     r = runner.invoke(app, ["eval", "pipeline", "--tep", str(out / "best.pt"), "--pose", str(tmp_path / "tep.pt"),
                             "--data", str(seq)])
-    assert r.exit_code != 0 and "expected a 'tep' one" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 2 and "expected a 'tep' one" in r.output and "Traceback" not in r.output
     r = runner.invoke(app, ["eval", "pose", "--ckpt", str(tmp_path / "tep.pt"), "--data", str(seq)])
-    assert r.exit_code != 0 and "is a 'tep' checkpoint, expected a 'pose' one" in r.output
+    assert r.exit_code == 2 and "is a 'tep' checkpoint, expected a 'pose' one" in r.output
 
 
 def test_bad_inputs_give_one_clear_line(pose_data, tmp_path):
@@ -215,7 +215,7 @@ def test_bad_inputs_give_one_clear_line(pose_data, tmp_path):
     ]
     for args, msg in cases:
         r = runner.invoke(app, args)
-        assert r.exit_code != 0, args
+        assert r.exit_code == 2, (args, r.output)  # bad input: a usage error
         assert msg in r.output, (args, r.output)
         assert "Traceback" not in r.output
         assert len([ln for ln in r.output.splitlines() if ln.startswith("error:")]) == 1

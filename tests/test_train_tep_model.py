@@ -220,7 +220,7 @@ def test_eval_cli_coarse_to_fine_with_a_crop_size(trained, tmp_path):
     assert res["coarse_to_fine"] and res["crop_size"] == [48, 48] and 0 < res["coarse_scale"] <= 1
     assert res["decoders"]["subpixel"]["n_labelled"] == 6
     bad = _cli("eval", "tep", "--ckpt", run / "best.pt", "--data", ds, "--coarse-to-fine", "--crop-size", "4x4")
-    assert bad.exit_code != 0 and "--crop-size" in bad.output
+    assert bad.exit_code == 2 and "--crop-size" in bad.output
 
 
 def test_coarse_fallback_runs_the_whole_frame_when_the_coarse_pass_misses():

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colibri_core.camera import CameraModel
+from colibri_core.camera import CameraModel, rescale_px
 from colibri_core.kinematics import Kinematics
 from colibri_core.transforms import compose, invert_T, make_T, rot_x, rot_y
 from colibri_dock.calibration.board import BoardSpec
@@ -76,8 +76,8 @@ class BoardRenderer:
             raise ValueError("supersample must be >= 1")
         # undistorted normalised coordinates of every super-sampled pixel centre (computed once)
         W, H = camera.width, camera.height
-        us = (np.arange(W * s) + 0.5) / s - 0.5
-        vs = (np.arange(H * s) + 0.5) / s - 0.5
+        us = rescale_px(np.arange(W * s), s, inverse=True)
+        vs = rescale_px(np.arange(H * s), s, inverse=True)
         self._rays = _undistorted_rays(camera, us, vs)  # (H*s*W*s, 3)
         self._shape = (H * s, W * s)
         self._texture, self._ppm, self._margin_mm = self._make_texture()

@@ -39,7 +39,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from colibri_core.camera import CameraModel
+from colibri_core.camera import CameraModel, rescale_px
 from colibri_core.config import StrictModel
 from colibri_core.transforms import invert_T
 from colibri_dock.cameras.base import Frame
@@ -217,7 +217,7 @@ class PerceptionReads:
                    int(np.ceil(y1 * sy)) + pad)
 
     def _axis_box(self, tep_frame) -> Box:
-        c = (np.asarray(tep_frame, float) + 0.5) / self.sd - 0.5
+        c = rescale_px(tep_frame, self.sd, inverse=True)
         half = 0.5 * self.axis_crop + 6
         return self._det_box(c[0] - half, c[1] - half, c[0] + half + 1, c[1] + half + 1)
 
@@ -246,7 +246,7 @@ class PerceptionReads:
             half = max(half, 0.5 * max(self.crop) * self.sd.max() + 6)
         centres = [np.asarray(tep_px, float)]
         if st["track"] is not None:
-            centres.append((st["track"] + 0.5) * self.sd - 0.5)
+            centres.append(rescale_px(st["track"], self.sd))
         plan.boxes = [Box.around(c, half + margin) for c in centres]
         if st["tip"] and self.tip_box is not None:
             plan.boxes.append(self.tip_box.grow(margin))
@@ -276,7 +276,7 @@ class PerceptionReads:
         if est is None or not est.found or est.extra is None or "detector_tep_px" not in est.extra:
             return plan
         s = np.array([self.W / p.camera.width, self.H / p.camera.height])
-        tep = (np.asarray(est.extra["detector_tep_px"], float) + 0.5) * s - 0.5
+        tep = rescale_px(est.extra["detector_tep_px"], s)
         if "regressor_s" in tm:
             plan.boxes.append(self._axis_box(tep))
         hub_ran = "hub_s" in tm or (c.fit.enabled and st["lock_mm"] is None)

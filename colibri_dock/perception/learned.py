@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colibri_core.camera import CameraModel
+from colibri_core.camera import CameraModel, rescale_px
 from colibri_core.schemas import TrocarGeometry
 from colibri_dock.perception.base import Estimate, Perception
 
@@ -131,7 +131,7 @@ class LearnedPerception(Perception):
             return None
         self.tip_sightings += 1
         s = np.array([self.camera.width / rgb.shape[1], self.camera.height / rgb.shape[0]])
-        return (np.asarray(obs.tip_px, float) + 0.5) * s - 0.5
+        return rescale_px(obs.tip_px, s)
 
     def _detect(self, rgb: np.ndarray):
         """Tracking: the ROI around the last filtered TEP; the whole frame (as exported: naive or
@@ -167,7 +167,7 @@ class LearnedPerception(Perception):
         scale = np.array([raw.shape[1] / rgb.shape[1], raw.shape[0] / rgb.shape[0]])
         cam_raw = self._camera_for(raw)
         self._hub_refused = ""
-        meas = self._measure(raw, rgb, cam_raw, (np.asarray(det.tep_px, float) + 0.5) * scale - 0.5)
+        meas = self._measure(raw, rgb, cam_raw, rescale_px(det.tep_px, scale))
         tep = self._tep_filter.update(meas["tep_px"])
         # a fit held within the filter's window outranks the network: its frames keep the window's fits
         self._fit_age = 0 if meas["source"] == "fit" else self._fit_age + 1
@@ -175,17 +175,17 @@ class LearnedPerception(Perception):
         axis = self._axis_filter.update(None if skip_net else meas["axis_cam"], meas["axis_conf"])
         tep = meas["tep_px"] if tep is None else np.asarray(tep, float)
         axis = meas["axis_cam"] if axis is None else np.asarray(axis, float)
-        self._track_px = (tep + 0.5) / scale - 0.5
+        self._track_px = rescale_px(tep, scale, inverse=True)
         # report pixels in the calibrated camera's resolution
         s = np.array([self.camera.width / raw.shape[1], self.camera.height / raw.shape[0]])
         hub = None if meas["hub_major_px"] is None else meas["hub_major_px"] * s[0]
         extra = {"timings": dict(self.timings), "axis_source": meas["source"], "hub_refused": self._hub_refused,
-                 "detector_tep_px": (meas["detector_tep_px"] + 0.5) * s - 0.5,
+                 "detector_tep_px": rescale_px(meas["detector_tep_px"], s),
                  "net_axis_cam": None if meas["net"] is None else np.asarray(meas["net"].axis_cam, float)}
         if meas["fit"] is not None:
             f = meas["fit"]
             extra["fit"] = {"ok": f.ok, "reason": f.reason, "axis_std_deg": f.axis_std_deg, "support": f.support}
-        return Estimate(found=True, timestamp=frame.timestamp, tep_px=(tep + 0.5) * s - 0.5,
+        return Estimate(found=True, timestamp=frame.timestamp, tep_px=rescale_px(tep, s),
                         axis_cam=axis / np.linalg.norm(axis), confidence=float(min(det.confidence, meas["axis_conf"])),
                         hub_major_px=hub, frame_index=frame.index, tip_px=self._tip_px(raw), extra=extra)
 
@@ -232,7 +232,7 @@ class LearnedPerception(Perception):
     def _net_axis(self, raw, rgb, tep_raw: np.ndarray):
         """The axis regressor on the detector's input (``rgb``), the TEP given in ``raw``'s pixels."""
         t0 = time.perf_counter()
-        tep_rgb = (tep_raw + 0.5) * np.array([rgb.shape[1] / raw.shape[1], rgb.shape[0] / raw.shape[0]]) - 0.5
+        tep_rgb = rescale_px(tep_raw, (rgb.shape[1] / raw.shape[1], rgb.shape[0] / raw.shape[0]))
         net = self.regressor(rgb, tep_rgb, self._camera_for(rgb))
         self.timings["regressor_s"] = time.perf_counter() - t0
         return net

@@ -33,7 +33,7 @@ from blender_assets.instrument_dims import (
     TIP_DIAMETER_MM,
     TIP_LENGTH_MM,
 )
-from colibri_core.camera import CameraModel
+from colibri_core.camera import CameraModel, rescale_px
 from colibri_core.transforms import apply_T, invert_T
 from colibri_dock.tip_correction import calibrated_tip_px
 
@@ -112,13 +112,13 @@ def project_silhouette(camera: CameraModel, T_tool_cam: np.ndarray, shaft_mm: fl
     size = ((hi - lo) * S).astype(int) + 1
     mask = np.zeros((size[1], size[0]), np.uint8)
     frac = 4  # cv2 fixed-point bits
-    polys = np.rint(((uv - lo + 0.5) * S - 0.5) * (1 << frac)).astype(np.int32)
+    polys = np.rint(rescale_px(uv - lo, S) * (1 << frac)).astype(np.int32)
     cv2.fillPoly(mask, list(polys), 255, lineType=cv2.LINE_8, shift=frac)
     contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         raise ValueError("project_silhouette: the instrument does not project to an outline")
     c = max(contours, key=len).reshape(-1, 2).astype(float)
-    c = (c + 0.5) / S - 0.5 + lo  # back to pixels (pixel-centre convention)
+    c = rescale_px(c, S, inverse=True) + lo  # back to pixels (pixel-centre convention)
     # resample the closed outline every ~spacing_px, smooth normals
     seg = np.linalg.norm(np.diff(np.vstack([c, c[:1]]), axis=0), axis=1)
     arc = np.concatenate([[0.0], np.cumsum(seg)])
@@ -340,7 +340,7 @@ class TipDetector:
         if shift_c is None:
             return None
         tip_c = mdl_c["tip"] + shift_c
-        shift = np.array([(tip_c[0] + 0.5) / sx - 0.5, (tip_c[1] + 0.5) / sy - 0.5]) - tip0
+        shift = rescale_px(tip_c, (sx, sy), inverse=True) - tip0
         # ---- fine: sub-pixel shift and rotation about the tip, full resolution
         gx, gy, ox, oy = self._fine_gradients(gray, sil.pts + shift, mdl["sigma"], margin=2.0 / min(sx, sy) + 4)
         shift, angle = self._refine(gx, gy, ox, oy, mdl, shift, coarse_step=max(1.0 / min(sx, sy), 1.0))

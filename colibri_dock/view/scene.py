@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from colibri_core import overlay
-from colibri_core.camera import CameraModel
+from colibri_core.camera import CameraModel, rescale_px
 from colibri_core.transforms import invert_T
 
 AXIS_LENGTH_MM = 3.0
@@ -72,7 +72,7 @@ def annotate(rgb: np.ndarray, geometry: dict, header: list[str] | None = None, b
     sy = img.shape[0] / float(geometry.get("height") or img.shape[0])
 
     def sc(p):
-        return None if p is None else [(p[0] + 0.5) * sx - 0.5, (p[1] + 0.5) * sy - 0.5]
+        return None if p is None else rescale_px(p, (sx, sy)).tolist()
 
     r = max(6.0, img.shape[0] / 40)
     axis = geometry.get("axis_px")
