@@ -21,19 +21,21 @@ resumed ends with the same weights as an uninterrupted one.
 DDP: started by ``torchrun`` (``WORLD_SIZE > 1``), the engine initialises the process group
 (NCCL on CUDA, Gloo on CPU), shards each epoch's permutation over ranks, wraps the model in
 ``DistributedDataParallel``; rank 0 alone validates and writes files.
+
+Structure: :class:`Trainer` holds the state and runs a short loop; the lr schedule, time budget,
+metrics log, validation, ``best.pt``, ``last.pt``, SIGTERM handling and the progress bar are
+hooks (:mod:`colibri_train.hooks`); ``train(..., hooks=[...])`` adds more.
 """
 
 from __future__ import annotations
 
 import abc
-import contextlib
 import json
 import math
 import os
 import random
-import signal
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,10 +51,11 @@ from colibri_train.checkpoint import (
     plain,
     save_checkpoint,
 )
+from colibri_train.hooks import HookBase, StopTraining, default_hooks
 
 __all__ = [
     "CheckpointError", "Task", "TrainError", "TrainInterrupted", "TrainOptions", "train",
-    "save_checkpoint", "load_checkpoint", "load_model_weights", "EpochSampler", "read_metrics",
+    "save_checkpoint", "load_checkpoint", "load_model_weights", "EpochSampler", "read_metrics", "Trainer",
 ]
 
 
@@ -231,15 +234,6 @@ def _truncate_metrics(path: Path, step: int) -> None:
     os.replace(tmp, path)
 
 
-def _append_metrics(path: Path, obj: dict) -> None:
-    line = (json.dumps(plain(obj), allow_nan=False) + "\n").encode()
-    fd = os.open(str(path), os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-    try:
-        os.write(fd, line)
-    finally:
-        os.close(fd)
-
-
 def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
     if isinstance(a, dict) and isinstance(b, dict):
         for k in sorted(set(a) | set(b)):
@@ -260,40 +254,275 @@ def run_is_started(out: Path) -> bool:
     return any((out / n).exists() for n in ("config.yaml", "last.pt", "best.pt", "metrics.jsonl"))
 
 
-class _Progress:
-    """rich progress bar with loss and ETA (a no-op when disabled)."""
+def _check_run_folder(opts: TrainOptions, out: Path, is_main: bool) -> None:
+    """One-line errors for a run folder that cannot be used (before any work)."""
+    if out.exists() and not out.is_dir():
+        raise TrainError(f"{out}: run path exists and is not a folder")
+    if opts.resume and not run_is_started(out):
+        raise TrainError(f"{out}: --resume, but the folder holds no training run (no config.yaml, last.pt or "
+                         "best.pt); drop --resume to start a new run there")
+    if is_main:
+        from colibri_core.paths import check_output_dir
 
-    def __init__(self, enabled: bool, total: int, start: int, name: str) -> None:
-        self.bar = None
-        if not enabled:
+        check_output_dir(out, "--out")  # before any work: a read-only or impossible run folder is one line
+
+
+def _run_checkpoints(task: Task, opts: TrainOptions, out: Path, task_cfg: dict) -> tuple[dict | None, dict | None]:
+    """(the checkpoint to resume from, the one to fine-tune from), either None. On ``--resume``
+    the run must be this task's with this config; without it the folder must hold no run."""
+    resume_ckpt = None
+    if opts.resume:
+        cfg_path = out / "config.yaml"
+        if cfg_path.is_file():
+            try:
+                saved = yaml.safe_load(cfg_path.read_text(encoding="utf-8")) or {}
+            except yaml.YAMLError:
+                saved = {}
+            if saved.get("task") not in (None, task.name):
+                raise TrainError(f"{out}: is a '{saved.get('task')}' run, not a '{task.name}' one")
+            diff = _first_difference(saved.get("task_config"), task_cfg)
+            if saved.get("task_config") is not None and diff:
+                raise TrainError(f"{out}: --resume with a different task config (key '{diff}' differs); "
+                                 "resume with the run's own config or start a new run")
+        if (out / "last.pt").is_file():
+            resume_ckpt = load_checkpoint(out / "last.pt", expected_task=task.name)
+        elif out.is_dir() and (out / "best.pt").is_file():
+            resume_ckpt = load_checkpoint(out / "best.pt", expected_task=task.name)
+        # else: killed before its first checkpoint -> start from step 0 in the same folder
+    elif out.is_dir() and run_is_started(out):
+        raise TrainError(f"{out}: already holds a training run; pass --resume to continue it or "
+                         "choose another --out (nothing was overwritten)")
+    init_ckpt = load_checkpoint(opts.init, expected_task=task.name) if (opts.init is not None and
+                                                                        resume_ckpt is None) else None
+    return resume_ckpt, init_ckpt
+
+
+class Trainer:
+    """The state of one run (model, optimizer, data, step, epoch, rank / world, losses, best
+    score) and its loop; validation, checkpoints, logging, progress, the time budget, signals and
+    the lr schedule are hooks (:mod:`colibri_train.hooks`). Constructing it checks and prepares the
+    run folder, seeds, builds the model and data, and restores a resumed run."""
+
+    def __init__(self, task: Task, opts: TrainOptions, out: Path, device: str = "cpu", rank: int = 0,
+                 world: int = 1) -> None:
+        self.task, self.opts, self.out, self.device = task, opts, Path(out), device
+        self.rank, self.world, self.ddp, self.is_main = rank, world, world > 1, rank == 0
+        self.last_path, self.best_path = self.out / "last.pt", self.out / "best.pt"
+        self.metrics_path, self.cfg_path = self.out / "metrics.jsonl", self.out / "config.yaml"
+        _check_run_folder(opts, self.out, self.is_main)
+        self.task_cfg = plain(task.config())
+        resume_ckpt, init_ckpt = _run_checkpoints(task, opts, self.out, self.task_cfg)
+        _seed_all(opts.seed + rank)
+        self._build(init_ckpt, resume_ckpt)
+        self.step, self.epoch, self.batch_in_epoch = 0, 0, 0
+        self.best_score, self.last_val = math.inf, {}
+        if resume_ckpt is not None:
+            self._restore(resume_ckpt)
+        if self.ddp:
+            from torch.nn.parallel import DistributedDataParallel
+
+            self.model = DistributedDataParallel(self.model, device_ids=[device] if device.startswith("cuda")
+                                                 else None)
+        self.net = self.model.module if self.ddp else self.model
+        self._prepare_folder(resumed=resume_ckpt is not None)
+        self.dev_type = "cuda" if device.startswith("cuda") else "cpu"
+        self.amp_dtype = torch.float16 if device.startswith("cuda") else torch.bfloat16
+        self.scaler = torch.amp.GradScaler("cuda") if (opts.amp and device.startswith("cuda")) else None
+        self.window_losses: list[float] = []  # losses since the last log line
+        self.all_losses: list[float] = []
+        self.validated_at = self.step if (resume_ckpt is not None and self.step >= self.total) else -1
+        self.t_start = 0.0  # time.perf_counter() when the loop starts
+        self.batch: dict = {}
+        self.loss: torch.Tensor | None = None
+        self.loss_value, self.logs = math.nan, {}
+        self.interrupt_requested = False
+        self.hooks: list[HookBase] = []
+
+    def _build(self, init_ckpt: dict | None, resume_ckpt: dict | None) -> None:
+        """Datasets, model (fine-tuning / resumed weights), optimizer, the train loader, total steps."""
+        task, opts = self.task, self.opts
+        self.train_ds, self.val_ds = task.datasets()
+        if len(self.train_ds) == 0:
+            raise TrainError("the training set is empty")
+        self.model = task.build_model().to(self.device)
+        if init_ckpt is not None:
+            load_model_weights(self.model, init_ckpt["model"], opts.init)
+        if resume_ckpt is not None:
+            load_model_weights(self.model, resume_ckpt["model"], self.last_path)
+        self.optimizer = task.optimizer(self.model, opts.lr)
+        self.sampler = EpochSampler(len(self.train_ds), seed=opts.seed, rank=self.rank, world=self.world,
+                                    batch=opts.batch)
+        kw: dict[str, Any] = {"batch_size": opts.batch, "sampler": self.sampler, "num_workers": opts.workers,
+                              "drop_last": False, "pin_memory": self.device.startswith("cuda")}
+        if task.collate_fn is not None:
+            kw["collate_fn"] = task.collate_fn
+        if opts.workers > 0:
+            kw["persistent_workers"] = False
+        # a private generator: creating a loader iterator (worker base seed) must not draw from the global
+        # RNG, or a run resumed mid-epoch would diverge from an uninterrupted one
+        self.loader_gen = torch.Generator()
+        self.loader = torch.utils.data.DataLoader(self.train_ds, generator=self.loader_gen, **kw)
+        self.steps_per_epoch = max(1, math.ceil(self.sampler.per_rank() / opts.batch))
+        self.total = int(opts.steps) if opts.steps is not None else int(opts.epochs or 1) * self.steps_per_epoch
+        if self.total <= 0:
+            raise TrainError("--steps / --epochs must give at least one step")
+
+    def _restore(self, ckpt: dict) -> None:
+        """Optimizer state, step, epoch, position in the epoch, best score, metrics and RNG of a checkpoint."""
+        if ckpt.get("optimizer") is not None:
+            try:
+                self.optimizer.load_state_dict(ckpt["optimizer"])
+            except (ValueError, KeyError) as exc:
+                raise TrainError(f"{self.last_path}: optimizer state does not fit this model ({exc})") from None
+        self.step = int(ckpt["step"])
+        self.epoch = int(ckpt.get("epoch", 0))
+        extra = ckpt.get("extra") or {}
+        self.batch_in_epoch = int(extra.get("batch_in_epoch", 0))
+        self.best_score = float(extra.get("best_score", math.inf) if extra.get("best_score") is not None
+                                else math.inf)
+        self.last_val = dict(ckpt.get("metrics") or {})
+        _set_rng_state(ckpt.get("rng"))
+        if self.world != int(extra.get("world", self.world)):
+            self.batch_in_epoch = 0  # a different world size re-shards; restart the interrupted epoch
+
+    def _prepare_folder(self, resumed: bool) -> None:
+        """config.yaml; metrics.jsonl cut back to the resumed step (or removed for a new run)."""
+        if self.is_main:
+            self.out.mkdir(parents=True, exist_ok=True)
+            _write_yaml_atomic(self.cfg_path, {
+                "task": self.task.name, "task_config": self.task_cfg,
+                "train": {k: v for k, v in asdict(self.opts).items() if k != "stop_after"},
+                "world_size": self.world})
+            if resumed:
+                _truncate_metrics(self.metrics_path, self.step)
+            elif self.metrics_path.exists():
+                self.metrics_path.unlink()
+        self.barrier()
+
+    # --- used by the hooks
+
+    def barrier(self) -> None:
+        """Wait for all DDP ranks (no-op in a single process)."""
+        if self.ddp:
+            import torch.distributed as dist
+
+            dist.barrier()
+
+    def save(self, path: Path, metrics: dict, with_optimizer: bool = True) -> None:
+        """Write a checkpoint of the current state (rank 0 only)."""
+        if not self.is_main:
             return
-        from colibri_core.progress import progress_bar
+        best = self.best_score if math.isfinite(self.best_score) else None
+        save_checkpoint(path, task_name=self.task.name, model=self.net,
+                        optimizer=self.optimizer if with_optimizer else None, step=self.step, epoch=self.epoch,
+                        config={"task": self.task.name, **self.task_cfg}, metrics=metrics, rng=_rng_state(),
+                        extra={"batch_in_epoch": self.batch_in_epoch, "best_score": best, "world": self.world,
+                               "total_steps": self.total})
 
-        self.bar = progress_bar("{task.description}", "loss {task.fields[loss]}", "{task.fields[info]}")
-        self.bar.start()
-        self.task = self.bar.add_task(name, total=total, completed=start, loss="-", info="")
+    def call(self, event: str, *args: Any, reverse: bool = False) -> None:
+        """Call ``event`` on every hook, in list order (or reversed)."""
+        for hook in reversed(self.hooks) if reverse else self.hooks:
+            getattr(hook, event)(self, *args)
 
-    def update(self, step: int, loss: float | None = None, info: str | None = None) -> None:
-        if self.bar is None:
-            return
-        fields = {}
-        if loss is not None:
-            fields["loss"] = f"{loss:.4g}"
-        if info is not None:
-            fields["info"] = info
-        self.bar.update(self.task, completed=step, **fields)
+    def register(self, hooks: Sequence[HookBase]) -> None:
+        """Add hooks (they run after those already registered)."""
+        self.hooks.extend(hooks)
 
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.stop()
+    def request_interrupt(self) -> None:
+        """End the run at the end of the current step as on Ctrl-C (``last.pt``, :class:`TrainInterrupted`)."""
+        self.interrupt_requested = True
+
+    # --- the loop
+
+    def run(self) -> dict:
+        """Train to ``total`` steps; the final metrics (see :func:`train`)."""
+        self.call("before_train")
+        self.t_start = time.perf_counter()
+        self.model.train()
+        try:
+            self._loop()
+        except StopTraining:
+            return {"step": self.step, "epoch": self.epoch, "stopped": True}
+        except KeyboardInterrupt:
+            self.call("on_interrupt")
+            raise TrainInterrupted(f"interrupted at step {self.step}/{self.total}; {self.last_path} saved, continue "
+                                   "with --resume") from None
+        finally:
+            self.call("after_loop", reverse=True)
+        self.call("after_train")
+        return self.result()
+
+    def _loop(self) -> None:
+        while self.step < self.total:
+            self._start_epoch()
+            finished_epoch = True
+            for batch in self.loader:
+                self.call("before_step")
+                self.run_step(batch)
+                self.call("after_update")
+                self.loss_value = float(self.loss.detach())
+                self.window_losses.append(self.loss_value)
+                self.all_losses.append(self.loss_value)
+                self.call("after_step")
+                if self.step % self.opts.log_every == 0:
+                    self.window_losses = []
+                if self.interrupt_requested:
+                    raise KeyboardInterrupt
+                if self.step >= self.total:
+                    finished_epoch = self.batch_in_epoch >= self.steps_per_epoch
+                    break
+            if finished_epoch:
+                self.epoch += 1
+                self.batch_in_epoch = 0
+
+    def _start_epoch(self) -> None:
+        """Data order of the (possibly resumed) epoch: sampler epoch and start, loader and dataset seeds."""
+        self.sampler.set_epoch(self.epoch)
+        self.sampler.set_start(self.batch_in_epoch * self.opts.batch)
+        self.loader_gen.manual_seed(self.opts.seed * 1_000_003 + self.epoch * 101 + self.rank)
+        if hasattr(self.train_ds, "set_epoch"):
+            self.train_ds.set_epoch(self.epoch)
+
+    def run_step(self, batch: dict) -> None:
+        """Forward, backward (AMP-scaled when on CUDA with ``amp``), clip, optimizer step; counts the step."""
+        opts, optimizer = self.opts, self.optimizer
+        batch = {k: (v.to(self.device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
+        with torch.autocast(self.dev_type, dtype=self.amp_dtype, enabled=opts.amp):
+            loss, logs = self.task.compute_loss(self.model, batch)
+        if not torch.isfinite(loss):
+            raise TrainError(f"step {self.step}: the loss is not finite ({loss.item()}); lower --lr")
+        optimizer.zero_grad(set_to_none=True)
+        if self.scaler is not None:
+            self.scaler.scale(loss).backward()
+            if opts.grad_clip:
+                self.scaler.unscale_(optimizer)
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), opts.grad_clip)
+            self.scaler.step(optimizer)
+            self.scaler.update()
+        else:
+            loss.backward()
+            if opts.grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), opts.grad_clip)
+            optimizer.step()
+        self.step += 1
+        self.batch_in_epoch += 1
+        self.batch, self.loss, self.logs = batch, loss, logs
+
+    def result(self) -> dict:
+        """``step``, ``epoch``, ``train_loss`` (mean of the last log window), ``best_val_score``, last validation."""
+        n = max(1, self.opts.log_every)
+        return {"step": self.step, "epoch": self.epoch,
+                "train_loss": float(np.mean(self.all_losses[-n:])) if self.all_losses else None,
+                "best_val_score": self.best_score if math.isfinite(self.best_score) else None, **self.last_val}
 
 
 # ----------------------------------------------------------------------------- train
 
 
-def train(task: Task, opts: TrainOptions) -> dict:
+def train(task: Task, opts: TrainOptions, hooks: Sequence[HookBase] = ()) -> dict:
     """Train ``task`` into the run folder ``opts.out``; returns the final metrics
-    (``step``, ``epoch``, ``train_loss``, ``best_val_score`` and the last validation's)."""
+    (``step``, ``epoch``, ``train_loss``, ``best_val_score`` and the last validation's).
+    ``hooks`` run after the built-in ones (:func:`colibri_train.hooks.default_hooks`)."""
     import torch.distributed as dist
 
     out = Path(opts.out)
@@ -310,271 +539,10 @@ def train(task: Task, opts: TrainOptions) -> dict:
             torch.cuda.set_device(local_rank)
         if not dist.is_initialized():
             dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
-    is_main = rank == 0
-
     try:
-        return _train(task, opts, out, device, rank, world, ddp, is_main)
+        trainer = Trainer(task, opts, out, device, rank, world)
+        trainer.register([*default_hooks(trainer), *hooks])
+        return trainer.run()
     finally:
         if ddp and dist.is_initialized():
             dist.destroy_process_group()
-
-
-def _train(task: Task, opts: TrainOptions, out: Path, device: str, rank: int, world: int, ddp: bool,
-           is_main: bool) -> dict:
-    import torch.distributed as dist
-
-    if out.exists() and not out.is_dir():
-        raise TrainError(f"{out}: run path exists and is not a folder")
-    if opts.resume and not run_is_started(out):
-        raise TrainError(f"{out}: --resume, but the folder holds no training run (no config.yaml, last.pt or "
-                         "best.pt); drop --resume to start a new run there")
-    if is_main:
-        from colibri_core.paths import check_output_dir
-
-        check_output_dir(out, "--out")  # before any work: a read-only or impossible run folder is one line
-    last_path, best_path, metrics_path, cfg_path = (out / "last.pt", out / "best.pt", out / "metrics.jsonl",
-                                                     out / "config.yaml")
-    task_cfg = plain(task.config())
-    resume_ckpt = None
-    if opts.resume:
-        if cfg_path.is_file():
-            try:
-                saved = yaml.safe_load(cfg_path.read_text(encoding="utf-8")) or {}
-            except yaml.YAMLError:
-                saved = {}
-            if saved.get("task") not in (None, task.name):
-                raise TrainError(f"{out}: is a '{saved.get('task')}' run, not a '{task.name}' one")
-            diff = _first_difference(saved.get("task_config"), task_cfg)
-            if saved.get("task_config") is not None and diff:
-                raise TrainError(f"{out}: --resume with a different task config (key '{diff}' differs); "
-                                 "resume with the run's own config or start a new run")
-        if last_path.is_file():
-            resume_ckpt = load_checkpoint(last_path, expected_task=task.name)
-        elif out.is_dir() and (out / "best.pt").is_file():
-            resume_ckpt = load_checkpoint(best_path, expected_task=task.name)
-        # else: killed before its first checkpoint -> start from step 0 in the same folder
-    elif out.is_dir() and run_is_started(out):
-        raise TrainError(f"{out}: already holds a training run; pass --resume to continue it or "
-                         "choose another --out (nothing was overwritten)")
-    if opts.init is not None and resume_ckpt is None:
-        init_ckpt = load_checkpoint(opts.init, expected_task=task.name)
-    else:
-        init_ckpt = None
-
-    _seed_all(opts.seed + rank)
-    train_ds, val_ds = task.datasets()
-    if len(train_ds) == 0:
-        raise TrainError("the training set is empty")
-    model = task.build_model().to(device)
-    if init_ckpt is not None:
-        load_model_weights(model, init_ckpt["model"], opts.init)
-    if resume_ckpt is not None:
-        load_model_weights(model, resume_ckpt["model"], last_path)
-    optimizer = task.optimizer(model, opts.lr)
-
-    sampler = EpochSampler(len(train_ds), seed=opts.seed, rank=rank, world=world, batch=opts.batch)
-    loader_kw: dict[str, Any] = {"batch_size": opts.batch, "sampler": sampler, "num_workers": opts.workers,
-                                 "drop_last": False, "pin_memory": device.startswith("cuda")}
-    if task.collate_fn is not None:
-        loader_kw["collate_fn"] = task.collate_fn
-    if opts.workers > 0:
-        loader_kw["persistent_workers"] = False
-    # a private generator: creating a loader iterator (worker base seed) must not draw from the global
-    # RNG, or a run resumed mid-epoch would diverge from an uninterrupted one
-    loader_gen = torch.Generator()
-    loader_kw["generator"] = loader_gen
-    loader = torch.utils.data.DataLoader(train_ds, **loader_kw)
-    steps_per_epoch = max(1, math.ceil(sampler.per_rank() / opts.batch))
-    total = int(opts.steps) if opts.steps is not None else int(opts.epochs or 1) * steps_per_epoch
-    if total <= 0:
-        raise TrainError("--steps / --epochs must give at least one step")
-
-    def lr_factor(s: int) -> float:
-        f = 1.0
-        if opts.warmup_steps > 0 and s < opts.warmup_steps:
-            f = (s + 1) / opts.warmup_steps
-        if opts.lr_schedule == "cosine":
-            f *= 0.5 * (1.0 + math.cos(math.pi * min(1.0, s / max(1, total))))
-        elif opts.lr_schedule != "constant":
-            raise TrainError(f"lr_schedule '{opts.lr_schedule}': expected 'constant' or 'cosine'")
-        return f
-
-    step, epoch, batch_in_epoch = 0, 0, 0
-    best_score = math.inf
-    last_val: dict[str, float] = {}
-    if resume_ckpt is not None:
-        if resume_ckpt.get("optimizer") is not None:
-            try:
-                optimizer.load_state_dict(resume_ckpt["optimizer"])
-            except (ValueError, KeyError) as exc:
-                raise TrainError(f"{last_path}: optimizer state does not fit this model ({exc})") from None
-        step = int(resume_ckpt["step"])
-        epoch = int(resume_ckpt.get("epoch", 0))
-        extra = resume_ckpt.get("extra") or {}
-        batch_in_epoch = int(extra.get("batch_in_epoch", 0))
-        best_score = float(extra.get("best_score", math.inf) if extra.get("best_score") is not None else math.inf)
-        last_val = dict(resume_ckpt.get("metrics") or {})
-        _set_rng_state(resume_ckpt.get("rng"))
-        if world != int(extra.get("world", world)):
-            batch_in_epoch = 0  # a different world size re-shards; restart the interrupted epoch
-    if ddp:
-        from torch.nn.parallel import DistributedDataParallel
-
-        model = DistributedDataParallel(model, device_ids=[device] if device.startswith("cuda") else None)
-    net = model.module if ddp else model
-
-    if is_main:
-        out.mkdir(parents=True, exist_ok=True)
-        _write_yaml_atomic(cfg_path, {"task": task.name, "task_config": task_cfg,
-                                      "train": {k: v for k, v in asdict(opts).items() if k != "stop_after"},
-                                      "world_size": world})
-        if resume_ckpt is not None:
-            _truncate_metrics(metrics_path, step)
-        elif metrics_path.exists():
-            metrics_path.unlink()
-    if ddp:
-        dist.barrier()
-
-    amp_dtype = torch.float16 if device.startswith("cuda") else torch.bfloat16
-    scaler = torch.amp.GradScaler("cuda") if (opts.amp and device.startswith("cuda")) else None
-    dev_type = "cuda" if device.startswith("cuda") else "cpu"
-    ckpt_cfg = {"task": task.name, **task_cfg}
-
-    def checkpoint(path: Path, metrics: dict, with_optimizer: bool = True) -> None:
-        if not is_main:
-            return
-        save_checkpoint(path, task_name=task.name, model=net, optimizer=optimizer if with_optimizer else None,
-                        step=step, epoch=epoch,
-                        config=ckpt_cfg, metrics=metrics, rng=_rng_state(),
-                        extra={"batch_in_epoch": batch_in_epoch, "best_score": best_score if math.isfinite(best_score)
-                               else None, "world": world, "total_steps": total})
-
-    def run_validation() -> dict[str, float]:
-        nonlocal best_score, last_val
-        if is_main:
-            if val_ds is not None and len(val_ds) > 0:
-                vl_kw: dict[str, Any] = {"batch_size": getattr(task, "val_batch", None) or opts.batch, "shuffle": False,
-                                         "num_workers": opts.workers, "generator": torch.Generator()}
-                if task.collate_fn is not None:
-                    vl_kw["collate_fn"] = task.collate_fn
-                vloader = torch.utils.data.DataLoader(val_ds, **vl_kw)
-                net.eval()
-                with torch.no_grad(), torch.autocast(dev_type, dtype=amp_dtype, enabled=opts.amp):
-                    metrics = {k: float(v) for k, v in task.validate(net, vloader).items()}
-                net.train()
-                if "val_score" not in metrics:
-                    raise TrainError(f"task '{task.name}': validate() must return 'val_score'")
-            else:
-                metrics = {"val_score": float(np.mean(window_losses)) if window_losses else math.inf}
-            last_val = metrics
-            _append_metrics(metrics_path, {"kind": "val", "step": step, "epoch": epoch, "time": time.time(),
-                                           **metrics})
-            if metrics["val_score"] < best_score:
-                best_score = metrics["val_score"]
-                checkpoint(best_path, metrics, with_optimizer=False)  # weights for use; last.pt resumes
-        if ddp:
-            dist.barrier()
-        return last_val
-
-    stop_signal = {"hit": False}
-
-    def on_sigterm(signum, frame):  # noqa: ARG001
-        stop_signal["hit"] = True
-
-    old_handler = None
-    try:
-        old_handler = signal.signal(signal.SIGTERM, on_sigterm)
-    except ValueError:  # not the main thread
-        old_handler = None
-
-    progress = _Progress(opts.progress and is_main, total, step, f"{task.name}")
-    window_losses: list[float] = []
-    all_losses: list[float] = []
-    t_window = t_start = time.perf_counter()
-    frames_window = 0
-    model.train()
-    validated_at = step if (resume_ckpt is not None and step >= total) else -1
-    try:
-        while step < total:
-            sampler.set_epoch(epoch)
-            sampler.set_start(batch_in_epoch * opts.batch)
-            loader_gen.manual_seed(opts.seed * 1_000_003 + epoch * 101 + rank)
-            if hasattr(train_ds, "set_epoch"):
-                train_ds.set_epoch(epoch)
-            finished_epoch = True
-            for batch in loader:
-                for g in optimizer.param_groups:
-                    g["lr"] = opts.lr * lr_factor(step)
-                batch = {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v) for k, v in batch.items()}
-                with torch.autocast(dev_type, dtype=amp_dtype, enabled=opts.amp):
-                    loss, logs = task.compute_loss(model, batch)
-                if not torch.isfinite(loss):
-                    raise TrainError(f"step {step}: the loss is not finite ({loss.item()}); lower --lr")
-                optimizer.zero_grad(set_to_none=True)
-                if scaler is not None:
-                    scaler.scale(loss).backward()
-                    if opts.grad_clip:
-                        scaler.unscale_(optimizer)
-                        torch.nn.utils.clip_grad_norm_(model.parameters(), opts.grad_clip)
-                    scaler.step(optimizer)
-                    scaler.update()
-                else:
-                    loss.backward()
-                    if opts.grad_clip:
-                        torch.nn.utils.clip_grad_norm_(model.parameters(), opts.grad_clip)
-                    optimizer.step()
-                step += 1
-                batch_in_epoch += 1
-                if opts.time_budget_s is not None and time.perf_counter() - t_start > opts.time_budget_s:
-                    total = step  # budget spent: this step is the last (validated and saved below)
-                lv = float(loss.detach())
-                window_losses.append(lv)
-                all_losses.append(lv)
-                first = next(iter(batch.values()))
-                frames_window += int(first.shape[0]) if torch.is_tensor(first) else opts.batch
-                progress.update(step, loss=lv)
-                if is_main and (step % opts.log_every == 0 or step == total):
-                    dt = max(1e-9, time.perf_counter() - t_window)
-                    _append_metrics(metrics_path, {
-                        "kind": "train", "step": step, "epoch": epoch, "time": time.time(),
-                        "loss": float(np.mean(window_losses)), "lr": optimizer.param_groups[0]["lr"],
-                        "frames_per_s": frames_window * world / dt,
-                        **{k: float(v) for k, v in logs.items()}})
-                    t_window, frames_window = time.perf_counter(), 0
-                if step % opts.val_every == 0 or step == total:
-                    v = run_validation()
-                    validated_at = step
-                    progress.update(step, info=f"val {v.get('val_score', float('nan')):.4g}")
-                if step % opts.log_every == 0:
-                    window_losses = []
-                if step % opts.ckpt_every == 0 or step == total:
-                    checkpoint(last_path, last_val)
-                if opts.stop_after is not None and step >= opts.stop_after and step < total:
-                    progress.close()
-                    return {"step": step, "epoch": epoch, "stopped": True}
-                if stop_signal["hit"]:
-                    raise KeyboardInterrupt
-                if step >= total:
-                    finished_epoch = batch_in_epoch >= steps_per_epoch
-                    break
-            if finished_epoch:
-                epoch += 1
-                batch_in_epoch = 0
-    except KeyboardInterrupt:
-        progress.close()
-        checkpoint(last_path, last_val)
-        raise TrainInterrupted(f"interrupted at step {step}/{total}; {last_path} saved, continue with --resume") \
-            from None
-    finally:
-        progress.close()
-        if old_handler is not None:
-            with contextlib.suppress(ValueError):
-                signal.signal(signal.SIGTERM, old_handler)
-    if validated_at != step and step > 0:
-        run_validation()
-    if is_main and not last_path.is_file():
-        checkpoint(last_path, last_val)
-    result = {"step": step, "epoch": epoch,
-              "train_loss": float(np.mean(all_losses[-max(1, opts.log_every):])) if all_losses else None,
-              "best_val_score": best_score if math.isfinite(best_score) else None, **last_val}
-    return result
