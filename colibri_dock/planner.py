@@ -302,11 +302,29 @@ class StagedPlanner:
             cmd.perception_time = None
             tel["blind"] = True
         why = "blind: the instrument hides the TEP" if self._blind else ""
-        return PlanStep(cmd, self.stage, False, False, why, tel)
+        return self._running(cmd, tel, why)
 
     def _converged(self, ok: bool) -> bool:
         self._settle = self._settle + 1 if ok else 0
         return self._settle >= self.pc.settle_cycles
+
+    # ------------------------------------------------------------------ the steps' shapes
+    def _running(self, command: Command, tel: dict, reason: str = "") -> PlanStep:
+        """A cycle of a running stage sending ``command`` (velocity, move or hold)."""
+        return PlanStep(command, self.stage, False, False, reason, tel)
+
+    def _stopped(self, reason: str, tel: dict, paused: bool = False) -> PlanStep:
+        """A commanded stop (then holds) in a stage still running: acquiring, paused, on hold."""
+        return PlanStep(self._stop(), self.stage, paused, False, reason, tel)
+
+    def _finished(self, tel: dict) -> PlanStep:
+        """The stop of a finished planner (done or aborted), with its reason."""
+        return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+
+    def _aborted(self, reason: str, tel: dict) -> PlanStep:
+        """Abort for ``reason``: the finished stop."""
+        self.abort(reason)
+        return self._finished(tel)
 
     # ------------------------------------------------------------------ the cycle
     def step(self, now: float, q: np.ndarray, estimate: Estimate | None = None, hold: bool = False) -> PlanStep:
@@ -325,10 +343,10 @@ class StagedPlanner:
         if hold and self.stage not in (Stage.DONE, Stage.ABORTED):
             if self.stage == Stage.INSERT:
                 self._insert_sent = False  # re-send the insertion move when enabled again
-            return PlanStep(self._stop(), self.stage, self.paused, False, "operator hold", tel)
+            return self._stopped("operator hold", tel, paused=self.paused)
 
         if self.stage in (Stage.DONE, Stage.ABORTED):
-            return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+            return self._finished(tel)
 
         # ---- trocar lost / pause / resume / abort (not during insertion: the tool hides the trocar;
         # not during a retreat: it does not depend on perception)
@@ -348,9 +366,9 @@ class StagedPlanner:
                 if self.paused:
                     lost_from = self._lost_since if self._lost_since is not None else now
                     if now - lost_from > pc.abort_lost_s:
-                        self.abort(f"trocar lost for more than {pc.abort_lost_s:.1f} s in {self.stage.value}")
-                        return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
-                    return PlanStep(self._stop(), self.stage, True, False, "trocar lost", tel)
+                        why = f"trocar lost for more than {pc.abort_lost_s:.1f} s in {self.stage.value}"
+                        return self._aborted(why, tel)
+                    return self._stopped("trocar lost", tel, paused=True)
         if not self.paused:
             self._stage_time += dt_real
 
@@ -358,8 +376,7 @@ class StagedPlanner:
                                         "align_xy": "align_xy_s", "approach": "approach_s",
                                         "insert": "insert_s", "retreat": "retreat_s"}[self.stage.value])
         if self._stage_time > timeout:
-            self.abort(f"{self.stage.value} timed out after {timeout:.1f} s")
-            return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+            return self._aborted(f"{self.stage.value} timed out after {timeout:.1f} s", tel)
 
         T = self.kin.forward(q)
         p, d = T[:3, 3], T[:3, 2]
@@ -375,9 +392,9 @@ class StagedPlanner:
         if self.tip is not None and self.stage in TIP_STAGES:
             if self.tip.status.state == "too_far":
                 corr = np.hypot(*self.tip.status.correction_px)
-                self.abort(f"instrument tip seen {corr:.1f} px from where the hand-eye calibration puts it "
-                           f"(limit {pc.tip.max_correction_px:.0f} px): check the calibration and the instrument")
-                return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+                return self._aborted(f"instrument tip seen {corr:.1f} px from where the hand-eye calibration puts "
+                                     f"it (limit {pc.tip.max_correction_px:.0f} px): check the calibration and "
+                                     f"the instrument", tel)
             tel["tip"] = self.tip.status.state
 
         if self.stage == Stage.RETREAT:
@@ -389,20 +406,20 @@ class StagedPlanner:
             tip_wait = self.tip is not None and self.tip.status.state == "waiting"
             if tip_wait and now - self._acquire_t0 > pc.tip.wait_s:
                 if pc.tip.required:
-                    self.abort(f"instrument tip not seen in {pc.tip.wait_s:.1f} s ({self.tip.status.sightings} "
-                               f"sightings, need {pc.tip.min_frames}): check the camera's view of the tip "
-                               f"or set planner.tip.required false")
-                    return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+                    return self._aborted(f"instrument tip not seen in {pc.tip.wait_s:.1f} s "
+                                         f"({self.tip.status.sightings} sightings, need {pc.tip.min_frames}): "
+                                         f"check the camera's view of the tip or set planner.tip.required false",
+                                         tel)
                 self.tip.give_up()
                 tip_wait = False
             if self._good_streak >= pc.acquire_frames and axis is not None and tep_est is not None and not tip_wait:
                 self._hold_tip = p.copy()
                 self._enter(Stage.ALIGN_AXIS, now)
             else:
-                return PlanStep(self._stop(), self.stage, False, False, "acquiring", tel)
+                return self._stopped("acquiring", tel)
 
         if self.stage in (Stage.ALIGN_AXIS, Stage.ALIGN_XY) and self._check_reach(tep_est, axis):
-            return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+            return self._finished(tel)
         if (failed := self._watch_estimate(now, q, p, d, tel)) is not None:
             return failed
 
@@ -418,7 +435,7 @@ class StagedPlanner:
             if self._converged(tel["axis_err_rad"] < pc.axis_tol_rad):
                 self._enter(Stage.APPROACH if pc.combine_alignment and self._xy_ok(q, tep_est) else Stage.ALIGN_XY,
                             now)
-            return PlanStep(self._velocity(qdot), self.stage, False, False, "", tel)
+            return self._running(self._velocity(qdot), tel)
 
         if self.stage == Stage.ALIGN_XY:
             on_ray_offset = self._xy_offset(q, tep_est.point)
@@ -461,7 +478,7 @@ class StagedPlanner:
             ok = self._on_ray and not need_parallax and not self._hub_pending
             if self._converged(ok):
                 if self._check_reach(tep_est, axis, force=True):
-                    return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+                    return self._finished(tel)
                 self._enter(Stage.APPROACH, now)
             return self._moving_step(qdot, tel)
 
@@ -521,7 +538,7 @@ class StagedPlanner:
                 self._insert_target = q + np.array([0.0, 0.0, dz, 0.0, 0.0])
                 self._insert_sent = False
                 self._qdot_prev = np.zeros(5)
-                return PlanStep(self._stop(), self.stage, False, False, "", tel)
+                return self._stopped("", tel)
             return self._moving_step(qdot, tel)
 
         if self.stage == Stage.INSERT and pc.pass_through:
@@ -540,12 +557,12 @@ class StagedPlanner:
                 entry = self.tep_base if self.tep_base is not None else T_now[:3, 3]
                 move = Command("move", q_target=tgt, v_max=pc.v_insert_mm_s,
                                reference={"entry_point": entry, "direction": T_now[:3, 2]})
-                return PlanStep(move, self.stage, False, False, "", tel)
+                return self._running(move, tel)
             if abs(tgt[2] - q[2]) < max(0.01, 2 * self.kin.resolution[2]):
                 self._enter(Stage.DONE, now)
                 self.reason = "inserted"
-                return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
-            return PlanStep(Command("hold"), self.stage, False, False, "", tel)
+                return self._finished(tel)
+            return self._running(Command("hold"), tel)
 
         raise AssertionError(f"unhandled stage {self.stage}")
 
@@ -613,17 +630,16 @@ class StagedPlanner:
         if not self._converged(float(np.linalg.norm(e)) < 0.05):
             cmd = self._velocity(self._servo(q, self._velocity_to(e), None, 0.0))
             cmd.perception_time = None  # backing off does not depend on perception (like the insertion)
-            return PlanStep(cmd, self.stage, False, False, "retreating: " + self.reason, tel)
+            return self._running(cmd, tel, "retreating: " + self.reason)
         if self.gate_failures > self.pc.gate.max_retries:
-            self.abort(f"pre-insertion gate failed {self.gate_failures} times, last: {self.reason}")
-            return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+            return self._aborted(f"pre-insertion gate failed {self.gate_failures} times, last: {self.reason}", tel)
         self.estimates.forget_trocar()
         self._good_streak = 0
         self._gate_passed = False
         self._depth_ok = self.gate is None
         self._aligned = self._unreachable = 0
         self._enter(Stage.ACQUIRE, now)
-        return PlanStep(self._stop(), self.stage, False, False, "acquiring again", tel)
+        return self._stopped("acquiring again", tel)
 
     # ------------------------------------------------------------------ reachability
     def docked_q(self, tep: np.ndarray, axis: np.ndarray, depth_mm: float = 0.0) -> np.ndarray:
@@ -682,7 +698,7 @@ class StagedPlanner:
         if remaining < max(0.01, 2 * self.kin.resolution[2]):
             self._enter(Stage.DONE, self._last_now)
             self.reason = "inserted"
-            return PlanStep(self._stop(), self.stage, False, True, self.reason, tel)
+            return self._finished(tel)
         a = float(self.a_limit[2])
         vz = min(pc.v_insert_mm_s, float(self.v_limit[2]), np.sqrt(2.0 * a * remaining), remaining / self.dt)
         qdot = self._accel_limited(np.array([0.0, 0.0, vz, 0.0, 0.0]))
@@ -691,7 +707,7 @@ class StagedPlanner:
         if not self._insert_sent:
             self._insert_sent = True
             cmd.reference = self._insert_reference
-        return PlanStep(cmd, self.stage, False, False, "", tel)
+        return self._running(cmd, tel)
 
     # ------------------------------------------------------------------ helpers
     @staticmethod
