@@ -21,6 +21,8 @@ the robot itself, so the same planner runs in the simulation and on the rig.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from colibri_core.camera import CameraModel
@@ -29,12 +31,31 @@ from colibri_core.rotations import angle_between_axes
 from colibri_core.schemas import TrocarGeometry
 from colibri_core.transforms import make_T
 from colibri_dock.config import DockConfig
+from colibri_dock.depth import PointEstimate
 from colibri_dock.perception.base import Estimate
 from colibri_dock.plan_estimates import TIP_STAGES, BaseFrameEstimates
 from colibri_dock.plan_gate import CONFIRMED, CONTRADICTED, WAITING, InsertionGate
 from colibri_dock.plan_types import MOTION_STAGES, Command, PlanStep, Stage, adaptive_gain, rotate_towards
 
 __all__ = ["MOTION_STAGES", "TIP_STAGES", "Command", "PlanStep", "Stage", "StagedPlanner", "adaptive_gain"]
+
+# each stage's entry in planner.timeouts
+_TIMEOUTS = {Stage.ACQUIRE: "acquire_s", Stage.ALIGN_AXIS: "align_axis_s", Stage.ALIGN_XY: "align_xy_s",
+             Stage.APPROACH: "approach_s", Stage.INSERT: "insert_s", Stage.RETREAT: "retreat_s"}
+
+
+class _Cycle(NamedTuple):
+    """What a stage handler works on: the time, the joints, the tip ``p`` and the tool axis ``d`` (base
+    frame), the trocar axis and the TEP estimate, the tool axis to turn to (``-axis``), the telemetry."""
+
+    now: float
+    q: np.ndarray
+    p: np.ndarray
+    d: np.ndarray
+    axis: np.ndarray | None
+    tep_est: PointEstimate | None
+    d_target: np.ndarray | None
+    tel: dict
 
 
 class StagedPlanner:
@@ -331,53 +352,70 @@ class StagedPlanner:
         """One control cycle. ``hold=True`` (operator enable released): perception is still
         taken in, but the planner commands a stop and its stage clocks do not run."""
         q = np.asarray(q, float).reshape(5)
-        pc = self.pc
-        if self.t_start is None:
-            self.t_start = now
-        dt_real = 0.0 if self._last_now is None else max(0.0, now - self._last_now)
-        self._last_now = now
-        self._dt_real = dt_real
-        self.estimates.record_joints(now, q)
-        self._ingest(estimate, now)
+        self._begin_cycle(now, q, estimate)
         tel: dict = {}
         if hold and self.stage not in (Stage.DONE, Stage.ABORTED):
             if self.stage == Stage.INSERT:
                 self._insert_sent = False  # re-send the insertion move when enabled again
             return self._stopped("operator hold", tel, paused=self.paused)
-
         if self.stage in (Stage.DONE, Stage.ABORTED):
             return self._finished(tel)
-
-        # ---- trocar lost / pause / resume / abort (not during insertion: the tool hides the trocar;
-        # not during a retreat: it does not depend on perception)
-        if self.stage not in (Stage.INSERT, Stage.RETREAT):
-            fresh = self._last_good_t is not None and now - self._last_good_t <= self.cfg.perception.stale_after_s
-            if not fresh:
-                self._good_streak = 0  # resuming needs resume_frames new good frames
-            self._blind = not fresh and self._may_go_blind()
-            if self.stage != Stage.ACQUIRE and not self._blind:
-                if not self.paused and not fresh:
-                    self.paused = True
-                    self.pauses += 1
-                    self._lost_since = now if self._lost_since is None else self._lost_since
-                elif self.paused and fresh and self._good_streak >= pc.resume_frames:
-                    self.paused = False
-                    self._lost_since = None
-                if self.paused:
-                    lost_from = self._lost_since if self._lost_since is not None else now
-                    if now - lost_from > pc.abort_lost_s:
-                        why = f"trocar lost for more than {pc.abort_lost_s:.1f} s in {self.stage.value}"
-                        return self._aborted(why, tel)
-                    return self._stopped("trocar lost", tel, paused=True)
+        if (lost := self._lost_or_paused(now, tel)) is not None:
+            return lost
         if not self.paused:
-            self._stage_time += dt_real
+            self._stage_time += self._dt_real
+        if (late := self._timed_out(tel)) is not None:
+            return late
+        cy = self._cycle(now, q, tel)
+        if (bad_tip := self._check_tip(tel)) is not None:
+            return bad_tip
+        return self._dispatch(cy)
 
-        timeout = getattr(pc.timeouts, {"acquire": "acquire_s", "align_axis": "align_axis_s",
-                                        "align_xy": "align_xy_s", "approach": "approach_s",
-                                        "insert": "insert_s", "retreat": "retreat_s"}[self.stage.value])
+    def _begin_cycle(self, now: float, q: np.ndarray, estimate: Estimate | None) -> None:
+        """The cycle's clocks (``_last_now``, ``_dt_real``), the joints at ``now``, the new estimate."""
+        if self.t_start is None:
+            self.t_start = now
+        self._dt_real = 0.0 if self._last_now is None else max(0.0, now - self._last_now)
+        self._last_now = now
+        self.estimates.record_joints(now, q)
+        self._ingest(estimate, now)
+
+    def _lost_or_paused(self, now: float, tel: dict) -> PlanStep | None:
+        """Trocar lost / pause / resume / abort: the stop while paused (the abort after
+        ``abort_lost_s``), else None. Not while acquiring, nor blind (:meth:`_may_go_blind`), nor
+        during the insertion (the tool hides the trocar) or a retreat (it does not depend on perception)."""
+        if self.stage in (Stage.INSERT, Stage.RETREAT):
+            return None
+        pc = self.pc
+        fresh = self._last_good_t is not None and now - self._last_good_t <= self.cfg.perception.stale_after_s
+        if not fresh:
+            self._good_streak = 0  # resuming needs resume_frames new good frames
+        self._blind = not fresh and self._may_go_blind()
+        if self.stage == Stage.ACQUIRE or self._blind:
+            return None
+        if not self.paused and not fresh:
+            self.paused = True
+            self.pauses += 1
+            self._lost_since = now if self._lost_since is None else self._lost_since
+        elif self.paused and fresh and self._good_streak >= pc.resume_frames:
+            self.paused = False
+            self._lost_since = None
+        if not self.paused:
+            return None
+        lost_from = self._lost_since if self._lost_since is not None else now
+        if now - lost_from > pc.abort_lost_s:
+            return self._aborted(f"trocar lost for more than {pc.abort_lost_s:.1f} s in {self.stage.value}", tel)
+        return self._stopped("trocar lost", tel, paused=True)
+
+    def _timed_out(self, tel: dict) -> PlanStep | None:
+        """The abort when the stage has run longer than its ``planner.timeouts`` entry, else None."""
+        timeout = getattr(self.pc.timeouts, _TIMEOUTS[self.stage])
         if self._stage_time > timeout:
             return self._aborted(f"{self.stage.value} timed out after {timeout:.1f} s", tel)
+        return None
 
+    def _cycle(self, now: float, q: np.ndarray, tel: dict) -> _Cycle:
+        """What the stage handlers work on this cycle; the axis error and the TEP estimate into ``tel``."""
         T = self.kin.forward(q)
         p, d = T[:3, 3], T[:3, 2]
         axis = self.axis_base
@@ -388,15 +426,25 @@ class StagedPlanner:
         if tep_est is not None:
             tel["tep_base"] = [float(x) for x in tep_est.point]
             tel["depth_std_mm"] = float(tep_est.along_std_mm)
+        return _Cycle(now, q, p, d, axis, tep_est, d_target, tel)
 
-        if self.tip is not None and self.stage in TIP_STAGES:
-            if self.tip.status.state == "too_far":
-                corr = np.hypot(*self.tip.status.correction_px)
-                return self._aborted(f"instrument tip seen {corr:.1f} px from where the hand-eye calibration puts "
-                                     f"it (limit {pc.tip.max_correction_px:.0f} px): check the calibration and "
-                                     f"the instrument", tel)
-            tel["tip"] = self.tip.status.state
+    def _check_tip(self, tel: dict) -> PlanStep | None:
+        """The abort when the instrument tip is seen too far from where the hand-eye puts it (while
+        the tip corrects it, ``TIP_STAGES``), else None; the tip corrector's state into ``tel``."""
+        if self.tip is None or self.stage not in TIP_STAGES:
+            return None
+        if self.tip.status.state == "too_far":
+            corr = np.hypot(*self.tip.status.correction_px)
+            return self._aborted(f"instrument tip seen {corr:.1f} px from where the hand-eye calibration puts it "
+                                 f"(limit {self.pc.tip.max_correction_px:.0f} px): check the calibration and the "
+                                 f"instrument", tel)
+        tel["tip"] = self.tip.status.state
+        return None
 
+    def _dispatch(self, cy: _Cycle) -> PlanStep:
+        """The stage's part of the cycle."""
+        now, q, p, d, axis, tep_est, d_target, tel = cy
+        pc = self.pc
         if self.stage == Stage.RETREAT:
             return self._retreat_step(q, now, tel)
 
