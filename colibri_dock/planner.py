@@ -442,177 +442,206 @@ class StagedPlanner:
         return None
 
     def _dispatch(self, cy: _Cycle) -> PlanStep:
-        """The stage's part of the cycle."""
-        now, q, p, d, axis, tep_est, d_target, tel = cy
-        pc = self.pc
-        if self.stage == Stage.RETREAT:
-            return self._retreat_step(q, now, tel)
-
-        if self.stage == Stage.ACQUIRE:
-            if self._acquire_t0 is None:
-                self._acquire_t0 = now
-            tip_wait = self.tip is not None and self.tip.status.state == "waiting"
-            if tip_wait and now - self._acquire_t0 > pc.tip.wait_s:
-                if pc.tip.required:
-                    return self._aborted(f"instrument tip not seen in {pc.tip.wait_s:.1f} s "
-                                         f"({self.tip.status.sightings} sightings, need {pc.tip.min_frames}): "
-                                         f"check the camera's view of the tip or set planner.tip.required false",
-                                         tel)
-                self.tip.give_up()
-                tip_wait = False
-            if self._good_streak >= pc.acquire_frames and axis is not None and tep_est is not None and not tip_wait:
-                self._hold_tip = p.copy()
-                self._enter(Stage.ALIGN_AXIS, now)
-            else:
-                return self._stopped("acquiring", tel)
-
-        if self.stage in (Stage.ALIGN_AXIS, Stage.ALIGN_XY) and self._check_reach(tep_est, axis):
-            return self._finished(tel)
-        if (failed := self._watch_estimate(now, q, p, d, tel)) is not None:
-            return failed
-
-        if self.stage == Stage.ALIGN_AXIS:
-            if pc.overlap_approach:
-                v = self._overlap_velocity(q, tep_est, tel)
-            else:
-                hold = self._hold_tip if self._hold_tip is not None else p
-                v = (hold - p) * pc.gain_lateral
-                if pc.combine_alignment:
-                    v = v + self._xy_offset(q, tep_est.point) * pc.gain_lateral
-            qdot = self._servo(q, self._cap(v, self.v_tip_max), d_target, pc.w_max_rad_s)
-            if self._converged(tel["axis_err_rad"] < pc.axis_tol_rad):
-                self._enter(Stage.APPROACH if pc.combine_alignment and self._xy_ok(q, tep_est) else Stage.ALIGN_XY,
-                            now)
-            return self._running(self._velocity(qdot), tel)
-
-        if self.stage == Stage.ALIGN_XY:
-            on_ray_offset = self._xy_offset(q, tep_est.point)
-            lateral_ray = float(np.linalg.norm(on_ray_offset))
-            # waiting for a focused hub: beside the ray, so that the instrument does not hide it
-            offset = on_ray_offset + self._hub_standoff(q, tep_est.point, on_ray_offset)
-            lateral = float(np.linalg.norm(offset))
-            tel["lateral_mm"] = lateral_ray
-            # triangulated depth only (ray mode, or no hub measurements, e.g. learned perception
-            # with measure_hub off): wait for enough parallax; not while a hub the depth of field
-            # blurred is waited for (closing in, beside the ray, focuses it)
-            ray_only = self.cfg.depth.mode == "ray" or (self.hub_depths == 0 and not self._hub_pending)
-            need_std = self.cfg.depth.max_along_std_mm if ray_only else self.cfg.depth.max_along_std_fused_mm
-            depth_parallax = need_std > 0 and tep_est.along_std_mm > need_std
-            need_parallax = depth_parallax or self._gate_needs_parallax()
-            if self._probe is not None and self._probe_for_gate and not need_parallax:
-                self._probe = None  # the gate's probe ends as soon as the rays can confirm the hub depth
-            if need_parallax and pc.probe_mm > 0 and lateral < 3 * pc.xy_tol_mm and self._probe is None:
-                # sideways across the camera's view, alternating sides (each probe and its return
-                # add baseline; the depth window keeps it)
-                side = np.cross(d, self.T_base_cam(q)[:3, 2])
-                side = side / (np.linalg.norm(side) + 1e-12)
-                self._probe = p + self._probe_sign * side * pc.probe_mm
-                self._probe_sign = -self._probe_sign
-                self._probe_for_gate = not depth_parallax
-            if self._probe is not None:
-                e = self._probe - p - d * ((self._probe - p) @ d)
-                if np.linalg.norm(e) < 0.1:
-                    self._probe = None
-                v = self._velocity_to(e)
-            elif pc.overlap_approach:
-                v = self._overlap_velocity(q, tep_est, tel, offset)
-                tel["lateral_mm"] = lateral_ray
-            else:
-                v = self._velocity_to(offset)
-            qdot = self._servo(q, self._cap(v, self.v_tip_max), d_target, pc.w_max_rad_s)
-            self._remaining_mm = tel.get("remaining_mm", np.inf)
-            self._on_ray = lateral_ray < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad
-            # a hub the depth of field blurred: aligned, the overlap approach closes in until it focuses
-            ok = self._on_ray and not need_parallax and not self._hub_pending
-            if self._converged(ok):
-                if self._check_reach(tep_est, axis, force=True):
-                    return self._finished(tel)
-                self._enter(Stage.APPROACH, now)
-            return self._moving_step(qdot, tel)
-
-        if self.stage == Stage.APPROACH:
-            tep = tep_est.point
-            c = self.T_base_cam(q)[:3, 3]
-            w = p - c
-            w_hat = w / np.linalg.norm(w)
-            x = float((tep - p) @ w_hat)  # remaining distance along the camera->tip ray
-            offset = self._xy_offset(q, tep)
-            lateral = float(np.linalg.norm(offset))
-            margin = pc.depth_margin_sigma * tep_est.along_std_mm
-            self._remaining_mm = x
-            self._on_ray = lateral < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad
-            tel.update(remaining_mm=x, lateral_mm=lateral)
-            v_cap = self.v_tip_max if pc.use_depth_speed else pc.v_blind_mm_s
-            near = x - margin < pc.near_mm
-            if near:  # near (within the depth uncertainty): slow
-                v_cap = min(v_cap, pc.v_near_mm_s)
-            aligned = lateral < pc.approach_lateral_tol_mm and tel["axis_err_rad"] < pc.approach_axis_tol_rad
-            self._aligned = self._aligned + 1 if aligned else 0
-            # the gate: checked once aligned within gate.lead_mm of the near zone; until it passes the
-            # tip goes no closer than the near zone's edge
-            standoff = margin + pc.near_mm
-            pending = self.gate is not None and not self._gate_passed
-            gate_now = (not self._depth_ok or self._blind
-                        or (self._aligned >= pc.settle_cycles and x - standoff < pc.gate.lead_mm))
-            if pending and gate_now:
-                if (failed := self._run_gate(now, q, p, d, tel)) is not None:
-                    return failed
-                pending = False
-            x_goal = x - standoff if pending else x
-            v_along = self._speed(x_goal, v_cap) if x_goal > 0 else -self._speed(-x_goal, pc.v_near_mm_s)
-            # along the ray past the estimate by this much before the tool-Z insertion takes over
-            # (on the ray the tip meets the true TEP whatever the depth error)
-            overshoot = min(pc.pass_through_overshoot_sigma * tep_est.along_std_mm, pc.pass_through_overshoot_max_mm)
-            through = (pc.pass_through and near and self._aligned >= pc.settle_cycles
-                       and x > -pc.approach_tol_mm - overshoot)
-            if through:  # aligned: keep v_near up to the TEP and cross it into the insertion
-                v_along = min(v_cap, pc.v_near_mm_s)
-                tel["pass_through"] = True
-            v = w_hat * v_along + self._cap(offset * pc.gain_lateral, self.v_tip_max)
-            qdot = self._servo(q, self._cap(v, self.v_tip_max), d_target, pc.w_max_rad_s)
-            if through and x + overshoot <= max(pc.approach_tol_mm, v_along * self.dt):
-                # the tip reaches the TEP within this cycle: the insertion takes over while moving
-                self._enter(Stage.INSERT, now)
-                self._start_insertion(q, p, d, tep)
-                return self._insert_step(q, tel)
-            ok = abs(x) < pc.approach_tol_mm and aligned
-            if self._converged(ok):
-                self._enter(Stage.INSERT, now)
-                if pc.pass_through:
-                    self._start_insertion(q, p, d, tep)
-                    return self._insert_step(q, tel)
-                # pure tool-Z: only the prismatic joint moves; it reaches x + depth beyond here
-                dz = max(0.0, x) + pc.insertion_depth_mm
-                self._insert_target = q + np.array([0.0, 0.0, dz, 0.0, 0.0])
-                self._insert_sent = False
-                self._qdot_prev = np.zeros(5)
-                return self._stopped("", tel)
-            return self._moving_step(qdot, tel)
-
-        if self.stage == Stage.INSERT and pc.pass_through:
-            if self._insert_target is None:  # converged at rest (not crossed while moving)
-                tep = tep_est.point if tep_est is not None else p
-                self._start_insertion(q, p, d, tep)
-            return self._insert_step(q, tel)
-
-        if self.stage == Stage.INSERT:
-            tgt = self._insert_target
-            tel["insert_remaining_mm"] = float(tgt[2] - q[2])
-            if not self._insert_sent:
-                self._insert_sent = True
-                self._stop_sent = False
-                T_now = self.kin.forward(q)
-                entry = self.tep_base if self.tep_base is not None else T_now[:3, 3]
-                move = Command("move", q_target=tgt, v_max=pc.v_insert_mm_s,
-                               reference={"entry_point": entry, "direction": T_now[:3, 2]})
-                return self._running(move, tel)
-            if abs(tgt[2] - q[2]) < max(0.01, 2 * self.kin.resolution[2]):
-                self._enter(Stage.DONE, now)
-                self.reason = "inserted"
-                return self._finished(tel)
-            return self._running(Command("hold"), tel)
-
+        """The stage's handler."""
+        match self.stage:
+            case Stage.RETREAT:
+                return self._retreat_step(cy.q, cy.now, cy.tel)
+            case Stage.ACQUIRE:
+                return self._step_acquire(cy)
+            case Stage.ALIGN_AXIS | Stage.ALIGN_XY | Stage.APPROACH:
+                return self._step_motion(cy)
+            case Stage.INSERT:
+                return self._step_insert(cy)
         raise AssertionError(f"unhandled stage {self.stage}")
+
+    # ------------------------------------------------------------------ the stages
+    def _step_acquire(self, cy: _Cycle) -> PlanStep:
+        """Stopped until ``acquire_frames`` good frames in a row gave the axis and the TEP (and the tip
+        was seen, or waited for ``tip.wait_s``); then ``align_axis``, in this cycle already."""
+        pc = self.pc
+        if self._acquire_t0 is None:
+            self._acquire_t0 = cy.now
+        tip_wait = self.tip is not None and self.tip.status.state == "waiting"
+        if tip_wait and cy.now - self._acquire_t0 > pc.tip.wait_s:
+            if pc.tip.required:
+                return self._aborted(f"instrument tip not seen in {pc.tip.wait_s:.1f} s "
+                                     f"({self.tip.status.sightings} sightings, need {pc.tip.min_frames}): "
+                                     f"check the camera's view of the tip or set planner.tip.required false", cy.tel)
+            self.tip.give_up()
+            tip_wait = False
+        if not (self._good_streak >= pc.acquire_frames and cy.axis is not None and cy.tep_est is not None
+                and not tip_wait):
+            return self._stopped("acquiring", cy.tel)
+        self._hold_tip = cy.p.copy()
+        self._enter(Stage.ALIGN_AXIS, cy.now)
+        return self._step_motion(cy)
+
+    def _step_motion(self, cy: _Cycle) -> PlanStep:
+        """The motion stages (``MOTION_STAGES``): the reach check while aligning and the gate's watch
+        of the estimate first, then the stage's own handler."""
+        if self.stage in (Stage.ALIGN_AXIS, Stage.ALIGN_XY) and self._check_reach(cy.tep_est, cy.axis):
+            return self._finished(cy.tel)
+        if (failed := self._watch_estimate(cy.now, cy.q, cy.p, cy.d, cy.tel)) is not None:
+            return failed
+        handler = {Stage.ALIGN_AXIS: self._step_align_axis, Stage.ALIGN_XY: self._step_align_xy,
+                   Stage.APPROACH: self._step_approach}[self.stage]
+        return handler(cy)
+
+    def _step_align_axis(self, cy: _Cycle) -> PlanStep:
+        """Rotate about the tip until the tool axis is anti-parallel to the trocar axis, the tip held
+        (or moving with ``overlap_approach`` / ``combine_alignment``); then ``align_xy``, or the
+        approach straight away when combined and already on the ray."""
+        pc, q, p, tel = self.pc, cy.q, cy.p, cy.tel
+        if pc.overlap_approach:
+            v = self._overlap_velocity(q, cy.tep_est, tel)
+        else:
+            hold = self._hold_tip if self._hold_tip is not None else p
+            v = (hold - p) * pc.gain_lateral
+            if pc.combine_alignment:
+                v = v + self._xy_offset(q, cy.tep_est.point) * pc.gain_lateral
+        qdot = self._servo(q, self._cap(v, self.v_tip_max), cy.d_target, pc.w_max_rad_s)
+        if self._converged(tel["axis_err_rad"] < pc.axis_tol_rad):
+            self._enter(Stage.APPROACH if pc.combine_alignment and self._xy_ok(q, cy.tep_est) else Stage.ALIGN_XY,
+                        cy.now)
+        return self._running(self._velocity(qdot), tel)
+
+    def _step_align_xy(self, cy: _Cycle) -> PlanStep:
+        """Translate in the tool's XY plane onto the camera->TEP ray (beside it while a blurred hub is
+        waited for), probing sideways for parallax where the depth needs it; then the approach."""
+        pc, q, p, d, tep_est, tel = self.pc, cy.q, cy.p, cy.d, cy.tep_est, cy.tel
+        on_ray_offset = self._xy_offset(q, tep_est.point)
+        lateral_ray = float(np.linalg.norm(on_ray_offset))
+        # waiting for a focused hub: beside the ray, so that the instrument does not hide it
+        offset = on_ray_offset + self._hub_standoff(q, tep_est.point, on_ray_offset)
+        lateral = float(np.linalg.norm(offset))
+        tel["lateral_mm"] = lateral_ray
+        # triangulated depth only (ray mode, or no hub measurements, e.g. learned perception
+        # with measure_hub off): wait for enough parallax; not while a hub the depth of field
+        # blurred is waited for (closing in, beside the ray, focuses it)
+        ray_only = self.cfg.depth.mode == "ray" or (self.hub_depths == 0 and not self._hub_pending)
+        need_std = self.cfg.depth.max_along_std_mm if ray_only else self.cfg.depth.max_along_std_fused_mm
+        depth_parallax = need_std > 0 and tep_est.along_std_mm > need_std
+        need_parallax = depth_parallax or self._gate_needs_parallax()
+        if self._probe is not None and self._probe_for_gate and not need_parallax:
+            self._probe = None  # the gate's probe ends as soon as the rays can confirm the hub depth
+        if need_parallax and pc.probe_mm > 0 and lateral < 3 * pc.xy_tol_mm and self._probe is None:
+            # sideways across the camera's view, alternating sides (each probe and its return
+            # add baseline; the depth window keeps it)
+            side = np.cross(d, self.T_base_cam(q)[:3, 2])
+            side = side / (np.linalg.norm(side) + 1e-12)
+            self._probe = p + self._probe_sign * side * pc.probe_mm
+            self._probe_sign = -self._probe_sign
+            self._probe_for_gate = not depth_parallax
+        if self._probe is not None:
+            e = self._probe - p - d * ((self._probe - p) @ d)
+            if np.linalg.norm(e) < 0.1:
+                self._probe = None
+            v = self._velocity_to(e)
+        elif pc.overlap_approach:
+            v = self._overlap_velocity(q, tep_est, tel, offset)
+            tel["lateral_mm"] = lateral_ray
+        else:
+            v = self._velocity_to(offset)
+        qdot = self._servo(q, self._cap(v, self.v_tip_max), cy.d_target, pc.w_max_rad_s)
+        self._remaining_mm = tel.get("remaining_mm", np.inf)
+        self._on_ray = lateral_ray < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad
+        # a hub the depth of field blurred: aligned, the overlap approach closes in until it focuses
+        ok = self._on_ray and not need_parallax and not self._hub_pending
+        if self._converged(ok):
+            if self._check_reach(tep_est, cy.axis, force=True):
+                return self._finished(tel)
+            self._enter(Stage.APPROACH, cy.now)
+        return self._moving_step(qdot, tel)
+
+    def _step_approach(self, cy: _Cycle) -> PlanStep:
+        """Along the camera->TEP ray with the adaptive gain (slow in the near zone), correcting the
+        lateral offset and the axis; the gate before the near zone; then the insertion (crossing the
+        TEP while moving with ``pass_through``, else from rest)."""
+        pc, q, p, tep_est, tel = self.pc, cy.q, cy.p, cy.tep_est, cy.tel
+        tep = tep_est.point
+        w = p - self.T_base_cam(q)[:3, 3]
+        w_hat = w / np.linalg.norm(w)
+        x = float((tep - p) @ w_hat)  # remaining distance along the camera->tip ray
+        offset = self._xy_offset(q, tep)
+        lateral = float(np.linalg.norm(offset))
+        margin = pc.depth_margin_sigma * tep_est.along_std_mm
+        self._remaining_mm = x
+        self._on_ray = lateral < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad
+        tel.update(remaining_mm=x, lateral_mm=lateral)
+        v_cap = self.v_tip_max if pc.use_depth_speed else pc.v_blind_mm_s
+        near = x - margin < pc.near_mm
+        if near:  # near (within the depth uncertainty): slow
+            v_cap = min(v_cap, pc.v_near_mm_s)
+        aligned = lateral < pc.approach_lateral_tol_mm and tel["axis_err_rad"] < pc.approach_axis_tol_rad
+        self._aligned = self._aligned + 1 if aligned else 0
+        # the gate: checked once aligned within gate.lead_mm of the near zone; until it passes the
+        # tip goes no closer than the near zone's edge
+        standoff = margin + pc.near_mm
+        pending = self.gate is not None and not self._gate_passed
+        gate_now = (not self._depth_ok or self._blind
+                    or (self._aligned >= pc.settle_cycles and x - standoff < pc.gate.lead_mm))
+        if pending and gate_now:
+            if (failed := self._run_gate(cy.now, q, p, cy.d, tel)) is not None:
+                return failed
+            pending = False
+        x_goal = x - standoff if pending else x
+        v_along = self._speed(x_goal, v_cap) if x_goal > 0 else -self._speed(-x_goal, pc.v_near_mm_s)
+        # along the ray past the estimate by this much before the tool-Z insertion takes over
+        # (on the ray the tip meets the true TEP whatever the depth error)
+        overshoot = min(pc.pass_through_overshoot_sigma * tep_est.along_std_mm, pc.pass_through_overshoot_max_mm)
+        through = (pc.pass_through and near and self._aligned >= pc.settle_cycles
+                   and x > -pc.approach_tol_mm - overshoot)
+        if through:  # aligned: keep v_near up to the TEP and cross it into the insertion
+            v_along = min(v_cap, pc.v_near_mm_s)
+            tel["pass_through"] = True
+        v = w_hat * v_along + self._cap(offset * pc.gain_lateral, self.v_tip_max)
+        qdot = self._servo(q, self._cap(v, self.v_tip_max), cy.d_target, pc.w_max_rad_s)
+        if through and x + overshoot <= max(pc.approach_tol_mm, v_along * self.dt):
+            # the tip reaches the TEP within this cycle: the insertion takes over while moving
+            return self._enter_insertion(cy, tep, x)
+        if self._converged(abs(x) < pc.approach_tol_mm and aligned):
+            return self._enter_insertion(cy, tep, x)
+        return self._moving_step(qdot, tel)
+
+    def _enter_insertion(self, cy: _Cycle, tep: np.ndarray, x: float) -> PlanStep:
+        """Into ``insert`` with the tip ``x`` mm before the TEP ``tep`` along the ray: with
+        ``pass_through`` its first velocity cycle, else a stop before the tool-Z move."""
+        pc = self.pc
+        self._enter(Stage.INSERT, cy.now)
+        if pc.pass_through:
+            self._start_insertion(cy.q, cy.p, cy.d, tep)
+            return self._insert_step(cy.q, cy.tel)
+        # pure tool-Z: only the prismatic joint moves; it reaches x + depth beyond here
+        dz = max(0.0, x) + pc.insertion_depth_mm
+        self._insert_target = cy.q + np.array([0.0, 0.0, dz, 0.0, 0.0])
+        self._insert_sent = False
+        self._qdot_prev = np.zeros(5)
+        return self._stopped("", cy.tel)
+
+    def _step_insert(self, cy: _Cycle) -> PlanStep:
+        """The insertion: by velocity with ``pass_through`` (:meth:`_insert_step`), else one
+        absolute tool-Z move, held until it arrives; then ``done``."""
+        pc, q, tel = self.pc, cy.q, cy.tel
+        if pc.pass_through:
+            if self._insert_target is None:  # converged at rest (not crossed while moving)
+                tep = cy.tep_est.point if cy.tep_est is not None else cy.p
+                self._start_insertion(q, cy.p, cy.d, tep)
+            return self._insert_step(q, tel)
+        tgt = self._insert_target
+        tel["insert_remaining_mm"] = float(tgt[2] - q[2])
+        if not self._insert_sent:
+            self._insert_sent = True
+            self._stop_sent = False
+            T_now = self.kin.forward(q)
+            entry = self.tep_base if self.tep_base is not None else T_now[:3, 3]
+            move = Command("move", q_target=tgt, v_max=pc.v_insert_mm_s,
+                           reference={"entry_point": entry, "direction": T_now[:3, 2]})
+            return self._running(move, tel)
+        if abs(tgt[2] - q[2]) < max(0.01, 2 * self.kin.resolution[2]):
+            self._enter(Stage.DONE, cy.now)
+            self.reason = "inserted"
+            return self._finished(tel)
+        return self._running(Command("hold"), tel)
 
     # ------------------------------------------------------------------ pre-insertion gate
     def _run_gate(self, now: float, q: np.ndarray, p: np.ndarray, d: np.ndarray, tel: dict) -> PlanStep | None:
