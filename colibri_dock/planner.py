@@ -350,7 +350,8 @@ class StagedPlanner:
     # ------------------------------------------------------------------ the cycle
     def step(self, now: float, q: np.ndarray, estimate: Estimate | None = None, hold: bool = False) -> PlanStep:
         """One control cycle. ``hold=True`` (operator enable released): perception is still
-        taken in, but the planner commands a stop and its stage clocks do not run."""
+        taken in, but the planner commands a stop and its stage clocks do not run. What every stage
+        shares (hold, finished, trocar lost, timeout, tip check), then the stage's ``_step_*`` handler."""
         q = np.asarray(q, float).reshape(5)
         self._begin_cycle(now, q, estimate)
         tel: dict = {}
@@ -445,7 +446,7 @@ class StagedPlanner:
         """The stage's handler."""
         match self.stage:
             case Stage.RETREAT:
-                return self._retreat_step(cy.q, cy.now, cy.tel)
+                return self._step_retreat(cy.q, cy.now, cy.tel)
             case Stage.ACQUIRE:
                 return self._step_acquire(cy)
             case Stage.ALIGN_AXIS | Stage.ALIGN_XY | Stage.APPROACH:
@@ -610,7 +611,7 @@ class StagedPlanner:
         self._enter(Stage.INSERT, cy.now)
         if pc.pass_through:
             self._start_insertion(cy.q, cy.p, cy.d, tep)
-            return self._insert_step(cy.q, cy.tel)
+            return self._insert_velocity(cy.q, cy.tel)
         # pure tool-Z: only the prismatic joint moves; it reaches x + depth beyond here
         dz = max(0.0, x) + pc.insertion_depth_mm
         self._insert_target = cy.q + np.array([0.0, 0.0, dz, 0.0, 0.0])
@@ -619,14 +620,14 @@ class StagedPlanner:
         return self._stopped("", cy.tel)
 
     def _step_insert(self, cy: _Cycle) -> PlanStep:
-        """The insertion: by velocity with ``pass_through`` (:meth:`_insert_step`), else one
+        """The insertion: by velocity with ``pass_through`` (:meth:`_insert_velocity`), else one
         absolute tool-Z move, held until it arrives; then ``done``."""
         pc, q, tel = self.pc, cy.q, cy.tel
         if pc.pass_through:
             if self._insert_target is None:  # converged at rest (not crossed while moving)
                 tep = cy.tep_est.point if cy.tep_est is not None else cy.p
                 self._start_insertion(q, cy.p, cy.d, tep)
-            return self._insert_step(q, tel)
+            return self._insert_velocity(q, tel)
         tgt = self._insert_target
         tel["insert_remaining_mm"] = float(tgt[2] - q[2])
         if not self._insert_sent:
@@ -688,7 +689,7 @@ class StagedPlanner:
             back *= 0.5
         self._retreat_target = p - d * (back if back > 0.1 else 0.0)
         self._enter(Stage.RETREAT, now)
-        return self._retreat_step(q, now, tel)
+        return self._step_retreat(q, now, tel)
 
     def _gate_needs_parallax(self) -> bool:
         """The gate compares the hub depth with the ray depth; with too little parallax the rays
@@ -698,7 +699,7 @@ class StagedPlanner:
         ray = self.points.ray_only()
         return self.points.hub_only() is not None and ray is not None and ray.along_std_mm > self.pc.gate.max_ray_std_mm
 
-    def _retreat_step(self, q: np.ndarray, now: float, tel: dict) -> PlanStep:
+    def _step_retreat(self, q: np.ndarray, now: float, tel: dict) -> PlanStep:
         """Back along the tool axis (no rotation) to ``_retreat_target``; there, acquire the trocar
         afresh, or, after ``max_retries`` re-acquisitions, abort."""
         p = self.kin.forward(q)[:3, 3]
@@ -765,7 +766,7 @@ class StagedPlanner:
         self._insert_reference = {"entry_point": p + d * along, "direction": d.copy()}
         self._insert_sent = False
 
-    def _insert_step(self, q: np.ndarray, tel: dict) -> PlanStep:
+    def _insert_velocity(self, q: np.ndarray, tel: dict) -> PlanStep:
         """One cycle of the velocity insertion: pure tool-Z at ``v_insert_mm_s``, braking at the
         acceleration cap onto the target depth, then a stop and ``done``. Independent of
         perception (the tool hides the trocar)."""
