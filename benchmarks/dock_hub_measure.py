@@ -1,4 +1,4 @@
-"""Validation of the monocular hub measurement (`colibri_dock.depth.hub_major_from_image`) on
+"""Validation of the monocular hub measurement (`colibri_dock.perception.hub_fit.hub_major_from_image`) on
 rendered frames: the generator's scene (Cycles) from the start poses of simulated docking
 trials and from approach poses (the tool aligned with the trocar axis, its tip `--approach`
 mm above the TEP, as during the planner's approach), the true TEP pixel and axis given; the
@@ -86,7 +86,8 @@ def main() -> None:
     import cv2
 
     from colibri_dock.config import DockConfig
-    from colibri_dock.depth import _fit_hub, hub_depth, hub_major_px
+    from colibri_dock.depth import hub_depth, hub_major_px
+    from colibri_dock.perception.hub_fit import _fit_hub
     from colibri_dock.sim.trial import load_sim_setup
 
     cfg = DockConfig()

@@ -1,4 +1,4 @@
-"""Monocular hub measurement (`colibri_dock.depth.hub_major_from_image`): a synthetic image drawn
+"""Monocular hub measurement (`colibri_dock.perception.hub_fit.hub_major_from_image`): a synthetic image drawn
 from the projected hub model (no Blender), and tiny Cycles renders of docking poses."""
 
 from __future__ import annotations
@@ -9,7 +9,8 @@ import pytest
 
 from colibri_core.camera import CameraModel
 from colibri_core.config import default_config_path
-from colibri_dock.depth import hub_depth, hub_major_from_image, hub_major_px, hub_rim_points
+from colibri_dock.depth import hub_depth, hub_major_px, hub_rim_points
+from colibri_dock.perception.hub_fit import hub_major_from_image
 
 CAM = CameraModel.from_yaml(default_config_path("camera.yaml"))
 
@@ -148,7 +149,7 @@ def test_defocused_hub_is_measured_with_the_optics_and_refused_beyond_the_cap():
     far = np.array([2.0, -1.0, 55.0])
     rgb_far = _defocused(_draw_hub(CAM, far, axis), float(optics.blur_px(CAM, far[2])))
     assert hub_major_from_image(rgb_far, CAM, CAM.project(far[None])[0], axis, 2.0, optics=optics) == (None, 0.0)
-    from colibri_dock.depth import fit_hub
+    from colibri_dock.perception.hub_fit import fit_hub
 
     assert fit_hub(rgb_far, CAM, CAM.project(far[None])[0], axis, 2.0, optics=optics).reason.startswith("defocused")
     # in focus the optics change nothing
@@ -163,7 +164,7 @@ def test_the_blur_is_measured_from_the_lumen_rim():
     optics predict it sharp: the fit measures the blur from the image (the rise across the lumen
     rim) and refuses a hub past the cap even with optics that would call it focused."""
     from colibri_core.camera import CameraOptics
-    from colibri_dock.depth import fit_hub, hub_edge_blur_px
+    from colibri_dock.perception.hub_fit import fit_hub, hub_edge_blur_px
 
     axis = np.array([0.25, -0.35, -0.9]) / np.linalg.norm([0.25, -0.35, -0.9])
     tep = np.array([2.0, -1.0, 44.0])

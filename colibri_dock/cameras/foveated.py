@@ -160,7 +160,7 @@ class PerceptionReads:
     SHARED = ("detector", "regressor", "tip_detector", "camera", "trocar", "cfg")
 
     def __init__(self, perception, width: int, height: int) -> None:
-        from colibri_dock.depth import _hub_edges
+        from colibri_dock.perception.hub_fit import _hub_edges
 
         p = self.p = perception
         self.W, self.H = int(width), int(height)
@@ -291,7 +291,8 @@ class PerceptionReads:
     def _seed_distance(self, rgb, tep, est) -> float | None:
         """The unlocked fit's seed distance: the hub-size fit with the network's axis (as the
         perception computes it)."""
-        from colibri_dock.depth import hub_depth, hub_major_from_image
+        from colibri_dock.depth import hub_depth
+        from colibri_dock.perception.hub_fit import hub_major_from_image
 
         axis = est.extra.get("net_axis_cam")
         if axis is None:

@@ -5,7 +5,7 @@ detector (``colibri_train.runtime_tep.TepDetector``) -> crop around the TEP -> a
 (``colibri_train.pose_runtime.AxisRegressor``) -> the trocar model fitted to the frame as captured,
 seeded by the network (:mod:`colibri_dock.perception.trocar_fit`: TEP, axis and hub size; the fit
 decides where the pixels allow it, else the networks' TEP and axis stand and the hub's apparent
-size comes from :func:`colibri_dock.depth.hub_major_from_image`) -> temporal filters
+size comes from :func:`colibri_dock.perception.hub_fit.hub_major_from_image`) -> temporal filters
 (``colibri_train.temporal.TepTemporalFilter``, ``colibri_train.averaging.make_axis_filter``) ->
 the instrument tip's pixel (:class:`colibri_dock.perception.tip.TipDetector`, for the planner's
 hand-eye correction; on frames with or without a TEP).
@@ -260,7 +260,7 @@ class LearnedPerception(Perception):
     def _focused_size(self, raw, cam_raw: CameraModel, fit) -> float | None:
         """The model fit's hub size, None where the hub is defocused (its size is biased: the blur at
         the lumen rim or the optics' at the fitted depth above the hub fit's cap)."""
-        from colibri_dock.depth import DEFAULT_MAX_BLUR_PX, hub_edge_blur_px
+        from colibri_dock.perception.hub_fit import DEFAULT_MAX_BLUR_PX, hub_edge_blur_px
 
         if fit.hub_major_px is None:
             return None
@@ -287,7 +287,7 @@ class LearnedPerception(Perception):
 
 def _hub_major(rgb, cam, tep, axis, trocar, optics=None) -> tuple[float | None, float, str]:
     """``(major px or None, quality, why refused or "")`` of the hub-size fit."""
-    from colibri_dock.depth import fit_hub
+    from colibri_dock.perception.hub_fit import fit_hub
 
     fit = fit_hub(rgb, cam, tep, axis, trocar.hub_diameter_mm, trocar=trocar, optics=optics)
     return fit.major_px, fit.quality, fit.reason

@@ -31,7 +31,8 @@ from pydantic import Field
 from colibri_core.camera import CameraModel
 from colibri_core.config import StrictModel
 from colibri_core.rotations import rotation_from_axis
-from colibri_dock.depth import _EdgeImage, _hub_edges, hub_major_px
+from colibri_dock.depth import hub_major_px
+from colibri_dock.perception.hub_fit import _EdgeImage, _hub_edges
 
 # edge groups
 LUMEN, TOP, FOOT, COLLAR, SIDE = range(5)
