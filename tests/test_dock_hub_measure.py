@@ -173,6 +173,10 @@ def test_the_blur_is_measured_from_the_lumen_rim():
     assert np.all(np.diff(measured) > 1.5), measured            # grows with the disc
     assert abs(measured[1] - 7.0) < 1.5 and abs(measured[2] - 10.0) < 1.5, measured
     assert hub_edge_blur_px(sharp, CAM, tep, axis, 2.0) < 3.0
+    # with optics: the larger of the measured disc and the optics' at the hub's depth
+    far_focus = CameraOptics(f_number=4.0, focus_distance_mm=60.0, pixel_pitch_um=2.8, width=CAM.width)
+    assert hub_edge_blur_px(sharp, CAM, tep, axis, 2.0, optics=far_focus) == pytest.approx(
+        float(far_focus.blur_px(CAM, tep[2])))
     # optics that put the focus at the hub (blur 0 there) do not make a 10 px blurred hub usable
     focused_here = CameraOptics(f_number=4.0, focus_distance_mm=44.0, pixel_pitch_um=2.8, width=CAM.width)
     fit = fit_hub(_defocused(sharp, 10.0), CAM, CAM.project(tep[None])[0], axis, 2.0, optics=focused_here)

@@ -33,31 +33,20 @@ class Recorder(HookBase):
         self.calls = []
         self.seen_lines = {}
 
-    def before_train(self, trainer):
-        self.calls.append(("before_train", trainer.step))
-
-    def before_step(self, trainer):
-        self.calls.append(("before_step", trainer.step))
-
-    def after_update(self, trainer):
-        self.calls.append(("after_update", trainer.step))
+    def _record(self, event, trainer):
+        self.calls.append((event, trainer.step))
 
     def after_step(self, trainer):
-        self.calls.append(("after_step", trainer.step))
+        self._record("after_step", trainer)
         self.seen_lines[trainer.step] = [(m["kind"], m["step"]) for m in read_metrics(trainer.out)]
 
     def after_validation(self, trainer, metrics):
-        self.calls.append(("after_validation", trainer.step))
+        self._record("after_validation", trainer)
         assert "val_score" in metrics
 
-    def on_interrupt(self, trainer):
-        self.calls.append(("on_interrupt", trainer.step))
 
-    def after_loop(self, trainer):
-        self.calls.append(("after_loop", trainer.step))
-
-    def after_train(self, trainer):
-        self.calls.append(("after_train", trainer.step))
+for _event in ("before_train", "before_step", "after_update", "on_interrupt", "after_loop", "after_train"):
+    setattr(Recorder, _event, lambda self, trainer, _e=_event: self._record(_e, trainer))
 
 
 def test_a_custom_hook_sees_every_event_in_order(tmp_path):

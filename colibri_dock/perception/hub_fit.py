@@ -225,28 +225,45 @@ def _lumen_edge_width(img: _EdgeImage, cam: CameraModel, tep: np.ndarray, axis: 
     return float(np.median(rise))
 
 
+def _image_and_camera(rgb, camera: CameraModel) -> tuple[np.ndarray, CameraModel]:
+    """``rgb`` as 8-bit RGB and ``camera`` at its size (pixel-centre rescale when it differs)."""
+    rgb = np.asarray(rgb)
+    if rgb.dtype != np.uint8:
+        rgb = np.clip(rgb, 0, 255).astype(np.uint8)
+    if rgb.ndim == 2:
+        rgb = np.repeat(rgb[..., None], 3, axis=2)
+    H, W = rgb.shape[:2]
+    return rgb, camera if (camera.width, camera.height) == (W, H) else camera.scaled(W, H)
+
+
+def _defocus_px(blur_edge_px: float, optics, cam: CameraModel, z_mm: float) -> float:
+    """The blur disc the cap is checked on: the larger of the one measured at the lumen rim and the
+    optics' at depth ``z_mm`` (NaN-safe; no optics: the measured one)."""
+    blur_optics = 0.0 if optics is None else float(optics.blur_px(cam, z_mm))
+    return float(np.nanmax([blur_edge_px, blur_optics]))
+
+
 def _blur_from_edge_width(width_px: float, sigma: float) -> float:
     """The blur disc diameter (px) that widens the lumen rim's rise to ``width_px`` (0 if sharper)."""
     w0_sq = (1.683 * sigma) ** 2 + _EDGE_RISE_PIXEL ** 2
     return float(np.sqrt(max(width_px ** 2 - w0_sq, 0.0)) / _EDGE_RISE_PER_BLUR)
 
 
-def hub_edge_blur_px(rgb, camera: CameraModel, tep_cam, axis_cam, hub_diameter_mm: float, trocar=None) -> float:
+def hub_edge_blur_px(rgb, camera: CameraModel, tep_cam, axis_cam, hub_diameter_mm: float, trocar=None,
+                     optics=None) -> float:
     """The blur disc (px of ``rgb``) measured from the image: the rise across the lumen rim of the hub
-    at ``tep_cam`` / ``axis_cam`` (camera frame, mm); NaN where the rim shows no step. What the size
-    cannot tell: a defocused hub looks bigger (+6-10 % on renders past an 8 px disc), so the depth
-    its size implies is nearer, where the optics predict a sharp image."""
-    rgb = np.asarray(rgb)
-    if rgb.ndim == 2:
-        rgb = np.repeat(rgb[..., None], 3, axis=2)
-    H, W = rgb.shape[:2]
-    cam = camera if (camera.width, camera.height) == (W, H) else camera.scaled(W, H)
+    at ``tep_cam`` / ``axis_cam`` (camera frame, mm); NaN where the rim shows no step (with
+    ``optics``: the larger of that and the optics' disc at the hub's depth). What the size cannot
+    tell: a defocused hub looks bigger (+6-10 % on renders past an 8 px disc), so the depth its size
+    implies is nearer, where the optics predict a sharp image."""
+    rgb, cam = _image_and_camera(rgb, camera)
     tep = np.asarray(tep_cam, float)
     axis = np.asarray(axis_cam, float) / np.linalg.norm(axis_cam)
     edges = _hub_edges(hub_diameter_mm, trocar)
     half = int(np.ceil(cam.fx * edges.lumen_r / max(tep[2], 1.0) + 12))
-    img = _EdgeImage(np.clip(rgb, 0, 255).astype(np.uint8), cam.project(tep[None])[0], half)
-    return _blur_from_edge_width(_lumen_edge_width(img, cam, tep, axis, edges), img.sigma)
+    img = _EdgeImage(rgb, cam.project(tep[None])[0], half)
+    blur_edge = _blur_from_edge_width(_lumen_edge_width(img, cam, tep, axis, edges), img.sigma)
+    return blur_edge if optics is None else _defocus_px(blur_edge, optics, cam, tep[2])
 
 
 def fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
@@ -255,13 +272,7 @@ def fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
              min_edge_contrast: float = 0.1, optics=None, max_blur_px: float = DEFAULT_MAX_BLUR_PX) -> _HubFit:
     """The fit behind :func:`hub_major_from_image`, with its diagnostics (``reason``: why it was
     refused, e.g. ``defocused ...``)."""
-    rgb = np.asarray(rgb)
-    if rgb.dtype != np.uint8:
-        rgb = np.clip(rgb, 0, 255).astype(np.uint8)
-    if rgb.ndim == 2:
-        rgb = np.repeat(rgb[..., None], 3, axis=2)
-    H, W = rgb.shape[:2]
-    cam = camera if (camera.width, camera.height) == (W, H) else camera.scaled(W, H)
+    rgb, cam = _image_and_camera(rgb, camera)
     axis = np.asarray(axis_cam, float)
     axis = axis / np.linalg.norm(axis)
     ray = camera.unproject(np.asarray(tep_px, float).reshape(1, 2))[0]
@@ -324,12 +335,12 @@ def fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
     rho = float(np.exp(x))
     best, lumen, top, mu = float(sf[j]), float(lf[j]), float(tf[j]), max(float(mf[j]), 1.0)
     major_img = hub_major_px(cam, ray * rho, axis, hub_diameter_mm)
-    fit = _HubFit(major_img * camera.width / W, 0.0, "", rho, best, runner_up, lumen / mu, top / mu,
+    fit = _HubFit(major_img * camera.width / cam.width, 0.0, "", rho, best, runner_up, lumen / mu, top / mu,
                   camera.project((ray * rho)[None])[0])
     uv = cam.project(hub_rim_points(ray * rho, axis, 2.0 * edges.collar_r, n=24))
     blur_edge = _blur_from_edge_width(_lumen_edge_width(img, cam, ray * rho, axis, edges), img.sigma)
     blur_fit = 0.0 if optics is None else float(optics.blur_px(cam, ray[2] * rho))
-    fit.blur_px = float(np.nanmax([blur_edge, blur_fit]))
+    fit.blur_px = _defocus_px(blur_edge, optics, cam, ray[2] * rho)
     if not cam.in_image(uv, 1.0).all():
         fit.major_px, fit.reason = None, "the hub is not inside the image"
     elif major_img < min_major_px:

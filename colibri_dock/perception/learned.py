@@ -265,9 +265,7 @@ class LearnedPerception(Perception):
         if fit.hub_major_px is None:
             return None
         tep, axis = np.asarray(fit.tep_cam_mm, float), np.asarray(fit.axis_cam, float)
-        blur = hub_edge_blur_px(raw, cam_raw, tep, axis, self.trocar.hub_diameter_mm, self.trocar)
-        if self.optics is not None:
-            blur = float(np.nanmax([blur, float(self.optics.blur_px(cam_raw, tep[2]))]))
+        blur = hub_edge_blur_px(raw, cam_raw, tep, axis, self.trocar.hub_diameter_mm, self.trocar, optics=self.optics)
         if blur > DEFAULT_MAX_BLUR_PX:
             self._hub_refused = f"defocused (blur disc {blur:.1f} px > {DEFAULT_MAX_BLUR_PX:g} at the model fit)"
             return None
