@@ -93,8 +93,8 @@ def analyse(data: dict) -> dict:
     """Per frame: the learned perception (shipped models; three runs on the frame: the coarse pass,
     then tracking with the model fit) and the hub fit with the true TEP and axis."""
     from colibri_dock.cameras.base import Frame
-    from colibri_dock.depth import hub_major_px
     from colibri_dock.perception import make_perception
+    from colibri_dock.perception.geometry import hub_major_px
     from colibri_dock.perception.hub_fit import fit_hub
 
     cfg, camera, geometry, _kin, T_tool_cam, optics = _setup()

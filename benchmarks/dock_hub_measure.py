@@ -86,7 +86,7 @@ def main() -> None:
     import cv2
 
     from colibri_dock.config import DockConfig
-    from colibri_dock.depth import hub_depth, hub_major_px
+    from colibri_dock.perception.geometry import hub_depth, hub_major_px
     from colibri_dock.perception.hub_fit import _fit_hub
     from colibri_dock.sim.trial import load_sim_setup
 

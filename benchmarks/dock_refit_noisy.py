@@ -51,7 +51,7 @@ def measure(log_dir: Path, hidden_px: float) -> dict:
     from colibri_core.kinematics import Kinematics
     from colibri_core.transforms import invert_T
     from colibri_dock.config import DockConfig
-    from colibri_dock.depth import hub_major_px
+    from colibri_dock.perception.geometry import hub_major_px
     from colibri_dock.sim.trial import load_sim_setup
 
     cfg = DockConfig()

@@ -353,7 +353,7 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
     from colibri_core.transforms import load_transform_yaml
     from colibri_dock.clock import WallClock
     from colibri_dock.logging_jsonl import file_sha256
-    from colibri_dock.planner import StagedPlanner
+    from colibri_dock.planning import StagedPlanner
     from colibri_dock.robot.base import RobotError
     from colibri_dock.robot.session import Terminated, drives_off
     from colibri_dock.runtime import BringUp, OperatorEnable, RigRuntime

@@ -160,7 +160,7 @@ class TipCorrectionConfig(StrictModel):
 
 
 class GateConfig(StrictModel):
-    """The pre-insertion gate (``colibri_dock.plan_gate``): before the tip goes the last
+    """The pre-insertion gate (``colibri_dock.planning.gate``): before the tip goes the last
     ``near_mm`` to the TEP, the estimate must agree with itself across the views; if it does
     not, the tool retreats along its axis and the trocar is acquired afresh."""
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from colibri_dock.planner import Command
+from colibri_dock.planning import Command
 
 
 def safety_violation_type() -> type[BaseException]:
@@ -17,7 +17,7 @@ def safety_violation_type() -> type[BaseException]:
 
 
 class CommandExecutor:
-    """Executes a :class:`~colibri_dock.planner.Command` on the safety layer (``move_to``,
+    """Executes a :class:`~colibri_dock.planning.planner.Command` on the safety layer (``move_to``,
     ``velocity(qdot, ttl_s, perception_time=...)``, ``stop``). Exceptions propagate: a
     ``SafetyViolation`` or a ``RobotError`` is the caller's to handle (abort + stop)."""
 
@@ -258,7 +258,7 @@ class RigRuntime:
     def _cycle(self, t: float, now: float, enabled: bool) -> bool:
         """One docking cycle: state -> frame + estimate -> planner -> safety layer, logged and
         shown. True when the planner is done or aborted (``outcome`` set)."""
-        from colibri_dock.planner import Stage
+        from colibri_dock.planning import Stage
 
         log = self.logger
         st = self.safety.state()

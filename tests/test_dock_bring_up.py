@@ -43,7 +43,7 @@ def make_runtime(url, tmp_path, operator, q_start=None, home=True, max_time_s=8.
     from colibri_dock.config import DockConfig
     from colibri_dock.logging_jsonl import JsonlLogger
     from colibri_dock.perception.oracle import OraclePerception
-    from colibri_dock.planner import StagedPlanner
+    from colibri_dock.planning import StagedPlanner
     from colibri_dock.robot.serial_robot import SerialRobot
     from colibri_dock.runtime import BringUp, RigRuntime
     from colibri_dock.safety import SafetyLayer

@@ -8,9 +8,10 @@ from colibri_core.config import default_config_path
 from colibri_core.schemas import load_trocar_config
 from colibri_core.transforms import make_T
 from colibri_dock.config import NoisyPerceptionConfig
-from colibri_dock.depth import TepPointEstimator, hub_depth, hub_major_px
 from colibri_dock.perception.base import FrameTruth
+from colibri_dock.perception.geometry import hub_depth, hub_major_px
 from colibri_dock.perception.noisy import NoisyPerception
+from colibri_dock.planning.fusion import TepPointEstimator
 
 CAM = CameraModel.from_yaml(default_config_path("camera.yaml"))
 

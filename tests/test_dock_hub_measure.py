@@ -9,7 +9,7 @@ import pytest
 
 from colibri_core.camera import CameraModel
 from colibri_core.config import default_config_path
-from colibri_dock.depth import hub_depth, hub_major_px, hub_rim_points
+from colibri_dock.perception.geometry import hub_depth, hub_major_px, hub_rim_points
 from colibri_dock.perception.hub_fit import hub_major_from_image
 
 CAM = CameraModel.from_yaml(default_config_path("camera.yaml"))

@@ -128,7 +128,7 @@ def _sharpness(img, box):
 
 @pytest.mark.blender
 def test_the_instrument_is_in_the_render_loop_frames(render_cam):
-    from colibri_dock.tip_correction import calibrated_tip_px
+    from colibri_dock.perception.geometry import calibrated_tip_px
 
     with_tool, without = _render(render_cam), _render(render_cam, tool=False)
     tip = calibrated_tip_px(CAM.scaled(W, H), T_TOOL_CAM)

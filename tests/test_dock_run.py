@@ -68,7 +68,7 @@ def test_interrupted_run_keeps_log_and_ends_in_commanded_stop(tmp_path):
     from colibri_dock.config import DockConfig
     from colibri_dock.logging_jsonl import JsonlLogger, read_log
     from colibri_dock.perception.oracle import OraclePerception
-    from colibri_dock.planner import StagedPlanner
+    from colibri_dock.planning import StagedPlanner
     from colibri_dock.robot.sim_robot import SimRobot
     from colibri_dock.runtime import OperatorEnable, RigRuntime
     from colibri_dock.safety import SafetyLayer

@@ -1,4 +1,4 @@
-"""The hand-eye correction from the instrument tip seen in the image (colibri_dock.tip_correction):
+"""The hand-eye correction from the instrument tip seen in the image (colibri_dock.planning.tip_correction):
 the geometry, the robust estimate and its guards, the planner's use of it, and the closed loop
 with a hand-eye error large enough to miss the lumen without it."""
 
@@ -15,12 +15,13 @@ from colibri_core.schemas import load_trocar_config
 from colibri_core.transforms import invert_T, load_transform_yaml, make_T
 from colibri_dock.config import DockConfig
 from colibri_dock.perception.base import Estimate, FrameTruth
+from colibri_dock.perception.geometry import calibrated_tip_px
 from colibri_dock.perception.noisy import NoisyPerception
 from colibri_dock.perception.oracle import OraclePerception
-from colibri_dock.planner import Stage, StagedPlanner
+from colibri_dock.planning import Stage, StagedPlanner
+from colibri_dock.planning.tip_correction import TipCorrector, corrected_T_tool_cam
 from colibri_dock.sim.trial import TrialRunner, load_sim_setup
 from colibri_dock.sim.world import sample_trial
-from colibri_dock.tip_correction import TipCorrector, calibrated_tip_px, corrected_T_tool_cam
 
 CAM = CameraModel.from_yaml(default_config_path("camera.yaml"))
 T_CAL = load_transform_yaml(default_config_path("hand_eye.yaml"))

@@ -217,7 +217,7 @@ def test_rig_runtime_calls_its_observer_once_per_cycle_with_the_operator_enable(
     from colibri_core.kinematics import Kinematics
     from colibri_dock.clock import SimClock
     from colibri_dock.perception.oracle import OraclePerception
-    from colibri_dock.planner import StagedPlanner
+    from colibri_dock.planning import StagedPlanner
     from colibri_dock.robot.sim_robot import SimRobot
     from colibri_dock.runtime import OperatorEnable, RigRuntime
     from colibri_dock.safety import SafetyLayer

@@ -16,7 +16,7 @@ from colibri_core.transforms import invert_T, load_transform_yaml, make_T
 from colibri_dock.config import DockConfig
 from colibri_dock.perception.base import FrameTruth
 from colibri_dock.perception.oracle import OraclePerception, WrongPerception
-from colibri_dock.planner import Stage, StagedPlanner, adaptive_gain
+from colibri_dock.planning import Stage, StagedPlanner, adaptive_gain
 
 CAM = CameraModel.from_yaml(default_config_path("camera.yaml"))
 GEO = load_trocar_config()

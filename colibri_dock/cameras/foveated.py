@@ -291,7 +291,7 @@ class PerceptionReads:
     def _seed_distance(self, rgb, tep, est) -> float | None:
         """The unlocked fit's seed distance: the hub-size fit with the network's axis (as the
         perception computes it)."""
-        from colibri_dock.depth import hub_depth
+        from colibri_dock.perception.geometry import hub_depth
         from colibri_dock.perception.hub_fit import hub_major_from_image
 
         axis = est.extra.get("net_axis_cam")

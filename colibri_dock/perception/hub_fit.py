@@ -2,9 +2,8 @@
 
 :func:`hub_major_from_image` / :func:`fit_hub`: a model-based fit of the lumen rim and the top
 face's outer edge along the TEP ray, blur-aware (the camera's optics and the blur measured at the
-lumen rim, :func:`hub_edge_blur_px`). The geometry it projects (:func:`~colibri_dock.depth.hub_rim_points`,
-:func:`~colibri_dock.depth.hub_major_px`) and the depth from a size (:func:`~colibri_dock.depth.hub_depth`)
-stay with the depth fusion in :mod:`colibri_dock.depth`.
+lumen rim, :func:`hub_edge_blur_px`). The geometry it projects and the depth from a size live in
+:mod:`colibri_dock.perception.geometry`; the ray/hub depth fusion in :mod:`colibri_dock.planning.fusion`.
 """
 
 from __future__ import annotations
@@ -14,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from colibri_core.camera import CameraModel
-from colibri_dock.depth import hub_major_px, hub_rim_points
+from colibri_dock.perception.geometry import hub_major_px, hub_rim_points
 
 DEFAULT_MAX_BLUR_PX = 7.0   # the hub fit's cap on the blur disc (a larger one biases the size)
 

@@ -240,7 +240,7 @@ class LearnedPerception(Perception):
     def _fit(self, raw, cam_raw: CameraModel, tep_raw: np.ndarray, net, lock):
         """The model fit seeded by the network's axis (or the last fit's) and a distance (the last
         fit's, else the hub-size fit's)."""
-        from colibri_dock.depth import hub_depth
+        from colibri_dock.perception.geometry import hub_depth
         from colibri_dock.perception.trocar_fit import fit_trocar
 
         t0 = time.perf_counter()

@@ -10,8 +10,8 @@ import numpy as np
 
 from colibri_core.camera import CameraModel
 from colibri_core.schemas import TrocarGeometry
-from colibri_dock.depth import hub_major_px
 from colibri_dock.perception.base import Estimate, FrameTruth, Perception
+from colibri_dock.perception.geometry import hub_major_px
 
 
 @dataclass

@@ -35,7 +35,7 @@ from blender_assets.instrument_dims import (
 )
 from colibri_core.camera import CameraModel, rescale_px
 from colibri_core.transforms import apply_T, invert_T
-from colibri_dock.tip_correction import calibrated_tip_px
+from colibri_dock.perception.geometry import calibrated_tip_px
 
 # silhouette part labels
 _SIDE, _TAPER, _FINE, _CAP, _ANTI, _ANTI_TIP = 0, 1, 2, 3, 4, 5

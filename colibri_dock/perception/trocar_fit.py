@@ -31,7 +31,7 @@ from pydantic import Field
 from colibri_core.camera import CameraModel
 from colibri_core.config import StrictModel
 from colibri_core.rotations import rotation_from_axis
-from colibri_dock.depth import hub_major_px
+from colibri_dock.perception.geometry import hub_major_px
 from colibri_dock.perception.hub_fit import _EdgeImage, _hub_edges
 
 # edge groups

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from colibri_dock.planner import Command
+from colibri_dock.planning import Command
 
 KNOWN = ("overspeed", "jump", "stale", "deep", "noncompliant_ttl", "stall", "robot_fault", "link_loss", "limit",
          "tep_bias", "phantom", "axis_flip", "hub_scale")

@@ -22,13 +22,13 @@ from colibri_core.schemas import RobotConfig, TrocarEyeConfig
 from colibri_core.transforms import invert_T
 from colibri_dock.config import DockConfig, PlannerConfig
 from colibri_dock.perception.base import FrameTruth, Perception
-from colibri_dock.planner import Command, Stage, StagedPlanner
+from colibri_dock.perception.geometry import calibrated_tip_px
+from colibri_dock.planning import Command, Stage, StagedPlanner
 from colibri_dock.robot.base import RobotError
 from colibri_dock.sim.contact import ContactMonitor
 from colibri_dock.sim.faults import DockFaults
 from colibri_dock.sim.render_loop import PerceptionDelay, exposure_motion, perception_seconds
 from colibri_dock.sim.world import TrialSpec
-from colibri_dock.tip_correction import calibrated_tip_px
 
 
 @dataclass

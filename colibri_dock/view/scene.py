@@ -117,7 +117,7 @@ def schematic_frame(camera: CameraModel, T_cam_trocar: np.ndarray | None, T_cam_
     puts them, the instrument shaft from its tip back, and a 'DRAWN' label."""
     import cv2
 
-    from colibri_dock.depth import hub_rim_points
+    from colibri_dock.perception.geometry import hub_rim_points
 
     img = _background(camera.width, camera.height).copy()
     sh = overlay.SHIFT

@@ -75,7 +75,7 @@ def stage_progress(state: dict) -> tuple[float | None, str]:
 def view_state(snap: Snapshot, seq: int) -> dict:
     """The JSON state of one snapshot: what was published (``wall``: its wall-clock time), plus
     the markers in pixels, the banner and the stage's progress."""
-    from colibri_dock.tip_correction import calibrated_tip_px
+    from colibri_dock.perception.geometry import calibrated_tip_px
     from colibri_dock.view.publisher import derive
     from colibri_dock.view.scene import overlay_geometry
 

@@ -136,7 +136,7 @@ def _picture(setup: ReplaySetup, c: dict, cam: CameraModel, T_true: np.ndarray |
 
 
 def _geometry(setup: ReplaySetup, c: dict, T_tc: np.ndarray) -> dict:
-    from colibri_dock.tip_correction import calibrated_tip_px
+    from colibri_dock.perception.geometry import calibrated_tip_px
     from colibri_dock.view.scene import overlay_geometry
 
     est = c.get("estimate") or None

@@ -2,9 +2,9 @@
 
 Each good estimate is placed with the joint position *at the frame's capture time* (latency
 compensation, from the recorded joint history) and the hand-eye ``T_tool_cam``: its TEP ray (and
-monocular hub depth) goes into :class:`~colibri_dock.depth.TepPointEstimator`, its axis into a
+monocular hub depth) goes into :class:`~colibri_dock.planning.fusion.TepPointEstimator`, its axis into a
 window whose robust mean is the trocar axis. The hand-eye is the calibrated one, corrected while
-aligning from the instrument tip seen in the images (:mod:`colibri_dock.tip_correction`); each
+aligning from the instrument tip seen in the images (:mod:`colibri_dock.planning.tip_correction`); each
 correction places the kept estimates again with the new transform.
 """
 
@@ -20,10 +20,11 @@ from colibri_core.rotations import angle_between_axes, robust_axis_mean
 from colibri_core.schemas import TrocarGeometry
 from colibri_core.transforms import invert_T
 from colibri_dock.config import DockConfig
-from colibri_dock.depth import TepPointEstimator, hub_depth
 from colibri_dock.perception.base import Estimate
-from colibri_dock.plan_types import Stage
-from colibri_dock.tip_correction import TipCorrector
+from colibri_dock.perception.geometry import hub_depth
+from colibri_dock.planning.fusion import TepPointEstimator
+from colibri_dock.planning.tip_correction import TipCorrector
+from colibri_dock.planning.types import Stage
 
 TIP_STAGES = (Stage.ACQUIRE, Stage.ALIGN_AXIS, Stage.ALIGN_XY)  # the tip may correct the hand-eye only here
 AXIS_GATE_RAD = float(np.deg2rad(12.0))  # an axis this far from the window mean is an outlier

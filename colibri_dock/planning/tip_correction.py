@@ -18,13 +18,7 @@ import numpy as np
 
 from colibri_core.camera import CameraModel
 from colibri_core.rotations import rotation_between
-from colibri_core.transforms import invert_T
-
-
-def calibrated_tip_px(camera: CameraModel, T_tool_cam: np.ndarray) -> np.ndarray:
-    """The tip pixel that ``T_tool_cam`` predicts (the tool origin projected, distortion included)."""
-    tip_cam = invert_T(np.asarray(T_tool_cam, float))[:3, 3]
-    return camera.project(tip_cam[None])[0]
+from colibri_dock.perception.geometry import calibrated_tip_px
 
 
 def corrected_T_tool_cam(camera: CameraModel, T_tool_cam: np.ndarray, tip_px: np.ndarray) -> np.ndarray:

@@ -6,14 +6,14 @@ plane until the tip lies on the camera->TEP ray) -> ``approach`` (move along tha
 ViSP's adaptive gain, speed capped, correcting the tip's offset from the ray and the axis every
 frame, so the tip's projection stays on the TEP's projection and small trocar motion is
 followed) -> ``insert`` (a pure tool-Z move to the configured depth) -> ``done``. Before the tip
-goes the last ``near_mm`` to the TEP, the pre-insertion gate (:mod:`colibri_dock.plan_gate`) checks
+goes the last ``near_mm`` to the TEP, the pre-insertion gate (:mod:`colibri_dock.planning.gate`) checks
 that the estimate agrees with itself across the views; if not: ``retreat`` along the tool axis and
 ``acquire`` afresh (``planner.gate.max_retries``, then abort).
 
 Each perception estimate is placed in the robot base frame by
-:class:`~colibri_dock.plan_estimates.BaseFrameEstimates` (joints at the frame's capture time; the
+:class:`~colibri_dock.planning.intake.BaseFrameEstimates` (joints at the frame's capture time; the
 hand-eye ``T_tool_cam`` tip-corrected while aligning, ``planner.tip``); the TEP's 3D position
-comes from :class:`~colibri_dock.depth.TepPointEstimator` (ray triangulation and/or the
+comes from :class:`~colibri_dock.planning.fusion.TepPointEstimator` (ray triangulation and/or the
 monocular hub depth). The planner is pure computation: ``step``
 returns a :class:`Command` for the caller to send through the safety layer; it never touches
 the robot itself, so the same planner runs in the simulation and on the rig.
@@ -31,11 +31,11 @@ from colibri_core.rotations import angle_between_axes
 from colibri_core.schemas import TrocarGeometry
 from colibri_core.transforms import make_T
 from colibri_dock.config import DockConfig
-from colibri_dock.depth import PointEstimate
 from colibri_dock.perception.base import Estimate
-from colibri_dock.plan_estimates import TIP_STAGES, BaseFrameEstimates
-from colibri_dock.plan_gate import CONFIRMED, CONTRADICTED, WAITING, InsertionGate
-from colibri_dock.plan_types import MOTION_STAGES, Command, PlanStep, Stage, adaptive_gain, rotate_towards
+from colibri_dock.planning.fusion import PointEstimate
+from colibri_dock.planning.gate import CONFIRMED, CONTRADICTED, WAITING, InsertionGate
+from colibri_dock.planning.intake import TIP_STAGES, BaseFrameEstimates
+from colibri_dock.planning.types import MOTION_STAGES, Command, PlanStep, Stage, adaptive_gain, rotate_towards
 
 __all__ = ["MOTION_STAGES", "TIP_STAGES", "Command", "PlanStep", "Stage", "StagedPlanner", "adaptive_gain"]
 
@@ -63,7 +63,7 @@ class StagedPlanner:
 
     ``T_tool_cam`` is the *calibrated* hand-eye transform (the simulation's truth may differ);
     with ``planner.tip`` enabled it is corrected from the instrument tip seen in the images
-    (:mod:`colibri_dock.tip_correction`) and ``self.T_tool_cam`` is the corrected one.
+    (:mod:`colibri_dock.planning.tip_correction`) and ``self.T_tool_cam`` is the corrected one.
     ``speed_limits`` (joint velocity, acceleration caps; default: the kinematics' limits x 0.9)
     keep the commands inside what the safety layer accepts.
     """
@@ -149,7 +149,7 @@ class StagedPlanner:
 
     @property
     def tip(self):
-        """The :class:`~colibri_dock.tip_correction.TipCorrector` (None: ``planner.tip`` off)."""
+        """The :class:`~colibri_dock.planning.tip_correction.TipCorrector` (None: ``planner.tip`` off)."""
         return self.estimates.tip
 
     @property

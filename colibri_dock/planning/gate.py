@@ -28,7 +28,7 @@ import numpy as np
 
 from colibri_core.transforms import invert_T
 from colibri_dock.config import GateConfig
-from colibri_dock.plan_estimates import BaseFrameEstimates
+from colibri_dock.planning.intake import BaseFrameEstimates
 
 CONFIRMED, WAITING, CONTRADICTED = "confirmed", "waiting", "contradicted"   # the depth cross-check's states
 
