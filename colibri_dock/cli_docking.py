@@ -393,9 +393,9 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
 
     console = Console(stderr=True)
     kin = Kinematics(robot_cfg)
+    from colibri_dock.planning.limits import PlannerLimits
     from colibri_dock.robot.serial_robot import SerialRobot
     from colibri_dock.safety import SafetyLayer
-    from colibri_dock.sim.trial import planner_limits
 
     percept, scene, spec = _run_perception(perception, cfg, cam_model, geometry, T_tool_cam, models_dir, kin,
                                            camera, sim_camera, optics)
@@ -436,7 +436,7 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
 
             source = open_camera(camera, cam_model.width, cam_model.height)
         planner = StagedPlanner(cfg, kin, cam_model, T_tool_cam, geometry.trocar,
-                                **planner_limits(safety, kin, cfg.control.velocity_ttl_s, cfg.planner))
+                                PlannerLimits.from_safety(safety, kin, cfg.control.velocity_ttl_s, cfg.planner))
         if operator.tty and not assume_enabled:
             console.print("[bold]SPACE[/bold]: enable motion (drives on"
                           f"{', homing' if home else ''}{', start pose' if spec is not None else ''}, docking) / "

@@ -44,11 +44,12 @@ def make_runtime(url, tmp_path, operator, q_start=None, home=True, max_time_s=8.
     from colibri_dock.logging_jsonl import JsonlLogger
     from colibri_dock.perception.oracle import OraclePerception
     from colibri_dock.planning import StagedPlanner
+    from colibri_dock.planning.limits import PlannerLimits
     from colibri_dock.robot.serial_robot import SerialRobot
     from colibri_dock.runtime import BringUp, RigRuntime
     from colibri_dock.safety import SafetyLayer
     from colibri_dock.sim.scene import SimScene
-    from colibri_dock.sim.trial import load_sim_setup, planner_limits
+    from colibri_dock.sim.trial import load_sim_setup
     from colibri_dock.sim.world import sample_trial
 
     cfg = DockConfig()
@@ -58,7 +59,8 @@ def make_runtime(url, tmp_path, operator, q_start=None, home=True, max_time_s=8.
     robot = SerialRobot(url, config=robot_cfg)
     robot.connect()
     safety = SafetyLayer(robot, cfg.safety, robot.clock)
-    planner = StagedPlanner(cfg, kin, camera, T, geometry.trocar, **planner_limits(safety, kin, 0.07, cfg.planner))
+    limits = PlannerLimits.from_safety(safety, kin, 0.07, cfg.planner)
+    planner = StagedPlanner(cfg, kin, camera, T, geometry.trocar, limits)
     runtime = RigRuntime(cfg, robot, safety, planner, OraclePerception(camera, geometry.trocar),
                          scene=SimScene(spec, kin, t0=robot.clock.now()), logger=JsonlLogger(tmp_path / "run.jsonl"),
                          operator=operator, max_time_s=max_time_s,

@@ -69,11 +69,12 @@ def test_interrupted_run_keeps_log_and_ends_in_commanded_stop(tmp_path):
     from colibri_dock.logging_jsonl import JsonlLogger, read_log
     from colibri_dock.perception.oracle import OraclePerception
     from colibri_dock.planning import StagedPlanner
+    from colibri_dock.planning.limits import PlannerLimits
     from colibri_dock.robot.sim_robot import SimRobot
     from colibri_dock.runtime import OperatorEnable, RigRuntime
     from colibri_dock.safety import SafetyLayer
     from colibri_dock.sim.scene import SimScene
-    from colibri_dock.sim.trial import load_sim_setup, planner_limits
+    from colibri_dock.sim.trial import load_sim_setup
     from colibri_dock.sim.world import sample_trial
 
     cfg = DockConfig()
@@ -98,7 +99,7 @@ def test_interrupted_run_keeps_log_and_ends_in_commanded_stop(tmp_path):
             return super().truth(q, now)
 
     safety = SafetyLayer(robot, cfg.safety, clock)
-    planner = StagedPlanner(cfg, kin, camera, T, geometry.trocar, **planner_limits(safety, kin, 0.07))
+    planner = StagedPlanner(cfg, kin, camera, T, geometry.trocar, PlannerLimits.from_safety(safety, kin, 0.07))
     log = tmp_path / "int.jsonl"
     rt = RigRuntime(cfg, robot, safety, planner, OraclePerception(camera, geometry.trocar),
                     scene=InterruptingScene(spec, kin, t0=clock.now()), logger=JsonlLogger(log),

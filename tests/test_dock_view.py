@@ -218,11 +218,12 @@ def test_rig_runtime_calls_its_observer_once_per_cycle_with_the_operator_enable(
     from colibri_dock.clock import SimClock
     from colibri_dock.perception.oracle import OraclePerception
     from colibri_dock.planning import StagedPlanner
+    from colibri_dock.planning.limits import PlannerLimits
     from colibri_dock.robot.sim_robot import SimRobot
     from colibri_dock.runtime import OperatorEnable, RigRuntime
     from colibri_dock.safety import SafetyLayer
     from colibri_dock.sim.scene import SimScene
-    from colibri_dock.sim.trial import load_sim_setup, planner_limits
+    from colibri_dock.sim.trial import load_sim_setup
     from colibri_dock.sim.world import sample_trial
     from colibri_dock.view.server import view_state
 
@@ -238,7 +239,7 @@ def test_rig_runtime_calls_its_observer_once_per_cycle_with_the_operator_enable(
     robot.move_to(spec.q_start)
     robot.wait_idle()
     safety = SafetyLayer(robot, cfg.safety, clock)
-    planner = StagedPlanner(cfg, kin, camera, T, geometry.trocar, **planner_limits(safety, kin, 0.07))
+    planner = StagedPlanner(cfg, kin, camera, T, geometry.trocar, PlannerLimits.from_safety(safety, kin, 0.07))
     scene = SimScene(spec, kin, t0=clock.now())
     operator = OperatorEnable(assume_enabled=True)
     pub = ViewPublisher(max_rate_hz=0, scene=scene)

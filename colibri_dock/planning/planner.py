@@ -35,6 +35,7 @@ from colibri_dock.perception.base import Estimate
 from colibri_dock.planning.fusion import PointEstimate
 from colibri_dock.planning.gate import CONFIRMED, CONTRADICTED, WAITING, InsertionGate
 from colibri_dock.planning.intake import TIP_STAGES, BaseFrameEstimates
+from colibri_dock.planning.limits import PlannerLimits, docked_q, unreachable_reason
 from colibri_dock.planning.types import MOTION_STAGES, Command, PlanStep, Stage, adaptive_gain, rotate_towards
 
 __all__ = ["MOTION_STAGES", "TIP_STAGES", "Command", "PlanStep", "Stage", "StagedPlanner", "adaptive_gain"]
@@ -64,18 +65,16 @@ class StagedPlanner:
     ``T_tool_cam`` is the *calibrated* hand-eye transform (the simulation's truth may differ);
     with ``planner.tip`` enabled it is corrected from the instrument tip seen in the images
     (:mod:`colibri_dock.planning.tip_correction`) and ``self.T_tool_cam`` is the corrected one.
-    ``speed_limits`` (joint velocity, acceleration caps; default: the kinematics' limits x 0.9)
-    keep the commands inside what the safety layer accepts.
+    ``limits`` (:class:`~colibri_dock.planning.limits.PlannerLimits`: joint velocity and acceleration
+    caps, tip speed, joint range; default: the kinematics' limits x 0.9) keep the commands inside
+    what the safety layer accepts (:meth:`PlannerLimits.from_safety`).
     """
 
     REACH_MIN_RAYS = 10   # rays behind an estimate before its reachability counts
     REACH_CONFIRM = 10    # consecutive out-of-reach verdicts that abort while aligning
 
     def __init__(self, config: DockConfig, kinematics: Kinematics, camera: CameraModel,
-                 T_tool_cam: np.ndarray, trocar: TrocarGeometry,
-                 v_limit: np.ndarray | None = None, a_limit: np.ndarray | None = None,
-                 rest_dt_s: float = 0.02, tip_speed_max: float | None = None,
-                 q_lo: np.ndarray | None = None, q_hi: np.ndarray | None = None) -> None:
+                 T_tool_cam: np.ndarray, trocar: TrocarGeometry, limits: PlannerLimits | None = None) -> None:
         self.cfg = config
         self.pc = config.planner
         self.kin = kinematics
@@ -83,14 +82,13 @@ class StagedPlanner:
         self.T_tool_cam_calibrated = np.asarray(T_tool_cam, float)
         self.trocar = trocar
         self.dt = 1.0 / config.control.rate_hz
-        self.v_limit = np.asarray(v_limit if v_limit is not None else kinematics.v_max * 0.9, float)
-        self.a_limit = np.asarray(a_limit if a_limit is not None else kinematics.a_max * 0.9, float)
-        self.rest_dt_s = float(rest_dt_s)  # the safety layer counts a start from rest over this time
-        self.v_tip_max = min(self.pc.v_max_mm_s, tip_speed_max) if tip_speed_max else self.pc.v_max_mm_s
+        self.limits = limits if limits is not None else PlannerLimits.from_kinematics(kinematics)
+        self.v_limit, self.a_limit = self.limits.v_limit, self.limits.a_limit
+        self.rest_dt_s = self.limits.rest_dt_s  # the safety layer counts a start from rest over this time
+        tip_cap = self.limits.tip_speed_max
+        self.v_tip_max = min(self.pc.v_max_mm_s, tip_cap) if tip_cap else self.pc.v_max_mm_s
         self.ttl_s = config.control.velocity_ttl_s
-        # joint range the docked + inserted pose must lie in (the safety layer's soft limits)
-        self.q_lo = np.asarray(q_lo if q_lo is not None else kinematics.q_min, float)
-        self.q_hi = np.asarray(q_hi if q_hi is not None else kinematics.q_max, float)
+        self.q_lo, self.q_hi = self.limits.q_lo, self.limits.q_hi   # the docked + inserted pose's joint range
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -722,22 +720,11 @@ class StagedPlanner:
     # ------------------------------------------------------------------ reachability
     def docked_q(self, tep: np.ndarray, axis: np.ndarray, depth_mm: float = 0.0) -> np.ndarray:
         """Joints with the tip ``depth_mm`` past the TEP along the insertion direction ``-axis``."""
-        d = -np.asarray(axis, float) / np.linalg.norm(axis)
-        T = make_T(np.eye(3), np.asarray(tep, float) + d * depth_mm)
-        T[:3, 2] = d
-        return self.kin.inverse(T)
+        return docked_q(self.kin, tep, axis, depth_mm)
 
     def unreachable_reason(self, tep: np.ndarray, axis: np.ndarray) -> str | None:
-        """Why the docked pose (tip at the TEP, tool along the trocar) or the end of the insertion
-        lies outside the joint range (the safety layer's soft limits); None when both are inside."""
-        for what, depth in (("docked pose", 0.0), ("inserted pose", self.pc.insertion_depth_mm)):
-            q = self.docked_q(tep, axis, depth)
-            bad = (q < self.q_lo) | (q > self.q_hi) | ~np.isfinite(q)
-            if bad.any():
-                i = int(np.argmax(bad))
-                return (f"trocar out of reach: the {what} needs axis {'xyzab'[i]} = {q[i]:.4f}, outside "
-                        f"[{self.q_lo[i]:.4f}, {self.q_hi[i]:.4f}]")
-        return None
+        """Why the docked or the inserted pose lies outside the joint range (None: both inside)."""
+        return unreachable_reason(self.kin, self.limits, tep, axis, self.pc.insertion_depth_mm)
 
     def _check_reach(self, tep_est, axis: np.ndarray | None, force: bool = False) -> str | None:
         """Reachability while aligning, once the estimate rests on ``REACH_MIN_RAYS`` rays and its

@@ -20,10 +20,11 @@ from colibri_core.kinematics import Kinematics
 from colibri_core.rotations import angle_between_axes
 from colibri_core.schemas import RobotConfig, TrocarEyeConfig
 from colibri_core.transforms import invert_T
-from colibri_dock.config import DockConfig, PlannerConfig
+from colibri_dock.config import DockConfig
 from colibri_dock.perception.base import FrameTruth, Perception
 from colibri_dock.perception.geometry import calibrated_tip_px
 from colibri_dock.planning import Command, Stage, StagedPlanner
+from colibri_dock.planning.limits import PlannerLimits
 from colibri_dock.robot.base import RobotError
 from colibri_dock.sim.contact import ContactMonitor
 from colibri_dock.sim.faults import DockFaults
@@ -231,11 +232,11 @@ class TrialRunner:
             Violation = safety_violation_type()
             executor = CommandExecutor(safety, cfg.control.velocity_ttl_s)
             perception = self._perception(spec)
-            limits = planner_limits(safety, self.kin, cfg.control.velocity_ttl_s, cfg.planner)
-            planner = StagedPlanner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar, **limits)
+            limits = PlannerLimits.from_safety(safety, self.kin, cfg.control.velocity_ttl_s, cfg.planner)
+            planner = StagedPlanner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar, limits)
             result.t_min_capped_s = capped_min_time(self.kin, spec.q_start, spec.q_docked,
-                                                    min(planner.v_tip_max, limits["tip_speed_max"]),
-                                                    float(np.min(limits["a_limit"][:3])))
+                                                    min(planner.v_tip_max, limits.tip_speed_max),
+                                                    float(np.min(limits.a_limit[:3])))
             if faults.deep_insertion:
                 planner.pc.insertion_depth_mm = faults.deep_insertion_mm
             if self.log_dir is not None:
@@ -425,19 +426,6 @@ def capped_min_time(kin: Kinematics, q_from: np.ndarray, q_to: np.ndarray, v_tip
     d = float(np.linalg.norm(kin.forward(q_to)[:3, 3] - kin.forward(q_from)[:3, 3]))
     t_tip = 2.0 * np.sqrt(d / a_tip) if d <= v_tip * v_tip / a_tip else d / v_tip + v_tip / a_tip
     return max(kin.min_time(q_from, q_to), float(t_tip))
-
-
-def planner_limits(safety, kin: Kinematics, ttl_s: float, planner: PlannerConfig | None = None) -> dict:
-    """Joint velocity / acceleration caps inside what the safety layer accepts: its speed caps and
-    its per-command step cap over the TTL (x ``planner.limit_fraction``), its acceleration caps
-    (x ``planner.accel_fraction``) and its tip-speed cap (x ``limit_fraction``)."""
-    pc = planner if planner is not None else PlannerConfig()
-    v = np.minimum(kin.v_max, safety.v_cap)
-    v = np.minimum(v, safety.step_cap / ttl_s) * pc.limit_fraction
-    a = np.minimum(kin.a_max, safety.a_cap) * pc.accel_fraction
-    return {"v_limit": v, "a_limit": a, "rest_dt_s": float(safety.config.accel_min_dt_s),
-            "tip_speed_max": pc.limit_fraction * float(safety.config.max_tip_speed_mm_s),
-            "q_lo": np.asarray(safety.q_lo, float), "q_hi": np.asarray(safety.q_hi, float)}
 
 
 def _cycle_record(t, now, frame_index, est, planner, step, cmd, q, st, tip, T_bt, tip_tr) -> dict:
