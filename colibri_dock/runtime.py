@@ -1,4 +1,5 @@
-"""The bench-rig runtime (``colibri-dock run``) and the command executor shared with ``sim``."""
+"""The bench-rig runtime (``colibri-dock run``): the operator enable, the bring-up and the rig loop
+around :class:`~colibri_dock.loop.DockingLoop`."""
 
 from __future__ import annotations
 
@@ -6,79 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from colibri_dock.planning import Command
-
-
-def safety_violation_type() -> type[BaseException]:
-    """The safety layer's ``SafetyViolation`` (imported lazily)."""
-    from colibri_dock.safety import SafetyViolation
-
-    return SafetyViolation
-
-
-class CommandExecutor:
-    """Executes a :class:`~colibri_dock.planning.planner.Command` on the safety layer (``move_to``,
-    ``velocity(qdot, ttl_s, perception_time=...)``, ``stop``). Exceptions propagate: a
-    ``SafetyViolation`` or a ``RobotError`` is the caller's to handle (abort + stop)."""
-
-    def __init__(self, safety, ttl_s: float, accel_margin: float = 0.9) -> None:
-        self.safety = safety
-        self.ttl_s = float(ttl_s)
-        self.sent = 0
-        self.accel_margin = accel_margin
-        self._last_qdot = np.zeros(5)
-        self._last_t = -np.inf
-        self._last_ttl = 0.0
-        self.shaped = 0
-
-    def _shape(self, qdot: np.ndarray, ttl: float) -> np.ndarray:
-        """Limit the change from the velocity still in effect to the safety layer's acceleration
-        caps over the time actually elapsed since the last command (real-time loops jitter).
-
-        The velocity in effect and its time are the safety layer's own
-        (``SafetyLayer.velocity_in_effect``): its check reads the clock after this one, so the time
-        it measures is never shorter than the one shaped for. (Shaping against this executor's own
-        send times made a host preempted between the two reads look like a 1.04x acceleration.)"""
-        a_cap = getattr(self.safety, "a_cap", None)
-        clock = getattr(self.safety, "clock", None)
-        if a_cap is None or clock is None:
-            return qdot
-        min_dt = float(getattr(getattr(self.safety, "config", None), "accel_min_dt_s", 0.02))
-        in_effect_of = getattr(self.safety, "velocity_in_effect", None)
-        last_qdot, last_t, last_ttl = (in_effect_of() if in_effect_of is not None
-                                       else (self._last_qdot, self._last_t, self._last_ttl))
-        now = clock.now()
-        in_effect = now <= last_t + last_ttl
-        prev = last_qdot if in_effect else np.zeros(5)
-        dt = max(now - last_t, min_dt) if in_effect else min_dt
-        dv = qdot - prev
-        r = float(np.max(np.abs(dv) / (self.accel_margin * np.asarray(a_cap) * dt)))
-        if r > 1.0:
-            self.shaped += 1
-            qdot = prev + dv / r
-        self._last_qdot, self._last_t, self._last_ttl = qdot.copy(), now, ttl
-        return qdot
-
-    def execute(self, cmd: Command) -> None:
-        if cmd.kind == "hold":
-            return
-        self.sent += 1
-        if cmd.reference is not None:
-            self.safety.set_insertion_reference(entry_point=np.asarray(cmd.reference["entry_point"], float),
-                                                direction=np.asarray(cmd.reference["direction"], float))
-        if cmd.kind == "velocity":
-            ttl = self.ttl_s if cmd.ttl_s is None else cmd.ttl_s
-            qdot = self._shape(np.asarray(cmd.qdot, float), ttl)
-            self.safety.velocity(qdot, ttl, perception_time=cmd.perception_time)
-            return
-        self._last_qdot, self._last_ttl = np.zeros(5), 0.0
-        if cmd.kind == "move":
-            self.safety.move_to(np.asarray(cmd.q_target, float), cmd.v_max)
-        elif cmd.kind == "stop":
-            self.safety.stop()
-        else:
-            raise ValueError(f"unknown command kind {cmd.kind!r}")
-
+from colibri_dock.loop import CommandExecutor, Cycle, DockingLoop, safety_violation_type
 
 # ============================================================================== the rig loop
 
@@ -190,16 +119,19 @@ class RigRuntime:
         self.status = status
         self.max_time_s = max_time_s
         self.clock = clock or safety.clock
-        self.executor = CommandExecutor(safety, config.control.velocity_ttl_s)
-        self.observer = observer  # called once per cycle (colibri_dock.view: the live view, frame recording)
+        # one cycle: perceive -> plan -> safety -> execute -> log (observer: the live view, frame recording)
+        self.loop = DockingLoop(planner, CommandExecutor(safety, config.control.velocity_ttl_s), perception,
+                                logger=logger, observer=observer)
         self.bring_up = bring_up or BringUp()
         self.ready = False  # bring-up done: docking cycles run
-        self._last_stage, self._last_hand_eye = planner.stage, 0
         self.outcome = "running"
         self.reason = ""
-        self.cycles = 0
         self.drives = None  # DrivesOff, once the run ended
         self._t0 = 0.0
+
+    @property
+    def cycles(self) -> int:
+        return self.loop.cycles
 
     def _frame_and_estimate(self, now: float, q: np.ndarray):
         if self.scene is not None:
@@ -256,38 +188,16 @@ class RigRuntime:
         return self.outcome
 
     def _cycle(self, t: float, now: float, enabled: bool) -> bool:
-        """One docking cycle: state -> frame + estimate -> planner -> safety layer, logged and
-        shown. True when the planner is done or aborted (``outcome`` set)."""
+        """One docking cycle (:meth:`DockingLoop.cycle`: state -> frame + estimate -> planner -> safety
+        layer, logged and shown), on hold while not enabled. True when the planner is done or
+        aborted (``outcome`` set)."""
         from colibri_dock.planning import Stage
 
-        log = self.logger
-        st = self.safety.state()
-        q = np.asarray(st.q, float)
-        frame, est = self._frame_and_estimate(now, q)
-        step = self.planner.step(now, q, est, hold=not enabled)
-        self.perception.want_tip(self.planner.wants_tip)
-        try:
-            self.executor.execute(step.command)
-        except safety_violation_type() as exc:
-            self.planner.abort(f"safety violation: {getattr(exc, 'check', '')}: {exc}")
-            if log:
-                log.event(t, "violation", str(exc), check=getattr(exc, "check", ""))
-        if log:
-            log.write(self._record(t, frame, est, step, q, st))
-            if self.planner.stage != self._last_stage:
-                log.event(t, "stage", f"{self._last_stage.value} -> {self.planner.stage.value}")
-            if self.planner.hand_eye_revision != self._last_hand_eye:
-                log.event(t, "hand_eye", "T_tool_cam corrected from the seen instrument tip",
-                          **self.planner.hand_eye_event())
-        if self.observer is not None:
-            self.observer(t=t, now=now, q=q, estimate=est, step=step, robot_state=st, planner=self.planner,
-                          safety=self.safety, frame=frame, enabled=enabled)
-        self._last_stage = self.planner.stage
-        self._last_hand_eye = self.planner.hand_eye_revision
-        self.cycles += 1
+        cy = self.loop.cycle(t, now, self.safety.state(), self._frame_and_estimate, hold=not enabled,
+                             record=self._record, enabled=enabled)
         if self.status is not None:
-            self.status(self._status_line(t, est, step, enabled))
-        if self.planner.stage in (Stage.DONE, Stage.ABORTED):
+            self.status(self._status_line(t, cy.estimate, cy.step, enabled))
+        if self.loop.finished:
             self.outcome = "docked" if self.planner.stage == Stage.DONE else "aborted"
             self.reason = self.planner.reason
             return True
@@ -365,7 +275,8 @@ class RigRuntime:
                     drives_off=self.drives.confirmed, link=link_summary(self.robot))
             log.close()
 
-    def _record(self, t, frame, est, step, q, st) -> dict:
+    def _record(self, cy: Cycle) -> dict:
+        t, frame, est, step, q, st = cy.t, cy.frame, cy.estimate, cy.step, cy.q, cy.robot_state
         rec = {"type": "cycle", "t": float(t), "frame": None if frame is None else frame.index,
                "frame_time": None if est is None else est.timestamp,
                "estimate": None if est is None else est.to_json(), "stage": step.stage.value,

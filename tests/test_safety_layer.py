@@ -295,8 +295,8 @@ def test_executor_shapes_against_the_safety_layers_clock_so_a_preempted_host_is_
     here) made the next cycle's time look shorter to the safety layer than to the executor: an
     'acceleration 1.10x the cap' stop under load. Shaped against the layer's own record, every
     command of a full-speed ramp passes."""
+    from colibri_dock.loop import CommandExecutor
     from colibri_dock.planning import Command
-    from colibri_dock.runtime import CommandExecutor
 
     robot, layer, clock = make()
     executor = CommandExecutor(layer, ttl_s=0.07)

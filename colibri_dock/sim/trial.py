@@ -9,6 +9,7 @@ against a ``sim-robot`` process on a pty.
 from __future__ import annotations
 
 import contextlib
+import functools
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,9 +22,10 @@ from colibri_core.rotations import angle_between_axes
 from colibri_core.schemas import RobotConfig, TrocarEyeConfig
 from colibri_core.transforms import invert_T
 from colibri_dock.config import DockConfig
+from colibri_dock.loop import CommandExecutor, Cycle, DockingLoop
 from colibri_dock.perception.base import FrameTruth, Perception
 from colibri_dock.perception.geometry import calibrated_tip_px
-from colibri_dock.planning import Command, Stage, StagedPlanner
+from colibri_dock.planning import StagedPlanner
 from colibri_dock.planning.limits import PlannerLimits
 from colibri_dock.robot.base import RobotError
 from colibri_dock.sim.contact import ContactMonitor
@@ -128,6 +130,46 @@ def make_safety(robot, config: DockConfig, clock):
     return SafetyLayer(robot, config.safety, clock)
 
 
+class _TrialWorld:
+    """The simulated world of one trial, updated at each cycle's robot state (:meth:`observe`): the
+    trocar's pose (eye motion), the tool and tip, the tip in the trocar frame and its crossing of the
+    entry plane (where success is measured), the contact monitor, the frame count."""
+
+    def __init__(self, spec: TrialSpec, kin: Kinematics, contact: ContactMonitor, dt: float) -> None:
+        self.spec, self.kin, self.contact, self.dt = spec, kin, contact, dt   # dt: the control period
+        self.t = 0.0
+        self.q: np.ndarray | None = None
+        self.q_prev: np.ndarray | None = None   # the last cycle's joints (a render's exposure motion)
+        self.frame_index = 0
+        self.T_bt = self.T_base_tool = self.tip = self.tip_tr = None
+        self._prev_tip_tr: np.ndarray | None = None
+
+    def observe(self, t: float, q: np.ndarray, stage: str, result: TrialResult, logger) -> None:
+        """The world at ``t`` with the robot at ``q``: the crossing (``t_dock_s``, ``lateral_mm``,
+        ``axis_err_rad``) and the deepest excursion inside the cannula go to ``result``, contacts
+        to the log."""
+        self.t = t
+        self.q_prev, self.q = self.q, q
+        self.T_bt = T_bt = self.spec.T_base_trocar(t)
+        self.T_base_tool = T_base_tool = self.kin.forward(q)
+        self.tip = T_base_tool[:3, 3]
+        self.tip_tr = tip_tr = (invert_T(T_bt) @ np.append(self.tip, 1.0))[:3]
+        prev = self._prev_tip_tr
+        if prev is not None and result.t_dock_s is None and prev[2] > 0 >= tip_tr[2]:
+            w = prev[2] / (prev[2] - tip_tr[2])
+            cross = prev + w * (tip_tr - prev)
+            result.t_dock_s = float(t - self.dt * (1 - w))
+            result.lateral_mm = float(np.linalg.norm(cross[:2]))
+            result.axis_err_rad = float(angle_between_axes(T_base_tool[:3, 2], -T_bt[:3, 2]))
+        if result.t_dock_s is not None and tip_tr[2] <= 0.0:
+            result.inside_lateral_max_mm = max(result.inside_lateral_max_mm or 0.0, float(np.linalg.norm(tip_tr[:2])))
+        self._prev_tip_tr = tip_tr
+        for check in self.contact.update(t, invert_T(T_bt) @ T_base_tool, stage):
+            if logger:
+                logger.event(t, "contact", f"instrument contact: {check}", check=check,
+                             depth_mm=dict(self.contact.record.by_body))
+
+
 class TrialRunner:
     """Runs trials for one setting (perception kind, robot kind, faults)."""
 
@@ -210,188 +252,147 @@ class TrialRunner:
         return frame, delay.deliver(now)
 
     # ------------------------------------------------------------------ one trial
-    def run(self, spec: TrialSpec) -> TrialResult:  # noqa: C901 - the loop reads best in one piece
-        cfg = self.cfg
-        dt = 1.0 / cfg.control.rate_hz
-        faults = self.faults
-        faults.reset()
-        session = _RobotSession(self.robot_kind, self.robot_cfg, faults, self.serial_url)
-        robot, clock = session.robot, session.clock
-        logger = None
+    def run(self, spec: TrialSpec) -> TrialResult:
+        """One trial: the bring-up as on the rig (every motion through the safety layer: checked
+        homing, a guarded move at its ``guarded_move_speed_mm_s`` to the start pose), then the
+        docking cycles until the planner ended and the robot is at rest, then the scores."""
+        self.faults.reset()
+        session = _RobotSession(self.robot_kind, self.robot_cfg, self.faults, self.serial_url)
         result = TrialResult(index=spec.index, success=False, outcome="aborted", spec=spec.to_json(),
                              t_min_s=self.kin.min_time(spec.q_start, spec.q_docked))
+        loop = None
         try:
-            robot.connect()
-            # the bring-up as on the rig: every motion through the safety layer (checked homing, a
-            # guarded move at its guarded_move_speed_mm_s to the start pose, at rest on target)
-            safety = make_safety(robot, cfg, clock)
+            session.robot.connect()
+            safety = make_safety(session.robot, self.cfg, session.clock)
             if not _bring_up(safety, spec.q_start, result):
                 return result
-            from colibri_dock.runtime import CommandExecutor, safety_violation_type
-
-            Violation = safety_violation_type()
-            executor = CommandExecutor(safety, cfg.control.velocity_ttl_s)
-            perception = self._perception(spec)
-            limits = PlannerLimits.from_safety(safety, self.kin, cfg.control.velocity_ttl_s, cfg.planner)
-            planner = StagedPlanner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar, limits)
-            result.t_min_capped_s = capped_min_time(self.kin, spec.q_start, spec.q_docked,
-                                                    min(planner.v_tip_max, limits.tip_speed_max),
-                                                    float(np.min(limits.a_limit[:3])))
-            if faults.deep_insertion:
-                planner.pc.insertion_depth_mm = faults.deep_insertion_mm
-            if self.log_dir is not None:
-                from colibri_core.config import dump_config
-                from colibri_dock.logging_jsonl import JsonlLogger
-
-                logger = JsonlLogger(self.log_dir / f"trial_{spec.index:04d}.jsonl", mode="w")
-                logger.header("sim", dump_config(cfg), trial=spec.to_json(), perception=self.perception_kind,
-                              robot=self.robot_kind, faults=faults.names,
-                              calibration={"T_tool_cam": spec.T_tool_cam_calib,
-                                           "T_tool_cam_true": spec.T_tool_cam_true})
-            contact = ContactMonitor(self.geometry, spec.T_eye_trocar, **cfg.sim.contact.model_dump())
-            delay = PerceptionDelay(cfg.sim.render.latency_s, cfg.sim.render.latency_scale)
-            q = None
-            t0 = clock.now()
-            prev_tip_tr = None
-            finished_at = None
-            last_stage = planner.stage
-            last_hand_eye = 0
-            frame_index = 0
-            next_t = t0
-            while True:
-                now = clock.now()
-                t = now - t0
-                st = robot.state()
-                q_prev, q = q, np.asarray(st.q, float)   # q_prev: the exposure's motion (render frames)
-                T_bt = spec.T_base_trocar(t)
-                T_base_tool = self.kin.forward(q)
-                tip = T_base_tool[:3, 3]
-                # -- success: the tip crosses the entry plane (trocar z = 0) from outside
-                tip_tr = (invert_T(T_bt) @ np.append(tip, 1.0))[:3]
-                if prev_tip_tr is not None and result.t_dock_s is None and prev_tip_tr[2] > 0 >= tip_tr[2]:
-                    w = prev_tip_tr[2] / (prev_tip_tr[2] - tip_tr[2])
-                    cross = prev_tip_tr + w * (tip_tr - prev_tip_tr)
-                    result.t_dock_s = float(t - dt * (1 - w))
-                    result.lateral_mm = float(np.linalg.norm(cross[:2]))
-                    result.axis_err_rad = float(angle_between_axes(T_base_tool[:3, 2], -T_bt[:3, 2]))
-                if result.t_dock_s is not None and tip_tr[2] <= 0.0:
-                    off = float(np.linalg.norm(tip_tr[:2]))
-                    result.inside_lateral_max_mm = max(result.inside_lateral_max_mm or 0.0, off)
-                prev_tip_tr = tip_tr
-                for check in contact.update(t, invert_T(T_bt) @ T_base_tool, planner.stage.value):
-                    if logger:
-                        logger.event(t, "contact", f"instrument contact: {check}", check=check,
-                                     depth_mm=dict(contact.record.by_body))
-                robot_fault = bool(st.fault or st.estop or st.watchdog)
-                # -- the camera frame and perception
-                est = frame = None
-                if faults.perception_active(t):
-                    T_base_cam = T_base_tool @ spec.T_tool_cam_true
-                    T_cam_trocar = invert_T(T_base_cam) @ T_bt
-                    truth = FrameTruth(now, T_cam_trocar, frame_index=frame_index,
-                                       T_cam_tool=invert_T(spec.T_tool_cam_true))
-                    if self.perception_kind == "render":
-                        # the frame (foveated: what the perception reads at full resolution), late estimates
-                        frame, est = self._render_perceive(perception, delay, spec, T_cam_trocar, t, now, frame_index,
-                                                           planner.stage.value, q, q_prev)
-                    else:
-                        est = perception.process(truth=truth, now=now)
-                    frame_index += 1
-                est = faults.corrupt_estimate(est, t, now)
-                step = planner.step(now, q, est)
-                perception.want_tip(planner.wants_tip)
-                cmd = faults.corrupt_command(step.command, t, q)
-                try:
-                    if robot_fault and cmd.kind in ("hold", "stop") and planner.stage not in (Stage.DONE,
-                                                                                             Stage.ABORTED):
-                        # no motion command would reach the safety layer's robot check: same check here
-                        raise Violation("robot_fault", f"robot reports a fault: {st.fault_reason or 'e-stop'}")
-                    executor.execute(cmd)
-                except Violation as exc:
-                    check = str(getattr(exc, "check", "safety"))
-                    if check not in [e.check for e in safety.violations]:
-                        result.violations.append(check)
-                    planner.abort(f"safety violation: {check}: {exc}")
-                    if logger:
-                        logger.event(t, "violation", str(exc), check=check)
-                    with contextlib.suppress(Exception):
-                        executor.execute(Command("stop"))
-                except RobotError as exc:  # outside the safety layer (it turns its own into violations)
-                    result.violations.append(f"robot:{exc.code}")
-                    planner.abort(f"robot error: {exc}")
-                    with contextlib.suppress(Exception):
-                        executor.execute(Command("stop"))
-                if logger:
-                    logger.write(_cycle_record(t, now, frame_index, est, planner, step, cmd, q, st, tip, T_bt, tip_tr))
-                    if planner.stage != last_stage:
-                        logger.event(t, "stage", f"{last_stage.value} -> {planner.stage.value}")
-                    if planner.hand_eye_revision != last_hand_eye:
-                        logger.event(t, "hand_eye", "T_tool_cam corrected from the seen instrument tip",
-                                     **planner.hand_eye_event())
-                if self.observer is not None:
-                    self.observer(t=t, now=now, q=q, estimate=est, step=step, robot_state=st, planner=planner,
-                                  safety=safety, frame=frame, world=(T_bt, spec.T_tool_cam_true), trial=spec.index)
-                last_stage = planner.stage
-                last_hand_eye = planner.hand_eye_revision
-                result.cycles += 1
-                if planner.stage in (Stage.DONE, Stage.ABORTED):
-                    if finished_at is None:
-                        finished_at = t
-                        result.t_total_s = float(t)
-                    # let the commanded stop take effect, then end
-                    if (not st.moving and t - finished_at > 2 * dt) or t - finished_at > 2.0:
-                        result.stopped = not st.moving
-                        break
-                if t > cfg.sim.time_limit_s:
-                    planner.abort("time limit")
-                    result.outcome = "timeout"
-                    with contextlib.suppress(Exception):
-                        executor.execute(Command("stop"))
-                    finished_at = finished_at or t
-                next_t += dt
-                wait_s = next_t - clock.now()
-                if wait_s > 0:
-                    clock.sleep(wait_s)
-            result.violations = [e.check for e in safety.violations] + result.violations + contact.record.checks
-            result.contact = contact.record.to_json()
-            result.safety_events = safety.counts()
-            result.stage = planner.stage.value
-            result.reason = planner.reason
-            result.pauses = planner.pauses
-            result.stage_times = {k: float(v) for k, v in planner.stage_times.items()}
-            result.rejected_frames = planner.rejected_frames
-            result.tip = _tip_record(self.camera, planner, spec)
-            result.gate = {"failures": planner.gate_failures, "events": planner.gate_events}
-            est_pt = planner.tep_base
-            if est_pt is not None:
-                true_tep = spec.T_base_trocar(clock.now() - t0)[:3, 3]
-                result.tep_err_mm = float(np.linalg.norm(est_pt - true_tep))
-            result.success = bool(
-                result.lateral_mm is not None
-                and result.lateral_mm <= 0.5 * self.geometry.trocar.lumen_diameter_mm - cfg.success.lumen_margin_mm
-                and result.axis_err_rad <= cfg.success.axis_tol_rad
-                and not result.violations)
-            if result.success:
-                result.outcome = "docked"
-            elif result.violations:
-                result.outcome = "violation"
-            elif result.lateral_mm is not None:
-                result.outcome = "missed"
-            elif result.outcome != "timeout":
-                result.outcome = "aborted"
-            if logger:
-                logger.end(clock.now() - t0, result.outcome, result.reason, result=result.to_json())
+            loop = self._start(spec, safety, result)
+            contact = ContactMonitor(self.geometry, spec.T_eye_trocar, **self.cfg.sim.contact.model_dump())
+            world = _TrialWorld(spec, self.kin, contact, 1.0 / self.cfg.control.rate_hz)
+            t0 = self._drive(loop, world, spec, session, result)
+            self._score(result, loop, world, spec, safety, session.clock.now() - t0)
         except RobotError as exc:
             result.outcome = "robot_fault"
             result.reason = str(exc)
             result.violations.append(f"robot:{exc.code}")
             with contextlib.suppress(Exception):
-                robot.stop()
+                session.robot.stop()
         finally:
-            if logger:
-                logger.close()
+            if loop is not None and loop.logger:
+                loop.logger.close()
             session.close()
         return result
+
+    def _start(self, spec: TrialSpec, safety, result: TrialResult) -> DockingLoop:
+        """The perception, the planner inside the safety layer's limits, the trial's log."""
+        cfg = self.cfg
+        perception = self._perception(spec)
+        limits = PlannerLimits.from_safety(safety, self.kin, cfg.control.velocity_ttl_s, cfg.planner)
+        planner = StagedPlanner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar, limits)
+        result.t_min_capped_s = capped_min_time(self.kin, spec.q_start, spec.q_docked,
+                                                min(planner.v_tip_max, limits.tip_speed_max),
+                                                float(np.min(limits.a_limit[:3])))
+        if self.faults.deep_insertion:
+            planner.pc.insertion_depth_mm = self.faults.deep_insertion_mm
+        logger = None
+        if self.log_dir is not None:
+            from colibri_core.config import dump_config
+            from colibri_dock.logging_jsonl import JsonlLogger
+
+            logger = JsonlLogger(self.log_dir / f"trial_{spec.index:04d}.jsonl", mode="w")
+            logger.header("sim", dump_config(cfg), trial=spec.to_json(), perception=self.perception_kind,
+                          robot=self.robot_kind, faults=self.faults.names,
+                          calibration={"T_tool_cam": spec.T_tool_cam_calib, "T_tool_cam_true": spec.T_tool_cam_true})
+        return DockingLoop(planner, CommandExecutor(safety, cfg.control.velocity_ttl_s), perception,
+                           logger=logger, observer=self.observer, faults=self.faults)
+
+    def _drive(self, loop: DockingLoop, world: _TrialWorld, spec: TrialSpec, session: _RobotSession,
+               result: TrialResult) -> float:
+        """The control cycles at ``control.rate_hz`` until the planner ended and the commanded stop
+        took effect (or 2 s after), the time limit aborting; the start time."""
+        cfg, clock, planner = self.cfg, session.clock, loop.planner
+        dt = 1.0 / cfg.control.rate_hz
+        delay = PerceptionDelay(cfg.sim.render.latency_s, cfg.sim.render.latency_scale)
+        perceive = functools.partial(self._perceive, loop.perception, delay, spec, world, planner)
+        t0 = next_t = clock.now()
+        finished_at = None
+        while True:
+            now = clock.now()
+            t = now - t0
+            st = session.robot.state()
+            world.observe(t, np.asarray(st.q, float), planner.stage.value, result, loop.logger)
+            record = functools.partial(_cycle_record, planner=planner, world=world)
+            loop.cycle(t, now, st, perceive, record=record, world=(world.T_bt, spec.T_tool_cam_true), trial=spec.index)
+            result.cycles, result.violations = loop.cycles, list(loop.unlogged_violations)
+            if loop.finished:
+                if finished_at is None:
+                    finished_at = t
+                    result.t_total_s = float(t)
+                # let the commanded stop take effect, then end
+                if (not st.moving and t - finished_at > 2 * dt) or t - finished_at > 2.0:
+                    result.stopped = not st.moving
+                    return t0
+            if t > cfg.sim.time_limit_s:
+                planner.abort("time limit")
+                result.outcome = "timeout"
+                loop.stop()
+                finished_at = finished_at or t
+            next_t += dt
+            wait_s = next_t - clock.now()
+            if wait_s > 0:
+                clock.sleep(wait_s)
+
+    def _perceive(self, perception, delay: PerceptionDelay, spec: TrialSpec, world: _TrialWorld, planner,
+                  now: float, q: np.ndarray):
+        """The cycle's frame and estimate from the truth (oracle / noisy) or a render, while the
+        perception is on (a ``stale`` fault turns it off)."""
+        if not self.faults.perception_active(world.t):
+            return None, None
+        T_cam_trocar = invert_T(world.T_base_tool @ spec.T_tool_cam_true) @ world.T_bt
+        if self.perception_kind == "render":
+            # the frame (foveated: what the perception reads at full resolution), late estimates
+            frame, est = self._render_perceive(perception, delay, spec, T_cam_trocar, world.t, now, world.frame_index,
+                                               planner.stage.value, q, world.q_prev)
+        else:
+            truth = FrameTruth(now, T_cam_trocar, frame_index=world.frame_index,
+                               T_cam_tool=invert_T(spec.T_tool_cam_true))
+            frame, est = None, perception.process(truth=truth, now=now)
+        world.frame_index += 1
+        return frame, est
+
+    def _score(self, result: TrialResult, loop: DockingLoop, world: _TrialWorld, spec: TrialSpec, safety,
+               t_end: float) -> None:
+        """The trial's result: violations (safety layer, loop, contact), the planner's account,
+        the final TEP error, success (lateral within the lumen margin, axis, no violation)."""
+        cfg, planner, contact = self.cfg, loop.planner, world.contact
+        result.violations = [e.check for e in safety.violations] + result.violations + contact.record.checks
+        result.contact = contact.record.to_json()
+        result.safety_events = safety.counts()
+        result.stage = planner.stage.value
+        result.reason = planner.reason
+        result.pauses = planner.pauses
+        result.stage_times = {k: float(v) for k, v in planner.stage_times.items()}
+        result.rejected_frames = planner.rejected_frames
+        result.tip = _tip_record(self.camera, planner, spec)
+        result.gate = {"failures": planner.gate_failures, "events": planner.gate_events}
+        est_pt = planner.tep_base
+        if est_pt is not None:
+            result.tep_err_mm = float(np.linalg.norm(est_pt - spec.T_base_trocar(t_end)[:3, 3]))
+        result.success = bool(
+            result.lateral_mm is not None
+            and result.lateral_mm <= 0.5 * self.geometry.trocar.lumen_diameter_mm - cfg.success.lumen_margin_mm
+            and result.axis_err_rad <= cfg.success.axis_tol_rad
+            and not result.violations)
+        if result.success:
+            result.outcome = "docked"
+        elif result.violations:
+            result.outcome = "violation"
+        elif result.lateral_mm is not None:
+            result.outcome = "missed"
+        elif result.outcome != "timeout":
+            result.outcome = "aborted"
+        if loop.logger:
+            loop.logger.end(t_end, result.outcome, result.reason, result=result.to_json())
 
     def close(self) -> None:
         if self._learned is not None:
@@ -428,16 +429,18 @@ def capped_min_time(kin: Kinematics, q_from: np.ndarray, q_to: np.ndarray, v_tip
     return max(kin.min_time(q_from, q_to), float(t_tip))
 
 
-def _cycle_record(t, now, frame_index, est, planner, step, cmd, q, st, tip, T_bt, tip_tr) -> dict:
+def _cycle_record(cy: Cycle, planner: StagedPlanner, world: _TrialWorld) -> dict:
+    st, est = cy.robot_state, cy.estimate
     return {
-        "type": "cycle", "t": float(t), "frame": frame_index, "frame_time": None if est is None else est.timestamp,
+        "type": "cycle", "t": float(cy.t), "frame": world.frame_index,
+        "frame_time": None if est is None else est.timestamp,
         "estimate": None if est is None else est.to_json(), "stage": planner.stage.value, "paused": planner.paused,
-        "command": cmd.to_json(), "q": [float(x) for x in q], "tip_base": [float(x) for x in tip],
+        "command": cy.command.to_json(), "q": [float(x) for x in cy.q], "tip_base": [float(x) for x in world.tip],
         "robot": {"enabled": st.enabled, "moving": st.moving, "fault": st.fault, "estop": st.estop,
                   "fault_reason": st.fault_reason},
-        "plan": step.telemetry,
-        "truth": {"tep_base": [float(x) for x in T_bt[:3, 3]], "axis_base": [float(x) for x in T_bt[:3, 2]],
-                  "tip_trocar": [float(x) for x in tip_tr]},
+        "plan": cy.step.telemetry,
+        "truth": {"tep_base": [float(x) for x in world.T_bt[:3, 3]], "axis_base": [float(x) for x in world.T_bt[:3, 2]],
+                  "tip_trocar": [float(x) for x in world.tip_tr]},
     }
 
 
