@@ -10,8 +10,8 @@ capture joints), the axis error (camera frame), the hub size relative to the exa
 misses split into "hidden" (the instrument tip's pixel within `--hidden-px` of the TEP's: the noisy model's
 `instrument_hides_px`) and the rest (`dropout_prob`). The axis error is split into a per-trial
 mean rotation (`axis_bias_sigma_rad`) and the scatter around it (`axis_sigma_rad`), the hub's
-likewise (`hub_bias_rel_sigma`, `hub_rel_sigma`). Latency and rate come from the render loop's
-config (`sim.render.latency_s`), not from the logs.
+likewise (`hub_bias_rel_mean` and `hub_bias_rel_sigma` over trials, `hub_rel_sigma`). Latency and
+rate come from the render loop's config (`sim.render.latency_s`), not from the logs.
 """
 
 from __future__ import annotations
@@ -131,7 +131,7 @@ def _summarize(px: np.ndarray, misses: int, hidden: int, n_frames: int, trials: 
         "axis_deg_median": float(np.median(angles)) if angles else None,
         "axis_bias_sigma_rad": bias_rad, "axis_sigma_rad": frame_rad,
         "hub_frames": int(sum(len(t["hubs"]) for t in trials)),
-        "hub_bias_rel_sigma": float(np.sqrt(np.mean(np.square(hub_bias)))) if hub_bias else 0.0,
+        "hub_bias_rel_sigma": float(np.std(hub_bias)) if hub_bias else 0.0,   # around the mean below
         "hub_bias_rel_mean": float(np.mean(hub_bias)) if hub_bias else 0.0,
         "hub_rel_sigma": float(np.std(hub_frame)) if len(hub_frame) else 0.0,
         "trials": len(trials),
@@ -149,7 +149,9 @@ def to_yaml(m: dict, latency_s: float, hidden_px: float) -> str:
              f"per trial; median error {m['axis_deg_median']:.2f} deg"),
             ("axis_outlier_prob", 0.0, "in the scatter above"),
             ("hub_rel_sigma", m["hub_rel_sigma"], f"{m['hub_frames']} hub sizes"),
-            ("hub_bias_rel_sigma", m["hub_bias_rel_sigma"], f"mean bias {m['hub_bias_rel_mean']:+.4f}"),
+            ("hub_bias_rel_sigma", m["hub_bias_rel_sigma"], "per trial, around the mean"),
+            ("hub_bias_rel_mean", m["hub_bias_rel_mean"], "mean over trials (perception.learned.hub_scale "
+             f"{1.0 / (1.0 + m['hub_bias_rel_mean']):.4f} of today's removes it)"),
             ("hub_sigma_px", 0.0, "in the relative terms"),
             ("latency_s", latency_s, "sim.render.latency_s"), ("latency_jitter_s", 0.0, "fixed in the render loop"),
             ("rate_hz", 1.0 / latency_s, "one estimate per latency"),

@@ -60,6 +60,7 @@ class NoisyPerceptionConfig(StrictModel):
     hub_sigma_px: float = Field(1.0, ge=0)           # noise on the hub ellipse's major axis
     hub_rel_sigma: float = Field(0.02, ge=0)          # ... relative, per frame (measured on renders: ~2 %)
     hub_bias_rel_sigma: float = Field(0.01, ge=0)     # ... a per-trial relative bias (left after hub_scale)
+    hub_bias_rel_mean: float = Field(0.0, gt=-0.5, lt=0.5)  # ... its mean over trials (a hub_scale that is off)
     latency_s: float = Field(0.05, ge=0, le=1)
     latency_jitter_s: float = Field(0.01, ge=0, le=1)
     dropout_prob: float = Field(0.03, ge=0, le=1)     # single-frame misses

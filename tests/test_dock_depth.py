@@ -159,10 +159,12 @@ def test_hub_bias_floor_keeps_the_fused_depth_honest():
     assert abs(results[0.03].point[2] - tep[2]) < 2 * results[0.03].along_std_mm
 
 
-def test_noisy_hub_model_has_a_per_trial_bias():
+@pytest.mark.parametrize("mean", [0.0, 0.011])
+def test_noisy_hub_model_has_a_per_trial_bias(mean):
     geo = load_trocar_config()
     cfg = NoisyPerceptionConfig(latency_s=0.0, latency_jitter_s=0.0, dropout_prob=0.0, occlusion_rate_hz=0.0,
-                                outlier_prob=0.0, hub_sigma_px=0.0, hub_rel_sigma=0.0, hub_bias_rel_sigma=0.01)
+                                outlier_prob=0.0, hub_sigma_px=0.0, hub_rel_sigma=0.0, hub_bias_rel_sigma=0.01,
+                                hub_bias_rel_mean=mean)
     T = make_T(np.eye(3), [1.0, 0.5, 45.0])
     T[:3, :3] = np.diag([1.0, -1.0, -1.0])
     from colibri_dock.perception.oracle import OraclePerception
@@ -175,7 +177,8 @@ def test_noisy_hub_model_has_a_per_trial_bias():
         r = [e.hub_major_px / truth for e in es if e is not None and e.found]
         assert np.ptp(r) < 1e-9          # one bias for the whole trial ...
         ratios.append(r[0] - 1.0)
-    assert 0.005 < np.std(ratios) < 0.02  # ... drawn per trial with the configured spread
+    assert 0.005 < np.std(ratios) < 0.02  # ... drawn per trial with the configured spread ...
+    assert abs(np.mean(ratios) - mean) < 0.005   # ... around the configured mean (a hub_scale that is off)
 
 
 def _bundle(est, tep, hub_scale=1.0, n=40, seed=2, offset=np.zeros(3)):

@@ -62,10 +62,12 @@ class NoisyPerception(Perception):
         self._occluded_until = -np.inf
         self._last_t: float | None = None
         self._last_ready = -np.inf
-        # a per-trial bias of the hub measurement (what is left after its calibration), drawn from
-        # a stream of its own so the other noise sequences do not depend on it
+        # a per-trial bias of the hub measurement (what is left after its calibration: a mean over
+        # trials and a spread), drawn from a stream of its own so the other noise sequences do not depend on it
         bias_sigma = float(getattr(self.config, "hub_bias_rel_sigma", 0.0))
-        self.hub_bias_rel = float(np.random.default_rng([self.seed, 7]).normal(0.0, bias_sigma)) if bias_sigma else 0.0
+        bias_mean = float(getattr(self.config, "hub_bias_rel_mean", 0.0))
+        self.hub_bias_rel = bias_mean + (float(np.random.default_rng([self.seed, 7]).normal(0.0, bias_sigma))
+                                         if bias_sigma else 0.0)
         tip_bias = float(getattr(self.config, "tip_bias_sigma_px", 0.0))
         self.tip_bias_px = np.random.default_rng([self.seed, 8]).normal(0.0, tip_bias, 2) if tip_bias else np.zeros(2)
         self._tip_rng = np.random.default_rng([self.seed, 9])  # own stream: the other sequences stay as they were
