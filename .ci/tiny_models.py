@@ -8,8 +8,8 @@ from pathlib import Path
 import torch
 
 from colibri_train.checkpoint import save_checkpoint
-from colibri_train.pose_model import AxisNet
-from colibri_train.tep_model import build_tep_model
+from colibri_train.pose.model import AxisNet
+from colibri_train.tep.model import build_tep_model
 
 
 def main(out: Path) -> None:

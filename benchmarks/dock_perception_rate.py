@@ -28,9 +28,9 @@ def export_untrained(out: Path, pose_sizes: list[int]) -> dict[int, Path]:
 
     from colibri_train.checkpoint import save_checkpoint
     from colibri_train.export import export_tep, write_models_json
-    from colibri_train.pose_export import export_pose
-    from colibri_train.pose_model import AxisNet
-    from colibri_train.tep_model import build_tep_model
+    from colibri_train.pose.export import export_pose
+    from colibri_train.pose.model import AxisNet
+    from colibri_train.tep.model import build_tep_model
 
     torch.manual_seed(0)
     tep_cfg = {"model": {"encoder": "resnet34"}, "image_size": [1280, 720]}
@@ -102,8 +102,8 @@ def main() -> None:
     from colibri_dock.cameras.base import Frame
     from colibri_dock.config import LearnedPerceptionConfig
     from colibri_dock.perception.learned import LearnedPerception
-    from colibri_train.pose_runtime import AxisRegressor
-    from colibri_train.runtime_tep import TepDetector
+    from colibri_infer.axis_regressor import AxisRegressor
+    from colibri_infer.tep_detector import TepDetector
 
     camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
     trocar = load_trocar_config().trocar

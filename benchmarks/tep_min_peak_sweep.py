@@ -19,8 +19,8 @@ def measure(models: Path, data: Path) -> list[dict]:
     import cv2
 
     from colibri_core.dataset import read_rgb
+    from colibri_infer.tep_detector import DecoderSettings, TepDetector, decode
     from colibri_train.data import collect_frames, split_frames
-    from colibri_train.runtime_tep import DecoderSettings, TepDetector, decode
 
     _, val = split_frames(collect_frames([str(data)], require="tep"), 0.1, 0, 1)
     det = TepDetector.from_export(models, coarse_to_fine=True, return_heatmap=False)

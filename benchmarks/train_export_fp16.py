@@ -25,10 +25,10 @@ import onnx
 import onnxruntime as ort
 import torch
 
+from colibri_infer.tep_detector import _session_options
 from colibri_train.onnx_weights import export_graph, store_fp16
-from colibri_train.pose_model import AxisNet
-from colibri_train.runtime_tep import _session_options
-from colibri_train.tep_model import TepProbabilities, build_tep_model
+from colibri_train.pose.model import AxisNet
+from colibri_train.tep.model import TepProbabilities, build_tep_model
 
 
 def _randomise_bn(model: torch.nn.Module) -> None:

@@ -44,11 +44,11 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(args.threads)
+    from colibri_infer.axis_regressor import AxisRegressor
     from colibri_train.data import collect_frames, split_frames
     from colibri_train.engine import TrainOptions, train
-    from colibri_train.pose_eval import evaluate_pose
-    from colibri_train.pose_runtime import AxisRegressor
-    from colibri_train.pose_task import PoseTask, load_pose_config
+    from colibri_train.pose.evaluate import evaluate_pose
+    from colibri_train.pose.task import PoseTask, load_pose_config
 
     work = Path(args.out or tempfile.mkdtemp(prefix="pose_bench_"))
     work.mkdir(parents=True, exist_ok=True)

@@ -43,10 +43,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     from colibri_core.camera import CameraModel
     from colibri_core.config import default_config_path
+    from colibri_infer.axis_regressor import AxisRegressor
     from colibri_train.checkpoint import save_checkpoint
-    from colibri_train.pose_export import export_pose
-    from colibri_train.pose_model import AxisNet
-    from colibri_train.pose_runtime import AxisRegressor
+    from colibri_train.pose.export import export_pose
+    from colibri_train.pose.model import AxisNet
 
     cam = CameraModel.from_yaml(default_config_path("camera.yaml"))
     rng = np.random.default_rng(0)

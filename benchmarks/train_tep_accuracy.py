@@ -48,8 +48,8 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     from colibri_train.data import collect_frames, split_frames
     from colibri_train.engine import TrainOptions, train
-    from colibri_train.tep_eval import evaluate_tep
-    from colibri_train.tep_task import TepConfig, TepTask
+    from colibri_train.tep.evaluate import evaluate_tep
+    from colibri_train.tep.task import TepConfig, TepTask
 
     work = args.out or Path(tempfile.mkdtemp(prefix="tep_acc_"))
     work.mkdir(parents=True, exist_ok=True)
@@ -92,7 +92,7 @@ def main() -> None:
                 ev_frames = [f for f in ev["frames"] if (f["dataset"], f["frame_id"]) in keep]
                 import numpy as np
 
-                from colibri_train.metrics import tep_metrics
+                from colibri_train.tep.metrics import tep_metrics
 
                 gts = [None if f["gt_px"] is None else np.array(f["gt_px"]) for f in ev_frames]
                 ev["decoders"] = {d: tep_metrics([None if f[f"{d}_px"] is None else np.array(f[f"{d}_px"])

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from colibri_train.decode import DecoderSettings
-from colibri_train.runtime_tep import TepDetector, _OnnxBackend, preprocess
+from colibri_infer.decode import DecoderSettings
+from colibri_infer.tep_detector import TepDetector, _OnnxBackend, preprocess
 
 
 def main() -> None:
@@ -38,7 +38,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="tep_latency_"))
     if args.ckpt is None:
         from colibri_train.checkpoint import save_checkpoint
-        from colibri_train.tep_model import TepNet
+        from colibri_train.tep.model import TepNet
 
         net = TepNet(args.encoder)
         args.ckpt = tmp / "random.pt"

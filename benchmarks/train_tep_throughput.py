@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from colibri_train.augment import AugmentConfig, TepAugment
-from colibri_train.losses import heatmap_loss
-from colibri_train.tep_model import TepNet
+from colibri_train.tep.losses import heatmap_loss
+from colibri_train.tep.model import TepNet
 
 
 def main() -> None:

@@ -128,7 +128,7 @@ MODELS_DIR_ENV = "COLIBRIDOC_MODELS"
 def default_models_dir() -> Path:
     """Where the shipped models are looked for when no path is given: ``$COLIBRIDOC_MODELS`` if set,
     else the checkout's ``models/``, else the installed package's copy (``colibri_core/models``, as
-    package data of a wheel). May not exist yet; :func:`colibri_train.model_files.shipped_models_dir`
+    package data of a wheel). May not exist yet; :func:`colibri_infer.model_files.shipped_models_dir`
     checks and says so in one line."""
     env = os.environ.get(MODELS_DIR_ENV, "").strip()
     if env:

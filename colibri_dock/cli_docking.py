@@ -40,8 +40,8 @@ def _load_config(path: Path | None, depth: str | None = None, depth_speed: bool 
 
 
 def _shipped_models() -> Path:
-    """The shipped models folder (colibri_train.model_files), or one error line and exit 2."""
-    from colibri_train.model_files import ModelFilesError, shipped_models_dir
+    """The shipped models folder (colibri_infer.model_files), or one error line and exit 2."""
+    from colibri_infer.model_files import ModelFilesError, shipped_models_dir
 
     try:
         return shipped_models_dir()

@@ -111,7 +111,7 @@ def checkpoint_from_export(export_dir: str | Path, task: str | None) -> dict:
     no optimizer): the weights are read back from the verified ONNX file."""
     import torch
 
-    from colibri_train.model_files import MODELS_JSON, ModelFilesError, model_section, read_models_json, read_verified
+    from colibri_infer.model_files import MODELS_JSON, ModelFilesError, model_section, read_models_json, read_verified
     from colibri_train.onnx_weights import OnnxWeightsError, state_dict_from_onnx
 
     d = Path(export_dir)

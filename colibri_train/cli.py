@@ -2,7 +2,8 @@
 
 import typer
 
-from colibri_train import cli_pose, cli_tep
+from colibri_train.pose import cli as cli_pose
+from colibri_train.tep import cli as cli_tep
 
 app = typer.Typer(no_args_is_help=True, add_completion=False,
                   help="Train, fine-tune, evaluate and export the TEP detector and axis regressor.")

@@ -1,14 +1,14 @@
 """``colibri-train export``: ONNX models + ``models.json`` + ``MODEL_CARD.md`` for the runtime.
 
-``models.json`` (format ``colibridoc-models``, version 2; read by :mod:`colibri_train.model_files`):
+``models.json`` (format ``colibridoc-models``, version 2; read by :mod:`colibri_infer.model_files`):
 
 * top level: ``created`` (UTC), ``git`` (``commit``, ``dirty``) of the exporting checkout, ``files``
   (``{name: {"sha256", "size_bytes"}}``, what the loaders check), ``total_size_bytes``;
-* ``tep``: everything :class:`colibri_train.runtime_tep.TepDetector` needs: the ONNX file, the input
+* ``tep``: everything :class:`colibri_infer.tep_detector.TepDetector` needs: the ONNX file, the input
   (NCHW float32 RGB in [0, 1]), where normalisation happens (inside the model), the input size
   policy (edge-pad to a multiple of 32, crop the output back; the expected camera size), the output
   (sigmoid heatmap), the decoder settings and the coarse-to-fine parameters;
-* ``pose``: the same for :class:`colibri_train.pose_runtime.AxisRegressor` (see ``pose_export``);
+* ``pose``: the same for :class:`colibri_infer.axis_regressor.AxisRegressor` (see ``pose_export``);
 * in both: ``weights`` (``fp32``, or ``fp16`` storage with fp32 compute and its measured difference
   to fp32), ``source_checkpoint`` + ``source_checkpoint_sha256``, ``step``, ``exported``, ``git``, and
   ``training``: the checkpoint's config, the run's training options (``config.yaml`` beside the
@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from colibri_core.dataset import atomic_write_bytes, atomic_write_json
-from colibri_train.model_files import (
+from colibri_infer.model_files import (
     MODEL_CARD,
     MODELS_FORMAT,
     MODELS_JSON,
@@ -46,7 +46,7 @@ from colibri_train.model_files import (
     verify_file,
     verify_models_dir,
 )
-from colibri_train.runtime_tep import STRIDE
+from colibri_infer.tep_detector import STRIDE
 
 EXPORT_JSON = MODELS_JSON
 TEP_ONNX = "tep.onnx"
@@ -219,7 +219,7 @@ def export_tep(ckpt_path: str | Path, out_dir: str | Path, opset: int = 17, coar
 
     from colibri_train.checkpoint import load_checkpoint, load_model_weights
     from colibri_train.onnx_weights import attach_state_dict, export_graph
-    from colibri_train.tep_model import TepProbabilities, build_tep_model
+    from colibri_train.tep.model import TepProbabilities, build_tep_model
 
     if weights_dtype == "fp16" and not check_records:
         raise ExportError("--weights-dtype fp16 needs --check-data DIR (frames to measure it against fp32 on)")
@@ -247,7 +247,7 @@ def export_tep(ckpt_path: str | Path, out_dir: str | Path, opset: int = 17, coar
 
 def _tep_section(cfg: dict, coarse_to_fine: bool, crop_size: tuple[int, int], coarse_fallback: bool,
                  opset: int) -> dict:
-    from colibri_train.tep_model import IMAGENET_MEAN, IMAGENET_STD
+    from colibri_train.tep.model import IMAGENET_MEAN, IMAGENET_STD
 
     aug = cfg.get("augment") or {}
     return {
@@ -290,8 +290,8 @@ def compare_tep_precision(section: dict, fp32: bytes, fp16: bytes, records: list
     """fp16-stored vs fp32 detector, both through ONNX Runtime and the runtime's own pre- and
     post-processing (the export's decoder and coarse-to-fine mode): max |heatmap difference| and
     decoded TEP difference on ``records``; refused (:class:`ExportError`) beyond ``tolerance``."""
+    from colibri_infer.tep_detector import TepDetector, _OnnxBackend
     from colibri_train.data import read_rgb
-    from colibri_train.runtime_tep import TepDetector, _OnnxBackend
 
     b32, b16 = _OnnxBackend(fp32, source="tep fp32"), _OnnxBackend(fp16, source="tep fp16")
     x = np.random.default_rng(1).random((1, 3, 96, 128), dtype=np.float32)
@@ -395,7 +395,7 @@ def export_models(opts: ExportOptions, say: Callable[[str], None] | None = None)
 
 
 def _export_sections(opts: ExportOptions, tmp: Path, fp16: bool, say: Callable[[str], None]) -> dict:
-    from colibri_train.pose_export import export_pose
+    from colibri_train.pose.export import export_pose
 
     sections = {}
     if opts.tep is not None:

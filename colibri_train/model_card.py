@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from colibri_train.model_files import MODEL_CARD, MODELS_JSON, sha256_file
+from colibri_infer.model_files import MODEL_CARD, MODELS_JSON, sha256_file
 
 EXTRA_KEYS = ("data_command", "train_command", "tables", "notes")
 

@@ -25,11 +25,11 @@ from pathlib import Path
 import numpy as np
 
 from colibri_core.rotations import angle_between_axes
-from colibri_train.averaging import MarkleyAxisFilter, RobustAxisFilter
+from colibri_infer.averaging import MarkleyAxisFilter, RobustAxisFilter
+from colibri_infer.axis_regressor import AxisRegressor
 from colibri_train.data import collect_frames, read_rgb
-from colibri_train.pose_eval import error_histogram, load_regressor
-from colibri_train.pose_runtime import AxisRegressor
-from colibri_train.pose_task import angle_summary_deg
+from colibri_train.pose.evaluate import error_histogram, load_regressor
+from colibri_train.pose.task import angle_summary_deg
 
 ROWS = ("pose only (GT TEP)", "two-stage", "two-stage + TEP filter", "two-stage + TEP filter + Markley",
         "two-stage + TEP filter + robust mean")
@@ -81,7 +81,7 @@ def evaluate_pipeline_models(detector, regressor: AxisRegressor, data: list[str]
                              sequence_key: str | None = "sequence", consecutive: bool = False,
                              progress=None) -> dict:
     """Run the two stages over ``data`` (frames need TEP and axis labels)."""
-    from colibri_train.temporal import TepTemporalFilter
+    from colibri_infer.temporal import TepTemporalFilter
 
     records = collect_frames(data, require="axis")
     sequences = group_sequences(records, sequence_key, consecutive)
@@ -157,7 +157,7 @@ def evaluate_pipeline(tep_ckpt: str | Path, pose_ckpt: str | Path, data: list[st
                       window: int = 7, sequence_key: str | None = "sequence", consecutive: bool = False,
                       decoder: str | None = "subpixel", coarse_to_fine: bool = False) -> dict:
     """Load both models (checkpoints, or export folders for ONNX) and evaluate."""
-    from colibri_train.runtime_tep import TepDetector
+    from colibri_infer.tep_detector import TepDetector
 
     tep_p = Path(tep_ckpt)
     if not tep_p.exists():
@@ -180,7 +180,7 @@ def evaluate_pipeline(tep_ckpt: str | Path, pose_ckpt: str | Path, data: list[st
 
 def write_pipeline_plots(result: dict, out_dir: str | Path) -> list[Path]:
     """Per-row error histograms (Fig. 8 style) and the TEP error histogram."""
-    from colibri_train.pose_eval import _mpl
+    from colibri_train.pose.evaluate import _mpl
 
     plt = _mpl()
     out = Path(out_dir)

@@ -27,7 +27,7 @@ def make_tiny_checkpoints(root: Path) -> dict[str, Path]:
     """``{"tep_data", "pose_data", "tep_ckpt", "pose_ckpt"}``; the TEP frames carry axis labels
     too, so they serve as check frames for both models."""
     from colibri_train.engine import TrainOptions, train
-    from colibri_train.pose_task import PoseTask, load_pose_config
+    from colibri_train.pose.task import PoseTask, load_pose_config
 
     torch.manual_seed(0)
     tep_data = make_tep_dataset(root / "tep_ds", n=8, size=(96, 64), seed=2, negatives=2, with_axis=True)

@@ -103,8 +103,8 @@ def config_schemas() -> dict[str, tuple[type, Path]]:
     from colibri_core.schemas import RobotConfig, TrocarEyeConfig
     from colibri_dock.config import DockConfig
     from colibri_gen.config import GenConfig
-    from colibri_train.pose_task import PoseConfig
-    from colibri_train.tep_task import TepConfig
+    from colibri_train.pose.task import PoseConfig
+    from colibri_train.tep.task import TepConfig
 
     d = config_dir()
     return {"robot": (RobotConfig, d / "robot.yaml"), "trocar": (TrocarEyeConfig, d / "trocar_23g.yaml"),
@@ -223,7 +223,7 @@ def models_json_template() -> dict:
 def check_models_json(doc) -> None:
     """A models folder with ``models.json`` = ``doc``: verified or refused with one line; an
     accepted file really has the hash models.json records; nothing in the folder changes."""
-    from colibri_train.model_files import ModelFilesError, model_section, sha256_file, verify_models_dir
+    from colibri_infer.model_files import ModelFilesError, model_section, sha256_file, verify_models_dir
 
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)

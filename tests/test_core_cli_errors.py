@@ -111,7 +111,7 @@ def test_train_usage_error_and_runtime_failure(tmp_path):
 
 def test_train_commands_map_interruptions_and_failures():
     """``colibri-train pose`` / ``eval pose`` / ``label-marker`` run their steps through ``_run``."""
-    from colibri_train.cli_pose import _run
+    from colibri_train.pose.cli import _run
 
     def raises(exc):
         def fn():

@@ -125,8 +125,8 @@ def _bundled_schemas():
            "robot.yaml": schema(RobotConfig), "trocar_23g.yaml": schema(TrocarEyeConfig),
            "gen/": schema(GenConfig), "dock/": schema(DockConfig)}
     try:
-        from colibri_train.pose_task import PoseConfig
-        from colibri_train.tep_task import TepConfig
+        from colibri_train.pose.task import PoseConfig
+        from colibri_train.tep.task import TepConfig
 
         out.update({"train/pose": schema(PoseConfig), "train/tep": schema(TepConfig),
                     "train/shipped/tep": schema(TepConfig), "train/shipped/pose": schema(PoseConfig)})

@@ -90,9 +90,9 @@ def tiny_models(tmp_path_factory):
     torch = pytest.importorskip("torch")
     from colibri_train.checkpoint import save_checkpoint
     from colibri_train.export import export_tep, write_models_json
-    from colibri_train.pose_export import export_pose
-    from colibri_train.pose_model import AxisNet
-    from colibri_train.tep_model import build_tep_model
+    from colibri_train.pose.export import export_pose
+    from colibri_train.pose.model import AxisNet
+    from colibri_train.tep.model import build_tep_model
 
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("fovea_models")

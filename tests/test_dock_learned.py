@@ -27,9 +27,9 @@ def models_dir(tmp_path_factory) -> Path:
     """Untrained TEP (resnet18, thin decoder) + pose (32 px crops) checkpoints, exported to ONNX."""
     from colibri_train.checkpoint import save_checkpoint
     from colibri_train.export import export_tep, write_models_json
-    from colibri_train.pose_export import export_pose
-    from colibri_train.pose_model import AxisNet
-    from colibri_train.tep_model import build_tep_model
+    from colibri_train.pose.export import export_pose
+    from colibri_train.pose.model import AxisNet
+    from colibri_train.tep.model import build_tep_model
 
     root = tmp_path_factory.mktemp("models")
     torch.manual_seed(0)
@@ -226,7 +226,7 @@ def _spot_frame(u: int, v: int, W: int = 320, H: int = 180) -> np.ndarray:
 
 
 def test_detect_roi_reports_full_frame_pixels_and_matches_the_whole_frame_pass():
-    from colibri_train.runtime_tep import TepDetector
+    from colibri_infer.tep_detector import TepDetector
 
     det = TepDetector(_BlobNet(), expected_size=(320, 180), coarse_to_fine=False)
     rgb = _spot_frame(201, 67)
@@ -246,8 +246,8 @@ def test_detect_roi_reports_full_frame_pixels_and_matches_the_whole_frame_pass()
 def test_tracking_uses_the_roi_then_falls_back_to_the_whole_frame(models_dir):
     from colibri_dock.config import LearnedPerceptionConfig
     from colibri_dock.perception.learned import LearnedPerception
-    from colibri_train.pose_runtime import AxisRegressor
-    from colibri_train.runtime_tep import TepDetector
+    from colibri_infer.axis_regressor import AxisRegressor
+    from colibri_infer.tep_detector import TepDetector
 
     camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
     det = TepDetector(_BlobNet(), expected_size=(320, 180), coarse_to_fine=False)
@@ -273,8 +273,8 @@ def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
     import colibri_dock.perception.learned as learned_mod
     from colibri_dock.config import LearnedPerceptionConfig
     from colibri_dock.perception.learned import LearnedPerception
-    from colibri_train.pose_runtime import AxisRegressor
-    from colibri_train.runtime_tep import TepDetector
+    from colibri_infer.axis_regressor import AxisRegressor
+    from colibri_infer.tep_detector import TepDetector
 
     calls = []
 

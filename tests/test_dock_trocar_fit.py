@@ -141,7 +141,7 @@ class _TrueDetector:
         self.tep_px = np.asarray(tep_px, float)
 
     def __call__(self, rgb):
-        from colibri_train.runtime_tep import TepResult
+        from colibri_infer.tep_detector import TepResult
 
         return TepResult(self.tep_px.copy(), 0.9, None, True)
 
@@ -154,7 +154,7 @@ class _OffAxisRegressor:
         self.calls = 0
 
     def __call__(self, rgb, tep_px, camera):
-        from colibri_train.pose_runtime import AxisResult
+        from colibri_infer.axis_regressor import AxisResult
 
         self.calls += 1
         return AxisResult(self.axis.copy(), rotation_from_axis(self.axis), 0.8)

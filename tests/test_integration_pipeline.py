@@ -129,8 +129,8 @@ def test_run_folders_and_export_files_are_where_the_docs_say(chain):
 
 
 def test_exported_runtimes_run_on_a_dataset_frame_at_the_dataset_resolution(chain):
-    from colibri_train.pose_runtime import AxisRegressor
-    from colibri_train.runtime_tep import DetectorError, TepDetector
+    from colibri_infer.axis_regressor import AxisRegressor
+    from colibri_infer.tep_detector import DetectorError, TepDetector
 
     ds = Dataset(chain["ds"])
     lab = next(lab for lab in ds.labels if lab.tep_visible)
@@ -161,10 +161,10 @@ def test_exported_runtimes_run_on_a_dataset_frame_at_the_dataset_resolution(chai
 def test_dataset_camera_is_the_one_training_and_eval_use(chain):
     """The pose crops and the allocentric correction use dataset.json's camera (scaled, distorted),
     not configs/camera.yaml; a changed camera in dataset.json changes them."""
-    from colibri_train.crops import view_rotation
+    from colibri_infer.axis_regressor import AxisRegressor
+    from colibri_infer.crops import view_rotation
     from colibri_train.data import collect_frames
-    from colibri_train.pose_runtime import AxisRegressor
-    from colibri_train.pose_task import PoseCropDataset, load_pose_config
+    from colibri_train.pose.task import PoseCropDataset, load_pose_config
 
     ds_path = chain["ds"]
     meta = json.loads((ds_path / "dataset.json").read_text())

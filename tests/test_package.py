@@ -26,6 +26,24 @@ def test_importing_colibri_dock_imports_neither_bpy_nor_torch():
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
 
 
+def test_colibri_dock_and_colibri_infer_import_nothing_from_colibri_train():
+    """The runtime's perception dependency is the torch-free colibri_infer package (the layout shows
+    what the slim [dock] install needs): importing the rig's modules and the model runtimes loads no
+    colibri_train module, and no colibri_dock / colibri_infer source imports one at its top."""
+    code = (
+        "import sys, colibri_dock.cli, colibri_dock.cli_docking, colibri_dock.perception.learned,"
+        " colibri_infer.tep_detector, colibri_infer.axis_regressor, colibri_infer.model_files;"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('colibri_train', 'torch')];"
+        "assert not bad, bad"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
+    for pkg in ("colibri_dock", "colibri_infer"):
+        for path in (ROOT / pkg).rglob("*.py"):
+            lines = path.read_text().splitlines()
+            top = [line for line in lines if line.startswith(("from colibri_train", "import colibri_train"))]
+            assert not top, (path, top)
+
+
 def test_every_cli_lists_its_commands():
     for script in ("colibri-gen", "colibri-train", "colibri-dock"):
         exe = Path(sys.executable).parent / script

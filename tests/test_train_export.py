@@ -14,9 +14,9 @@ import torch
 from export_fixtures import folder_hashes, leftovers, make_tiny_checkpoints, train_cli
 
 from colibri_core.dataset import Dataset
+from colibri_infer.model_files import read_models_json, verify_models_dir
 from colibri_train import export as export_mod
 from colibri_train.export import ExportOptions, export_models
-from colibri_train.model_files import read_models_json, verify_models_dir
 
 torch.set_num_threads(1)
 
@@ -85,7 +85,7 @@ def test_a_failed_export_leaves_the_old_folder_intact(tiny, tmp_path, monkeypatc
         raise RuntimeError("injected failure")
 
     import colibri_train.model_card as card_mod
-    import colibri_train.pose_export as pose_mod
+    import colibri_train.pose.export as pose_mod
 
     real_rename = os.rename
     renames = []
@@ -175,8 +175,8 @@ def test_export_refuses_other_folders_oversize_and_bad_card_extra_in_one_line(ti
 
 
 def test_fp16_weights_halve_the_files_and_stay_within_tolerance_of_fp32(tiny):
-    from colibri_train.pose_runtime import AxisRegressor
-    from colibri_train.runtime_tep import TepDetector
+    from colibri_infer.axis_regressor import AxisRegressor
+    from colibri_infer.tep_detector import TepDetector
 
     m32, m16 = read_models_json(tiny["m32"]), read_models_json(tiny["m16"])
     for name in ("tep.onnx", "pose.onnx"):

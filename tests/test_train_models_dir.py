@@ -19,9 +19,9 @@ from typer.testing import CliRunner
 
 from colibri_core import config as core_config
 from colibri_core.config import default_models_dir
-from colibri_train.model_files import ModelFilesError, shipped_models_dir, verify_models_dir
-from colibri_train.pose_runtime import AxisRegressor, PoseModelError
-from colibri_train.runtime_tep import DetectorError, TepDetector
+from colibri_infer.axis_regressor import AxisRegressor, PoseModelError
+from colibri_infer.model_files import ModelFilesError, shipped_models_dir, verify_models_dir
+from colibri_infer.tep_detector import DetectorError, TepDetector
 
 torch.set_num_threads(1)
 
@@ -112,8 +112,8 @@ def test_a_changed_file_is_refused_with_one_line_naming_it(shipped, tmp_path):
 def test_loaders_verify_without_torch(shipped, tmp_path):
     bad = _tampered(shipped["models"], tmp_path / "bad", "tep.onnx")
     code = ("import sys; sys.modules['torch'] = None\n"
-            "from colibri_train.runtime_tep import TepDetector, DetectorError\n"
-            "from colibri_train.pose_runtime import AxisRegressor\n"
+            "from colibri_infer.tep_detector import TepDetector, DetectorError\n"
+            "from colibri_infer.axis_regressor import AxisRegressor\n"
             f"good = {str(shipped['models'])!r}\n"
             "TepDetector.from_export(good); AxisRegressor.from_export(good)\n"
             "try:\n"
@@ -187,7 +187,7 @@ def test_any_models_json_gives_one_line_errors_and_changes_nothing(doc, tmp_path
 
 
 def test_mismatch_message_fits_on_one_line_with_both_hashes(tmp_path):
-    from colibri_train.model_files import read_verified
+    from colibri_infer.model_files import read_verified
 
     (tmp_path / "tep.onnx").write_bytes(b"abc")
     meta = {"files": {"tep.onnx": {"sha256": "0" * 64}}}

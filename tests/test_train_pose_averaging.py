@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from colibri_core.rotations import angle_between_axes, rotation_from_axis
-from colibri_train.averaging import MarkleyAxisFilter, RobustAxisFilter, filter_sequence, make_axis_filter
+from colibri_infer.averaging import MarkleyAxisFilter, RobustAxisFilter, filter_sequence, make_axis_filter
 
 
 def _noisy_axes(true_axis: np.ndarray, n: int, noise_deg: float, rng: np.random.Generator) -> np.ndarray:

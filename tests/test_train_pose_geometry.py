@@ -9,7 +9,7 @@ import torch
 from colibri_core.camera import CameraModel
 from colibri_core.rotations import angle_between_axes, matrix_from_rot6d, rot6d_from_matrix, rotation_from_axis
 from colibri_core.transforms import rot_z
-from colibri_train.crops import (
+from colibri_infer.crops import (
     CropJitter,
     CropSpec,
     allocentric_from_egocentric,
@@ -21,7 +21,7 @@ from colibri_train.crops import (
     mirror_rotation,
     view_rotation,
 )
-from colibri_train.pose_losses import angle_error_rad, axis_loss, rz_cosine_loss, rz_mse_loss
+from colibri_train.pose.losses import angle_error_rad, axis_loss, rz_cosine_loss, rz_mse_loss
 
 torch.set_num_threads(1)
 

@@ -12,11 +12,11 @@ from typer.testing import CliRunner
 
 from colibri_core.dataset import DatasetWriter, FrameLabel
 from colibri_core.rotations import angle_between_axes, rot6d_from_matrix, rotation_from_axis
+from colibri_infer.axis_regressor import AxisRegressor, PoseSpec
+from colibri_infer.crops import view_rotation
 from colibri_train.cli import app
-from colibri_train.crops import view_rotation
 from colibri_train.engine import TrainOptions, read_metrics, train
-from colibri_train.pose_runtime import AxisRegressor, PoseSpec
-from colibri_train.pose_task import PoseTask, load_pose_config
+from colibri_train.pose.task import PoseTask, load_pose_config
 
 torch.set_num_threads(1)
 TINY = {"crop": {"size_px": 48, "input_size": 32, "reference_width": None},
@@ -56,7 +56,7 @@ def test_overfit_a_handful_of_crops_brings_the_axis_error_under_a_few_degrees(tr
 def test_checkpoint_regressor_export_onnx_and_eval(trained_run, pose_data, tmp_path):
     out, _ = trained_run
     from colibri_core.dataset import Dataset
-    from colibri_train.pose_export import export_pose
+    from colibri_train.pose.export import export_pose
 
     section = export_pose(out / "best.pt", tmp_path / "export")
     assert section["onnx_max_abs_diff"] < 1e-4
@@ -174,7 +174,7 @@ def test_two_stage_evaluation_with_filters_on_a_sequence(trained_run, tmp_path):
 
 def test_two_stage_cli_with_a_real_tep_checkpoint(trained_run, tmp_path):
     from colibri_train.checkpoint import save_checkpoint
-    from colibri_train.tep_model import build_tep_model
+    from colibri_train.tep.model import build_tep_model
 
     out, _ = trained_run
     seq = make_pose_dataset(tmp_path / "seq", 3, seed=6, sequence=True)

@@ -5,8 +5,8 @@ import torch
 import torchvision
 
 from colibri_train.checkpoint import CheckpointError
-from colibri_train.pose_model import BackboneWeightsError, build_pose_model, load_backbone_weights
-from colibri_train.tep_model import build_tep_model, load_encoder_weights
+from colibri_train.pose.model import BackboneWeightsError, build_pose_model, load_backbone_weights
+from colibri_train.tep.model import build_tep_model, load_encoder_weights
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from colibri_core.heatmap import gaussian_heatmap
-from colibri_train.decode import DecoderSettings, decode, decode_paper, decode_subpixel
-from colibri_train.metrics import tep_metrics
-from colibri_train.temporal import TepTemporalFilter, robust_tep_mean
+from colibri_infer.decode import DecoderSettings, decode, decode_paper, decode_subpixel
+from colibri_infer.temporal import TepTemporalFilter, robust_tep_mean
+from colibri_train.tep.metrics import tep_metrics
 
 
 def _centres(n=60, seed=0, w=80, h=60):
@@ -65,10 +65,10 @@ def test_subpixel_at_border_falls_back_to_centroid():
 
 
 def test_decoders_import_no_torch():
-    assert "colibri_train.decode" in sys.modules
+    assert "colibri_infer.decode" in sys.modules
     import subprocess
 
-    code = ("import sys, colibri_train.decode, colibri_train.temporal, colibri_train.metrics;"
+    code = ("import sys, colibri_infer.decode, colibri_infer.temporal, colibri_train.tep.metrics;"
             "assert 'torch' not in sys.modules, 'torch imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
 

@@ -12,9 +12,9 @@ import torch
 from typer.testing import CliRunner
 
 from colibri_core.dataset import Dataset
+from colibri_infer.tep_detector import DetectorError, TepDetector, preprocess
 from colibri_train.cli import app
 from colibri_train.engine import read_metrics
-from colibri_train.runtime_tep import DetectorError, TepDetector, preprocess
 
 sys.path.insert(0, str(Path(__file__).parent))
 from train_fixtures import make_tep_dataset  # noqa: E402
@@ -57,7 +57,7 @@ def test_overfit_loss_falls_and_tep_within_a_pixel(trained):
 
 
 def test_model_pads_any_size_and_crops_back(trained):
-    from colibri_train.tep_model import TepNet
+    from colibri_train.tep.model import TepNet
 
     net = TepNet("resnet18", decoder_channels=(16, 16, 16, 16, 16)).eval()
     with torch.no_grad():
@@ -101,7 +101,7 @@ def test_onnx_export_matches_torch_and_runs_without_torch(trained, tmp_path):
     assert np.linalg.norm(a.tep_px - b.tep_px) < 1e-3
     # the runtime path needs neither torch nor the training code
     np.save(tmp_path / "img.npy", img)
-    code = (f"import sys, numpy as np; from colibri_train.runtime_tep import TepDetector;"
+    code = (f"import sys, numpy as np; from colibri_infer.tep_detector import TepDetector;"
             f"d = TepDetector.from_export({str(out)!r}); r = d(np.load({str(tmp_path / 'img.npy')!r}));"
             f"assert 'torch' not in sys.modules and 'colibri_train.engine' not in sys.modules;"
             f"print(r.found, r.tep_px[0], r.tep_px[1])")

@@ -1,12 +1,12 @@
 """Learned perception: the exported networks (issues 4/5), the trocar model fit and temporal filters
 (the paper's 7 frames; ``filter_frames`` 1 by default: on a moving camera they lagged by up to 40 px).
 
-detector (``colibri_train.runtime_tep.TepDetector``) -> crop around the TEP -> axis regressor
-(``colibri_train.pose_runtime.AxisRegressor``) -> the trocar model fitted to the frame as captured,
+detector (``colibri_infer.tep_detector.TepDetector``) -> crop around the TEP -> axis regressor
+(``colibri_infer.axis_regressor.AxisRegressor``) -> the trocar model fitted to the frame as captured,
 seeded by the network (:mod:`colibri_dock.perception.trocar_fit`: TEP, axis and hub size; the fit
 decides where the pixels allow it, else the networks' TEP and axis stand and the hub's apparent
 size comes from :func:`colibri_dock.perception.hub_fit.hub_major_from_image`) -> temporal filters
-(``colibri_train.temporal.TepTemporalFilter``, ``colibri_train.averaging.make_axis_filter``) ->
+(``colibri_infer.temporal.TepTemporalFilter``, ``colibri_infer.averaging.make_axis_filter``) ->
 the instrument tip's pixel (:class:`colibri_dock.perception.tip.TipDetector`, for the planner's
 hand-eye correction; on frames with or without a TEP).
 Backends (onnxruntime or torch) are imported when the models are loaded, never at import time.
@@ -41,8 +41,8 @@ class LearnedPerception(Perception):
     def __init__(self, camera: CameraModel, trocar: TrocarGeometry, detector, regressor, cfg=None,
                  tip_detector=None, optics=None) -> None:
         from colibri_dock.config import LearnedPerceptionConfig
-        from colibri_train.averaging import make_axis_filter
-        from colibri_train.temporal import TepTemporalFilter
+        from colibri_infer.averaging import make_axis_filter
+        from colibri_infer.temporal import TepTemporalFilter
 
         cfg = cfg if cfg is not None else LearnedPerceptionConfig()
         self.cfg = cfg
@@ -64,9 +64,9 @@ class LearnedPerception(Perception):
     @classmethod
     def from_config(cls, camera: CameraModel, trocar: TrocarGeometry, config, models_dir: str | None = None,
                     T_tool_cam: np.ndarray | None = None, optics=None):
-        from colibri_train.model_files import resolve_models_dir
-        from colibri_train.pose_runtime import AxisRegressor
-        from colibri_train.runtime_tep import TepDetector
+        from colibri_infer.axis_regressor import AxisRegressor
+        from colibri_infer.model_files import resolve_models_dir
+        from colibri_infer.tep_detector import TepDetector
 
         d = resolve_models_dir(models_dir or config.models_dir)   # none given: the shipped models (one line if none)
         if d is None:

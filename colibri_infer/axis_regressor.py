@@ -27,8 +27,8 @@ import numpy as np
 
 from colibri_core.camera import CameraModel
 from colibri_core.rotations import angle_between_axes, matrix_from_rot6d, rotation_from_axis
-from colibri_train.crops import crop_to_input, extract_crop, view_rotation
-from colibri_train.model_files import (
+from colibri_infer.crops import crop_to_input, extract_crop, view_rotation
+from colibri_infer.model_files import (
     MODELS_JSON,
     ModelFilesError,
     check_file_name,
@@ -103,7 +103,7 @@ class AxisRegressor:
         import torch
 
         from colibri_train.checkpoint import load_checkpoint, load_model_weights
-        from colibri_train.pose_model import AxisNet
+        from colibri_train.pose.model import AxisNet
 
         ckpt = load_checkpoint(path, expected_task="pose")
         cfg = ckpt["config"]
@@ -124,7 +124,7 @@ class AxisRegressor:
     def from_export(cls, export_dir: str | Path, backend: str = "onnx", flip_check: bool = True,
                     threads: int | None = None) -> AxisRegressor:
         """From an export folder: ``models.json``'s ``pose`` section (the combined export) or
-        ``pose.json`` (:func:`colibri_train.pose_export.export_pose`), with ``pose.onnx``, whose
+        ``pose.json`` (:func:`colibri_train.pose.export.export_pose`), with ``pose.onnx``, whose
         sha256 is checked against the JSON (a mismatch is refused, one line). ``backend``: ``onnx``
         (onnxruntime, no torch) or ``torch`` (the checkpoint the export came from, re-loaded with
         torch; its sha256 checked where recorded)."""
@@ -159,7 +159,7 @@ class AxisRegressor:
         """An ONNX Runtime regressor on ``model`` (a file or its bytes) with ``spec``."""
         import onnxruntime as ort
 
-        from colibri_train.runtime_tep import _session_options
+        from colibri_infer.tep_detector import _session_options
 
         opts = _session_options(ort, threads)  # no spinning: shares the cores with the detector
         source = source or (model if isinstance(model, Path) else "<ONNX bytes>")
@@ -217,7 +217,7 @@ def read_pose_section(export_dir: str | Path) -> dict:
 
 def _read_pose_meta(d: Path) -> tuple[dict, dict, Path]:
     """``(the JSON holding the hashes, the pose section, its file)``: ``models.json``'s ``pose``
-    section, or ``pose.json`` (a lone :func:`colibri_train.pose_export.export_pose`)."""
+    section, or ``pose.json`` (a lone :func:`colibri_train.pose.export.export_pose`)."""
     if not d.is_dir():
         raise PoseModelError(f"{d}: export folder not found")
     for path, key in ((d / MODELS_JSON, "pose"), (d / POSE_JSON, None)):

@@ -1,7 +1,7 @@
 """An exported models folder (``colibri-train export``): ``models.json``, the ONNX files, the card.
 
-The one reader of ``models.json`` for both runtimes (:mod:`colibri_train.runtime_tep`,
-:mod:`colibri_train.pose_runtime`) and for ``--init`` from an export. Needs only the standard
+The one reader of ``models.json`` for both runtimes (:mod:`colibri_infer.tep_detector`,
+:mod:`colibri_infer.axis_regressor`) and for ``--init`` from an export. Needs only the standard
 library (no torch, no onnx): the slim ``[dock]`` install uses it.
 
 ``models.json`` (format ``colibridoc-models``): ``format_version`` 2 adds a ``files`` table

@@ -25,8 +25,8 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
     errs: list[type[BaseException]] = [ConfigError, DatasetError, CheckpointError, CalibrationFileError,
                                        FileNotFoundError, ValueError]
     try:
+        from colibri_infer.tep_detector import DetectorError
         from colibri_train.engine import TrainError
-        from colibri_train.runtime_tep import DetectorError
 
         errs += [TrainError, DetectorError]
     except ImportError:
@@ -118,9 +118,9 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
             import torch
 
             from colibri_core.config import config_from_dict, default_config_path, load_config, read_yaml
+            from colibri_infer.model_files import resolve_models_dir
             from colibri_train.engine import TrainInterrupted, TrainOptions, train
-            from colibri_train.model_files import resolve_models_dir
-            from colibri_train.tep_task import TepConfig, TepTask, resolve_paths
+            from colibri_train.tep.task import TepConfig, TepTask, resolve_paths
 
             init = resolve_models_dir(init) if init is not None else None   # 'shipped' -> the shipped models
             cfg_file = out / "config.yaml"
@@ -293,7 +293,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         models: Path = typer.Argument(None, help="Export folder (default: the shipped models)."),
     ) -> None:
         """Check every file of an export folder against the sha256 in its models.json."""
-        from colibri_train.model_files import ModelFilesError, read_models_json, resolve_models_dir, verify_models_dir
+        from colibri_infer.model_files import ModelFilesError, read_models_json, resolve_models_dir, verify_models_dir
 
         try:
             d = resolve_models_dir(models)
@@ -330,8 +330,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         crop = _parse_size(crop_size, "--crop-size") if crop_size else None
         try:
             from colibri_core.dataset import atomic_write_json
-            from colibri_train.model_files import resolve_models_dir
-            from colibri_train.tep_eval import evaluate_tep, offsets_and_errors
+            from colibri_infer.model_files import resolve_models_dir
+            from colibri_train.tep.evaluate import evaluate_tep, offsets_and_errors
 
             ckpt = resolve_models_dir(ckpt)   # None / 'shipped': the shipped models
             names = [d.strip() for d in decoders.split(",") if d.strip()]

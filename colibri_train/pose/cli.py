@@ -93,7 +93,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         import yaml
 
         from colibri_train.engine import TrainOptions, train
-        from colibri_train.pose_task import PoseConfig, PoseTask, load_pose_config
+        from colibri_train.pose.task import PoseConfig, PoseTask, load_pose_config
 
         overrides: dict = {}
         # absolute paths, so the run's saved config (and --resume) works from any directory
@@ -132,7 +132,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
         if not cfg.data:
             usage_error("no training data: pass --data DIR")
         if init is not None:
-            from colibri_train.model_files import resolve_models_dir
+            from colibri_infer.model_files import resolve_models_dir
 
             init = _run(resolve_models_dir, init)   # 'shipped' -> the shipped models
         task = PoseTask(cfg, seed=seed)
@@ -197,8 +197,8 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
                                         help="Score each estimate with the mirrored crop (the confidence)."),
     ) -> None:
         """Axis error of the regressor on crops at the ground-truth TEP: median, % under 5/10/15 deg."""
-        from colibri_train.model_files import resolve_models_dir
-        from colibri_train.pose_eval import evaluate_pose_checkpoint, write_pose_plots
+        from colibri_infer.model_files import resolve_models_dir
+        from colibri_train.pose.evaluate import evaluate_pose_checkpoint, write_pose_plots
 
         ckpt = _run(resolve_models_dir, ckpt)   # None / 'shipped': the shipped models
         result = _run(evaluate_pose_checkpoint, ckpt, [str(d) for d in data], device=device, flip_check=flip_check)
@@ -218,7 +218,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
                  consecutive: bool = False) -> None:
         if not data:
             usage_error("the two-stage evaluation needs --data DIR (and --tep / --pose; default: the shipped models)")
-        from colibri_train.model_files import resolve_models_dir
+        from colibri_infer.model_files import resolve_models_dir
         from colibri_train.pipeline_eval import evaluate_pipeline, write_pipeline_plots
 
         tep, pose = _run(resolve_models_dir, tep), _run(resolve_models_dir, pose)   # None: the shipped models

@@ -11,13 +11,13 @@ from pydantic import Field, field_validator
 
 from colibri_core.config import StrictModel, dump_config
 from colibri_core.dataset import DatasetError
+from colibri_infer.decode import DEFAULT_MIN_PEAK, DecoderSettings, decode
 from colibri_train.augment import AugmentConfig, TepAugment
 from colibri_train.data import FrameRecord, TepHeatmapDataset, collect_frames, require_visible_tep, split_frames
-from colibri_train.decode import DEFAULT_MIN_PEAK, DecoderSettings, decode
 from colibri_train.engine import Task
-from colibri_train.losses import heatmap_loss
-from colibri_train.metrics import tep_metrics
-from colibri_train.tep_model import build_tep_model
+from colibri_train.tep.losses import heatmap_loss
+from colibri_train.tep.metrics import tep_metrics
+from colibri_train.tep.model import build_tep_model
 
 
 class TepModelConfig(StrictModel):

@@ -7,11 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
+from colibri_infer.decode import DecoderSettings, decode
+from colibri_infer.temporal import TepTemporalFilter
+from colibri_infer.tep_detector import TepDetector
 from colibri_train.data import collect_frames, read_rgb, tep_target_px
-from colibri_train.decode import DecoderSettings, decode
-from colibri_train.metrics import tep_errors, tep_metrics
-from colibri_train.runtime_tep import TepDetector
-from colibri_train.temporal import TepTemporalFilter
+from colibri_train.tep.metrics import tep_errors, tep_metrics
 
 DECODER_VARIANTS = {
     "subpixel": {"decoder": "subpixel", "method": "dark"},

@@ -1,7 +1,7 @@
 """TEP detector for the docking runtime: RGB frame -> TEP pixel, confidence, heatmap.
 
 Usable without the training code: with the ONNX backend (``from_export``) it imports neither
-torch nor the training modules, only numpy, OpenCV, onnxruntime and :mod:`colibri_train.decode`.
+torch nor the training modules, only numpy, OpenCV, onnxruntime and :mod:`colibri_infer.decode`.
 
 Pre-processing (identical for both backends, and what ``models.json`` describes): uint8 RGB ->
 float32 in [0, 1], NCHW, padded at the bottom / right by edge replication to a multiple of 32;
@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from colibri_core.camera import rescale_px
-from colibri_train.decode import DecoderSettings, decode
-from colibri_train.model_files import (
+from colibri_infer.decode import DecoderSettings, decode
+from colibri_infer.model_files import (
     MODELS_JSON,
     ModelFilesError,
     model_section,
@@ -67,7 +67,7 @@ def _session_options(ort, threads: int | None = None):
     **no thread-pool spinning**. The runtime runs two sessions back to back (detector, then pose
     net) on a few cores; with the default spinning, the idle session's threads busy-wait after
     each run and steal the cores from the other one (measured on 2 cores: detector ROI 52 ->
-    ~110 ms, pose net 7.5 -> ~25 ms when alternated). Shared with :mod:`colibri_train.pose_runtime`."""
+    ~110 ms, pose net 7.5 -> ~25 ms when alternated). Shared with :mod:`colibri_infer.axis_regressor`."""
     opts = ort.SessionOptions()
     if threads:
         opts.intra_op_num_threads = int(threads)
@@ -143,7 +143,7 @@ class TepDetector:
                         **kwargs) -> TepDetector:
         """From a training checkpoint (needs torch and the training code)."""
         from colibri_train.checkpoint import load_checkpoint, load_model_weights
-        from colibri_train.tep_model import build_tep_model
+        from colibri_train.tep.model import build_tep_model
 
         ckpt = load_checkpoint(path, expected_task="tep")
         cfg = ckpt["config"]

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from colibri_core.rotations import angle_between_axes
+from colibri_infer.axis_regressor import AxisRegressor, PoseModelError
 from colibri_train.data import collect_frames, read_rgb
-from colibri_train.pose_runtime import AxisRegressor, PoseModelError
-from colibri_train.pose_task import angle_summary_deg
+from colibri_train.pose.task import angle_summary_deg
 
 
 def load_regressor(ckpt_or_export: str | Path, device: str = "cpu", flip_check: bool = True) -> AxisRegressor:

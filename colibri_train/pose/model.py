@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from colibri_core.rotations import matrix_from_rot6d
-from colibri_train.crops import IMAGENET_MEAN, IMAGENET_STD
+from colibri_infer.crops import IMAGENET_MEAN, IMAGENET_STD
 
 
 class BackboneWeightsError(ValueError):

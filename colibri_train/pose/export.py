@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colibri_train.crops import IMAGENET_MEAN, IMAGENET_STD
+from colibri_infer.crops import IMAGENET_MEAN, IMAGENET_STD
 
 ONNX_NAME = "pose.onnx"
 OPSET = 17
@@ -27,11 +27,11 @@ def export_pose(ckpt_path: str | Path, out_dir: str | Path, check: bool = True, 
     import torch
 
     from colibri_core.dataset import atomic_write_json
+    from colibri_infer.axis_regressor import POSE_JSON, PoseSpec
     from colibri_train.checkpoint import load_checkpoint, load_model_weights
     from colibri_train.export import ExportError, PrecisionTolerance, provenance, store_weights, write_model
     from colibri_train.onnx_weights import attach_state_dict, export_graph
-    from colibri_train.pose_model import AxisNet
-    from colibri_train.pose_runtime import POSE_JSON, PoseSpec
+    from colibri_train.pose.model import AxisNet
 
     if weights_dtype == "fp16" and not check_records:
         raise ExportError("--weights-dtype fp16 needs --check-data DIR (frames to measure it against fp32 on)")
@@ -101,9 +101,9 @@ def compare_pose_precision(spec, fp32: bytes, fp16: bytes, records: list, tolera
     """fp16-stored vs fp32 regressor (ONNX Runtime, the runtime's crops and mirrored-crop check):
     the axis difference on ``records`` (crops at the labelled TEP); refused beyond ``tolerance``."""
     from colibri_core.rotations import angle_between_axes
+    from colibri_infer.axis_regressor import AxisRegressor
     from colibri_train.data import read_rgb
     from colibri_train.export import ExportError
-    from colibri_train.pose_runtime import AxisRegressor
 
     r32 = AxisRegressor.from_onnx(fp32, spec, flip_check=True, source="pose fp32")
     r16 = AxisRegressor.from_onnx(fp16, spec, flip_check=True, source="pose fp16")

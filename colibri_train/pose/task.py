@@ -17,8 +17,7 @@ from pydantic import Field
 
 from colibri_core.config import StrictModel, config_from_dict, dump_config, load_config
 from colibri_core.rotations import rotation_from_axis
-from colibri_train.augment import AugmentConfig, TepAugment
-from colibri_train.crops import (
+from colibri_infer.crops import (
     CropJitter,
     CropSpec,
     allocentric_from_egocentric,
@@ -27,10 +26,11 @@ from colibri_train.crops import (
     mirror_rotation,
     view_rotation,
 )
+from colibri_train.augment import AugmentConfig, TepAugment
 from colibri_train.data import DatasetError, FrameRecord, collect_frames, read_rgb, split_frames
 from colibri_train.engine import Task
-from colibri_train.pose_losses import LOSSES, angle_error_rad, axis_loss, predicted_axis
-from colibri_train.pose_model import build_pose_model
+from colibri_train.pose.losses import LOSSES, angle_error_rad, axis_loss, predicted_axis
+from colibri_train.pose.model import build_pose_model
 
 TASK_NAME = "pose"
 
