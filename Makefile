@@ -26,7 +26,7 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-## Headless Chromium (Debian's package) for the live view's browser tests (tests/test_dock_view_browser.py).
+## Headless Chromium (Debian's package) for the live view's browser tests (tests/dock/view/test_view_browser.py).
 browser:
 	@command -v chromium >/dev/null 2>&1 || { SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); \
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq chromium; }

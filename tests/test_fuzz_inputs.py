@@ -7,16 +7,11 @@ reports the counts.
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
+import fuzz_properties as fuzz  # noqa: E402
 import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-sys.path.insert(0, str(Path(__file__).parent))
-import fuzz_properties as fuzz  # noqa: E402
 
 FEW = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
 SCHEMAS = fuzz.config_schemas()

@@ -11,14 +11,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from train_fixtures import toy_task  # noqa: E402
 
 from colibri_train.checkpoint import CheckpointError, load_checkpoint, load_model_weights, save_checkpoint
 from colibri_train.engine import TrainError, TrainOptions, read_metrics, train
 
-sys.path.insert(0, str(Path(__file__).parent))
-from train_fixtures import toy_task  # noqa: E402
-
-TESTS = Path(__file__).parent
+TESTS = Path(__file__).resolve().parents[1]   # tests/ (the helper modules)
 
 
 def _opts(out, **kw):

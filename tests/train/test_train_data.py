@@ -1,12 +1,12 @@
 """Dataset reading, split, augmentation geometry, COCO import / export and frame extraction."""
 
 import json
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from train_fixtures import make_tep_dataset  # noqa: E402
 from typer.testing import CliRunner
 
 from colibri_core.dataset import Dataset, DatasetError
@@ -15,9 +15,6 @@ from colibri_train.cli import app
 from colibri_train.coco import export_coco, import_coco
 from colibri_train.data import TepHeatmapDataset, collect_frames, read_rgb, split_frames
 from colibri_train.frames import extract_frames
-
-sys.path.insert(0, str(Path(__file__).parent))
-from train_fixtures import make_tep_dataset  # noqa: E402
 
 
 def _dot_image(w, h, tep):

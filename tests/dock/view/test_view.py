@@ -18,7 +18,7 @@ from colibri_dock.sim.trial import run_simulation
 from colibri_dock.view import LatestSlot, ViewPublisher, ViewServer, parse_view_address
 from colibri_dock.view.server import banner
 
-VIEW_DIR = Path(__file__).resolve().parents[1] / "colibri_dock" / "view"
+VIEW_DIR = Path(__file__).resolve().parents[3] / "colibri_dock" / "view"
 
 
 def test_view_address_defaults_to_loopback():

@@ -12,13 +12,11 @@ from pathlib import Path
 
 import pytest
 import typer
+from train_fixtures import make_tep_dataset  # noqa: E402
 from typer.testing import CliRunner
 
 from colibri_core import cli_errors
 from colibri_core.cli_errors import EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_USAGE, exc_line
-
-sys.path.insert(0, str(Path(__file__).parent))
-from train_fixtures import make_tep_dataset  # noqa: E402
 
 runner = CliRunner()
 

@@ -12,11 +12,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from train_fixtures import make_tep_dataset  # noqa: E402
 
 from colibri_gen.backgrounds import BackgroundError, BackgroundPool
-
-sys.path.insert(0, str(Path(__file__).parent))
-from train_fixtures import make_tep_dataset  # noqa: E402
 
 CLI = [sys.executable, "-m", "colibri_gen"]
 

@@ -4,20 +4,17 @@ export to ONNX (equal to torch, loadable without torch), the runtime detector an
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from train_fixtures import make_tep_dataset  # noqa: E402
 from typer.testing import CliRunner
 
 from colibri_core.dataset import Dataset
 from colibri_infer.tep_detector import DetectorError, TepDetector, preprocess
 from colibri_train.cli import app
 from colibri_train.engine import read_metrics
-
-sys.path.insert(0, str(Path(__file__).parent))
-from train_fixtures import make_tep_dataset  # noqa: E402
 
 SMALL = ["--encoder", "resnet18", "--set", "model.decoder_channels=[64,32,16,16,16]"]
 

@@ -4,18 +4,15 @@ last.pt, SIGTERM / Ctrl-C, the lr schedule."""
 import math
 import os
 import signal
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from train_fixtures import toy_task  # noqa: E402
 
 from colibri_train.checkpoint import load_checkpoint
 from colibri_train.engine import TrainError, TrainInterrupted, TrainOptions, read_metrics, train
 from colibri_train.hooks import BestCheckpoint, HookBase, StopTraining, lr_factor
-
-sys.path.insert(0, str(Path(__file__).parent))
-from train_fixtures import toy_task  # noqa: E402
 
 torch.set_num_threads(1)
 
