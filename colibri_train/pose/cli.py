@@ -53,238 +53,252 @@ def print_summary_table(title: str, rows: dict[str, dict]) -> None:
                    f"{_pct(s['pct_under_5'])} | {_pct(s['pct_under_10'])} | {_pct(s['pct_under_15'])} |")
 
 
+def _pose_overrides(data: list[Path] | None, val: list[Path] | None, target: str | None, loss: str | None,
+                    p_hflip: float | None, input_size: int | None, crop_size: int | None,
+                    backbone_weights: Path | None) -> dict:
+    """The ``pose`` flags as config overrides (None: not given)."""
+    overrides: dict = {}
+    # absolute paths, so the run's saved config (and --resume) works from any directory
+    if data:
+        overrides["data"] = [str(p.expanduser().resolve()) for p in data]
+    if val:
+        overrides["val"] = [str(p.expanduser().resolve()) for p in val]
+    if target is not None:
+        overrides["target"] = target
+    if loss is not None:
+        overrides["loss"] = loss
+    if p_hflip is not None:
+        overrides["p_hflip"] = p_hflip
+    crop: dict = {}
+    if input_size is not None:
+        crop["input_size"] = input_size
+    if crop_size is not None:
+        crop["size_px"] = crop_size
+    if crop:
+        overrides["crop"] = crop
+    if backbone_weights is not None:
+        overrides["model"] = {"backbone_weights": str(backbone_weights.expanduser().resolve())}
+    return overrides
+
+
+def pose_cmd(
+    data: list[Path] = typer.Option(None, "--data", help="Dataset folder with axis labels (repeatable)."),
+    val: list[Path] = typer.Option(None, "--val", help="Validation folder (repeatable); default: split."),
+    out: Path = typer.Option(..., "--out", help="Run folder (checkpoints, metrics.jsonl, config.yaml)."),
+    config: Path = typer.Option(None, "--config", help="Task config YAML (default configs/train/pose.yaml)."),
+    init: Path = typer.Option(None, "--init", help="Fine-tune: start from this pose checkpoint's weights, an "
+                              "export folder's, or 'shipped' (the shipped models)."),
+    epochs: int = typer.Option(None, "--epochs", min=1),
+    steps: int = typer.Option(None, "--steps", min=1, help="Optimizer steps (wins over --epochs)."),
+    batch: int = typer.Option(16, "--batch", min=1),
+    lr: float = typer.Option(3e-4, "--lr"),
+    lr_schedule: str = typer.Option("cosine", "--lr-schedule", help="constant | cosine"),
+    warmup_steps: int = typer.Option(0, "--warmup-steps", min=0),
+    input_size: int = typer.Option(None, "--input-size", help="Network input side N (crops are NxN)."),
+    crop_size: float = typer.Option(None, "--crop-size", help="Crop side in source px (at the reference width)."),
+    target: str = typer.Option(None, "--target", help="plain (the paper's R_cam_trocar) | allocentric"),
+    loss: str = typer.Option(None, "--loss", help="mse (the paper's, on R_Z) | cosine | angle"),
+    backbone_weights: Path = typer.Option(None, "--backbone-weights", help="Local ResNet34 state dict."),
+    p_hflip: float = typer.Option(None, "--p-hflip", help="Share of mirrored training crops."),
+    device: str = typer.Option("cpu", "--device", help="cpu | cuda | cuda:N"),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt."),
+    workers: int = typer.Option(0, "--workers", min=0),
+    seed: int = typer.Option(0, "--seed"),
+    val_every: int = typer.Option(500, "--val-every", min=1),
+    ckpt_every: int = typer.Option(100, "--ckpt-every", min=1),
+    log_every: int = typer.Option(10, "--log-every", min=1),
+    amp: bool = typer.Option(False, "--amp", help="Mixed precision (bf16 on CPU, fp16 on CUDA)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+    time_budget: float = typer.Option(None, "--time-budget", min=1.0,
+                                      help="Seconds: end this invocation (validate, save) once spent; "
+                                           "--resume continues towards --steps."),
+) -> None:
+    """Train (or fine-tune with --init) the trocar-axis regressor on TEP-centred crops."""
+    import yaml
+
+    from colibri_train.engine import TrainOptions, train
+    from colibri_train.pose.task import PoseConfig, PoseTask, load_pose_config
+
+    overrides = _pose_overrides(data, val, target, loss, p_hflip, input_size, crop_size, backbone_weights)
+    saved_cfg = Path(out) / "config.yaml"
+    if resume and not data and config is None and saved_cfg.is_file():
+        # `colibri-train pose --out RUN --resume` alone: the run's own task config
+        saved = yaml.safe_load(saved_cfg.read_text(encoding="utf-8")) or {}
+        from colibri_core.config import config_from_dict, deep_update
+
+        cfg = _run(config_from_dict, deep_update(saved.get("task_config") or {}, overrides), PoseConfig,
+                   str(saved_cfg))
+        tr = saved.get("train") or {}
+        steps = steps if steps is not None else tr.get("steps")
+        epochs = epochs if epochs is not None else tr.get("epochs")
+    else:
+        cfg = _run(load_pose_config, config, overrides)
+    if not cfg.data:
+        usage_error("no training data: pass --data DIR")
+    if init is not None:
+        from colibri_infer.model_files import resolve_models_dir
+
+        init = _run(resolve_models_dir, init)   # 'shipped' -> the shipped models
+    task = PoseTask(cfg, seed=seed)
+    opts = TrainOptions(out=Path(out), steps=steps, epochs=epochs, batch=batch, lr=lr, device=device,
+                        resume=resume, init=init, workers=workers, seed=seed, val_every=val_every,
+                        ckpt_every=ckpt_every, log_every=log_every, amp=amp, lr_schedule=lr_schedule,
+                        warmup_steps=warmup_steps, progress=progress and sys.stderr.isatty(),
+                        time_budget_s=time_budget)
+    result = _run(train, task, opts)
+    typer.echo(f"pose: {result.get('step')} steps; best val mean error "
+               f"{result.get('best_val_score') or float('nan'):.2f} deg; checkpoints in {out}")
+    if result.get("val_median_deg") is not None:
+        typer.echo(f"last validation: median {result['val_median_deg']:.2f} deg, "
+                   f"< 5 deg {result['val_pct_under_5']:.1f} %, < 10 deg {result['val_pct_under_10']:.1f} %, "
+                   f"< 15 deg {result['val_pct_under_15']:.1f} %")
+
+
+def label_marker_cmd(
+    source: Path = typer.Argument(..., help="Folder of frames, one image, or a video file."),
+    camera: Path = typer.Option(..., "--camera", help="Camera calibration (OpenCV FileStorage YAML)."),
+    marker_size: float = typer.Option(..., "--marker-size", help="Marker side (outer black square), mm."),
+    marker_to_trocar: Path = typer.Option(..., "--marker-to-trocar",
+                                          help="FileStorage YAML with the 4x4 'T_marker_trocar' (mm)."),
+    out: Path = typer.Option(..., "--out", help="Output dataset folder."),
+    dictionary: str = typer.Option("DICT_4X4_50", "--dictionary", help="ArUco dictionary, e.g. DICT_5X5_100."),
+    marker_id: int = typer.Option(None, "--marker-id", help="Use this marker id (default: the only one seen)."),
+    transform_key: str = typer.Option("T_marker_trocar", "--transform-key", help="Key in the transform file."),
+    no_tep: bool = typer.Option(False, "--no-tep",
+                                help="The transform's translation is not measured: write axis labels only."),
+    every: int = typer.Option(1, "--every", min=1, help="Use every N-th frame of a video / folder."),
+    max_reproj: float = typer.Option(2.0, "--max-reproj-px", help="Reject marker poses above this RMS error."),
+    resume: bool = typer.Option(False, "--resume", help="Continue labelling into an existing --out."),
+) -> None:
+    """Axis (and TEP) labels from an ArUco marker aligned with the trocar."""
+    from colibri_core.camera import CameraModel
+    from colibri_core.transforms import load_transform_yaml
+    from colibri_train.marker import label_marker
+
+    cam = _run(CameraModel.from_yaml, camera)
+    T = _run(load_transform_yaml, marker_to_trocar, transform_key)
+
+    def progress(frame_id, name, ok, reason):
+        if not ok:
+            typer.echo(f"  {name}: {reason}")
+
+    report = _run(label_marker, source, cam, marker_size, T, out, dictionary=dictionary, marker_id=marker_id,
+                  with_tep=not no_tep, every=every, max_reproj_px=max_reproj, resume=resume, progress=progress)
+    med = report["reproj_rms_px_median"]
+    typer.echo(f"label-marker: {report['labelled']} frames labelled in {out}, "
+               f"{report['no_marker_count']} without a usable marker (listed in {out}/marker_report.json)"
+               + (f"; median marker reprojection RMS {med:.2f} px" if med is not None else ""))
+
+
+def eval_pose_cmd(
+    ckpt: Path = typer.Option(None, "--ckpt", help="Pose checkpoint or export folder (default: the shipped "
+                              "models)."),
+    data: list[Path] = typer.Option(..., "--data", help="Dataset folder with axis labels (repeatable)."),
+    json_out: Path = typer.Option(None, "--json", help="Write the metrics (and per-frame errors) here."),
+    plots: Path = typer.Option(None, "--plots", help="Write the plots (PNG) into this folder."),
+    device: str = typer.Option("cpu", "--device"),
+    flip_check: bool = typer.Option(True, "--flip-check/--no-flip-check",
+                                    help="Score each estimate with the mirrored crop (the confidence)."),
+) -> None:
+    """Axis error of the regressor on crops at the ground-truth TEP: median, % under 5/10/15 deg."""
+    from colibri_infer.model_files import resolve_models_dir
+    from colibri_train.pose.evaluate import evaluate_pose_checkpoint, write_pose_plots
+
+    ckpt = _run(resolve_models_dir, ckpt)   # None / 'shipped': the shipped models
+    result = _run(evaluate_pose_checkpoint, ckpt, [str(d) for d in data], device=device, flip_check=flip_check)
+    print_summary_table(f"pose on {', '.join(map(str, data))} (crops at the ground-truth TEP)",
+                        {"regressor": result["summary"]})
+    if result.get("confidence_error_spearman") is not None:
+        typer.echo(f"confidence vs error: Spearman {result['confidence_error_spearman']:.2f} "
+                   "(negative: lower confidence, larger error)")
+    if plots is not None:
+        files = _run(write_pose_plots, result, plots)
+        typer.echo(f"plots: {', '.join(str(f) for f in files)}")
+    if json_out is not None:
+        _write_json(json_out, result)
+
+
+def _pipeline(tep: Path | None, pose: Path | None, data: list[Path] | None, json_out: Path | None,
+              plots: Path | None, device: str, window: int, sequence_key: str | None,
+              consecutive: bool = False) -> None:
+    if not data:
+        usage_error("the two-stage evaluation needs --data DIR (and --tep / --pose; default: the shipped models)")
+    from colibri_infer.model_files import resolve_models_dir
+    from colibri_train.pipeline_eval import evaluate_pipeline, write_pipeline_plots
+
+    tep, pose = _run(resolve_models_dir, tep), _run(resolve_models_dir, pose)   # None: the shipped models
+
+    result = _run(evaluate_pipeline, tep, pose, [str(d) for d in data], device=device, window=window,
+                  sequence_key=sequence_key, consecutive=consecutive)
+    t = result["tep"]
+    typer.echo(f"\ntwo-stage on {', '.join(map(str, data))}: {result['n_frames']} frames in "
+               f"{result['n_sequences']} sequence(s); detector found the TEP in {t['found']} "
+               f"({t['found_pct']:.1f} %)")
+    for name in ("single", "filtered"):
+        s = t.get(name) or {}
+        if s.get("n"):
+            typer.echo(f"TEP {name}: median {s['median_px']:.2f} px, mean {s['mean_px']:.2f} px, "
+                       f"> 20 px {s['pct_over_20px']:.1f} %")
+    print_summary_table("axis error (deg)", result["axis"])
+    if plots is not None:
+        files = _run(write_pipeline_plots, result, plots)
+        typer.echo(f"plots: {', '.join(str(f) for f in files)}")
+    if json_out is not None:
+        _write_json(json_out, result)
+
+
+def eval_callback(
+    ctx: typer.Context,
+    tep: Path = typer.Option(None, "--tep", help="Two-stage evaluation: the TEP detector checkpoint or export "
+                             "folder (default: the shipped models)."),
+    pose: Path = typer.Option(None, "--pose", help="Two-stage evaluation: the pose checkpoint or export folder "
+                              "(default: the shipped models)."),
+    data: list[Path] = typer.Option(None, "--data", help="Dataset folder(s) with TEP and axis labels."),
+    json_out: Path = typer.Option(None, "--json", help="Write the metrics here."),
+    plots: Path = typer.Option(None, "--plots", help="Write the plots into this folder."),
+    device: str = typer.Option("cpu", "--device"),
+    window: int = typer.Option(7, "--window", min=1, help="Temporal filter length (frames)."),
+    sequence_key: str = typer.Option(None, "--sequence-key",
+                                     help="Label params key naming a frame's sequence (default: "
+                                          "'sequence'); frames of no sequence are evaluated alone."),
+    consecutive: bool = typer.Option(False, "--consecutive",
+                                     help="Frames without a sequence key: consecutive ids form sequences."),
+) -> None:
+    """Evaluate checkpoints: `eval tep`, `eval pose`, or the full two-stage pipeline with
+    `eval --tep CKPT --pose CKPT --data DIR` (detector -> crop -> regressor, single frames and
+    with the 7-frame filters). Without --tep / --pose / --ckpt: the shipped models."""
+    if ctx.invoked_subcommand is not None:
+        if tep is not None or pose is not None:
+            usage_error(f"--tep/--pose belong to the two-stage evaluation, not to 'eval {ctx.invoked_subcommand}'")
+        return
+    if tep is None and pose is None and not data:
+        typer.echo(ctx.get_help())
+        raise typer.Exit(0)
+    _pipeline(tep, pose, data, json_out, plots, device, window, sequence_key, consecutive)
+
+
+def eval_pipeline_cmd(
+    tep: Path = typer.Option(None, "--tep", help="TEP detector checkpoint or export folder (default: shipped)."),
+    pose: Path = typer.Option(None, "--pose", help="Pose checkpoint or export folder (default: shipped)."),
+    data: list[Path] = typer.Option(..., "--data", help="Dataset folder(s) with TEP and axis labels."),
+    json_out: Path = typer.Option(None, "--json"),
+    plots: Path = typer.Option(None, "--plots"),
+    device: str = typer.Option("cpu", "--device"),
+    window: int = typer.Option(7, "--window", min=1),
+    sequence_key: str = typer.Option(None, "--sequence-key"),
+    consecutive: bool = typer.Option(False, "--consecutive"),
+) -> None:
+    """The two-stage evaluation (same as `eval --tep CKPT --pose CKPT --data DIR`; default: the shipped models)."""
+    _pipeline(tep, pose, data, json_out, plots, device, window, sequence_key, consecutive)
+
+
 def register(app: typer.Typer, eval_app: typer.Typer) -> None:
     """Add this module's commands to the colibri-train app."""
-
-    @app.command("pose")
-    def pose_cmd(
-        data: list[Path] = typer.Option(None, "--data", help="Dataset folder with axis labels (repeatable)."),
-        val: list[Path] = typer.Option(None, "--val", help="Validation folder (repeatable); default: split."),
-        out: Path = typer.Option(..., "--out", help="Run folder (checkpoints, metrics.jsonl, config.yaml)."),
-        config: Path = typer.Option(None, "--config", help="Task config YAML (default configs/train/pose.yaml)."),
-        init: Path = typer.Option(None, "--init", help="Fine-tune: start from this pose checkpoint's weights, an "
-                                  "export folder's, or 'shipped' (the shipped models)."),
-        epochs: int = typer.Option(None, "--epochs", min=1),
-        steps: int = typer.Option(None, "--steps", min=1, help="Optimizer steps (wins over --epochs)."),
-        batch: int = typer.Option(16, "--batch", min=1),
-        lr: float = typer.Option(3e-4, "--lr"),
-        lr_schedule: str = typer.Option("cosine", "--lr-schedule", help="constant | cosine"),
-        warmup_steps: int = typer.Option(0, "--warmup-steps", min=0),
-        input_size: int = typer.Option(None, "--input-size", help="Network input side N (crops are NxN)."),
-        crop_size: float = typer.Option(None, "--crop-size", help="Crop side in source px (at the reference width)."),
-        target: str = typer.Option(None, "--target", help="plain (the paper's R_cam_trocar) | allocentric"),
-        loss: str = typer.Option(None, "--loss", help="mse (the paper's, on R_Z) | cosine | angle"),
-        backbone_weights: Path = typer.Option(None, "--backbone-weights", help="Local ResNet34 state dict."),
-        p_hflip: float = typer.Option(None, "--p-hflip", help="Share of mirrored training crops."),
-        device: str = typer.Option("cpu", "--device", help="cpu | cuda | cuda:N"),
-        resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt."),
-        workers: int = typer.Option(0, "--workers", min=0),
-        seed: int = typer.Option(0, "--seed"),
-        val_every: int = typer.Option(500, "--val-every", min=1),
-        ckpt_every: int = typer.Option(100, "--ckpt-every", min=1),
-        log_every: int = typer.Option(10, "--log-every", min=1),
-        amp: bool = typer.Option(False, "--amp", help="Mixed precision (bf16 on CPU, fp16 on CUDA)."),
-        progress: bool = typer.Option(True, "--progress/--no-progress"),
-        time_budget: float = typer.Option(None, "--time-budget", min=1.0,
-                                          help="Seconds: end this invocation (validate, save) once spent; "
-                                               "--resume continues towards --steps."),
-    ) -> None:
-        """Train (or fine-tune with --init) the trocar-axis regressor on TEP-centred crops."""
-        import yaml
-
-        from colibri_train.engine import TrainOptions, train
-        from colibri_train.pose.task import PoseConfig, PoseTask, load_pose_config
-
-        overrides: dict = {}
-        # absolute paths, so the run's saved config (and --resume) works from any directory
-        if data:
-            overrides["data"] = [str(p.expanduser().resolve()) for p in data]
-        if val:
-            overrides["val"] = [str(p.expanduser().resolve()) for p in val]
-        if target is not None:
-            overrides["target"] = target
-        if loss is not None:
-            overrides["loss"] = loss
-        if p_hflip is not None:
-            overrides["p_hflip"] = p_hflip
-        crop: dict = {}
-        if input_size is not None:
-            crop["input_size"] = input_size
-        if crop_size is not None:
-            crop["size_px"] = crop_size
-        if crop:
-            overrides["crop"] = crop
-        if backbone_weights is not None:
-            overrides["model"] = {"backbone_weights": str(backbone_weights.expanduser().resolve())}
-        saved_cfg = Path(out) / "config.yaml"
-        if resume and not data and config is None and saved_cfg.is_file():
-            # `colibri-train pose --out RUN --resume` alone: the run's own task config
-            saved = yaml.safe_load(saved_cfg.read_text(encoding="utf-8")) or {}
-            from colibri_core.config import config_from_dict, deep_update
-
-            cfg = _run(config_from_dict, deep_update(saved.get("task_config") or {}, overrides), PoseConfig,
-                       str(saved_cfg))
-            tr = saved.get("train") or {}
-            steps = steps if steps is not None else tr.get("steps")
-            epochs = epochs if epochs is not None else tr.get("epochs")
-        else:
-            cfg = _run(load_pose_config, config, overrides)
-        if not cfg.data:
-            usage_error("no training data: pass --data DIR")
-        if init is not None:
-            from colibri_infer.model_files import resolve_models_dir
-
-            init = _run(resolve_models_dir, init)   # 'shipped' -> the shipped models
-        task = PoseTask(cfg, seed=seed)
-        opts = TrainOptions(out=Path(out), steps=steps, epochs=epochs, batch=batch, lr=lr, device=device,
-                            resume=resume, init=init, workers=workers, seed=seed, val_every=val_every,
-                            ckpt_every=ckpt_every, log_every=log_every, amp=amp, lr_schedule=lr_schedule,
-                            warmup_steps=warmup_steps, progress=progress and sys.stderr.isatty(),
-                            time_budget_s=time_budget)
-        result = _run(train, task, opts)
-        typer.echo(f"pose: {result.get('step')} steps; best val mean error "
-                   f"{result.get('best_val_score') or float('nan'):.2f} deg; checkpoints in {out}")
-        if result.get("val_median_deg") is not None:
-            typer.echo(f"last validation: median {result['val_median_deg']:.2f} deg, "
-                       f"< 5 deg {result['val_pct_under_5']:.1f} %, < 10 deg {result['val_pct_under_10']:.1f} %, "
-                       f"< 15 deg {result['val_pct_under_15']:.1f} %")
-
-    @app.command("label-marker")
-    def label_marker_cmd(
-        source: Path = typer.Argument(..., help="Folder of frames, one image, or a video file."),
-        camera: Path = typer.Option(..., "--camera", help="Camera calibration (OpenCV FileStorage YAML)."),
-        marker_size: float = typer.Option(..., "--marker-size", help="Marker side (outer black square), mm."),
-        marker_to_trocar: Path = typer.Option(..., "--marker-to-trocar",
-                                              help="FileStorage YAML with the 4x4 'T_marker_trocar' (mm)."),
-        out: Path = typer.Option(..., "--out", help="Output dataset folder."),
-        dictionary: str = typer.Option("DICT_4X4_50", "--dictionary", help="ArUco dictionary, e.g. DICT_5X5_100."),
-        marker_id: int = typer.Option(None, "--marker-id", help="Use this marker id (default: the only one seen)."),
-        transform_key: str = typer.Option("T_marker_trocar", "--transform-key", help="Key in the transform file."),
-        no_tep: bool = typer.Option(False, "--no-tep",
-                                    help="The transform's translation is not measured: write axis labels only."),
-        every: int = typer.Option(1, "--every", min=1, help="Use every N-th frame of a video / folder."),
-        max_reproj: float = typer.Option(2.0, "--max-reproj-px", help="Reject marker poses above this RMS error."),
-        resume: bool = typer.Option(False, "--resume", help="Continue labelling into an existing --out."),
-    ) -> None:
-        """Axis (and TEP) labels from an ArUco marker aligned with the trocar."""
-        from colibri_core.camera import CameraModel
-        from colibri_core.transforms import load_transform_yaml
-        from colibri_train.marker import label_marker
-
-        cam = _run(CameraModel.from_yaml, camera)
-        T = _run(load_transform_yaml, marker_to_trocar, transform_key)
-
-        def progress(frame_id, name, ok, reason):
-            if not ok:
-                typer.echo(f"  {name}: {reason}")
-
-        report = _run(label_marker, source, cam, marker_size, T, out, dictionary=dictionary, marker_id=marker_id,
-                      with_tep=not no_tep, every=every, max_reproj_px=max_reproj, resume=resume, progress=progress)
-        med = report["reproj_rms_px_median"]
-        typer.echo(f"label-marker: {report['labelled']} frames labelled in {out}, "
-                   f"{report['no_marker_count']} without a usable marker (listed in {out}/marker_report.json)"
-                   + (f"; median marker reprojection RMS {med:.2f} px" if med is not None else ""))
-
-    @eval_app.command("pose")
-    def eval_pose_cmd(
-        ckpt: Path = typer.Option(None, "--ckpt", help="Pose checkpoint or export folder (default: the shipped "
-                                  "models)."),
-        data: list[Path] = typer.Option(..., "--data", help="Dataset folder with axis labels (repeatable)."),
-        json_out: Path = typer.Option(None, "--json", help="Write the metrics (and per-frame errors) here."),
-        plots: Path = typer.Option(None, "--plots", help="Write the plots (PNG) into this folder."),
-        device: str = typer.Option("cpu", "--device"),
-        flip_check: bool = typer.Option(True, "--flip-check/--no-flip-check",
-                                        help="Score each estimate with the mirrored crop (the confidence)."),
-    ) -> None:
-        """Axis error of the regressor on crops at the ground-truth TEP: median, % under 5/10/15 deg."""
-        from colibri_infer.model_files import resolve_models_dir
-        from colibri_train.pose.evaluate import evaluate_pose_checkpoint, write_pose_plots
-
-        ckpt = _run(resolve_models_dir, ckpt)   # None / 'shipped': the shipped models
-        result = _run(evaluate_pose_checkpoint, ckpt, [str(d) for d in data], device=device, flip_check=flip_check)
-        print_summary_table(f"pose on {', '.join(map(str, data))} (crops at the ground-truth TEP)",
-                            {"regressor": result["summary"]})
-        if result.get("confidence_error_spearman") is not None:
-            typer.echo(f"confidence vs error: Spearman {result['confidence_error_spearman']:.2f} "
-                       "(negative: lower confidence, larger error)")
-        if plots is not None:
-            files = _run(write_pose_plots, result, plots)
-            typer.echo(f"plots: {', '.join(str(f) for f in files)}")
-        if json_out is not None:
-            _write_json(json_out, result)
-
-    def pipeline(tep: Path | None, pose: Path | None, data: list[Path] | None, json_out: Path | None,
-                 plots: Path | None, device: str, window: int, sequence_key: str | None,
-                 consecutive: bool = False) -> None:
-        if not data:
-            usage_error("the two-stage evaluation needs --data DIR (and --tep / --pose; default: the shipped models)")
-        from colibri_infer.model_files import resolve_models_dir
-        from colibri_train.pipeline_eval import evaluate_pipeline, write_pipeline_plots
-
-        tep, pose = _run(resolve_models_dir, tep), _run(resolve_models_dir, pose)   # None: the shipped models
-
-        result = _run(evaluate_pipeline, tep, pose, [str(d) for d in data], device=device, window=window,
-                      sequence_key=sequence_key, consecutive=consecutive)
-        t = result["tep"]
-        typer.echo(f"\ntwo-stage on {', '.join(map(str, data))}: {result['n_frames']} frames in "
-                   f"{result['n_sequences']} sequence(s); detector found the TEP in {t['found']} "
-                   f"({t['found_pct']:.1f} %)")
-        for name in ("single", "filtered"):
-            s = t.get(name) or {}
-            if s.get("n"):
-                typer.echo(f"TEP {name}: median {s['median_px']:.2f} px, mean {s['mean_px']:.2f} px, "
-                           f"> 20 px {s['pct_over_20px']:.1f} %")
-        print_summary_table("axis error (deg)", result["axis"])
-        if plots is not None:
-            files = _run(write_pipeline_plots, result, plots)
-            typer.echo(f"plots: {', '.join(str(f) for f in files)}")
-        if json_out is not None:
-            _write_json(json_out, result)
-
-    @eval_app.callback(invoke_without_command=True)
-    def eval_callback(
-        ctx: typer.Context,
-        tep: Path = typer.Option(None, "--tep", help="Two-stage evaluation: the TEP detector checkpoint or export "
-                                 "folder (default: the shipped models)."),
-        pose: Path = typer.Option(None, "--pose", help="Two-stage evaluation: the pose checkpoint or export folder "
-                                  "(default: the shipped models)."),
-        data: list[Path] = typer.Option(None, "--data", help="Dataset folder(s) with TEP and axis labels."),
-        json_out: Path = typer.Option(None, "--json", help="Write the metrics here."),
-        plots: Path = typer.Option(None, "--plots", help="Write the plots into this folder."),
-        device: str = typer.Option("cpu", "--device"),
-        window: int = typer.Option(7, "--window", min=1, help="Temporal filter length (frames)."),
-        sequence_key: str = typer.Option(None, "--sequence-key",
-                                         help="Label params key naming a frame's sequence (default: "
-                                              "'sequence'); frames of no sequence are evaluated alone."),
-        consecutive: bool = typer.Option(False, "--consecutive",
-                                         help="Frames without a sequence key: consecutive ids form sequences."),
-    ) -> None:
-        """Evaluate checkpoints: `eval tep`, `eval pose`, or the full two-stage pipeline with
-        `eval --tep CKPT --pose CKPT --data DIR` (detector -> crop -> regressor, single frames and
-        with the 7-frame filters). Without --tep / --pose / --ckpt: the shipped models."""
-        if ctx.invoked_subcommand is not None:
-            if tep is not None or pose is not None:
-                usage_error(f"--tep/--pose belong to the two-stage evaluation, not to 'eval {ctx.invoked_subcommand}'")
-            return
-        if tep is None and pose is None and not data:
-            typer.echo(ctx.get_help())
-            raise typer.Exit(0)
-        pipeline(tep, pose, data, json_out, plots, device, window, sequence_key, consecutive)
-
-    @eval_app.command("pipeline")
-    def eval_pipeline_cmd(
-        tep: Path = typer.Option(None, "--tep", help="TEP detector checkpoint or export folder (default: shipped)."),
-        pose: Path = typer.Option(None, "--pose", help="Pose checkpoint or export folder (default: shipped)."),
-        data: list[Path] = typer.Option(..., "--data", help="Dataset folder(s) with TEP and axis labels."),
-        json_out: Path = typer.Option(None, "--json"),
-        plots: Path = typer.Option(None, "--plots"),
-        device: str = typer.Option("cpu", "--device"),
-        window: int = typer.Option(7, "--window", min=1),
-        sequence_key: str = typer.Option(None, "--sequence-key"),
-        consecutive: bool = typer.Option(False, "--consecutive"),
-    ) -> None:
-        """The two-stage evaluation (same as `eval --tep CKPT --pose CKPT --data DIR`; default: the shipped models)."""
-        pipeline(tep, pose, data, json_out, plots, device, window, sequence_key, consecutive)
+    app.command("pose")(pose_cmd)
+    app.command("label-marker")(label_marker_cmd)
+    eval_app.command("pose")(eval_pose_cmd)
+    eval_app.callback(invoke_without_command=True)(eval_callback)
+    eval_app.command("pipeline")(eval_pipeline_cmd)
 
 
 def _write_json(path: Path, obj: dict) -> None:

@@ -73,286 +73,314 @@ def _deep(d: dict, path: tuple[str, ...], value) -> None:
     node[path[-1]] = value
 
 
+def _resumed_config(cfg_file: Path, steps: int | None, epochs: int | None, workers: int | None,
+                    ignored: list[str]):
+    """``tep --resume``: the run's saved task config and train section (``--steps`` / ``--epochs`` /
+    ``--workers`` may change them; the other flags, ``ignored``, are said to be ignored)."""
+    from colibri_core.config import config_from_dict, read_yaml
+    from colibri_train.tep.task import TepConfig
+
+    saved = read_yaml(cfg_file) or {}
+    task_cfg = dict(saved.get("task_config") or {})
+    task_cfg.pop("image_size", None)
+    tr = dict(saved.get("train") or {})
+    train_sec = {k: tr[k] for k in ("steps", "epochs", "batch", "lr", "lr_schedule", "warmup_steps",
+                                    "grad_clip", "val_every", "ckpt_every", "log_every", "workers",
+                                    "seed", "amp") if k in tr}
+    task_cfg["train"] = train_sec
+    if steps is not None:
+        task_cfg["train"]["steps"] = steps
+    if epochs is not None:
+        task_cfg["train"].update({"epochs": epochs, "steps": steps})
+    if workers is not None:
+        task_cfg["train"]["workers"] = workers
+    cfg = config_from_dict(task_cfg, TepConfig, source=str(cfg_file))
+    if ignored:
+        typer.echo(f"note: --resume uses {cfg_file}; ignoring {', '.join(ignored)}", err=True)
+    return cfg
+
+
+def _config_from_flags(config: Path | None, sets: list[str] | None, data: list[Path] | None,
+                       val: list[Path] | None, input_size: str | None, flags, no_augment: bool):
+    """A new ``tep`` run: the config file (default ``configs/train/tep.yaml``) with ``--set`` and the
+    flags on top (``flags``: ``(key path, value)``, None values left out)."""
+    from colibri_core.config import default_config_path, load_config
+    from colibri_train.tep.task import TepConfig
+
+    ov: dict = _parse_sets(sets or [])
+    if data:
+        _deep(ov, ("data", "train"), [str(p) for p in data])
+    if val:
+        _deep(ov, ("data", "val"), [str(p) for p in val])
+    if input_size:
+        _deep(ov, ("data", "input_size"), _parse_size(input_size, "--input-size"))
+    for path, v in flags:
+        if v is not None:
+            _deep(ov, path, v)
+    if no_augment:
+        _deep(ov, ("augment", "enabled"), False)
+    cfg = load_config(config or default_config_path("train/tep.yaml"), TepConfig, ov)
+    if not cfg.data.train:
+        usage_error("no training data: pass --data DIR (or data.train in the config)")
+    return cfg
+
+
+def tep_cmd(
+    data: list[Path] = typer.Option(None, "--data", help="Training dataset folder (repeat to mix several)."),
+    val: list[Path] = typer.Option(None, "--val", help="Validation dataset folder(s); default: a split "
+                                   "of --data by frame id."),
+    out: Path = typer.Option(..., "--out", help="Run folder (config.yaml, metrics.jsonl, last.pt, best.pt)."),
+    config: Path = typer.Option(None, "--config", help="Config YAML (default configs/train/tep.yaml)."),
+    init: Path = typer.Option(None, "--init", help="Fine-tune: start from this checkpoint's weights, an export "
+                              "folder's, or 'shipped' (the shipped models)."),
+    epochs: int = typer.Option(None, "--epochs", min=1),
+    steps: int = typer.Option(None, "--steps", min=1, help="Total optimizer steps (wins over --epochs)."),
+    batch: int = typer.Option(None, "--batch", min=1),
+    lr: float = typer.Option(None, "--lr"),
+    input_size: str = typer.Option(None, "--input-size", help="Train on WxH crops (e.g. 320x320); "
+                                   "default whole frames."),
+    device: str = typer.Option("cpu", "--device", help="cpu | cuda | cuda:N"),
+    resume: bool = typer.Option(False, "--resume", help="Continue RUN from last.pt (same config)."),
+    loss: str = typer.Option(None, "--loss", help="bce (paper) | focal (CenterNet)."),
+    sigma: float = typer.Option(None, "--sigma", help="Gaussian sigma of the target heatmap [px] (paper 1)."),
+    encoder: str = typer.Option(None, "--encoder", help="smp encoder (default resnet34)."),
+    encoder_weights: Path = typer.Option(None, "--encoder-weights", help="Local encoder state dict."),
+    workers: int = typer.Option(None, "--workers", min=0),
+    seed: int = typer.Option(None, "--seed"),
+    val_every: int = typer.Option(None, "--val-every", min=1),
+    ckpt_every: int = typer.Option(None, "--ckpt-every", min=1),
+    amp: bool = typer.Option(None, "--amp/--no-amp", help="Mixed precision."),
+    no_augment: bool = typer.Option(False, "--no-augment", help="Disable augmentation (crops still taken)."),
+    sets: list[str] = typer.Option(None, "--set", help="Any config key, e.g. --set augment.p_blur=0.5"),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+    stop_after: int = typer.Option(None, "--stop-after", hidden=True, help="Testing: stop at this step."),
+    time_budget: float = typer.Option(None, "--time-budget", min=1.0,
+                                      help="Seconds: end this invocation (validate, save) once spent; "
+                                           "--resume continues towards --steps."),
+) -> None:
+    """Train (or fine-tune with --init) the TEP heatmap detector."""
+    import yaml
+
+    errs = _expected_errors()
+    try:
+        import torch
+
+        from colibri_infer.model_files import resolve_models_dir
+        from colibri_train.engine import TrainInterrupted, TrainOptions, train
+        from colibri_train.tep.task import TepTask, resolve_paths
+
+        init = resolve_models_dir(init) if init is not None else None   # 'shipped' -> the shipped models
+        cfg_file = out / "config.yaml"
+        if resume and cfg_file.is_file():
+            ignored = [n for n, v in (("--data", data), ("--val", val), ("--config", config), ("--loss", loss),
+                                      ("--sigma", sigma), ("--encoder", encoder), ("--input-size", input_size),
+                                      ("--set", sets)) if v]
+            cfg = _resumed_config(cfg_file, steps, epochs, workers, ignored)
+        else:
+            flags = ((("loss",), loss), (("target", "sigma"), sigma), (("model", "encoder"), encoder),
+                     (("model", "encoder_weights"), encoder_weights and str(encoder_weights)),
+                     (("train", "steps"), steps), (("train", "epochs"), epochs),
+                     (("train", "batch"), batch), (("train", "lr"), lr), (("train", "workers"), workers),
+                     (("train", "seed"), seed), (("train", "val_every"), val_every),
+                     (("train", "ckpt_every"), ckpt_every), (("train", "amp"), amp))
+            cfg = _config_from_flags(config, sets, data, val, input_size, flags, no_augment)
+        cfg = resolve_paths(cfg)
+        if device == "cpu":
+            torch.set_num_threads(max(1, torch.get_num_threads()))
+        t = cfg.train
+        task = TepTask(cfg)
+        opts = TrainOptions(out=out, steps=t.steps, epochs=t.epochs, batch=t.batch, lr=t.lr, device=device,
+                            resume=resume, init=init, workers=t.workers, seed=t.seed, val_every=t.val_every,
+                            ckpt_every=t.ckpt_every, log_every=t.log_every, amp=t.amp, lr_schedule=t.lr_schedule,
+                            warmup_steps=t.warmup_steps, grad_clip=t.grad_clip,
+                            progress=progress and sys.stderr.isatty(), stop_after=stop_after,
+                            time_budget_s=time_budget)
+        n_tr, n_val = len(task.train_records), len(task.val_records)
+        typer.echo(f"tep: {n_tr} training / {n_val} validation frames, model {cfg.model.encoder} U-Net, "
+                   f"loss {cfg.loss}, sigma {cfg.target.sigma} px, run {out}", err=True)
+        result = train(task, opts)
+    except TrainInterrupted as exc:  # last.pt saved: continue with --resume
+        interrupted(str(exc))
+    except errs as exc:  # TrainError included: the run refused before training (folder, config, device)
+        usage_error(exc_line(exc))
+    except yaml.YAMLError as exc:
+        usage_error(f"config: {exc_line(exc)}")
+    except typer.Exit:  # usage_error() above: typer.Exit is a RuntimeError, let it through
+        raise
+    except RuntimeError as exc:  # torch failing while training (e.g. CUDA out of memory)
+        runtime_failure(exc_line(exc))
+    typer.echo(json.dumps({k: v for k, v in result.items() if not isinstance(v, dict)}, indent=1))
+
+
+def import_coco_cmd(
+    annotations: Path = typer.Argument(..., help="COCO keypoints JSON (CVAT / Label Studio export)."),
+    images_dir: Path = typer.Argument(..., help="Folder with the images named in the JSON."),
+    out: Path = typer.Argument(..., help="Output dataset folder."),
+    offset: float = typer.Option(0.5, "--offset", help="Subtracted from COCO x, y: 0.5 for pixel-corner "
+                                 "tools (CVAT, Label Studio), 0 for integer pixel indices."),
+    category: str = typer.Option(None, "--category", help="Keypoint category name (if several)."),
+    keypoint: str = typer.Option(None, "--keypoint", help="Keypoint name (if the category has several)."),
+    v0: str = typer.Option("skip", "--v0", help="Points with v=0: skip (not labelled) | negative (no trocar)."),
+    unannotated: str = typer.Option("skip", "--unannotated", help="Images without annotation: skip | negative."),
+    camera: Path = typer.Option(None, "--camera", help="Camera calibration (FileStorage YAML) of the frames."),
+    heatmaps: bool = typer.Option(True, "--heatmaps/--no-heatmaps", help="Also write heatmaps/*.exr."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted import into OUT."),
+) -> None:
+    """Convert hand-labelled COCO keypoints (one TEP per image) into the dataset layout."""
+    from colibri_train.coco import import_coco
+
+    try:
+        summary = import_coco(annotations, images_dir, out, offset=offset, category=category, keypoint=keypoint,
+                              v0=v0, unannotated=unannotated, camera=camera, heatmaps=heatmaps, resume=resume)
+    except _expected_errors() as exc:
+        usage_error(exc_line(exc))
+    if summary["camera_nominal"]:
+        typer.echo("note: no --camera given; dataset.json holds nominal intrinsics", err=True)
+    typer.echo(json.dumps(summary))
+
+
+def extract_frames_cmd(
+    video: Path = typer.Argument(..., help="Rig video (anything cv2.VideoCapture reads)."),
+    out: Path = typer.Argument(..., help="Output folder (images/, frames.jsonl, coco_template.json)."),
+    every: int = typer.Option(10, "--every", min=1, help="Keep every N-th frame."),
+    start: int = typer.Option(0, "--start", min=0, help="First frame index."),
+    max_frames: int = typer.Option(None, "--max-frames", min=1),
+) -> None:
+    """Pull every N-th frame of a video as PNGs for labelling."""
+    from colibri_train.frames import extract_frames
+
+    try:
+        summary = extract_frames(video, out, every=every, start=start, max_frames=max_frames)
+    except _expected_errors() as exc:
+        usage_error(exc_line(exc))
+    typer.echo(json.dumps(summary))
+
+
+def export_cmd(
+    tep: Path = typer.Option(None, "--tep", help="TEP detector checkpoint."),
+    pose: Path = typer.Option(None, "--pose", help="Axis regressor checkpoint."),
+    out: Path = typer.Option(..., "--out", help="Export folder (models.json, tep.onnx, pose.onnx, MODEL_CARD.md); "
+                             "replaced atomically. The shipped models: --out models (in the checkout)."),
+    opset: int = typer.Option(17, "--opset"),
+    coarse_to_fine: bool = typer.Option(False, "--coarse-to-fine/--naive", help="Runtime default mode."),
+    crop: str = typer.Option("256x256", "--crop", help="Coarse-to-fine full-resolution window WxH."),
+    coarse_fallback: bool = typer.Option(False, "--coarse-fallback",
+                                         help="Coarse-to-fine: whole-frame pass when the coarse pass misses."),
+    min_peak: float = typer.Option(None, "--min-peak", min=0.0, max=1.0,
+                                   help="The detector's peak threshold in models.json (default: the "
+                                        "training config's decoder.min_peak); tune it on held-out frames."),
+    weights_dtype: str = typer.Option("fp32", "--weights-dtype",
+                                      help="fp32 | fp16 (fp16 storage, fp32 compute: half the size; needs "
+                                           "--check-data, refused when it moves the results)."),
+    check_data: list[Path] = typer.Option(None, "--check-data", help="Dataset folder(s) whose frames measure "
+                                          "fp16 against fp32 (repeatable)."),
+    check_frames: int = typer.Option(8, "--check-frames", min=1, help="Frames used from --check-data."),
+    fp16_max_tep_px: float = typer.Option(0.25, "--fp16-max-tep-px", min=0.0,
+                                          help="Refuse fp16 when the TEP moves more than this [px]."),
+    fp16_max_axis_deg: float = typer.Option(0.25, "--fp16-max-axis-deg", min=0.0,
+                                            help="Refuse fp16 when the axis moves more than this [deg]."),
+    card_extra: Path = typer.Option(None, "--card-extra", help="Markdown or JSON with the data / training "
+                                    "commands and accuracy tables for MODEL_CARD.md (docs/training_tep.md)."),
+    max_total_mb: float = typer.Option(None, "--max-total-mb", min=0.0, help="Refuse a larger export "
+                                       "(default: 120 MB for the shipped models folder, else no limit)."),
+) -> None:
+    """Export ONNX models, models.json (hashes, provenance) and MODEL_CARD.md for the runtime."""
+    if tep is None and pose is None:
+        usage_error("nothing to export: pass --tep CKPT and/or --pose CKPT")
+    crop_wh = _parse_size(crop, "--crop")
+    errs = _expected_errors()
+    try:
+        from colibri_train.export import ExportOptions, PrecisionTolerance, export_models
+
+        opts = ExportOptions(out=out, tep=tep, pose=pose, opset=opset, coarse_to_fine=coarse_to_fine,
+                             crop_size=(crop_wh[0], crop_wh[1]), coarse_fallback=coarse_fallback,
+                             min_peak=min_peak, weights_dtype=weights_dtype, check_data=list(check_data or []),
+                             check_frames=check_frames, card_extra=card_extra, max_total_mb=max_total_mb,
+                             tolerance=PrecisionTolerance(tep_px=fp16_max_tep_px, axis_deg=fp16_max_axis_deg))
+        meta = export_models(opts, say=lambda msg: typer.echo(msg, err=True))
+    except KeyboardInterrupt:
+        interrupted(f"interrupted: {out} is as it was")
+    except errs as exc:
+        usage_error(exc_line(exc))
+    except (RuntimeError, OSError) as exc:
+        runtime_failure(exc_line(exc))
+    _print_export(out, meta)
+
+
+def verify_models_cmd(
+    models: Path = typer.Argument(None, help="Export folder (default: the shipped models)."),
+) -> None:
+    """Check every file of an export folder against the sha256 in its models.json."""
+    from colibri_infer.model_files import ModelFilesError, read_models_json, resolve_models_dir, verify_models_dir
+
+    try:
+        d = resolve_models_dir(models)
+        read_models_json(d)
+    except ModelFilesError as exc:  # not an export folder (or no shipped models): bad input
+        usage_error(exc_line(exc))
+    try:
+        hashes = verify_models_dir(d)
+    except ModelFilesError as exc:  # the check failed: a file is missing or changed
+        runtime_failure(exc_line(exc))
+    for name, sha in hashes.items():
+        typer.echo(f"ok  {d / name}  {sha}")
+
+
+def eval_tep_cmd(
+    ckpt: Path = typer.Option(None, "--ckpt", help="TEP checkpoint or export folder (default: the shipped "
+                              "models)."),
+    data: list[Path] = typer.Option(..., "--data", help="Labelled dataset folder(s)."),
+    json_out: Path = typer.Option(None, "--json", help="Write all metrics and per-frame results here."),
+    plots: Path = typer.Option(None, "--plots", help="Folder for the Fig. 5 / Fig. 6 style plots."),
+    decoders: str = typer.Option("subpixel,paper", "--decoders", help="Comma list: subpixel, centroid, paper."),
+    device: str = typer.Option("cpu", "--device"),
+    coarse_to_fine: bool = typer.Option(None, "--coarse-to-fine/--naive", help="Evaluate the coarse-to-fine "
+                                        "mode (default: naive for a checkpoint, the export's mode for a folder)."),
+    crop_size: str = typer.Option(None, "--crop-size",
+                                  help="Coarse-to-fine: full-resolution crop WxH (default 256x256)."),
+    coarse_fallback: bool = typer.Option(False, "--coarse-fallback",
+                                         help="Coarse-to-fine: whole-frame pass when the coarse pass misses."),
+    temporal: bool = typer.Option(False, "--temporal", help="Also the paper's 7-frame filter (sequences)."),
+    max_frames: int = typer.Option(None, "--max-frames", min=1),
+) -> None:
+    """Pixel error (median / mean / std, % of the image), PCK@2/5/10 px, failure rate, per decoder."""
+    errs = _expected_errors()
+    crop = _parse_size(crop_size, "--crop-size") if crop_size else None
+    try:
+        from colibri_core.dataset import atomic_write_json
+        from colibri_infer.model_files import resolve_models_dir
+        from colibri_train.tep.evaluate import evaluate_tep, offsets_and_errors
+
+        ckpt = resolve_models_dir(ckpt)   # None / 'shipped': the shipped models
+        names = [d.strip() for d in decoders.split(",") if d.strip()]
+        res = evaluate_tep(ckpt, data, names, device=device, coarse_to_fine=coarse_to_fine, temporal=temporal,
+                           max_frames=max_frames, progress=sys.stderr.isatty(), crop_size=crop,
+                           coarse_fallback=coarse_fallback)
+        if json_out is not None:
+            atomic_write_json(json_out, res)
+        if plots is not None:
+            from colibri_train.plots import plot_error_hist, plot_offsets_2d, plot_worst_frames
+
+            for d in names:
+                offs, err = offsets_and_errors(res, d)
+                plot_offsets_2d(offs, plots / f"tep_offsets_{d}.png", title=f"TEP offset ({d})")
+                plot_error_hist(err, plots / f"tep_error_hist_{d}.png", title=f"TEP error ({d})")
+                plot_worst_frames(res, d, plots / f"tep_worst_{d}.png")
+    except errs as exc:
+        usage_error(exc_line(exc))
+    except (RuntimeError, OSError) as exc:  # torch / onnxruntime failing, a plot not written
+        runtime_failure(exc_line(exc))
+    _print_table(res)
+
+
 def register(app: typer.Typer, eval_app: typer.Typer) -> None:
     """Add this module's commands to the colibri-train app."""
-
-    @app.command("tep")
-    def tep_cmd(
-        data: list[Path] = typer.Option(None, "--data", help="Training dataset folder (repeat to mix several)."),
-        val: list[Path] = typer.Option(None, "--val", help="Validation dataset folder(s); default: a split "
-                                       "of --data by frame id."),
-        out: Path = typer.Option(..., "--out", help="Run folder (config.yaml, metrics.jsonl, last.pt, best.pt)."),
-        config: Path = typer.Option(None, "--config", help="Config YAML (default configs/train/tep.yaml)."),
-        init: Path = typer.Option(None, "--init", help="Fine-tune: start from this checkpoint's weights, an export "
-                                  "folder's, or 'shipped' (the shipped models)."),
-        epochs: int = typer.Option(None, "--epochs", min=1),
-        steps: int = typer.Option(None, "--steps", min=1, help="Total optimizer steps (wins over --epochs)."),
-        batch: int = typer.Option(None, "--batch", min=1),
-        lr: float = typer.Option(None, "--lr"),
-        input_size: str = typer.Option(None, "--input-size", help="Train on WxH crops (e.g. 320x320); "
-                                       "default whole frames."),
-        device: str = typer.Option("cpu", "--device", help="cpu | cuda | cuda:N"),
-        resume: bool = typer.Option(False, "--resume", help="Continue RUN from last.pt (same config)."),
-        loss: str = typer.Option(None, "--loss", help="bce (paper) | focal (CenterNet)."),
-        sigma: float = typer.Option(None, "--sigma", help="Gaussian sigma of the target heatmap [px] (paper 1)."),
-        encoder: str = typer.Option(None, "--encoder", help="smp encoder (default resnet34)."),
-        encoder_weights: Path = typer.Option(None, "--encoder-weights", help="Local encoder state dict."),
-        workers: int = typer.Option(None, "--workers", min=0),
-        seed: int = typer.Option(None, "--seed"),
-        val_every: int = typer.Option(None, "--val-every", min=1),
-        ckpt_every: int = typer.Option(None, "--ckpt-every", min=1),
-        amp: bool = typer.Option(None, "--amp/--no-amp", help="Mixed precision."),
-        no_augment: bool = typer.Option(False, "--no-augment", help="Disable augmentation (crops still taken)."),
-        sets: list[str] = typer.Option(None, "--set", help="Any config key, e.g. --set augment.p_blur=0.5"),
-        progress: bool = typer.Option(True, "--progress/--no-progress"),
-        stop_after: int = typer.Option(None, "--stop-after", hidden=True, help="Testing: stop at this step."),
-        time_budget: float = typer.Option(None, "--time-budget", min=1.0,
-                                          help="Seconds: end this invocation (validate, save) once spent; "
-                                               "--resume continues towards --steps."),
-    ) -> None:
-        """Train (or fine-tune with --init) the TEP heatmap detector."""
-        import yaml
-
-        errs = _expected_errors()
-        try:
-            import torch
-
-            from colibri_core.config import config_from_dict, default_config_path, load_config, read_yaml
-            from colibri_infer.model_files import resolve_models_dir
-            from colibri_train.engine import TrainInterrupted, TrainOptions, train
-            from colibri_train.tep.task import TepConfig, TepTask, resolve_paths
-
-            init = resolve_models_dir(init) if init is not None else None   # 'shipped' -> the shipped models
-            cfg_file = out / "config.yaml"
-            if resume and cfg_file.is_file():
-                saved = read_yaml(cfg_file) or {}
-                task_cfg = dict(saved.get("task_config") or {})
-                task_cfg.pop("image_size", None)
-                tr = dict(saved.get("train") or {})
-                train_sec = {k: tr[k] for k in ("steps", "epochs", "batch", "lr", "lr_schedule", "warmup_steps",
-                                                "grad_clip", "val_every", "ckpt_every", "log_every", "workers",
-                                                "seed", "amp") if k in tr}
-                task_cfg["train"] = train_sec
-                if steps is not None:
-                    task_cfg["train"]["steps"] = steps
-                if epochs is not None:
-                    task_cfg["train"].update({"epochs": epochs, "steps": steps})
-                if workers is not None:
-                    task_cfg["train"]["workers"] = workers
-                cfg = config_from_dict(task_cfg, TepConfig, source=str(cfg_file))
-                ignored = [n for n, v in (("--data", data), ("--val", val), ("--config", config), ("--loss", loss),
-                                          ("--sigma", sigma), ("--encoder", encoder), ("--input-size", input_size),
-                                          ("--set", sets)) if v]
-                if ignored:
-                    typer.echo(f"note: --resume uses {cfg_file}; ignoring {', '.join(ignored)}", err=True)
-            else:
-                ov: dict = _parse_sets(sets or [])
-                if data:
-                    _deep(ov, ("data", "train"), [str(p) for p in data])
-                if val:
-                    _deep(ov, ("data", "val"), [str(p) for p in val])
-                if input_size:
-                    _deep(ov, ("data", "input_size"), _parse_size(input_size, "--input-size"))
-                for path, v in ((("loss",), loss), (("target", "sigma"), sigma), (("model", "encoder"), encoder),
-                                (("model", "encoder_weights"), encoder_weights and str(encoder_weights)),
-                                (("train", "steps"), steps), (("train", "epochs"), epochs),
-                                (("train", "batch"), batch), (("train", "lr"), lr), (("train", "workers"), workers),
-                                (("train", "seed"), seed), (("train", "val_every"), val_every),
-                                (("train", "ckpt_every"), ckpt_every), (("train", "amp"), amp)):
-                    if v is not None:
-                        _deep(ov, path, v)
-                if no_augment:
-                    _deep(ov, ("augment", "enabled"), False)
-                cfg = load_config(config or default_config_path("train/tep.yaml"), TepConfig, ov)
-                if not cfg.data.train:
-                    usage_error("no training data: pass --data DIR (or data.train in the config)")
-            cfg = resolve_paths(cfg)
-            if device == "cpu":
-                torch.set_num_threads(max(1, torch.get_num_threads()))
-            t = cfg.train
-            task = TepTask(cfg)
-            opts = TrainOptions(out=out, steps=t.steps, epochs=t.epochs, batch=t.batch, lr=t.lr, device=device,
-                                resume=resume, init=init, workers=t.workers, seed=t.seed, val_every=t.val_every,
-                                ckpt_every=t.ckpt_every, log_every=t.log_every, amp=t.amp, lr_schedule=t.lr_schedule,
-                                warmup_steps=t.warmup_steps, grad_clip=t.grad_clip,
-                                progress=progress and sys.stderr.isatty(), stop_after=stop_after,
-                                time_budget_s=time_budget)
-            n_tr, n_val = len(task.train_records), len(task.val_records)
-            typer.echo(f"tep: {n_tr} training / {n_val} validation frames, model {cfg.model.encoder} U-Net, "
-                       f"loss {cfg.loss}, sigma {cfg.target.sigma} px, run {out}", err=True)
-            result = train(task, opts)
-        except TrainInterrupted as exc:  # last.pt saved: continue with --resume
-            interrupted(str(exc))
-        except errs as exc:  # TrainError included: the run refused before training (folder, config, device)
-            usage_error(exc_line(exc))
-        except yaml.YAMLError as exc:
-            usage_error(f"config: {exc_line(exc)}")
-        except typer.Exit:  # usage_error() above: typer.Exit is a RuntimeError, let it through
-            raise
-        except RuntimeError as exc:  # torch failing while training (e.g. CUDA out of memory)
-            runtime_failure(exc_line(exc))
-        typer.echo(json.dumps({k: v for k, v in result.items() if not isinstance(v, dict)}, indent=1))
-
-    @app.command("import-coco")
-    def import_coco_cmd(
-        annotations: Path = typer.Argument(..., help="COCO keypoints JSON (CVAT / Label Studio export)."),
-        images_dir: Path = typer.Argument(..., help="Folder with the images named in the JSON."),
-        out: Path = typer.Argument(..., help="Output dataset folder."),
-        offset: float = typer.Option(0.5, "--offset", help="Subtracted from COCO x, y: 0.5 for pixel-corner "
-                                     "tools (CVAT, Label Studio), 0 for integer pixel indices."),
-        category: str = typer.Option(None, "--category", help="Keypoint category name (if several)."),
-        keypoint: str = typer.Option(None, "--keypoint", help="Keypoint name (if the category has several)."),
-        v0: str = typer.Option("skip", "--v0", help="Points with v=0: skip (not labelled) | negative (no trocar)."),
-        unannotated: str = typer.Option("skip", "--unannotated", help="Images without annotation: skip | negative."),
-        camera: Path = typer.Option(None, "--camera", help="Camera calibration (FileStorage YAML) of the frames."),
-        heatmaps: bool = typer.Option(True, "--heatmaps/--no-heatmaps", help="Also write heatmaps/*.exr."),
-        resume: bool = typer.Option(False, "--resume", help="Continue an interrupted import into OUT."),
-    ) -> None:
-        """Convert hand-labelled COCO keypoints (one TEP per image) into the dataset layout."""
-        from colibri_train.coco import import_coco
-
-        try:
-            summary = import_coco(annotations, images_dir, out, offset=offset, category=category, keypoint=keypoint,
-                                  v0=v0, unannotated=unannotated, camera=camera, heatmaps=heatmaps, resume=resume)
-        except _expected_errors() as exc:
-            usage_error(exc_line(exc))
-        if summary["camera_nominal"]:
-            typer.echo("note: no --camera given; dataset.json holds nominal intrinsics", err=True)
-        typer.echo(json.dumps(summary))
-
-    @app.command("extract-frames")
-    def extract_frames_cmd(
-        video: Path = typer.Argument(..., help="Rig video (anything cv2.VideoCapture reads)."),
-        out: Path = typer.Argument(..., help="Output folder (images/, frames.jsonl, coco_template.json)."),
-        every: int = typer.Option(10, "--every", min=1, help="Keep every N-th frame."),
-        start: int = typer.Option(0, "--start", min=0, help="First frame index."),
-        max_frames: int = typer.Option(None, "--max-frames", min=1),
-    ) -> None:
-        """Pull every N-th frame of a video as PNGs for labelling."""
-        from colibri_train.frames import extract_frames
-
-        try:
-            summary = extract_frames(video, out, every=every, start=start, max_frames=max_frames)
-        except _expected_errors() as exc:
-            usage_error(exc_line(exc))
-        typer.echo(json.dumps(summary))
-
-    @app.command("export")
-    def export_cmd(
-        tep: Path = typer.Option(None, "--tep", help="TEP detector checkpoint."),
-        pose: Path = typer.Option(None, "--pose", help="Axis regressor checkpoint."),
-        out: Path = typer.Option(..., "--out", help="Export folder (models.json, tep.onnx, pose.onnx, MODEL_CARD.md); "
-                                 "replaced atomically. The shipped models: --out models (in the checkout)."),
-        opset: int = typer.Option(17, "--opset"),
-        coarse_to_fine: bool = typer.Option(False, "--coarse-to-fine/--naive", help="Runtime default mode."),
-        crop: str = typer.Option("256x256", "--crop", help="Coarse-to-fine full-resolution window WxH."),
-        coarse_fallback: bool = typer.Option(False, "--coarse-fallback",
-                                             help="Coarse-to-fine: whole-frame pass when the coarse pass misses."),
-        min_peak: float = typer.Option(None, "--min-peak", min=0.0, max=1.0,
-                                       help="The detector's peak threshold in models.json (default: the "
-                                            "training config's decoder.min_peak); tune it on held-out frames."),
-        weights_dtype: str = typer.Option("fp32", "--weights-dtype",
-                                          help="fp32 | fp16 (fp16 storage, fp32 compute: half the size; needs "
-                                               "--check-data, refused when it moves the results)."),
-        check_data: list[Path] = typer.Option(None, "--check-data", help="Dataset folder(s) whose frames measure "
-                                              "fp16 against fp32 (repeatable)."),
-        check_frames: int = typer.Option(8, "--check-frames", min=1, help="Frames used from --check-data."),
-        fp16_max_tep_px: float = typer.Option(0.25, "--fp16-max-tep-px", min=0.0,
-                                              help="Refuse fp16 when the TEP moves more than this [px]."),
-        fp16_max_axis_deg: float = typer.Option(0.25, "--fp16-max-axis-deg", min=0.0,
-                                                help="Refuse fp16 when the axis moves more than this [deg]."),
-        card_extra: Path = typer.Option(None, "--card-extra", help="Markdown or JSON with the data / training "
-                                        "commands and accuracy tables for MODEL_CARD.md (docs/training_tep.md)."),
-        max_total_mb: float = typer.Option(None, "--max-total-mb", min=0.0, help="Refuse a larger export "
-                                           "(default: 120 MB for the shipped models folder, else no limit)."),
-    ) -> None:
-        """Export ONNX models, models.json (hashes, provenance) and MODEL_CARD.md for the runtime."""
-        if tep is None and pose is None:
-            usage_error("nothing to export: pass --tep CKPT and/or --pose CKPT")
-        crop_wh = _parse_size(crop, "--crop")
-        errs = _expected_errors()
-        try:
-            from colibri_train.export import ExportOptions, PrecisionTolerance, export_models
-
-            opts = ExportOptions(out=out, tep=tep, pose=pose, opset=opset, coarse_to_fine=coarse_to_fine,
-                                 crop_size=(crop_wh[0], crop_wh[1]), coarse_fallback=coarse_fallback,
-                                 min_peak=min_peak, weights_dtype=weights_dtype, check_data=list(check_data or []),
-                                 check_frames=check_frames, card_extra=card_extra, max_total_mb=max_total_mb,
-                                 tolerance=PrecisionTolerance(tep_px=fp16_max_tep_px, axis_deg=fp16_max_axis_deg))
-            meta = export_models(opts, say=lambda msg: typer.echo(msg, err=True))
-        except KeyboardInterrupt:
-            interrupted(f"interrupted: {out} is as it was")
-        except errs as exc:
-            usage_error(exc_line(exc))
-        except (RuntimeError, OSError) as exc:
-            runtime_failure(exc_line(exc))
-        _print_export(out, meta)
-
-    @app.command("verify-models")
-    def verify_models_cmd(
-        models: Path = typer.Argument(None, help="Export folder (default: the shipped models)."),
-    ) -> None:
-        """Check every file of an export folder against the sha256 in its models.json."""
-        from colibri_infer.model_files import ModelFilesError, read_models_json, resolve_models_dir, verify_models_dir
-
-        try:
-            d = resolve_models_dir(models)
-            read_models_json(d)
-        except ModelFilesError as exc:  # not an export folder (or no shipped models): bad input
-            usage_error(exc_line(exc))
-        try:
-            hashes = verify_models_dir(d)
-        except ModelFilesError as exc:  # the check failed: a file is missing or changed
-            runtime_failure(exc_line(exc))
-        for name, sha in hashes.items():
-            typer.echo(f"ok  {d / name}  {sha}")
-
-    @eval_app.command("tep")
-    def eval_tep_cmd(
-        ckpt: Path = typer.Option(None, "--ckpt", help="TEP checkpoint or export folder (default: the shipped "
-                                  "models)."),
-        data: list[Path] = typer.Option(..., "--data", help="Labelled dataset folder(s)."),
-        json_out: Path = typer.Option(None, "--json", help="Write all metrics and per-frame results here."),
-        plots: Path = typer.Option(None, "--plots", help="Folder for the Fig. 5 / Fig. 6 style plots."),
-        decoders: str = typer.Option("subpixel,paper", "--decoders", help="Comma list: subpixel, centroid, paper."),
-        device: str = typer.Option("cpu", "--device"),
-        coarse_to_fine: bool = typer.Option(None, "--coarse-to-fine/--naive", help="Evaluate the coarse-to-fine "
-                                            "mode (default: naive for a checkpoint, the export's mode for a folder)."),
-        crop_size: str = typer.Option(None, "--crop-size",
-                                      help="Coarse-to-fine: full-resolution crop WxH (default 256x256)."),
-        coarse_fallback: bool = typer.Option(False, "--coarse-fallback",
-                                             help="Coarse-to-fine: whole-frame pass when the coarse pass misses."),
-        temporal: bool = typer.Option(False, "--temporal", help="Also the paper's 7-frame filter (sequences)."),
-        max_frames: int = typer.Option(None, "--max-frames", min=1),
-    ) -> None:
-        """Pixel error (median / mean / std, % of the image), PCK@2/5/10 px, failure rate, per decoder."""
-        errs = _expected_errors()
-        crop = _parse_size(crop_size, "--crop-size") if crop_size else None
-        try:
-            from colibri_core.dataset import atomic_write_json
-            from colibri_infer.model_files import resolve_models_dir
-            from colibri_train.tep.evaluate import evaluate_tep, offsets_and_errors
-
-            ckpt = resolve_models_dir(ckpt)   # None / 'shipped': the shipped models
-            names = [d.strip() for d in decoders.split(",") if d.strip()]
-            res = evaluate_tep(ckpt, data, names, device=device, coarse_to_fine=coarse_to_fine, temporal=temporal,
-                               max_frames=max_frames, progress=sys.stderr.isatty(), crop_size=crop,
-                               coarse_fallback=coarse_fallback)
-            if json_out is not None:
-                atomic_write_json(json_out, res)
-            if plots is not None:
-                from colibri_train.plots import plot_error_hist, plot_offsets_2d, plot_worst_frames
-
-                for d in names:
-                    offs, err = offsets_and_errors(res, d)
-                    plot_offsets_2d(offs, plots / f"tep_offsets_{d}.png", title=f"TEP offset ({d})")
-                    plot_error_hist(err, plots / f"tep_error_hist_{d}.png", title=f"TEP error ({d})")
-                    plot_worst_frames(res, d, plots / f"tep_worst_{d}.png")
-        except errs as exc:
-            usage_error(exc_line(exc))
-        except (RuntimeError, OSError) as exc:  # torch / onnxruntime failing, a plot not written
-            runtime_failure(exc_line(exc))
-        _print_table(res)
+    app.command("tep")(tep_cmd)
+    app.command("import-coco")(import_coco_cmd)
+    app.command("extract-frames")(extract_frames_cmd)
+    app.command("export")(export_cmd)
+    app.command("verify-models")(verify_models_cmd)
+    eval_app.command("tep")(eval_tep_cmd)
 
 
 def _print_export(out: Path, meta: dict) -> None:
