@@ -113,15 +113,12 @@ def sim(
                                        help="With --log-dir: save rendered frames beside each trial log."),
 ) -> None:
     """Closed-loop docking simulation over randomized trials; prints a markdown summary."""
-    import json
 
     from rich.console import Console
 
-    from colibri_core.jsonio import json_default
     from colibri_dock.sim.faults import DockFaults, FaultSpecError
     from colibri_dock.sim.metrics import summarize
-    from colibri_dock.sim.report import markdown_summary, plot_summary
-    from colibri_dock.sim.trial import run_simulation
+    from colibri_dock.sim.report import markdown_summary
 
     if perception not in PERCEPTIONS:
         usage_error(f"--perception {perception!r}: expected one of {', '.join(PERCEPTIONS)}")
@@ -140,22 +137,7 @@ def sim(
             models = _shipped_models()
         if models is not None and not models.is_dir():
             usage_error(f"--models {models}: not a folder")
-        try:
-            w, h = (int(x) for x in render_size.lower().split("x"))
-        except ValueError:
-            usage_error(f"--render-size {render_size!r}: expected WxH, e.g. 320x180")
-        if render_mode not in ("foveated", "full"):
-            usage_error(f"--render-mode {render_mode!r}: expected foveated or full")
-        from colibri_dock.cameras.foveated import FoveaConfig
-
-        fovea = FoveaConfig() if render_mode == "foveated" else FoveaConfig(mode="full", skip_stages=[], reuse_px=0.0)
-        if render_reuse_px is not None:
-            fovea.reuse_px = render_reuse_px
-        if render_mode == "foveated" and (w % fovea.coarse_factor or h % fovea.coarse_factor):
-            usage_error(f"--render-size {render_size}: a foveated render needs a size divisible by "
-                        f"{fovea.coarse_factor} (or --render-mode full)")
-        render_options = {"width": w, "height": h, "samples": render_samples, "engine": render_engine,
-                          "fovea": fovea}
+        render_options = _render_options(render_size, render_samples, render_engine, render_mode, render_reuse_px)
     if record_frames and log_dir is None:
         usage_error("--record-frames needs --log-dir (the frames go beside the trial logs)")
     stream = _open_trial_stream(json_out)  # every output checked before the first trial
@@ -170,9 +152,31 @@ def sim(
     except ValueError as exc:
         usage_error(str(exc))
     console = Console(stderr=True)
-    ok = finished = 0
-    from colibri_core.progress import progress_bar
+    sim_kwargs = {"perception": perception, "robot": robot, "faults": faults, "log_dir": log_dir,
+                  "models_dir": str(models) if models else None, "render_options": render_options,
+                  "first_index": first, "observer": extras.observer}
+    results = _run_trials(cfg, trials, seed, sim_kwargs, stream, extras, console, json_out)
+    summary = summarize(results)
+    title = f"Docking simulation: {trials} trials, perception {perception}, robot {robot}, depth {cfg.depth.mode}"
+    if faults:
+        title += f", faults {faults}"
+    typer.echo(markdown_summary(summary, title))
+    settings = {"trials": trials, "seed": seed, "perception": perception, "robot": robot, "faults": faults,
+                "first": first, "config": cfg.model_dump(mode="json")}
+    _write_sim_outputs(results, summary, settings, json_out, plots, console)
 
+
+def _run_trials(cfg, trials: int, seed: int, sim_kwargs: dict, stream, extras, console, json_out: Path | None):
+    """``run_simulation`` with a progress bar; each finished trial goes to ``stream`` as it ends, so
+    an interruption or a failure loses none (one line, the exit code of the convention)."""
+    import json
+
+    from colibri_core.jsonio import json_default
+    from colibri_core.progress import progress_bar
+    from colibri_dock.sim.trial import run_simulation
+
+    ok = finished = 0
+    first = sim_kwargs["first_index"]
     with progress_bar("sim", "{task.fields[info]}", console=console, transient=True) as bar:
         task = bar.add_task("sim", total=trials, info="")
 
@@ -186,10 +190,7 @@ def sim(
             bar.update(task, advance=1, info=f"docked {ok}/{i - first + 1}")
 
         try:
-            results = run_simulation(cfg, trials, seed, perception=perception, robot=robot, faults=faults,
-                                     models_dir=str(models) if models else None, log_dir=log_dir,
-                                     render_options=render_options, progress=progress, first_index=first,
-                                     observer=extras.observer)
+            return run_simulation(cfg, trials, seed, progress=progress, **sim_kwargs)
         except (FileNotFoundError, ValueError) as exc:  # models, config: bad input
             usage_error(exc_line(exc))
         except (RuntimeError, ImportError) as exc:  # a render / backend failure while running
@@ -201,21 +202,42 @@ def sim(
             extras.close()
             if stream is not None:
                 stream.close()
-    summary = summarize(results)
-    title = f"Docking simulation: {trials} trials, perception {perception}, robot {robot}, depth {cfg.depth.mode}"
-    if faults:
-        title += f", faults {faults}"
-    typer.echo(markdown_summary(summary, title))
+
+
+def _render_options(render_size: str, samples: int, engine: str, mode: str, reuse_px: float | None) -> dict:
+    """``sim --perception render``'s frames: size, samples, engine and the foveation (usage errors
+    for a bad size or mode)."""
+    try:
+        w, h = (int(x) for x in render_size.lower().split("x"))
+    except ValueError:
+        usage_error(f"--render-size {render_size!r}: expected WxH, e.g. 320x180")
+    if mode not in ("foveated", "full"):
+        usage_error(f"--render-mode {mode!r}: expected foveated or full")
+    from colibri_dock.cameras.foveated import FoveaConfig
+
+    fovea = FoveaConfig() if mode == "foveated" else FoveaConfig(mode="full", skip_stages=[], reuse_px=0.0)
+    if reuse_px is not None:
+        fovea.reuse_px = reuse_px
+    if mode == "foveated" and (w % fovea.coarse_factor or h % fovea.coarse_factor):
+        usage_error(f"--render-size {render_size}: a foveated render needs a size divisible by "
+                    f"{fovea.coarse_factor} (or --render-mode full)")
+    return {"width": w, "height": h, "samples": samples, "engine": engine, "fovea": fovea}
+
+
+def _write_sim_outputs(results, summary: dict, settings: dict, json_out: Path | None, plots: Path | None,
+                       console) -> None:
+    """The summary JSON (every trial, the settings) and the plots."""
     if json_out is not None:
         from colibri_core.dataset import atomic_write_json
 
         try:
-            atomic_write_json(json_out, {"summary": summary, "settings": {
-                "trials": trials, "seed": seed, "perception": perception, "robot": robot, "faults": faults,
-                "first": first, "config": cfg.model_dump(mode="json")}, "trials": [r.to_json() for r in results]})
+            atomic_write_json(json_out, {"summary": summary, "settings": settings,
+                                         "trials": [r.to_json() for r in results]})
         except (OSError, ValueError) as exc:
             runtime_failure(f"--json {json_out}: not written ({exc}); every trial is in {_trial_stream_path(json_out)}")
     if plots is not None:
+        from colibri_dock.sim.report import plot_summary
+
         for p in plot_summary(results, plots):
             console.print(f"wrote {p}")
 
@@ -341,59 +363,42 @@ def run(
 
 def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, assume_enabled, home, max_time,
              view, record_frames) -> int:  # noqa: C901 - the command's steps in order
-    """``run``'s body: every input checked before the robot is touched; the exit code."""
+    """``run``'s body: every input checked before the robot is touched; the exit code. Long on
+    purpose: the rig session's steps in their order under one try / finally that owns the robot, the
+    camera, the log and the view, so that every exit stops and disables the drives in one place."""
     import sys
 
     from rich.console import Console
 
-    from colibri_core.camera import CalibrationFileError, CameraModel, read_camera_optics
-    from colibri_core.config import default_config_path, dump_config
+    from colibri_core.camera import CalibrationFileError, read_camera_optics
+    from colibri_core.config import dump_config
     from colibri_core.kinematics import Kinematics
-    from colibri_core.schemas import load_robot_config, load_trocar_config
-    from colibri_core.transforms import load_transform_yaml
     from colibri_dock.clock import WallClock
     from colibri_dock.logging_jsonl import file_sha256
-    from colibri_dock.planning import StagedPlanner
     from colibri_dock.robot.base import RobotError
     from colibri_dock.robot.session import Terminated, drives_off
     from colibri_dock.runtime import BringUp, OperatorEnable, RigRuntime
+    from colibri_dock.stack import load_setup, make_planner
 
     cfg = _load_config(config)
     operator = OperatorEnable(assume_enabled=assume_enabled)
     if not operator.tty and not assume_enabled:
         usage_error("no terminal for the operator enable (SPACE): refusing to move; pass --assume-enabled to allow it")
     sim_camera = camera == "sim" or camera.startswith("sim:")
-    if perception not in ("auto", "learned", "oracle", "noisy"):
-        usage_error(f"--perception {perception!r}: expected auto, learned, oracle or noisy")
-    models_dir = models or (Path(cfg.perception.learned.models_dir) if cfg.perception.learned.models_dir else None)
-    if models_dir is None and (perception == "learned" or (perception == "auto" and not sim_camera)):
-        models_dir = _shipped_models()   # (the simulated camera keeps its modelled perception unless asked)
-    if perception == "auto":
-        perception = "learned" if models_dir is not None else ("noisy" if sim_camera else "")
-        if not perception:
-            usage_error("no models: pass --models DIR (colibri-train export), or use --camera sim with oracle/noisy")
-    if perception in ("oracle", "noisy") and not sim_camera:
-        usage_error(f"--perception {perception} needs the simulator's truth: use --camera sim[:SEED[:INDEX]]")
-    if perception == "learned" and (models_dir is None or not models_dir.is_dir()):
-        usage_error(f"--models {models_dir}: not a folder of exported models")
-    camera_file = calib or (Path(cfg.files.camera) if cfg.files.camera else default_config_path("camera.yaml"))
-    hand_eye_file = hand_eye or (Path(cfg.files.hand_eye) if cfg.files.hand_eye
-                                 else default_config_path("hand_eye.yaml"))
+    perception, models_dir = _rig_perception_kind(perception, models, cfg, sim_camera)
     try:
-        cam_model = CameraModel.from_yaml(camera_file)
-        optics = read_camera_optics(camera_file)   # the lens (depth of field for the hub fit); None if not given
-        T_tool_cam = load_transform_yaml(hand_eye_file)
-        geometry = load_trocar_config(cfg.files.trocar)
-        robot_cfg = load_robot_config(cfg.files.robot)
+        setup = load_setup(cfg, calib, hand_eye)
+        optics = read_camera_optics(setup.camera_file)   # the lens (depth of field for the hub fit); None if not given
     except (CalibrationFileError, FileNotFoundError, ValueError) as exc:
         usage_error(str(exc))
+    cam_model, T_tool_cam, geometry, robot_cfg = setup.camera, setup.T_tool_cam, setup.geometry, setup.robot
+    camera_file, hand_eye_file = setup.camera_file, setup.hand_eye_file
     log = _run_log_path(log)
     from colibri_dock.view.cli import LoopExtras
     from colibri_dock.view.recorder import frames_dir_for
 
     console = Console(stderr=True)
     kin = Kinematics(robot_cfg)
-    from colibri_dock.planning.limits import PlannerLimits
     from colibri_dock.robot.serial_robot import SerialRobot
     from colibri_dock.safety import SafetyLayer
 
@@ -435,8 +440,7 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
             from colibri_dock.cameras import open_camera
 
             source = open_camera(camera, cam_model.width, cam_model.height)
-        planner = StagedPlanner(cfg, kin, cam_model, T_tool_cam, geometry.trocar,
-                                PlannerLimits.from_safety(safety, kin, cfg.control.velocity_ttl_s, cfg.planner))
+        planner = make_planner(cfg, kin, cam_model, T_tool_cam, geometry.trocar, safety)
         if operator.tty and not assume_enabled:
             console.print("[bold]SPACE[/bold]: enable motion (drives on"
                           f"{', homing' if home else ''}{', start pose' if spec is not None else ''}, docking) / "
@@ -476,6 +480,26 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
         robot.close()
         logger.close()
         extras.close()
+
+
+def _rig_perception_kind(perception: str, models: Path | None, cfg, sim_camera: bool) -> tuple[str, Path | None]:
+    """``run --perception``: ``auto`` is the learned perception where there are models (the config's,
+    else the shipped ones; a simulated camera keeps its modelled perception unless asked), oracle /
+    noisy need the simulator's truth; ``(kind, models folder)`` or a usage error."""
+    if perception not in ("auto", "learned", "oracle", "noisy"):
+        usage_error(f"--perception {perception!r}: expected auto, learned, oracle or noisy")
+    models_dir = models or (Path(cfg.perception.learned.models_dir) if cfg.perception.learned.models_dir else None)
+    if models_dir is None and (perception == "learned" or (perception == "auto" and not sim_camera)):
+        models_dir = _shipped_models()
+    if perception == "auto":
+        perception = "learned" if models_dir is not None else ("noisy" if sim_camera else "")
+        if not perception:
+            usage_error("no models: pass --models DIR (colibri-train export), or use --camera sim with oracle/noisy")
+    if perception in ("oracle", "noisy") and not sim_camera:
+        usage_error(f"--perception {perception} needs the simulator's truth: use --camera sim[:SEED[:INDEX]]")
+    if perception == "learned" and (models_dir is None or not models_dir.is_dir()):
+        usage_error(f"--models {models_dir}: not a folder of exported models")
+    return perception, models_dir
 
 
 def _run_perception(perception, cfg, cam_model, geometry, T_tool_cam, models_dir, kin, camera, sim_camera,

@@ -26,12 +26,12 @@ from colibri_dock.loop import CommandExecutor, Cycle, DockingLoop
 from colibri_dock.perception.base import FrameTruth, Perception
 from colibri_dock.perception.geometry import calibrated_tip_px
 from colibri_dock.planning import StagedPlanner
-from colibri_dock.planning.limits import PlannerLimits
 from colibri_dock.robot.base import RobotError
 from colibri_dock.sim.contact import ContactMonitor
 from colibri_dock.sim.faults import DockFaults
 from colibri_dock.sim.render_loop import PerceptionDelay, exposure_motion, perception_seconds
 from colibri_dock.sim.world import TrialSpec
+from colibri_dock.stack import make_planner
 
 
 @dataclass
@@ -287,8 +287,8 @@ class TrialRunner:
         """The perception, the planner inside the safety layer's limits, the trial's log."""
         cfg = self.cfg
         perception = self._perception(spec)
-        limits = PlannerLimits.from_safety(safety, self.kin, cfg.control.velocity_ttl_s, cfg.planner)
-        planner = StagedPlanner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar, limits)
+        planner = make_planner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar, safety)
+        limits = planner.limits
         result.t_min_capped_s = capped_min_time(self.kin, spec.q_start, spec.q_docked,
                                                 min(planner.v_tip_max, limits.tip_speed_max),
                                                 float(np.min(limits.a_limit[:3])))
@@ -445,17 +445,11 @@ def _cycle_record(cy: Cycle, planner: StagedPlanner, world: _TrialWorld) -> dict
 
 
 def load_sim_setup(config: DockConfig):
-    """Camera, trocar/eye geometry, robot config and nominal hand-eye from the config's files."""
-    from colibri_core.config import default_config_path
-    from colibri_core.schemas import load_robot_config, load_trocar_config
-    from colibri_core.transforms import load_transform_yaml
+    """``(camera, geometry, robot config, nominal hand-eye)`` of :func:`colibri_dock.stack.load_setup`."""
+    from colibri_dock.stack import load_setup
 
-    f = config.files
-    camera = CameraModel.from_yaml(f.camera or default_config_path("camera.yaml"))
-    geometry = load_trocar_config(f.trocar)
-    robot_cfg = load_robot_config(f.robot)
-    T_tool_cam = load_transform_yaml(f.hand_eye or default_config_path("hand_eye.yaml"))
-    return camera, geometry, robot_cfg, T_tool_cam
+    s = load_setup(config)
+    return s.camera, s.geometry, s.robot, s.T_tool_cam
 
 
 def run_simulation(config: DockConfig, trials: int, seed: int, perception: str = "noisy", robot: str = "inproc",
