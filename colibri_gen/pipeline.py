@@ -204,131 +204,153 @@ def _run_inline(cfg, writer: DatasetWriter, todo, summary: RunSummary, progress:
 
 def _run_workers(cfg: GenConfig, writer: DatasetWriter, todo: list[int], summary: RunSummary,
                  progress: bool, on_event) -> None:
-    ctx = mp.get_context("spawn")
-    cfg_dict = cfg.model_dump(mode="json")
-    root = str(writer.root)
-    n_workers = min(cfg.workers.count, len(todo))
-    pending: deque[int] = deque(todo)
-    order = list(todo)
-    finished: dict[int, dict | None] = {}  # frame -> label dict (None = failed)
-    next_out = 0
-    retries: dict[int, int] = {}
-    slots: list[_Slot | None] = []
-    spawned = 0
+    _WorkerPool(cfg, writer, todo, summary, on_event).run(progress)
 
-    def emit(kind: str, **kw) -> None:
-        if on_event is not None:
-            on_event(kind, **kw)
 
-    def spawn() -> _Slot:
-        nonlocal spawned
-        s = _Slot(ctx, cfg_dict, root, spawned)
-        spawned += 1
-        emit("spawn", pid=s.pid)
+class _WorkerPool:
+    """Render workers (spawned processes, restarted every ``workers.restart_every`` frames) fed
+    ``PREFETCH`` frames ahead; finished frames are written in frame order; a frame lost with a
+    crashed worker or an error is retried up to ``workers.max_retries`` times, then recorded failed."""
+
+    def __init__(self, cfg: GenConfig, writer: DatasetWriter, todo: list[int], summary: RunSummary,
+                 on_event) -> None:
+        self.cfg, self.writer, self.summary, self.on_event = cfg, writer, summary, on_event
+        self.ctx = mp.get_context("spawn")
+        self.cfg_dict = cfg.model_dump(mode="json")
+        self.root = str(writer.root)
+        self.n_workers = min(cfg.workers.count, len(todo))
+        self.pending: deque[int] = deque(todo)
+        self.order = list(todo)
+        self.finished: dict[int, dict | None] = {}  # frame -> label dict (None = failed)
+        self.next_out = 0
+        self.retries: dict[int, int] = {}
+        self.slots: list[_Slot | None] = []
+        self.spawned = 0
+
+    def emit(self, kind: str, **kw) -> None:
+        if self.on_event is not None:
+            self.on_event(kind, **kw)
+
+    def spawn(self) -> _Slot:
+        s = _Slot(self.ctx, self.cfg_dict, self.root, self.spawned)
+        self.spawned += 1
+        self.emit("spawn", pid=s.pid)
         return s
 
-    def flush() -> None:
-        nonlocal next_out
-        while next_out < len(order) and order[next_out] in finished:
-            lab = finished.pop(order[next_out])
+    def flush(self) -> None:
+        while self.next_out < len(self.order) and self.order[self.next_out] in self.finished:
+            lab = self.finished.pop(self.order[self.next_out])
             if lab is not None:
-                writer.write_frame(FrameLabel.from_dict(lab))
-                summary.written += 1
-            next_out += 1
+                self.writer.write_frame(FrameLabel.from_dict(lab))
+                self.summary.written += 1
+            self.next_out += 1
 
-    def lost(slot: _Slot, why: str, frames: list[int] | None = None) -> None:
+    def lost(self, slot: _Slot, why: str, frames: list[int] | None = None) -> None:
         """Frames of ``slot`` that will not be finished: retried, or failed after max_retries."""
         lost_ids = list(slot.frames) if frames is None else frames
         slot.frames = [f for f in slot.frames if f not in lost_ids]
         for fid in reversed(lost_ids):
-            retries[fid] = retries.get(fid, 0) + 1
-            if retries[fid] > cfg.workers.max_retries:
-                summary.failed[fid] = why
-                finished[fid] = None
+            self.retries[fid] = self.retries.get(fid, 0) + 1
+            if self.retries[fid] > self.cfg.workers.max_retries:
+                self.summary.failed[fid] = why
+                self.finished[fid] = None
             else:
-                pending.appendleft(fid)
+                self.pending.appendleft(fid)
 
-    def busy() -> bool:
-        return any(s is not None and s.frames for s in slots)
+    def busy(self) -> bool:
+        return any(s is not None and s.frames for s in self.slots)
 
-    def handle(s: _Slot, msg, bar, task) -> None:
+    def handle(self, s: _Slot, msg, bar, task) -> None:
         if msg[0] == "ready":
             s.ready = True
         elif msg[0] == "done":
             _, fid, lab, _secs = msg
             if fid in s.frames:
                 s.frames.remove(fid)
-                finished[fid] = lab
+                self.finished[fid] = lab
                 bar.advance(task)
-                flush()
+                self.flush()
         elif msg[0] == "error":
-            summary.crashes.append(f"frame {msg[1]}: {msg[2]}")
-            emit("error", frame=msg[1], message=msg[2])
-            lost(s, msg[2], [msg[1]] if msg[1] in s.frames else [])
-            flush()
+            self.summary.crashes.append(f"frame {msg[1]}: {msg[2]}")
+            self.emit("error", frame=msg[1], message=msg[2])
+            self.lost(s, msg[2], [msg[1]] if msg[1] in s.frames else [])
+            self.flush()
         elif msg[0] == "fatal":
             raise RenderError(f"worker could not start: {msg[1]}")
 
-    try:
-        slots = [spawn() for _ in range(n_workers)]
-        with _progress(len(todo), progress) as bar:
-            task = bar.add_task("render", total=len(todo))
-            while pending or busy():
-                for i, s in enumerate(slots):
-                    if not pending:
+    def feed(self) -> None:
+        """Every slot gets frames up to ``PREFETCH`` ahead; a dead or retired idle worker is replaced."""
+        w = self.cfg.workers
+        for i, s in enumerate(self.slots):
+            if not self.pending:
+                break
+            if s is None or not s.proc.is_alive() or (s.sent >= w.restart_every and not s.frames):
+                if s is not None and s.frames:
+                    continue  # a dying worker: its sentinel is handled below
+                if s is not None:
+                    s.stop()
+                self.slots[i] = s = self.spawn()
+            while self.pending and len(s.frames) < PREFETCH and s.sent < w.restart_every:
+                fid = self.pending.popleft()
+                s.frames.append(fid)
+                s.sent += 1
+                with contextlib.suppress(BrokenPipeError, OSError):  # a death is noticed below
+                    s.conn.send(fid)
+
+    def collect(self, bar, task) -> None:
+        """Wait (<= 5 s) for messages and deaths; a dead worker's unfinished frames are lost."""
+        live = [s for s in self.slots if s is not None]
+        conns = {s.conn: s for s in live}
+        sentinels = {s.proc.sentinel: s for s in live}
+        for obj in wait(list(conns) + list(sentinels), timeout=5.0):
+            s = conns.get(obj) or sentinels.get(obj)
+            if s not in self.slots:
+                continue  # replaced earlier in this round
+            if obj in conns:
+                try:
+                    msg = s.conn.recv()
+                except (EOFError, OSError):
+                    continue  # the sentinel reports the death
+                self.handle(s, msg, bar, task)
+            elif not s.proc.is_alive():
+                self.reap(s, bar, task)
+
+    def reap(self, s: _Slot, bar, task) -> None:
+        with contextlib.suppress(EOFError, OSError):  # what it finished before dying counts
+            while s.conn.poll():
+                self.handle(s, s.conn.recv(), bar, task)
+        code = s.proc.exitcode
+        if s.frames:
+            why = (f"worker pid {s.pid} died (exit code {code}) with frame(s) "
+                   f"{', '.join(map(str, s.frames))} unfinished")
+            self.summary.crashes.append(why)
+            self.emit("crash", pid=s.pid, frame=s.frames[0], exitcode=code)
+            self.lost(s, why)
+        self.flush()
+        s.conn.close()
+        remove_scratch(s.pid, self.cfg)
+        self.slots[self.slots.index(s)] = None
+
+    def run(self, progress: bool) -> None:
+        try:
+            self.slots = [self.spawn() for _ in range(self.n_workers)]
+            with _progress(len(self.order), progress) as bar:
+                task = bar.add_task("render", total=len(self.order))
+                while self.pending or self.busy():
+                    self.feed()
+                    if not self.busy():
                         break
-                    if s is None or not s.proc.is_alive() or (s.sent >= cfg.workers.restart_every and not s.frames):
-                        if s is not None and s.frames:
-                            continue  # a dying worker: its sentinel is handled below
-                        if s is not None:
-                            s.stop()
-                        slots[i] = s = spawn()
-                    while pending and len(s.frames) < PREFETCH and s.sent < cfg.workers.restart_every:
-                        fid = pending.popleft()
-                        s.frames.append(fid)
-                        s.sent += 1
-                        with contextlib.suppress(BrokenPipeError, OSError):  # a death is noticed below
-                            s.conn.send(fid)
-                if not busy():
-                    break
-                live = [s for s in slots if s is not None]
-                conns = {s.conn: s for s in live}
-                sentinels = {s.proc.sentinel: s for s in live}
-                for obj in wait(list(conns) + list(sentinels), timeout=5.0):
-                    s = conns.get(obj) or sentinels.get(obj)
-                    if s not in slots:
-                        continue  # replaced earlier in this round
-                    if obj in conns:
-                        try:
-                            msg = s.conn.recv()
-                        except (EOFError, OSError):
-                            continue  # the sentinel reports the death
-                        handle(s, msg, bar, task)
-                    elif not s.proc.is_alive():
-                        with contextlib.suppress(EOFError, OSError):  # what it finished before dying counts
-                            while s.conn.poll():
-                                handle(s, s.conn.recv(), bar, task)
-                        code = s.proc.exitcode
-                        if s.frames:
-                            why = (f"worker pid {s.pid} died (exit code {code}) with frame(s) "
-                                   f"{', '.join(map(str, s.frames))} unfinished")
-                            summary.crashes.append(why)
-                            emit("crash", pid=s.pid, frame=s.frames[0], exitcode=code)
-                            lost(s, why)
-                        flush()
-                        s.conn.close()
-                        remove_scratch(s.pid, cfg)
-                        slots[slots.index(s)] = None
-            flush()
-    except KeyboardInterrupt:
-        summary.interrupted = True
-        for s in slots:
-            if s is not None:
-                s.kill()
-                remove_scratch(s.pid, cfg)
-        slots = []
-        flush()
-    finally:
-        for s in slots:
-            if s is not None:
-                s.stop()
+                    self.collect(bar, task)
+                self.flush()
+        except KeyboardInterrupt:
+            self.summary.interrupted = True
+            for s in self.slots:
+                if s is not None:
+                    s.kill()
+                    remove_scratch(s.pid, self.cfg)
+            self.slots = []
+            self.flush()
+        finally:
+            for s in self.slots:
+                if s is not None:
+                    s.stop()
