@@ -11,7 +11,9 @@ misses split into "hidden" (the instrument tip's pixel within `--hidden-px` of t
 `instrument_hides_px`) and the rest (`dropout_prob`). The axis error is split into a per-trial
 mean rotation (`axis_bias_sigma_rad`) and the scatter around it (`axis_sigma_rad`), the hub's
 likewise (`hub_bias_rel_mean` and `hub_bias_rel_sigma` over trials, `hub_rel_sigma`). Latency and
-rate come from the render loop's config (`sim.render.latency_s`), not from the logs.
+rate come from the render loop's config (`sim.render.latency_s`), not from the logs. The JSON also
+has the passed pre-insertion gates' hub-minus-ray depths (`gate_hub_minus_ray_mm`, per trial in
+`gate_per_trial`): a hub size bias shows there as a shift of the hub depth against the rays.
 """
 
 from __future__ import annotations
@@ -45,6 +47,19 @@ def _frames(path: Path):
                 seen.add(est["frame"])
                 with_est.append(row)
     return header, by_frame, with_est
+
+
+def _gate_depths(path: Path) -> list[dict]:
+    """The passed pre-insertion gates of a trial log: the hub depth minus the ray depth along the
+    newest ray and both stds (a hub size bias shows as a shift of the hub against the rays)."""
+    rows = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        rec = json.loads(line)
+        if rec.get("type") == "end":
+            for ev in ((rec.get("result") or {}).get("gate") or {}).get("events", []):
+                if ev.get("ok") and ev.get("hub_minus_ray_mm") is not None:
+                    rows.append({k: ev[k] for k in ("t", "hub_minus_ray_mm", "ray_depth_std_mm", "hub_depth_std_mm")})
+    return rows
 
 
 def measure(log_dir: Path, hidden_px: float) -> dict:
@@ -84,7 +99,7 @@ def measure(log_dir: Path, hidden_px: float) -> dict:
             if est.get("hub_major_px"):
                 true_major = hub_major_px(camera, tep_cam, axis_cam, geometry.trocar.hub_diameter_mm)
                 hubs.append(est["hub_major_px"] / true_major)
-        trials.append({"index": header["trial"]["index"], "axes": axes, "hubs": hubs})
+        trials.append({"index": header["trial"]["index"], "axes": axes, "hubs": hubs, "gate": _gate_depths(path)})
     return _summarize(np.asarray(px_err).reshape(-1, 2), misses, hidden, n_frames, trials)
 
 
@@ -107,6 +122,14 @@ def _axis_split(trials: list[dict]) -> tuple[float, float, list[float]]:
     b = np.asarray(biases)
     s = np.concatenate(scatter) if scatter else np.zeros((0, 2))
     return _rms(b), _rms(s), angles
+
+
+def _quantiles(x: list[float]) -> dict:
+    """n, median, 10th / 90th percentile (None without values)."""
+    if not x:
+        return {"n": 0, "median": None, "p10": None, "p90": None}
+    return {"n": len(x), "median": float(np.median(x)), "p10": float(np.percentile(x, 10)),
+            "p90": float(np.percentile(x, 90))}
 
 
 def _rms(x: np.ndarray) -> float:
@@ -134,6 +157,8 @@ def _summarize(px: np.ndarray, misses: int, hidden: int, n_frames: int, trials: 
         "hub_bias_rel_sigma": float(np.std(hub_bias)) if hub_bias else 0.0,   # around the mean below
         "hub_bias_rel_mean": float(np.mean(hub_bias)) if hub_bias else 0.0,
         "hub_rel_sigma": float(np.std(hub_frame)) if len(hub_frame) else 0.0,
+        "gate_hub_minus_ray_mm": _quantiles([g["hub_minus_ray_mm"] for t in trials for g in t["gate"]]),
+        "gate_per_trial": {t["index"]: t["gate"] for t in trials if t["gate"]},
         "trials": len(trials),
     }
 
