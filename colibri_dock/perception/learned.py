@@ -258,8 +258,9 @@ class LearnedPerception(Perception):
         return fit
 
     def _focused_size(self, raw, cam_raw: CameraModel, fit) -> float | None:
-        """The model fit's hub size, None where the hub is defocused (its size is biased: the blur at
-        the lumen rim or the optics' at the fitted depth above the hub fit's cap)."""
+        """The model fit's hub size x ``hub_scale`` (the same calibration as the hub fit's), None where
+        the hub is defocused (its size is biased: the blur at the lumen rim or the optics' at the
+        fitted depth above the hub fit's cap)."""
         from colibri_dock.perception.hub_fit import DEFAULT_MAX_BLUR_PX, hub_edge_blur_px
 
         if fit.hub_major_px is None:
@@ -269,7 +270,7 @@ class LearnedPerception(Perception):
         if blur > DEFAULT_MAX_BLUR_PX:
             self._hub_refused = f"defocused (blur disc {blur:.1f} px > {DEFAULT_MAX_BLUR_PX:g} at the model fit)"
             return None
-        return fit.hub_major_px
+        return fit.hub_major_px * self.cfg.hub_scale
 
     def _hub_size(self, raw, cam_raw: CameraModel, tep_raw: np.ndarray, axis: np.ndarray) -> float | None:
         """The hub's apparent diameter (pixels of ``raw``) by the hub fit, on every ``hub_every``-th frame."""

@@ -308,3 +308,22 @@ def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
     assert shape == (360, 640, 3) and cam_w == 640
     np.testing.assert_allclose(tep_raw, [300.5, 180.5], atol=1.5)
     assert e.hub_major_px == pytest.approx(80.0 * 0.985 * camera.width / 640)
+
+
+@pytest.mark.parametrize("blur_px, expected", [(2.0, 50.0 * 0.99), (9.0, None)])
+def test_the_model_fits_hub_size_gets_the_same_calibration_and_is_refused_when_defocused(monkeypatch, blur_px,
+                                                                                       expected):
+    """hub_scale calibrates every hub size the planner gets: the hub fit's and the trocar-model fit's."""
+    from types import SimpleNamespace
+
+    import colibri_dock.perception.hub_fit as hub_fit_mod
+    from colibri_dock.config import LearnedPerceptionConfig
+    from colibri_dock.perception.learned import LearnedPerception
+
+    monkeypatch.setattr(hub_fit_mod, "hub_edge_blur_px", lambda *a, **k: blur_px)
+    stub = SimpleNamespace(cfg=LearnedPerceptionConfig(hub_scale=0.99), trocar=load_trocar_config().trocar,
+                           optics=None, _hub_refused="")
+    fit = SimpleNamespace(hub_major_px=50.0, tep_cam_mm=[0.0, 0.0, 40.0], axis_cam=[0.0, 0.3, -1.0])
+    size = LearnedPerception._focused_size(stub, np.zeros((8, 8, 3), np.uint8), None, fit)
+    assert size == (None if expected is None else pytest.approx(expected))
+    assert ("defocused" in stub._hub_refused) == (expected is None)
