@@ -86,8 +86,9 @@ class LearnedPerceptionConfig(StrictModel):
     hub_every: int = Field(2, ge=1)                  # fit the hub on every N-th frame (~20-35 ms per fit)
     hub_scale: float = Field(1.0, gt=0)              # x the measured major axis: the fit's bias (1280x720 renders,
     #                                                  the camera lens: -0.7 % median, benchmarks/dock_hub_blur.py;
-    #                                                  0.985 before, from 640x360 sharp renders); recalibrate on the rig.
-    #                                                  Both sizes get it: the hub fit's and the trocar-model fit's
+    #                                                  0.985 before, from 640x360 sharp renders; the YAML: 0.989, the
+    #                                                  render-in-the-loop trials); recalibrate on the rig. Both sizes
+    #                                                  get it: the hub fit's and the trocar-model fit's
     tracking: bool = True                            # after a detection: detector on an ROI around the last TEP
     tracking_roi_px: int = Field(256, ge=32)         # ROI side (full-resolution pixels)
     tracking_full_every: int = Field(30, ge=1)       # a whole-frame pass at least every N frames

@@ -48,7 +48,8 @@ perception:
     min_confidence: 0.3
     measure_hub: true     # fit the hub in the image (monocular depth; 1.3-1.6 % median error on renders)
     hub_every: 2          # ... on every N-th frame with a TEP (a fit costs ~20-35 ms at 1280x720; 1: every frame)
-    hub_scale: 1.0        # x the measured major axis: the fit's bias (1280x720 renders with this camera's lens: -0.7 %); recalibrate on the rig
+    hub_scale: 0.989      # x both measured hub sizes (hub fit, model fit): their mean bias in the render-in-the-loop
+    #                       trials (+1.1 %, benchmarks/dock_refit_noisy.py; static sharp renders: -0.7 %); recalibrate on the rig
     tracking: true        # after a detection: the detector runs on an ROI around the last filtered TEP ...
     tracking_roi_px: 128  # ... of this side (full-resolution pixels: the shipped detector's fine crop) ...
     tracking_full_every: 30   # ... with a whole-frame pass at least every N frames (and whenever the ROI loses it)
@@ -71,7 +72,7 @@ depth:
   mode: fused             # ray (the paper: triangulated from the rays of the moving camera) | hub | fused
   window_s: 1.0           # forget older rays for the lateral position (follows a moving trocar)
   hub_rel_sigma: 0.02     # assumed relative std of one hub depth, per frame (the fit on renders: ~1-2 %) ...
-  hub_bias_rel_sigma: 0.01  # ... and of its bias per view, which averaging does not remove (renders: ~1 %)
+  hub_bias_rel_sigma: 0.006  # ... and of its bias per view, which averaging does not remove (render trials after hub_scale: 0.6 %)
   ray_sigma_px: 1.5       # assumed lateral std of one TEP ray
   min_baseline_rad: 0.0349
   max_along_std_mm: 0.1   # ray mode: depth std needed before the approach (else a sideways probe)
