@@ -197,8 +197,11 @@ N_LONG = 24
 
 def test_killed_worker_loses_no_frame(ref, tmp_path):
     out = tmp_path / "crash"
+    # no planned restarts: a worker killed between its last frame and its planned stop loses nothing and
+    # is not reported, so with --restart-every 4 the kill could miss the crash this test is about
     proc = subprocess.Popen([*CLI, "render", "--out", str(out), "--count", str(N_LONG), "--workers", "1",
-                             "--restart-every", "4", *TINY], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                             "--restart-every", "100", *TINY], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
     _wait_labels(out, 1, proc)
     workers = _workers_of(proc.pid)
     assert workers, "no worker process found"
