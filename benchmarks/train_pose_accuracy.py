@@ -73,14 +73,15 @@ def main() -> None:
     rows = []
     for target in args.targets.split(","):
         cfg = load_pose_config(overrides={
-            "data": data, "val_fraction": args.held_out, "split_seed": args.seed, "target": target,
+            "data": {"train": data, "val_fraction": args.held_out, "split_seed": args.seed},
+            "target": {"rotation": target}, "train": {"seed": args.seed},
             "crop": {"size_px": crop_size, "input_size": args.input_size, "reference_width": None}})
         run = work / f"run_{target}"
         if (run / "last.pt").is_file():
             import shutil
 
             shutil.rmtree(run)
-        task = PoseTask(cfg, seed=args.seed)
+        task = PoseTask(cfg)
         t0 = time.perf_counter()
         train(task, TrainOptions(out=run, steps=args.steps, batch=args.batch, lr=args.lr, seed=args.seed,
                                  val_every=args.steps, ckpt_every=args.steps, log_every=max(1, args.steps // 10),

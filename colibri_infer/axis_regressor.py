@@ -74,9 +74,12 @@ class PoseSpec:
 
     @classmethod
     def from_config(cls, cfg: dict) -> PoseSpec:
+        """From a pose checkpoint's task config (``target.rotation``; before 2026-12-17 ``target``)."""
         crop = cfg.get("crop") or {}
+        target = cfg.get("target") or "plain"
+        rotation = target.get("rotation", "plain") if isinstance(target, dict) else target
         return cls(int(crop.get("input_size", 128)), float(crop.get("size_px", 256.0)), crop.get("reference_width"),
-                   cfg.get("target", "plain") == "allocentric")
+                   rotation == "allocentric")
 
     @classmethod
     def from_json(cls, section: dict) -> PoseSpec:

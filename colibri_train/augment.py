@@ -20,7 +20,25 @@ from pydantic import Field
 from colibri_core.config import StrictModel
 
 
-class AugmentConfig(StrictModel):
+class PhotometricConfig(StrictModel):
+    """Photometric augmentation (shared by the TEP detector's and the axis regressor's ``augment:``)."""
+
+    brightness: float = Field(0.2, ge=0)           # +- fraction of full scale
+    contrast: float = Field(0.25, ge=0)            # x in [1-c, 1+c]
+    saturation: float = Field(0.3, ge=0)
+    hue_deg: float = Field(8.0, ge=0)
+    gamma: float = Field(0.2, ge=0)                # gamma in [1-g, 1+g]
+    p_blur: float = Field(0.3, ge=0, le=1)
+    blur_sigma_max: float = Field(1.5, ge=0)
+    p_noise: float = Field(0.3, ge=0, le=1)
+    noise_std_max: float = Field(0.03, ge=0)       # fraction of full scale
+
+    def photometric_only(self) -> AugmentConfig:
+        """These photometric settings as an :class:`AugmentConfig` (for :meth:`TepAugment.photometric`)."""
+        return AugmentConfig(**{k: getattr(self, k) for k in PhotometricConfig.model_fields})
+
+
+class AugmentConfig(PhotometricConfig):
     """Augmentation settings (``augment:`` in configs/train/tep.yaml)."""
 
     enabled: bool = True
@@ -33,15 +51,6 @@ class AugmentConfig(StrictModel):
     p_exclude: float = Field(0.1, ge=0, le=1)      # crops that leave the TEP out (empty heatmap)
     keep_margin_px: float = Field(8.0, ge=0)       # a kept TEP lies this far inside the crop
     exclude_margin_px: float = Field(16.0, ge=0)   # an excluded TEP lies this far outside
-    brightness: float = Field(0.2, ge=0)           # +- fraction of full scale
-    contrast: float = Field(0.25, ge=0)            # x in [1-c, 1+c]
-    saturation: float = Field(0.3, ge=0)
-    hue_deg: float = Field(8.0, ge=0)
-    gamma: float = Field(0.2, ge=0)                # gamma in [1-g, 1+g]
-    p_blur: float = Field(0.3, ge=0, le=1)
-    blur_sigma_max: float = Field(1.5, ge=0)
-    p_noise: float = Field(0.3, ge=0, le=1)
-    noise_std_max: float = Field(0.03, ge=0)       # fraction of full scale
 
 
 def _crop_origin_range(lo: float, hi: float, out: int) -> tuple[float, float]:

@@ -97,6 +97,11 @@ class Task(abc.ABC):
     def config(self) -> dict:
         """The resolved task config (plain JSON-able data), saved beside the checkpoints."""
 
+    def saved_config(self, saved: dict) -> dict:
+        """A run folder's saved task config as :meth:`config` would write it today (a task whose
+        config shape changed maps older runs here, so that ``--resume`` compares like with like)."""
+        return saved
+
     def optimizer(self, model: torch.nn.Module, lr: float) -> torch.optim.Optimizer:
         """Default: Adam."""
         return torch.optim.Adam(model.parameters(), lr=lr)
@@ -130,6 +135,12 @@ class TrainOptions:
     stop_after: int | None = None       # testing aid: stop the process loop at this step
     #                                     without a final save (as if killed)
     extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_config(cls, train: Any, **kwargs: Any) -> TrainOptions:
+        """The options of a task config's ``train:`` section
+        (:class:`colibri_train.task_config.TrainConfig`) plus ``out``, ``device``, ``resume`` ..."""
+        return cls(**train.model_dump(), **kwargs)
 
 
 # ----------------------------------------------------------------------------- data order
@@ -280,8 +291,9 @@ def _run_checkpoints(task: Task, opts: TrainOptions, out: Path, task_cfg: dict) 
                 saved = {}
             if saved.get("task") not in (None, task.name):
                 raise TrainError(f"{out}: is a '{saved.get('task')}' run, not a '{task.name}' one")
-            diff = _first_difference(saved.get("task_config"), task_cfg)
-            if saved.get("task_config") is not None and diff:
+            saved_cfg = saved.get("task_config")
+            diff = _first_difference(task.saved_config(saved_cfg) if saved_cfg is not None else None, task_cfg)
+            if saved_cfg is not None and diff:
                 raise TrainError(f"{out}: --resume with a different task config (key '{diff}' differs); "
                                  "resume with the run's own config or start a new run")
         if (out / "last.pt").is_file():

@@ -41,8 +41,8 @@ OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 colibri-train tep --config configs/train/shi
 tep_pid=$!
 # shellcheck disable=SC2046
 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 colibri-train pose --config configs/train/shipped/pose.yaml \
-    --data "$TRAIN" --out "$RUNS/pose" $(resume_flag "$RUNS/pose") --steps "$POSE_STEPS" --batch 32 \
-    --lr 1e-3 --val-every 350 --time-budget "$BUDGET_S" --no-progress >> "$RUNS/pose.log" 2>&1 &
+    --data "$TRAIN" --out "$RUNS/pose" $(resume_flag "$RUNS/pose") --steps "$POSE_STEPS" \
+    --time-budget "$BUDGET_S" --no-progress >> "$RUNS/pose.log" 2>&1 &
 pose_pid=$!
 # both trainings save last.pt on SIGTERM (a background job may have SIGINT ignored: forward TERM)
 trap 'kill -TERM $tep_pid $pose_pid 2>/dev/null; wait; echo "interrupted: rerun to continue" >&2; exit 130' INT TERM

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 TEP_SMALL = ["--encoder", "resnet18", "--set", "model.decoder_channels=[32,16,16,16,16]"]
 POSE_TINY = {"crop": {"size_px": 48, "input_size": 32, "reference_width": None},
-             "jitter": {"shift_frac": 0.0, "log_scale": 0.0}, "photometric": {"enabled": False}}
+             "augment": {"shift_frac": 0.0, "log_scale": 0.0, "photometric": False}}
 
 
 def train_cli(*args):
@@ -35,7 +35,7 @@ def make_tiny_checkpoints(root: Path) -> dict[str, Path]:
     r = train_cli("tep", "--data", tep_data, "--val", tep_data, "--out", root / "tep_run", "--steps", 12, "--batch", 5,
                   "--lr", 3e-3, "--no-augment", "--val-every", 12, "--no-progress", *TEP_SMALL)
     assert r.exit_code == 0, r.output
-    cfg = load_pose_config(overrides={"data": [str(pose_data)], "val": [str(pose_data)], **POSE_TINY})
+    cfg = load_pose_config(overrides={"data": {"train": [str(pose_data)], "val": [str(pose_data)]}, **POSE_TINY})
     train(PoseTask(cfg), TrainOptions(out=root / "pose_run", steps=4, batch=6, lr=1e-3, val_every=4, log_every=2,
                                       progress=False))
     return {"tep_data": tep_data, "pose_data": pose_data, "tep_ckpt": root / "tep_run" / "best.pt",

@@ -122,9 +122,8 @@ def test_run_folders_and_export_files_are_where_the_docs_say(chain):
     # the saved configs name the dataset by an absolute path (a --resume works from any directory)
     import yaml
 
-    for run, key in (("tep", ("data", "train")), ("pose", ("data",))):
-        tc = yaml.safe_load((runs / run / "config.yaml").read_text())["task_config"]
-        paths = tc[key[0]][key[1]] if len(key) == 2 else tc[key[0]]
+    for run in ("tep", "pose"):   # one config shape: data.train
+        paths = yaml.safe_load((runs / run / "config.yaml").read_text())["task_config"]["data"]["train"]
         assert paths and all(Path(p).is_absolute() and Path(p) == chain["ds"].resolve() for p in paths), paths
 
 
@@ -182,7 +181,7 @@ def test_dataset_camera_is_the_one_training_and_eval_use(chain):
     meta2 = json.loads((moved / "dataset.json").read_text())
     meta2["camera"]["K"][0][2] += 8.0
     (moved / "dataset.json").write_text(json.dumps(meta2))
-    cfg = load_pose_config(overrides={"data": [str(ds_path)], "target": "allocentric",
+    cfg = load_pose_config(overrides={"data": {"train": [str(ds_path)]}, "target": {"rotation": "allocentric"},
                                       "crop": {"input_size": 32}})
     for root, want in ((ds_path, cam), (moved, CameraModel.from_dict(meta2["camera"]))):
         recs = collect_frames([root], require="axis")

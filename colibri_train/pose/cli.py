@@ -53,32 +53,24 @@ def print_summary_table(title: str, rows: dict[str, dict]) -> None:
                    f"{_pct(s['pct_under_5'])} | {_pct(s['pct_under_10'])} | {_pct(s['pct_under_15'])} |")
 
 
-def _pose_overrides(data: list[Path] | None, val: list[Path] | None, target: str | None, loss: str | None,
-                    p_hflip: float | None, input_size: int | None, crop_size: int | None,
-                    backbone_weights: Path | None) -> dict:
-    """The ``pose`` flags as config overrides (None: not given)."""
-    overrides: dict = {}
-    # absolute paths, so the run's saved config (and --resume) works from any directory
-    if data:
-        overrides["data"] = [str(p.expanduser().resolve()) for p in data]
-    if val:
-        overrides["val"] = [str(p.expanduser().resolve()) for p in val]
-    if target is not None:
-        overrides["target"] = target
-    if loss is not None:
-        overrides["loss"] = loss
-    if p_hflip is not None:
-        overrides["p_hflip"] = p_hflip
-    crop: dict = {}
-    if input_size is not None:
-        crop["input_size"] = input_size
-    if crop_size is not None:
-        crop["size_px"] = crop_size
-    if crop:
-        overrides["crop"] = crop
-    if backbone_weights is not None:
-        overrides["model"] = {"backbone_weights": str(backbone_weights.expanduser().resolve())}
-    return overrides
+def _pose_flags(data, val, target, loss, p_hflip, input_size, crop_size, backbone_weights, steps, epochs, batch,
+                lr, lr_schedule, warmup_steps, workers, seed, val_every, ckpt_every, log_every, amp,
+                no_augment) -> list:
+    """The ``pose`` flags as ``(name, key path, value)`` config overrides (None: not given)."""
+    paths = lambda ps: [str(p.expanduser().resolve()) for p in ps] if ps else None  # noqa: E731
+    return [("--data", ("data", "train"), paths(data)), ("--val", ("data", "val"), paths(val)),
+            ("--target", ("target", "rotation"), target), ("--loss", ("loss",), loss),
+            ("--p-hflip", ("augment", "p_hflip"), p_hflip), ("--input-size", ("crop", "input_size"), input_size),
+            ("--crop-size", ("crop", "size_px"), crop_size),
+            ("--backbone-weights", ("model", "backbone_weights"),
+             backbone_weights and str(backbone_weights.expanduser().resolve())),
+            ("--steps", ("train", "steps"), steps), ("--epochs", ("train", "epochs"), epochs),
+            ("--batch", ("train", "batch"), batch), ("--lr", ("train", "lr"), lr),
+            ("--lr-schedule", ("train", "lr_schedule"), lr_schedule),
+            ("--warmup-steps", ("train", "warmup_steps"), warmup_steps), ("--workers", ("train", "workers"), workers),
+            ("--seed", ("train", "seed"), seed), ("--val-every", ("train", "val_every"), val_every),
+            ("--ckpt-every", ("train", "ckpt_every"), ckpt_every), ("--log-every", ("train", "log_every"), log_every),
+            ("--amp", ("train", "amp"), amp), ("--no-augment", ("augment", "enabled"), False if no_augment else None)]
 
 
 def pose_cmd(
@@ -90,10 +82,10 @@ def pose_cmd(
                               "export folder's, or 'shipped' (the shipped models)."),
     epochs: int = typer.Option(None, "--epochs", min=1),
     steps: int = typer.Option(None, "--steps", min=1, help="Optimizer steps (wins over --epochs)."),
-    batch: int = typer.Option(16, "--batch", min=1),
-    lr: float = typer.Option(3e-4, "--lr"),
-    lr_schedule: str = typer.Option("cosine", "--lr-schedule", help="constant | cosine"),
-    warmup_steps: int = typer.Option(0, "--warmup-steps", min=0),
+    batch: int = typer.Option(None, "--batch", min=1),
+    lr: float = typer.Option(None, "--lr"),
+    lr_schedule: str = typer.Option(None, "--lr-schedule", help="constant | cosine"),
+    warmup_steps: int = typer.Option(None, "--warmup-steps", min=0),
     input_size: int = typer.Option(None, "--input-size", help="Network input side N (crops are NxN)."),
     crop_size: float = typer.Option(None, "--crop-size", help="Crop side in source px (at the reference width)."),
     target: str = typer.Option(None, "--target", help="plain (the paper's R_cam_trocar) | allocentric"),
@@ -101,50 +93,39 @@ def pose_cmd(
     backbone_weights: Path = typer.Option(None, "--backbone-weights", help="Local ResNet34 state dict."),
     p_hflip: float = typer.Option(None, "--p-hflip", help="Share of mirrored training crops."),
     device: str = typer.Option("cpu", "--device", help="cpu | cuda | cuda:N"),
-    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt."),
-    workers: int = typer.Option(0, "--workers", min=0),
-    seed: int = typer.Option(0, "--seed"),
-    val_every: int = typer.Option(500, "--val-every", min=1),
-    ckpt_every: int = typer.Option(100, "--ckpt-every", min=1),
-    log_every: int = typer.Option(10, "--log-every", min=1),
-    amp: bool = typer.Option(False, "--amp", help="Mixed precision (bf16 on CPU, fp16 on CUDA)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt (same config)."),
+    workers: int = typer.Option(None, "--workers", min=0),
+    seed: int = typer.Option(None, "--seed"),
+    val_every: int = typer.Option(None, "--val-every", min=1),
+    ckpt_every: int = typer.Option(None, "--ckpt-every", min=1),
+    log_every: int = typer.Option(None, "--log-every", min=1),
+    amp: bool = typer.Option(None, "--amp/--no-amp", help="Mixed precision (bf16 on CPU, fp16 on CUDA)."),
+    no_augment: bool = typer.Option(False, "--no-augment", help="Disable augmentation (crops at the TEP)."),
+    sets: list[str] = typer.Option(None, "--set", help="Any config key, e.g. --set augment.p_blur=0.5"),
     progress: bool = typer.Option(True, "--progress/--no-progress"),
     time_budget: float = typer.Option(None, "--time-budget", min=1.0,
                                       help="Seconds: end this invocation (validate, save) once spent; "
                                            "--resume continues towards --steps."),
 ) -> None:
     """Train (or fine-tune with --init) the trocar-axis regressor on TEP-centred crops."""
-    import yaml
-
     from colibri_train.engine import TrainOptions, train
-    from colibri_train.pose.task import PoseConfig, PoseTask, load_pose_config
+    from colibri_train.pose.task import PoseConfig, PoseTask
+    from colibri_train.task_config import run_config
 
-    overrides = _pose_overrides(data, val, target, loss, p_hflip, input_size, crop_size, backbone_weights)
-    saved_cfg = Path(out) / "config.yaml"
-    if resume and not data and config is None and saved_cfg.is_file():
-        # `colibri-train pose --out RUN --resume` alone: the run's own task config
-        saved = yaml.safe_load(saved_cfg.read_text(encoding="utf-8")) or {}
-        from colibri_core.config import config_from_dict, deep_update
-
-        cfg = _run(config_from_dict, deep_update(saved.get("task_config") or {}, overrides), PoseConfig,
-                   str(saved_cfg))
-        tr = saved.get("train") or {}
-        steps = steps if steps is not None else tr.get("steps")
-        epochs = epochs if epochs is not None else tr.get("epochs")
-    else:
-        cfg = _run(load_pose_config, config, overrides)
-    if not cfg.data:
-        usage_error("no training data: pass --data DIR")
+    flags = _pose_flags(data, val, target, loss, p_hflip, input_size, crop_size, backbone_weights, steps, epochs,
+                        batch, lr, lr_schedule, warmup_steps, workers, seed, val_every, ckpt_every, log_every, amp,
+                        no_augment)
+    cfg = _run(run_config, PoseConfig, "train/pose.yaml", out, resume, config, sets, flags)
+    if not cfg.data.train:
+        usage_error("no training data: pass --data DIR (or data.train in the config)")
+    cfg.data.resolve_paths()
     if init is not None:
         from colibri_infer.model_files import resolve_models_dir
 
         init = _run(resolve_models_dir, init)   # 'shipped' -> the shipped models
-    task = PoseTask(cfg, seed=seed)
-    opts = TrainOptions(out=Path(out), steps=steps, epochs=epochs, batch=batch, lr=lr, device=device,
-                        resume=resume, init=init, workers=workers, seed=seed, val_every=val_every,
-                        ckpt_every=ckpt_every, log_every=log_every, amp=amp, lr_schedule=lr_schedule,
-                        warmup_steps=warmup_steps, progress=progress and sys.stderr.isatty(),
-                        time_budget_s=time_budget)
+    task = PoseTask(cfg)
+    opts = TrainOptions.from_config(cfg.train, out=Path(out), device=device, resume=resume, init=init,
+                                    progress=progress and sys.stderr.isatty(), time_budget_s=time_budget)
     result = _run(train, task, opts)
     typer.echo(f"pose: {result.get('step')} steps; best val mean error "
                f"{result.get('best_val_score') or float('nan'):.2f} deg; checkpoints in {out}")

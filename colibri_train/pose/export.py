@@ -42,7 +42,7 @@ def export_pose(ckpt_path: str | Path, out_dir: str | Path, check: bool = True, 
     model = AxisNet(hidden=int(m.get("hidden", 256)), dropout=float(m.get("dropout", 0.0)))
     load_model_weights(model, ckpt["model"], ckpt_path)
     model.eval()
-    n = int((cfg.get("crop") or {}).get("input_size", 128))
+    n = PoseSpec.from_config(cfg).input_size
     axes = {"crops": {0: "batch"}, "rot6d": {0: "batch"}}
     proto = export_graph(model, torch.rand(2, 3, n, n), "crops", "rot6d", axes, OPSET)
     attach_state_dict(proto, "", model.state_dict())
@@ -72,9 +72,10 @@ def _session(data: bytes):
 
 
 def _pose_section(cfg: dict, ckpt: dict, ckpt_path: Path) -> dict:
-    crop = cfg.get("crop") or {}
-    n = int(crop.get("input_size", 128))
-    allocentric = cfg.get("target", "plain") == "allocentric"
+    from colibri_infer.axis_regressor import PoseSpec
+
+    spec = PoseSpec.from_config(cfg)
+    n, allocentric = spec.input_size, spec.allocentric
     return {
         "file": ONNX_NAME,
         "task": "pose",
@@ -84,8 +85,8 @@ def _pose_section(cfg: dict, ckpt: dict, ckpt_path: Path) -> dict:
                    "representation": "[R_Z | R_Y] raw; axis = a1/|a1|; Gram-Schmidt z=N(a1), x=N(a2 x z), y=z x x"},
         "normalization": {"scale": 1.0 / 255.0, "mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD),
                           "inside_model": True},
-        "crop": {"size_px": float(crop.get("size_px", 256.0)), "input_size": n,
-                 "reference_width": crop.get("reference_width"), "centre": "TEP",
+        "crop": {"size_px": spec.crop_size_px, "input_size": n, "reference_width": spec.reference_width,
+                 "centre": "TEP",
                  "resample": "bilinear (area pre-shrink above 3x), outside image = 0"},
         "allocentric": allocentric,
         "frame": "allocentric: relative to the crop-centre ray, rotate back with R_cam_view" if allocentric

@@ -9,11 +9,11 @@ actual, jittered crop centre) and ``R_cam_view`` to rotate predictions back for 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from colibri_core.config import StrictModel, config_from_dict, dump_config, load_config
 from colibri_core.rotations import rotation_from_axis
@@ -26,11 +26,12 @@ from colibri_infer.crops import (
     mirror_rotation,
     view_rotation,
 )
-from colibri_train.augment import AugmentConfig, TepAugment
+from colibri_train.augment import PhotometricConfig, TepAugment
 from colibri_train.data import DatasetError, FrameRecord, collect_frames, read_rgb, split_frames
 from colibri_train.engine import Task
 from colibri_train.pose.losses import LOSSES, angle_error_rad, axis_loss, predicted_axis
 from colibri_train.pose.model import build_pose_model
+from colibri_train.task_config import DataConfig, TrainConfig
 
 TASK_NAME = "pose"
 
@@ -38,26 +39,28 @@ TASK_NAME = "pose"
 class CropConfig(StrictModel):
     size_px: float = Field(256.0, gt=1)             # source pixels around the TEP at reference_width
     input_size: int = Field(128, ge=16)             # network input (square)
-    reference_width: int | None = Field(None, gt=0)  # image width size_px refers to; None: as given
+    reference_width: int | None = Field(1280, gt=0)  # image width size_px refers to; None: as given
     #                                                 (crops scale by width / reference_width)
 
 
-class JitterConfig(StrictModel):
-    shift_frac: float = Field(0.1, ge=0, le=0.5)    # centre moves up to this fraction of the crop
-    log_scale: float = Field(0.15, ge=0, le=1)      # size scales by exp(U(-s, s))
+class PoseDataConfig(DataConfig):
+    cache_images: bool = True
 
 
-class PhotometricConfig(StrictModel):
-    enabled: bool = True
-    brightness: float = Field(0.2, ge=0)
-    contrast: float = Field(0.25, ge=0)
-    saturation: float = Field(0.3, ge=0)
-    hue_deg: float = Field(8.0, ge=0)
-    gamma: float = Field(0.2, ge=0)
-    p_blur: float = Field(0.3, ge=0, le=1)
+class PoseTargetConfig(StrictModel):
+    rotation: Literal["plain", "allocentric"] = "plain"   # plain: R_cam_trocar (the paper's); allocentric:
+    #                                                       relative to the ray through the crop centre
+
+
+class PoseAugmentConfig(PhotometricConfig):
+    """``augment:`` of the axis regressor (training only): crop jitter, mirrored crops, photometric."""
+
+    enabled: bool = True                            # false: no augmentation at all
+    photometric: bool = True                        # false: jitter and mirroring only
+    shift_frac: float = Field(0.1, ge=0, le=0.5)    # crop centre moves up to this fraction of the crop
+    log_scale: float = Field(0.15, ge=0, le=1)      # crop side scales by exp(U(-s, s))
+    p_hflip: float = Field(0.0, ge=0, le=1)         # mirrored crops, label mirrored in the target frame
     blur_sigma_max: float = Field(1.2, ge=0)
-    p_noise: float = Field(0.3, ge=0, le=1)
-    noise_std_max: float = Field(0.03, ge=0)
 
 
 class PoseModelConfig(StrictModel):
@@ -67,21 +70,53 @@ class PoseModelConfig(StrictModel):
 
 
 class PoseConfig(StrictModel):
-    """``configs/train/pose.yaml``."""
+    """``configs/train/pose.yaml`` (the shape of ``tep.yaml``: :mod:`colibri_train.task_config`)."""
 
-    data: list[str] = Field(default_factory=list)
-    val: list[str] = Field(default_factory=list)     # explicit val folders; else split off data
-    val_fraction: float = Field(0.1, ge=0, lt=1)
-    split_seed: int = 0
-    split_block: int = Field(1, ge=1)                # keep runs of frame ids together (videos)
-    target: Literal["plain", "allocentric"] = "plain"
-    loss: Literal["mse", "cosine", "angle"] = "mse"
-    crop: CropConfig = Field(default_factory=CropConfig)
-    jitter: JitterConfig = Field(default_factory=JitterConfig)
-    photometric: PhotometricConfig = Field(default_factory=PhotometricConfig)
-    p_hflip: float = Field(0.0, ge=0, le=1)          # mirrored crops, label mirrored in the target frame
     model: PoseModelConfig = Field(default_factory=PoseModelConfig)
-    cache_images: bool = True
+    data: PoseDataConfig = Field(default_factory=PoseDataConfig)
+    crop: CropConfig = Field(default_factory=CropConfig)
+    target: PoseTargetConfig = Field(default_factory=PoseTargetConfig)
+    loss: Literal["mse", "cosine", "angle"] = "mse"
+    augment: PoseAugmentConfig = Field(default_factory=PoseAugmentConfig)
+    train: TrainConfig = Field(default_factory=lambda: TrainConfig(batch=16, lr=3e-4))
+
+    @model_validator(mode="before")
+    @classmethod
+    def _flat_shape(cls, data: Any) -> Any:
+        return pose_config_from_flat(data) if isinstance(data, dict) else data
+
+    @property
+    def allocentric(self) -> bool:
+        return self.target.rotation == "allocentric"
+
+
+_FLAT_DATA_KEYS = ("val", "val_fraction", "split_seed", "split_block", "cache_images")
+
+
+def pose_config_from_flat(d: dict) -> dict:
+    """A pose config of the flat shape before 2026-12-17 (``data: [dirs]``, ``target: plain``,
+    ``jitter:``, ``photometric:``, ``p_hflip``: run folders and checkpoints of that time) in
+    today's sections; a config of today's shape is returned as it is."""
+    if not (isinstance(d.get("data"), list) or isinstance(d.get("target"), str)
+            or any(k in d for k in (*_FLAT_DATA_KEYS, "jitter", "photometric", "p_hflip"))):
+        return d
+    out = {k: v for k, v in d.items() if k not in (*_FLAT_DATA_KEYS, "jitter", "photometric", "p_hflip")}
+    data = d.get("data")
+    out["data"] = {"train": data, **{k: d[k] for k in _FLAT_DATA_KEYS if k in d}} if isinstance(data, list) \
+        else {**(data or {}), **{k: d[k] for k in _FLAT_DATA_KEYS if k in d}}
+    if isinstance(d.get("target"), str):
+        out["target"] = {"rotation": d["target"]}
+    augment = dict(d.get("augment") or {})
+    photometric = dict(d.get("photometric") or {})
+    if "enabled" in photometric:
+        augment["photometric"] = photometric.pop("enabled")
+    augment.update(photometric)
+    augment.update(d.get("jitter") or {})
+    if "p_hflip" in d:
+        augment["p_hflip"] = d["p_hflip"]
+    if augment:
+        out["augment"] = augment
+    return out
 
 
 def load_pose_config(path: str | Path | None = None, overrides: dict | None = None) -> PoseConfig:
@@ -121,13 +156,11 @@ class PoseCropDataset:
         self.train = train
         self.seed = int(seed)
         self.epoch = 0
-        self.jitter = CropJitter(cfg.jitter.shift_frac, cfg.jitter.log_scale)
-        p = cfg.photometric
-        self.photometric = TepAugment(AugmentConfig(
-            brightness=p.brightness, contrast=p.contrast, saturation=p.saturation, hue_deg=p.hue_deg, gamma=p.gamma,
-            p_blur=p.p_blur, blur_sigma_max=p.blur_sigma_max, p_noise=p.p_noise, noise_std_max=p.noise_std_max)) \
-            if (train and p.enabled) else None
-        self._cache: dict[int, np.ndarray] | None = {} if cfg.cache_images else None
+        a = cfg.augment
+        self.augment = train and a.enabled
+        self.jitter = CropJitter(a.shift_frac, a.log_scale)
+        self.photometric = TepAugment(a.photometric_only()) if (self.augment and a.photometric) else None
+        self._cache: dict[int, np.ndarray] | None = {} if cfg.data.cache_images else None
 
     def __len__(self) -> int:
         return len(self.records)
@@ -151,18 +184,18 @@ class PoseCropDataset:
         size = crop_size_for(self.cfg.crop, cam.width)
         spec = CropSpec(size, self.cfg.crop.input_size)
         centre = tep
-        rng = np.random.default_rng([self.seed, self.epoch, i]) if self.train else None
+        rng = np.random.default_rng([self.seed, self.epoch, i]) if self.augment else None
         if rng is not None:
             offset, size = self.jitter.sample(rng, spec)
             centre = tep + offset
         crop = extract_crop(img, centre, size, spec.input_size)
         R_cam = frame_rotation(rec)
         R_cam_view = view_rotation(cam, centre)
-        R_target = allocentric_from_egocentric(R_cam, R_cam_view) if self.cfg.target == "allocentric" else R_cam
+        R_target = allocentric_from_egocentric(R_cam, R_cam_view) if self.cfg.allocentric else R_cam
         if rng is not None:
             if self.photometric is not None:
                 crop = self.photometric.photometric(crop, rng)
-            if self.cfg.p_hflip > 0 and rng.random() < self.cfg.p_hflip:
+            if self.cfg.augment.p_hflip > 0 and rng.random() < self.cfg.augment.p_hflip:
                 crop = np.ascontiguousarray(crop[:, ::-1])
                 R_target = mirror_rotation(R_target)
         return {
@@ -189,27 +222,35 @@ class PoseTask(Task):
 
     name = TASK_NAME
 
-    def __init__(self, cfg: PoseConfig, seed: int = 0) -> None:
+    def __init__(self, cfg: PoseConfig) -> None:
         if cfg.loss not in LOSSES:
             raise ValueError(f"unknown loss {cfg.loss}")
         self.cfg = cfg
-        self.seed = int(seed)
+        self.seed = cfg.train.seed
         self._datasets: tuple | None = None
 
     def config(self) -> dict:
-        return dump_config(self.cfg)
+        d = dump_config(self.cfg)
+        d.pop("train", None)   # the run's train settings are saved as the engine's options
+        return d
+
+    def saved_config(self, saved: dict) -> dict:
+        d = dump_config(config_from_dict(saved, PoseConfig, "<saved pose config>"))
+        d.pop("train", None)
+        return d
 
     def build_model(self) -> torch.nn.Module:
         m = self.cfg.model
         return build_pose_model(hidden=m.hidden, dropout=m.dropout, backbone_weights=m.backbone_weights)
 
     def records(self) -> tuple[list[FrameRecord], list[FrameRecord]]:
-        if not self.cfg.data:
-            raise DatasetError("no training data: pass --data DIR (or set 'data' in the config)")
-        recs = collect_frames(self.cfg.data, require="axis")
-        if self.cfg.val:
-            return recs, collect_frames(self.cfg.val, require="axis")
-        return split_frames(recs, self.cfg.val_fraction, self.cfg.split_seed, self.cfg.split_block)
+        d = self.cfg.data
+        if not d.train:
+            raise DatasetError("no training data: pass --data DIR (or set data.train in the config)")
+        recs = collect_frames(d.train, require="axis")
+        if d.val:
+            return recs, collect_frames(d.val, require="axis")
+        return split_frames(recs, d.val_fraction, d.split_seed, d.split_block)
 
     def datasets(self):
         if self._datasets is None:
@@ -231,7 +272,7 @@ class PoseTask(Task):
             dev = next(model.parameters()).device
             raw = model(batch["image"].to(dev)).float().cpu()
             axis = predicted_axis(raw)
-            if self.cfg.target == "allocentric":
+            if self.cfg.allocentric:
                 axis = (batch["R_cam_view"] @ axis[..., None])[..., 0]
             gt = batch["axis_cam"]
             errs.append(torch.atan2(torch.linalg.cross(axis, gt).norm(dim=-1), (axis * gt).sum(-1)))

@@ -46,83 +46,20 @@ def _parse_size(text: str | None, flag: str) -> list[int] | None:
     return [w, h]
 
 
-def _parse_sets(items: list[str]) -> dict:
-    import yaml
-
-    out: dict = {}
-    for item in items:
-        if "=" not in item:
-            usage_error(f"--set {item!r}: expected KEY=VALUE, e.g. augment.p_blur=0.5")
-        key, raw = item.split("=", 1)
-        try:
-            value = yaml.safe_load(raw)
-        except yaml.YAMLError:
-            value = raw
-        node = out
-        parts = key.strip().split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-        node[parts[-1]] = value
-    return out
-
-
-def _deep(d: dict, path: tuple[str, ...], value) -> None:
-    node = d
-    for p in path[:-1]:
-        node = node.setdefault(p, {})
-    node[path[-1]] = value
-
-
-def _resumed_config(cfg_file: Path, steps: int | None, epochs: int | None, workers: int | None,
-                    ignored: list[str]):
-    """``tep --resume``: the run's saved task config and train section (``--steps`` / ``--epochs`` /
-    ``--workers`` may change them; the other flags, ``ignored``, are said to be ignored)."""
-    from colibri_core.config import config_from_dict, read_yaml
-    from colibri_train.tep.task import TepConfig
-
-    saved = read_yaml(cfg_file) or {}
-    task_cfg = dict(saved.get("task_config") or {})
-    task_cfg.pop("image_size", None)
-    tr = dict(saved.get("train") or {})
-    train_sec = {k: tr[k] for k in ("steps", "epochs", "batch", "lr", "lr_schedule", "warmup_steps",
-                                    "grad_clip", "val_every", "ckpt_every", "log_every", "workers",
-                                    "seed", "amp") if k in tr}
-    task_cfg["train"] = train_sec
-    if steps is not None:
-        task_cfg["train"]["steps"] = steps
-    if epochs is not None:
-        task_cfg["train"].update({"epochs": epochs, "steps": steps})
-    if workers is not None:
-        task_cfg["train"]["workers"] = workers
-    cfg = config_from_dict(task_cfg, TepConfig, source=str(cfg_file))
-    if ignored:
-        typer.echo(f"note: --resume uses {cfg_file}; ignoring {', '.join(ignored)}", err=True)
-    return cfg
-
-
-def _config_from_flags(config: Path | None, sets: list[str] | None, data: list[Path] | None,
-                       val: list[Path] | None, input_size: str | None, flags, no_augment: bool):
-    """A new ``tep`` run: the config file (default ``configs/train/tep.yaml``) with ``--set`` and the
-    flags on top (``flags``: ``(key path, value)``, None values left out)."""
-    from colibri_core.config import default_config_path, load_config
-    from colibri_train.tep.task import TepConfig
-
-    ov: dict = _parse_sets(sets or [])
-    if data:
-        _deep(ov, ("data", "train"), [str(p) for p in data])
-    if val:
-        _deep(ov, ("data", "val"), [str(p) for p in val])
-    if input_size:
-        _deep(ov, ("data", "input_size"), _parse_size(input_size, "--input-size"))
-    for path, v in flags:
-        if v is not None:
-            _deep(ov, path, v)
-    if no_augment:
-        _deep(ov, ("augment", "enabled"), False)
-    cfg = load_config(config or default_config_path("train/tep.yaml"), TepConfig, ov)
-    if not cfg.data.train:
-        usage_error("no training data: pass --data DIR (or data.train in the config)")
-    return cfg
+def _tep_flags(data, val, input_size, loss, sigma, encoder, encoder_weights, steps, epochs, batch, lr, workers,
+               seed, val_every, ckpt_every, amp, no_augment) -> list:
+    """The ``tep`` flags as ``(name, key path, value)`` config overrides (None: not given)."""
+    paths = lambda ps: [str(p) for p in ps] if ps else None  # noqa: E731
+    return [("--data", ("data", "train"), paths(data)), ("--val", ("data", "val"), paths(val)),
+            ("--input-size", ("data", "input_size"), _parse_size(input_size, "--input-size")),
+            ("--loss", ("loss",), loss), ("--sigma", ("target", "sigma"), sigma),
+            ("--encoder", ("model", "encoder"), encoder),
+            ("--encoder-weights", ("model", "encoder_weights"), encoder_weights and str(encoder_weights)),
+            ("--steps", ("train", "steps"), steps), ("--epochs", ("train", "epochs"), epochs),
+            ("--batch", ("train", "batch"), batch), ("--lr", ("train", "lr"), lr),
+            ("--workers", ("train", "workers"), workers), ("--seed", ("train", "seed"), seed),
+            ("--val-every", ("train", "val_every"), val_every), ("--ckpt-every", ("train", "ckpt_every"), ckpt_every),
+            ("--amp", ("train", "amp"), amp), ("--no-augment", ("augment", "enabled"), False if no_augment else None)]
 
 
 def tep_cmd(
@@ -167,34 +104,22 @@ def tep_cmd(
 
         from colibri_infer.model_files import resolve_models_dir
         from colibri_train.engine import TrainInterrupted, TrainOptions, train
-        from colibri_train.tep.task import TepTask, resolve_paths
+        from colibri_train.task_config import run_config
+        from colibri_train.tep.task import TepConfig, TepTask, resolve_paths
 
         init = resolve_models_dir(init) if init is not None else None   # 'shipped' -> the shipped models
-        cfg_file = out / "config.yaml"
-        if resume and cfg_file.is_file():
-            ignored = [n for n, v in (("--data", data), ("--val", val), ("--config", config), ("--loss", loss),
-                                      ("--sigma", sigma), ("--encoder", encoder), ("--input-size", input_size),
-                                      ("--set", sets)) if v]
-            cfg = _resumed_config(cfg_file, steps, epochs, workers, ignored)
-        else:
-            flags = ((("loss",), loss), (("target", "sigma"), sigma), (("model", "encoder"), encoder),
-                     (("model", "encoder_weights"), encoder_weights and str(encoder_weights)),
-                     (("train", "steps"), steps), (("train", "epochs"), epochs),
-                     (("train", "batch"), batch), (("train", "lr"), lr), (("train", "workers"), workers),
-                     (("train", "seed"), seed), (("train", "val_every"), val_every),
-                     (("train", "ckpt_every"), ckpt_every), (("train", "amp"), amp))
-            cfg = _config_from_flags(config, sets, data, val, input_size, flags, no_augment)
+        flags = _tep_flags(data, val, input_size, loss, sigma, encoder, encoder_weights, steps, epochs, batch, lr,
+                           workers, seed, val_every, ckpt_every, amp, no_augment)
+        cfg = run_config(TepConfig, "train/tep.yaml", out, resume, config, sets, flags)
+        if not cfg.data.train:
+            usage_error("no training data: pass --data DIR (or data.train in the config)")
         cfg = resolve_paths(cfg)
         if device == "cpu":
             torch.set_num_threads(max(1, torch.get_num_threads()))
-        t = cfg.train
         task = TepTask(cfg)
-        opts = TrainOptions(out=out, steps=t.steps, epochs=t.epochs, batch=t.batch, lr=t.lr, device=device,
-                            resume=resume, init=init, workers=t.workers, seed=t.seed, val_every=t.val_every,
-                            ckpt_every=t.ckpt_every, log_every=t.log_every, amp=t.amp, lr_schedule=t.lr_schedule,
-                            warmup_steps=t.warmup_steps, grad_clip=t.grad_clip,
-                            progress=progress and sys.stderr.isatty(), stop_after=stop_after,
-                            time_budget_s=time_budget)
+        opts = TrainOptions.from_config(cfg.train, out=out, device=device, resume=resume, init=init,
+                                        progress=progress and sys.stderr.isatty(), stop_after=stop_after,
+                                        time_budget_s=time_budget)
         n_tr, n_val = len(task.train_records), len(task.val_records)
         typer.echo(f"tep: {n_tr} training / {n_val} validation frames, model {cfg.model.encoder} U-Net, "
                    f"loss {cfg.loss}, sigma {cfg.target.sigma} px, run {out}", err=True)

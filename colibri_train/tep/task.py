@@ -15,6 +15,7 @@ from colibri_infer.decode import DEFAULT_MIN_PEAK, DecoderSettings, decode
 from colibri_train.augment import AugmentConfig, TepAugment
 from colibri_train.data import FrameRecord, TepHeatmapDataset, collect_frames, require_visible_tep, split_frames
 from colibri_train.engine import Task
+from colibri_train.task_config import DataConfig, TrainConfig
 from colibri_train.tep.losses import heatmap_loss
 from colibri_train.tep.metrics import tep_metrics
 from colibri_train.tep.model import build_tep_model
@@ -33,15 +34,9 @@ class TepModelConfig(StrictModel):
         return v
 
 
-class TepDataConfig(StrictModel):
-    train: list[str] = Field(default_factory=list)   # dataset folders, mixed
-    val: list[str] = Field(default_factory=list)     # empty: split val_fraction off the training folders
-    val_fraction: float = Field(0.1, ge=0, lt=1)
-    split_seed: int = 0
-    split_block: int = Field(1, ge=1)                # >1: whole blocks of consecutive frame ids per side
+class TepDataConfig(DataConfig):
     input_size: list[int] | None = None              # [W, H] training crop; None: whole frames
     val_max_frames: int = Field(50, ge=1)
-    cache_images: bool = False
 
     @field_validator("input_size")
     @classmethod
@@ -66,22 +61,6 @@ class TepDecoderConfig(StrictModel):
     centroid_radius: int = Field(3, ge=1)
 
 
-class TepTrainConfig(StrictModel):
-    steps: int | None = Field(None, ge=1)
-    epochs: int | None = Field(None, ge=1)
-    batch: int = Field(8, ge=1)
-    lr: float = Field(1e-3, gt=0)
-    lr_schedule: Literal["constant", "cosine"] = "cosine"
-    warmup_steps: int = Field(0, ge=0)
-    grad_clip: float | None = Field(None, gt=0)
-    val_every: int = Field(500, ge=1)
-    ckpt_every: int = Field(100, ge=1)
-    log_every: int = Field(10, ge=1)
-    workers: int = Field(0, ge=0)
-    seed: int = 0
-    amp: bool = False
-
-
 class TepConfig(StrictModel):
     model: TepModelConfig = Field(default_factory=TepModelConfig)
     data: TepDataConfig = Field(default_factory=TepDataConfig)
@@ -89,7 +68,7 @@ class TepConfig(StrictModel):
     loss: Literal["bce", "focal"] = "bce"
     decoder: TepDecoderConfig = Field(default_factory=TepDecoderConfig)
     augment: AugmentConfig = Field(default_factory=AugmentConfig)
-    train: TepTrainConfig = Field(default_factory=TepTrainConfig)
+    train: TrainConfig = Field(default_factory=TrainConfig)
 
 
 def decoder_settings(cfg: dict | TepDecoderConfig, **overrides) -> DecoderSettings:
@@ -201,8 +180,7 @@ class TepTask(Task):
 
 def resolve_paths(cfg: TepConfig) -> TepConfig:
     """Make dataset / weight paths absolute (so a run's saved config works from any directory)."""
-    cfg.data.train = [str(Path(p).expanduser().resolve()) for p in cfg.data.train]
-    cfg.data.val = [str(Path(p).expanduser().resolve()) for p in cfg.data.val]
+    cfg.data.resolve_paths()
     if cfg.model.encoder_weights:
         cfg.model.encoder_weights = str(Path(cfg.model.encoder_weights).expanduser().resolve())
     return cfg

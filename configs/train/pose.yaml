@@ -1,22 +1,39 @@
 # colibri-train pose: the trocar-axis regressor (paper, Method, "Orientation Estimation").
-# Every key here can be overridden by a CLI flag; unknown keys are errors.
-data: []                  # dataset folders (--data DIR, repeatable); frames need tep_px and an axis label
-val: []                   # explicit validation folders (--val DIR); empty: split val_fraction off data
-val_fraction: 0.1         # share of frame ids (hashed with split_seed) held out for validation
-split_seed: 0
-split_block: 1            # >1 keeps runs of this many consecutive frame ids on one side (videos)
-target: plain             # plain: regress R_cam_trocar (the paper's); allocentric: relative to the
-#                           ray through the crop centre (GDR-Net / CosyPose), rotated back at inference
-loss: mse                 # mse: the paper's MSE on R_Z; cosine: 1 - cos (= 1.5 x mse); angle: arc length
+# The shape of tep.yaml (model, data, target, loss, augment, train; colibri_train/task_config.py).
+# CLI flags override these keys (--data, --val, --target, --loss, --input-size, --crop-size, --steps,
+# --batch, --lr, ...; any key with --set KEY=VALUE); unknown keys are errors.
+
+model:
+  hidden: 256             # FC head: Linear(512, hidden) - ReLU - Dropout - Linear(hidden, 6)
+  dropout: 0.0
+  backbone_weights: null  # local torchvision ResNet34 state dict (--backbone-weights FILE)
+
+data:
+  train: []               # dataset folders (--data DIR, repeatable); frames need tep_px and an axis label
+  val: []                 # explicit validation folders (--val DIR); empty: split val_fraction off data.train
+  val_fraction: 0.1       # share of frame ids (hashed with split_seed) held out for validation
+  split_seed: 0
+  split_block: 1          # >1 keeps runs of this many consecutive frame ids on one side (videos)
+  cache_images: true      # keep decoded frames in memory (per data-loader worker)
+
 crop:
   size_px: 256            # crop side in source pixels around the TEP (at reference_width)
   input_size: 128         # network input side (the crop is resampled to it)
   reference_width: 1280   # image width size_px refers to (crops scale with the image width); null: absolute
-jitter:                   # training only: crop centre and size jitter around the ground-truth TEP
-  shift_frac: 0.1         # up to this fraction of the crop side (uniform in a disc)
-  log_scale: 0.15         # side scaled by exp(U(-s, s))
-photometric:              # training only, applied to the crop (same operations as the TEP detector's)
-  enabled: true
+
+target:
+  rotation: plain         # plain: regress R_cam_trocar (the paper's); allocentric: relative to the
+  #                         ray through the crop centre (GDR-Net / CosyPose), rotated back at inference
+
+loss: mse                 # mse: the paper's MSE on R_Z; cosine: 1 - cos (= 1.5 x mse); angle: arc length
+
+augment:                  # training only
+  enabled: true           # false: crops at the ground-truth TEP, nothing else
+  shift_frac: 0.1         # crop centre jitter: up to this fraction of the crop side (uniform in a disc)
+  log_scale: 0.15         # crop side scaled by exp(U(-s, s))
+  p_hflip: 0.0            # mirrored crops with the label mirrored (x -> -x) in the target frame;
+  #                         exact for allocentric targets, approximate for plain ones off-centre
+  photometric: true       # the crop's photometric augmentation (the TEP detector's operations):
   brightness: 0.2
   contrast: 0.25
   saturation: 0.3
@@ -26,10 +43,18 @@ photometric:              # training only, applied to the crop (same operations 
   blur_sigma_max: 1.2
   p_noise: 0.3
   noise_std_max: 0.03
-p_hflip: 0.0              # mirrored crops with the label mirrored (x -> -x) in the target frame;
-#                           exact for allocentric targets, approximate for plain ones off-centre
-model:
-  hidden: 256             # FC head: Linear(512, hidden) - ReLU - Dropout - Linear(hidden, 6)
-  dropout: 0.0
-  backbone_weights: null  # local torchvision ResNet34 state dict (--backbone-weights FILE)
-cache_images: true        # keep decoded frames in memory (per data-loader worker)
+
+train:
+  steps: null             # total optimizer steps (wins over epochs)
+  epochs: null            # default 1 epoch when both are null
+  batch: 16
+  lr: 0.0003
+  lr_schedule: cosine     # constant | cosine
+  warmup_steps: 0
+  grad_clip: null
+  val_every: 500
+  ckpt_every: 100
+  log_every: 10
+  workers: 0
+  seed: 0
+  amp: false

@@ -20,7 +20,7 @@ from colibri_train.pose.task import PoseTask, load_pose_config
 
 torch.set_num_threads(1)
 TINY = {"crop": {"size_px": 48, "input_size": 32, "reference_width": None},
-        "jitter": {"shift_frac": 0.0, "log_scale": 0.0}, "photometric": {"enabled": False}}
+        "augment": {"shift_frac": 0.0, "log_scale": 0.0, "photometric": False}}
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +33,7 @@ def pose_data(tmp_path_factory):
 def trained_run(pose_data, tmp_path_factory):
     """Overfit 8 tiny crops through the shared engine (train and val on the same frames)."""
     out = tmp_path_factory.mktemp("run") / "run"
-    cfg = load_pose_config(overrides={"data": [str(pose_data)], "val": [str(pose_data)], **TINY})
+    cfg = load_pose_config(overrides={"data": {"train": [str(pose_data)], "val": [str(pose_data)]}, **TINY})
     task = PoseTask(cfg)
     torch.manual_seed(0)
     untrained = task.build_model().eval()
@@ -106,7 +106,8 @@ def test_fine_tune_with_init_and_resume_through_the_cli(trained_run, pose_data, 
     from colibri_train.checkpoint import load_checkpoint
 
     ck = load_checkpoint(run / "last.pt", expected_task="pose")
-    assert ck["step"] == 3 and ck["config"]["target"] == "allocentric" and ck["config"]["loss"] == "cosine"
+    assert ck["step"] == 3 and ck["config"]["loss"] == "cosine"
+    assert ck["config"]["target"] == {"rotation": "allocentric"}
 
 
 def test_allocentric_runtime_rotates_back_and_flip_confidence():
