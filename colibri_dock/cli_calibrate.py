@@ -211,6 +211,30 @@ def hand_eye_cmd(
 
 
 # ----------------------------------------------------------------------------- record
+def _record_camera(camera: str, robot, kin, T_tool_cam, board: str, width: int, height: int, distance_mm: float,
+                   clock):
+    """``(camera, truth writer or None)`` of ``calibrate record``: the rig's camera, or (``synthetic``)
+    the board rendered from the simulated robot's true pose, whose truth is written beside the views."""
+    if camera != "synthetic":
+        from colibri_dock.calibration.record import RecordError, open_record_camera
+
+        try:
+            return open_record_camera(camera, width, height), None
+        except RecordError as exc:  # the camera cannot be opened
+            runtime_failure(exc_line(exc))
+    from colibri_core.camera import CameraModel
+    from colibri_core.config import default_config_path
+    from colibri_dock.calibration.synthetic import BoardRenderer, SyntheticBoardCamera, place_board, write_truth
+
+    spec = _board(board)
+    cam_model = CameraModel.from_yaml(default_config_path("camera.yaml")).scaled(width, height)
+    T_base_board = place_board(kin, T_tool_cam, spec, distance_mm)
+    cam = SyntheticBoardCamera(robot.true_tool_pose, BoardRenderer(spec, cam_model, None, distance_mm),
+                               T_tool_cam, T_base_board, clock)
+    return cam, lambda out: write_truth(out, cam_model, T_tool_cam, T_base_board,
+                                        {"board": str(spec), "source": "record"})
+
+
 @calibrate_app.command("record")
 def record_cmd(
     port: str = typer.Option(..., "--port", help="Robot: 'sim' (in-process simulated robot) or a serial/TCP URL."),
@@ -240,17 +264,10 @@ def record_cmd(
     def body() -> None:
         import numpy as np
 
-        from colibri_core.camera import CameraModel
         from colibri_core.config import default_config_path
         from colibri_core.kinematics import Kinematics
         from colibri_core.schemas import load_robot_config
-        from colibri_dock.calibration.record import (
-            RecordError,
-            open_record_camera,
-            open_robot,
-            record_calibration,
-            recording_poses,
-        )
+        from colibri_dock.calibration.record import RecordError, open_robot, record_calibration, recording_poses
 
         cfg = load_robot_config(robot_config)
         kin = Kinematics(cfg)
@@ -270,24 +287,7 @@ def record_cmd(
         except RecordError as exc:  # the serial driver is not available here
             runtime_failure(exc_line(exc))
         try:
-            if synthetic:
-                from colibri_dock.calibration.synthetic import (
-                    BoardRenderer,
-                    SyntheticBoardCamera,
-                    place_board,
-                    write_truth,
-                )
-
-                spec = _board(board)
-                cam_model = CameraModel.from_yaml(default_config_path("camera.yaml")).scaled(width, height)
-                T_base_board = place_board(kin, T_tool_cam, spec, distance_mm)
-                cam = SyntheticBoardCamera(robot.true_tool_pose, BoardRenderer(spec, cam_model, None, distance_mm),
-                                           T_tool_cam, T_base_board, clock)
-            else:
-                try:
-                    cam = open_record_camera(camera, width, height)
-                except RecordError as exc:  # the camera cannot be opened
-                    runtime_failure(exc_line(exc))
+            cam, truth = _record_camera(camera, robot, kin, T_tool_cam, board, width, height, distance_mm, clock)
             meta = {"port": port, "camera": camera, "distance_mm": distance_mm, "board": board}
 
             def progress(i: int, n: int, rec) -> None:
@@ -298,8 +298,8 @@ def record_cmd(
             try:
                 res = record_calibration(robot, cam, out, qs, meta=meta, discard_frames=0 if synthetic else 1,
                                          progress=progress)
-                if synthetic:
-                    write_truth(out, cam_model, T_tool_cam, T_base_board, {"board": str(spec), "source": "record"})
+                if truth is not None:
+                    truth(out)
             except KeyboardInterrupt:  # the robot was stopped, its drives are off
                 interrupted(f"interrupted (Ctrl-C): the views recorded so far are kept in {out} (run again to resume)")
             finally:

@@ -171,17 +171,38 @@ class SceneRenderer:
 
     # ------------------------------------------------------------------ scene
     def _build(self) -> None:
+        """A factory-empty Blender scene with the eye, trocar, instrument, lights, world, the camera
+        (exact K) and the render settings; the output is one multilayer EXR of all passes."""
         bpy = self.bpy
         from blender_assets.eye import build_eye
-        from blender_assets.instrument import build_instrument
-        from blender_assets.materials import enable_nodes, register_aovs
-        from blender_assets.trocar import build_trocar
 
         bpy.ops.wm.read_factory_settings(use_empty=True)
         sc = bpy.context.scene
         self.scene = sc
         _setup_units(sc)
         self.eye = build_eye(self.geometry.eye)
+        self._build_models()
+        # lights (suns: direction and irradiance, independent of the mm scale) and world
+        self.lights = []
+        for i in range(MAX_LIGHTS):
+            ld = bpy.data.lights.new(f"sun{i}", "SUN")
+            ob = bpy.data.objects.new(f"sun{i}", ld)
+            sc.collection.objects.link(ob)
+            self.lights.append(ob)
+        from blender_assets.materials import enable_nodes
+
+        sc.world = bpy.data.worlds.new("world")
+        enable_nodes(sc.world)
+        self.world_bg = sc.world.node_tree.nodes["Background"]
+        self._build_camera(sc)
+        self._render_settings(sc)
+        self.set_optics(self.optics)
+
+    def _build_models(self) -> None:
+        """The trocar and the instrument: the user's models (``models.*``) or the procedural ones."""
+        from blender_assets.instrument import build_instrument
+        from blender_assets.trocar import build_trocar
+
         self.user_trocar = self.cfg.models.trocar
         if self.user_trocar is not None:
             self.trocar_root, self.trocar_objects, self.trocar_materials = self._user_model(self.user_trocar, "trocar")
@@ -197,17 +218,10 @@ class SceneRenderer:
             ins = build_instrument()
             self.instrument_root, self.instrument_objects = ins.root, ins.objects
             self.instrument_material = ins.steel
-        # lights (suns: direction and irradiance, independent of the mm scale) and world
-        self.lights = []
-        for i in range(MAX_LIGHTS):
-            ld = bpy.data.lights.new(f"sun{i}", "SUN")
-            ob = bpy.data.objects.new(f"sun{i}", ld)
-            sc.collection.objects.link(ob)
-            self.lights.append(ob)
-        sc.world = bpy.data.worlds.new("world")
-        enable_nodes(sc.world)
-        self.world_bg = sc.world.node_tree.nodes["Background"]
-        # camera: exact K through CameraModel.to_blender (HORIZONTAL fit, shifts, pixel aspect)
+
+    def _build_camera(self, sc) -> None:
+        """The Blender camera of exactly K (CameraModel.to_blender: HORIZONTAL fit, shifts, pixel aspect)."""
+        bpy = self.bpy
         bp = self.warp.render_camera.to_blender()
         cd = bpy.data.cameras.new("camera")
         cd.type = "PERSP"
@@ -223,6 +237,12 @@ class SceneRenderer:
         r = sc.render
         r.resolution_x, r.resolution_y, r.resolution_percentage = bp.resolution_x, bp.resolution_y, 100
         r.pixel_aspect_x, r.pixel_aspect_y = bp.pixel_aspect_x, bp.pixel_aspect_y
+
+    def _render_settings(self, sc) -> None:
+        """Engine, threads, colour management, samples, the passes and the multilayer EXR output."""
+        from blender_assets.materials import register_aovs
+
+        r = sc.render
         r.engine = ENGINES[self.engine]
         r.film_transparent = True
         r.use_persistent_data = True
@@ -256,7 +276,6 @@ class SceneRenderer:
         im.use_exr_interleave = True  # one part: multi-part headers conflict when pixel aspect != 1
         r.filepath = self._exr
         self.view_layer = vl
-        self.set_optics(self.optics)
 
     def _user_model(self, um, kind: str):
         from blender_assets.materials import AOV_TROCAR, add_aov, principled

@@ -81,6 +81,69 @@ def expected_frame_ids(meta: dict) -> list[int] | None:
     return None if ids is None else [int(i) for i in ids]
 
 
+def _label_line_problems(root: Path, bad) -> dict[int, int]:
+    """Report the ``labels.jsonl`` lines that are no label; returns how often each frame id appears
+    (ids that are no whole number count as -1)."""
+    seen: dict[int, int] = {}
+    for lineno, obj, _ in iter_label_lines(root / "labels.jsonl"):
+        if obj is None:
+            bad("labels", f"labels.jsonl line {lineno}: not a JSON object")
+            continue
+        try:
+            FrameLabel.from_dict(obj, f"line {lineno}")
+        except DatasetError as exc:
+            bad("labels", str(exc))
+        if isinstance(obj, dict) and "frame_id" in obj:
+            fid_raw = obj["frame_id"]
+            whole = isinstance(fid_raw, int | float) and not isinstance(fid_raw, bool) and np.isfinite(fid_raw) \
+                and float(fid_raw).is_integer()
+            with_id = int(fid_raw) if whole else -1
+            seen[with_id] = seen.get(with_id, 0) + 1
+    return seen
+
+
+def _file_problems(root: Path, lab: FrameLabel, cam, sigma: float, values_ok: bool, bad) -> None:
+    """Each of a frame's files: readable, of the camera's size, and consistent with the label."""
+    fid = lab.frame_id
+    for kind, rel in lab.files.items():
+        p = root / rel
+        try:
+            arr = read_png(p, rgb=(kind == "image")) if p.suffix == ".png" else read_exr(p)
+        except DatasetError as exc:
+            bad(fid, f"{kind}: {exc}")
+            continue
+        if arr.shape[:2] != (cam.height, cam.width):
+            bad(fid, f"{kind}: size {arr.shape[1]}x{arr.shape[0]} != camera {cam.width}x{cam.height}")
+            continue
+        if kind == "heatmap" and values_ok:
+            _check_heatmap(arr, lab, sigma, lambda m, f=fid: bad(f, m))
+        if kind == "depth" and (not np.all(np.isfinite(arr)) or arr.min() < 0):
+            bad(fid, "depth: values must be finite and >= 0")
+        if kind == "mask" and lab.tep_visible and lab.tep_px is not None and values_ok:
+            u, v = (int(np.clip(np.rint(x), 0, n - 1)) for x, n in zip(lab.tep_px, (cam.width, cam.height),
+                                                                         strict=True))
+            if arr[max(0, v - 1):v + 2, max(0, u - 1):u + 2].max() == 0:
+                bad(fid, "mask: no trocar pixel at the visible TEP")
+
+
+def _pose_problems(lab: FrameLabel, cam, tol_px: float, bad) -> None:
+    """The pose fields: a rotation, its axis, in front of the camera, projecting onto ``tep_px``."""
+    fid = lab.frame_id
+    R = np.asarray(lab.R_cam_trocar, float)
+    if not (np.allclose(R.T @ R, np.eye(3), atol=1e-6) and abs(np.linalg.det(R) - 1) < 1e-6):
+        bad(fid, "R_cam_trocar is not a rotation (orthonormal, det +1)")
+    if not np.allclose(np.asarray(lab.axis_cam), R[:, 2], atol=1e-6):
+        bad(fid, "axis_cam != R_cam_trocar[:, 2]")
+    t = np.asarray(lab.t_cam_trocar_mm, float)
+    if t[2] <= 0:
+        bad(fid, "t_cam_trocar_mm is behind the camera")
+        return
+    uv = cam.project(t)[0]
+    err = float(np.hypot(*(uv - np.asarray(lab.tep_px))))
+    if not err <= tol_px:
+        bad(fid, f"tep_px is {err:.4f} px from the projection of t_cam_trocar_mm")
+
+
 def verify_dataset(root: str | Path, tol_px: float = 1e-3) -> dict[int | str, list[str]]:
     """Problems per frame id (or ``'labels'``/``'dataset'``); empty when the dataset is sound."""
     root = Path(root)
@@ -92,77 +155,27 @@ def verify_dataset(root: str | Path, tol_px: float = 1e-3) -> dict[int | str, li
     meta = load_meta(root)
     ds = Dataset(root)
     cam = ds.camera
-    cfg = meta.get("config") or {}
-    outputs = cfg.get("outputs") or {}
+    outputs = (meta.get("config") or {}).get("outputs") or {}
     sigma = float(outputs.get("heatmap_sigma_px", 1.0))
-    for lineno, obj, _ in iter_label_lines(root / "labels.jsonl"):
-        if obj is None:
-            bad("labels", f"labels.jsonl line {lineno}: not a JSON object")
-        else:
-            try:
-                FrameLabel.from_dict(obj, f"line {lineno}")
-            except DatasetError as exc:
-                bad("labels", str(exc))
-    seen: dict[int, int] = {}
-    for _, obj, _ in iter_label_lines(root / "labels.jsonl"):
-        if isinstance(obj, dict) and "frame_id" in obj:
-            fid_raw = obj["frame_id"]
-            whole = isinstance(fid_raw, int | float) and not isinstance(fid_raw, bool) and np.isfinite(fid_raw) \
-                and float(fid_raw).is_integer()
-            with_id = int(fid_raw) if whole else -1
-            seen[with_id] = seen.get(with_id, 0) + 1
+    seen = _label_line_problems(root, bad)
     for fid, n in seen.items():
         if n > 1:
             bad(fid, f"label appears {n} times")
     expected = expected_frame_ids(meta)
     if expected is not None:
-        missing = sorted(set(expected) - set(seen))
-        for fid in missing:
+        for fid in sorted(set(expected) - set(seen)):
             bad(fid, "frame missing (no label)")
     for lab in ds.labels:
-        fid = lab.frame_id
         value_problems = label_problems(lab, cam)  # non-finite / out-of-image values: reported, not checked further
         for msg in value_problems:
-            bad(fid, msg)
-        for kind, rel in lab.files.items():
-            p = root / rel
-            try:
-                arr = read_png(p, rgb=(kind == "image")) if p.suffix == ".png" else read_exr(p)
-            except DatasetError as exc:
-                bad(fid, f"{kind}: {exc}")
-                continue
-            if arr.shape[:2] != (cam.height, cam.width):
-                bad(fid, f"{kind}: size {arr.shape[1]}x{arr.shape[0]} != camera {cam.width}x{cam.height}")
-                continue
-            if kind == "heatmap" and not value_problems:
-                _check_heatmap(arr, lab, sigma, lambda m, f=fid: bad(f, m))
-            if kind == "depth" and (not np.all(np.isfinite(arr)) or arr.min() < 0):
-                bad(fid, "depth: values must be finite and >= 0")
-            if kind == "mask" and lab.tep_visible and lab.tep_px is not None and not value_problems:
-                u, v = (int(np.clip(np.rint(x), 0, n - 1)) for x, n in zip(lab.tep_px, (cam.width, cam.height),
-                                                                             strict=True))
-                if arr[max(0, v - 1):v + 2, max(0, u - 1):u + 2].max() == 0:
-                    bad(fid, "mask: no trocar pixel at the visible TEP")
+            bad(lab.frame_id, msg)
+        _file_problems(root, lab, cam, sigma, not value_problems, bad)
         if "image" not in lab.files:
-            bad(fid, "no image file in the label")
+            bad(lab.frame_id, "no image file in the label")
         if lab.R_cam_trocar is None or lab.t_cam_trocar_mm is None or lab.axis_cam is None or lab.tep_px is None:
-            bad(fid, "pose fields missing")
-            continue
-        if value_problems:
-            continue
-        R = np.asarray(lab.R_cam_trocar, float)
-        if not (np.allclose(R.T @ R, np.eye(3), atol=1e-6) and abs(np.linalg.det(R) - 1) < 1e-6):
-            bad(fid, "R_cam_trocar is not a rotation (orthonormal, det +1)")
-        if not np.allclose(np.asarray(lab.axis_cam), R[:, 2], atol=1e-6):
-            bad(fid, "axis_cam != R_cam_trocar[:, 2]")
-        t = np.asarray(lab.t_cam_trocar_mm, float)
-        if t[2] <= 0:
-            bad(fid, "t_cam_trocar_mm is behind the camera")
-            continue
-        uv = cam.project(t)[0]
-        err = float(np.hypot(*(uv - np.asarray(lab.tep_px))))
-        if not err <= tol_px:
-            bad(fid, f"tep_px is {err:.4f} px from the projection of t_cam_trocar_mm")
+            bad(lab.frame_id, "pose fields missing")
+        elif not value_problems:
+            _pose_problems(lab, cam, tol_px, bad)
     return problems
 
 

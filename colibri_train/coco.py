@@ -77,6 +77,79 @@ def _find_image(images_dir: Path, file_name: str) -> Path:
     raise DatasetError(f"{images_dir / file_name}: image file not found (from the COCO 'file_name')")
 
 
+def _image_teps(im: dict, anns: list[dict], kp_idx: int, offset: float, ann_path: Path) -> tuple[list, bool]:
+    """One image's labelled TEPs ``[(tep_px, visibility)]`` and whether an annotation said absent."""
+    labelled, absent = [], False
+    for a in anns:
+        kps = a.get("keypoints") or []
+        if len(kps) < 3 * (kp_idx + 1):
+            raise DatasetError(f"{ann_path}: annotation {a.get('id')} has {len(kps) // 3} keypoints, "
+                               f"expected at least {kp_idx + 1}")
+        triple = kps[3 * kp_idx:3 * kp_idx + 3]
+        if not all(isinstance(k, int | float) and not isinstance(k, bool) and np.isfinite(k) for k in triple):
+            raise DatasetError(f"{ann_path}: annotation {a.get('id')} (image {im['id']}): keypoint "
+                               f"[x, y, v] must be finite numbers, got {triple!r}")
+        x, y, v = (float(k) for k in triple)
+        if int(v) in (1, 2):
+            labelled.append((np.array([x - offset, y - offset]), int(v)))
+        else:
+            absent = True
+    if len(labelled) > 1:
+        raise DatasetError(f"{ann_path}: image {im['id']} ('{im.get('file_name')}') has {len(labelled)} "
+                           "labelled TEPs; label only the docking target (one per image)")
+    return labelled, absent
+
+
+def _frame_plan(data: dict, ann_path: Path, cat_id: int, kp_idx: int, cat_name: str, offset: float, v0: str,
+                unannotated: str) -> tuple[list[tuple[dict, np.ndarray | None, int | None]], int]:
+    """``([(image, tep_px or None, visibility)] in image-id order, images skipped)``."""
+    by_image: dict[int, list[dict]] = {}
+    for a in data.get("annotations", []):
+        if isinstance(a, dict) and a.get("category_id") == cat_id:
+            by_image.setdefault(a.get("image_id"), []).append(a)
+    images = sorted((im for im in data["images"] if isinstance(im, dict) and "id" in im), key=lambda im: im["id"])
+    if not images:
+        raise DatasetError(f"{ann_path}: no images listed")
+    plan: list[tuple[dict, np.ndarray | None, int | None]] = []
+    skipped = 0
+    for im in images:
+        labelled, absent = _image_teps(im, by_image.get(im["id"], []), kp_idx, offset, ann_path)
+        if labelled:
+            plan.append((im, labelled[0][0], labelled[0][1]))
+        elif (absent and v0 == "negative") or (not absent and unannotated == "negative"):
+            plan.append((im, None, 0))
+        else:
+            skipped += 1
+    if not any(p[1] is not None for p in plan):
+        raise DatasetError(f"{ann_path}: no labelled '{cat_name}' keypoints (all v=0 or no annotations)")
+    return plan, skipped
+
+
+def _plan_size(plan: list, ann_path: Path, offset: float) -> tuple[int, int]:
+    """The images' one size; every labelled TEP inside it."""
+    sizes = {(int(im.get("width", 0)), int(im.get("height", 0))) for im, _, _ in plan}
+    if len(sizes) != 1 or (0, 0) in sizes:
+        listed = ", ".join(f"{w}x{h}" for w, h in sorted(sizes))
+        raise DatasetError(f"{ann_path}: images must all have one size with width/height given, found {listed}")
+    W, H = next(iter(sizes))
+    for im, tep, _ in plan:
+        if tep is not None and not (-0.5 <= tep[0] <= W - 0.5 and -0.5 <= tep[1] <= H - 0.5):
+            raise DatasetError(f"{ann_path}: image {im['id']} ('{im.get('file_name')}'): the labelled TEP "
+                               f"({tep[0] + offset:g}, {tep[1] + offset:g}) is outside the {W}x{H} image")
+    return W, H
+
+
+def _import_camera(camera: str | Path | None, W: int, H: int) -> tuple[CameraModel, bool]:
+    """``(camera model, nominal)``: the calibration file's (of the images' size), else f = 1.4 W."""
+    if camera is not None:
+        cam = CameraModel.from_yaml(camera)
+        if (cam.width, cam.height) != (W, H):
+            raise DatasetError(f"{camera}: camera is {cam.width}x{cam.height}, the images are {W}x{H}")
+        return cam, False
+    f = 1.4 * W
+    return CameraModel(np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]]), W, H), True
+
+
 def import_coco(annotations: str | Path, images_dir: str | Path, out: str | Path, *, offset: float = COCO_OFFSET,
                 category: str | None = None, keypoint: str | None = None, v0: str = "skip",
                 unannotated: str = "skip", camera: str | Path | None = None, heatmaps: bool = True,
@@ -90,64 +163,9 @@ def import_coco(annotations: str | Path, images_dir: str | Path, out: str | Path
     if not images_dir.is_dir():
         raise DatasetError(f"{images_dir}: images folder not found")
     cat_id, kp_idx, cat_name = _pick_category(data, ann_path, category, keypoint)
-    by_image: dict[int, list[dict]] = {}
-    for a in data.get("annotations", []):
-        if isinstance(a, dict) and a.get("category_id") == cat_id:
-            by_image.setdefault(a.get("image_id"), []).append(a)
-    images = sorted((im for im in data["images"] if isinstance(im, dict) and "id" in im), key=lambda im: im["id"])
-    if not images:
-        raise DatasetError(f"{ann_path}: no images listed")
-
-    plan: list[tuple[dict, np.ndarray | None, int | None]] = []   # (image, tep_px or None, visibility)
-    skipped = 0
-    for im in images:
-        labelled = []
-        absent = False
-        for a in by_image.get(im["id"], []):
-            kps = a.get("keypoints") or []
-            if len(kps) < 3 * (kp_idx + 1):
-                raise DatasetError(f"{ann_path}: annotation {a.get('id')} has {len(kps) // 3} keypoints, "
-                                   f"expected at least {kp_idx + 1}")
-            triple = kps[3 * kp_idx:3 * kp_idx + 3]
-            if not all(isinstance(k, int | float) and not isinstance(k, bool) and np.isfinite(k) for k in triple):
-                raise DatasetError(f"{ann_path}: annotation {a.get('id')} (image {im['id']}): keypoint "
-                                   f"[x, y, v] must be finite numbers, got {triple!r}")
-            x, y, v = (float(k) for k in triple)
-            if int(v) in (1, 2):
-                labelled.append((np.array([x - offset, y - offset]), int(v)))
-            else:
-                absent = True
-        if len(labelled) > 1:
-            raise DatasetError(f"{ann_path}: image {im['id']} ('{im.get('file_name')}') has {len(labelled)} "
-                               "labelled TEPs; label only the docking target (one per image)")
-        if labelled:
-            plan.append((im, labelled[0][0], labelled[0][1]))
-        elif (absent and v0 == "negative") or (not absent and unannotated == "negative"):
-            plan.append((im, None, 0))
-        else:
-            skipped += 1
-    if not any(p[1] is not None for p in plan):
-        raise DatasetError(f"{ann_path}: no labelled '{cat_name}' keypoints (all v=0 or no annotations)")
-
-    sizes = {(int(im.get("width", 0)), int(im.get("height", 0))) for im, _, _ in plan}
-    if len(sizes) != 1 or (0, 0) in sizes:
-        listed = ", ".join(f"{w}x{h}" for w, h in sorted(sizes))
-        raise DatasetError(f"{ann_path}: images must all have one size with width/height given, found {listed}")
-    W, H = next(iter(sizes))
-    for im, tep, _ in plan:
-        if tep is not None and not (-0.5 <= tep[0] <= W - 0.5 and -0.5 <= tep[1] <= H - 0.5):
-            raise DatasetError(f"{ann_path}: image {im['id']} ('{im.get('file_name')}'): the labelled TEP "
-                               f"({tep[0] + offset:g}, {tep[1] + offset:g}) is outside the {W}x{H} image")
-    if camera is not None:
-        cam = CameraModel.from_yaml(camera)
-        if (cam.width, cam.height) != (W, H):
-            raise DatasetError(f"{camera}: camera is {cam.width}x{cam.height}, the images are {W}x{H}")
-        nominal = False
-    else:
-        f = 1.4 * W
-        cam = CameraModel(np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]]), W, H)
-        nominal = True
-
+    plan, skipped = _frame_plan(data, ann_path, cat_id, kp_idx, cat_name, offset, v0, unannotated)
+    W, H = _plan_size(plan, ann_path, offset)
+    cam, nominal = _import_camera(camera, W, H)
     digest = hashlib.sha256(ann_path.read_bytes()).hexdigest()
     meta = {"generator": "colibri-train import-coco", "seed": None, "camera": cam.to_dict(),
             "camera_nominal": nominal,
@@ -157,12 +175,7 @@ def import_coco(annotations: str | Path, images_dir: str | Path, out: str | Path
             "heatmap": {"sigma": sigma, "radius": radius} if heatmaps else None}
     writer = DatasetWriter(out, meta, identity_keys=("source",), resume=resume)
     done = writer.done_ids()
-    n_lab = n_neg = 0
     for fid, (im, tep, vis) in enumerate(plan):
-        if tep is not None:
-            n_lab += 1
-        else:
-            n_neg += 1
         if fid in done:
             continue
         src = _find_image(images_dir, str(im.get("file_name", "")))
@@ -176,8 +189,9 @@ def import_coco(annotations: str | Path, images_dir: str | Path, out: str | Path
         hm = gaussian_heatmap(W, H, tep, sigma=sigma, radius=radius) if heatmaps else None
         writer.write_frame(label, image=rgb, heatmap=hm)
     writer.update_meta(frame_count=len(plan))
-    return {"frames": len(plan), "labelled": n_lab, "negatives": n_neg, "skipped": skipped, "size": [W, H],
-            "camera_nominal": nominal}
+    n_lab = sum(tep is not None for _, tep, _ in plan)
+    return {"frames": len(plan), "labelled": n_lab, "negatives": len(plan) - n_lab, "skipped": skipped,
+            "size": [W, H], "camera_nominal": nominal}
 
 
 def export_coco(dataset: str | Path, out_json: str | Path, *, offset: float = COCO_OFFSET,

@@ -85,6 +85,79 @@ def _profile(z: np.ndarray) -> np.ndarray:
     return r
 
 
+def _outline_px(camera: CameraModel, P3: np.ndarray, supersample: int) -> np.ndarray:
+    """The outer boundary (pixels) of the union of the projected cross-section circles ``P3``
+    (stations x ring points x 3), rasterised at ``supersample``x and traced."""
+    uv = camera.project(P3.reshape(-1, 3)).reshape(P3.shape[0], P3.shape[1], 2)
+    S = int(supersample)
+    lo = np.floor(uv.reshape(-1, 2).min(axis=0)) - 3
+    hi = np.ceil(uv.reshape(-1, 2).max(axis=0)) + 3
+    size = ((hi - lo) * S).astype(int) + 1
+    mask = np.zeros((size[1], size[0]), np.uint8)
+    frac = 4  # cv2 fixed-point bits
+    polys = np.rint(rescale_px(uv - lo, S) * (1 << frac)).astype(np.int32)
+    cv2.fillPoly(mask, list(polys), 255, lineType=cv2.LINE_8, shift=frac)
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        raise ValueError("project_silhouette: the instrument does not project to an outline")
+    c = max(contours, key=len).reshape(-1, 2).astype(float)
+    return rescale_px(c, S, inverse=True) + lo  # back to pixels (pixel-centre convention)
+
+
+def _resample_closed(c: np.ndarray, spacing_px: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(points every ~spacing_px, smoothed unit normals, the spacing used)`` of a closed outline."""
+    seg = np.linalg.norm(np.diff(np.vstack([c, c[:1]]), axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    n_out = max(int(arc[-1] / spacing_px), 16)
+    sa = np.linspace(0.0, arc[-1], n_out, endpoint=False)
+    closed = np.vstack([c, c[:1]])
+    pts = np.stack([np.interp(sa, arc, closed[:, 0]), np.interp(sa, arc, closed[:, 1])], axis=1)
+    k = 3
+    tang = np.roll(pts, -k, axis=0) - np.roll(pts, k, axis=0)
+    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
+    return pts, np.stack([-tang[:, 1], tang[:, 0]], axis=1), arc[-1] / n_out
+
+
+def _chunk_ids(gap: np.ndarray, part: np.ndarray, w: np.ndarray, chunk_px: float) -> np.ndarray:
+    """Pieces of ~``chunk_px`` along the outline, new at each gap and part change."""
+    chunk = np.zeros(len(part), int)
+    cid, run = -1, 0.0
+    for i in range(len(part)):
+        if gap[i] or (i > 0 and part[i] != part[i - 1]) or run >= chunk_px:
+            cid, run = cid + 1, 0.0
+        chunk[i] = cid
+        run += w[i]
+    return chunk
+
+
+def _anti_lines(camera: CameraModel, t: np.ndarray, axis: np.ndarray, px_per_mm: float, spacing_px: float,
+                chunk_px: float, cid: int) -> tuple[list, list, list, list, list]:
+    """"Anti" lines: where the outline would be if the fit slid along the shaft (the shaft's sides
+    continued past the shoulder towards the tip; the fine tip's sides continued past its end).
+    They lie on background at the true pose and are scored negatively. Lists of (points, normals,
+    weights, parts, chunk ids), the ids from ``cid`` on."""
+    rs, rt = SHAFT_DIAMETER_MM / 2, TIP_DIAMETER_MM / 2
+    anti_pts, anti_nrm, anti_w, anti_part, anti_chunk = [], [], [], [], []
+    for z0, z1, rad, lab in ((-TIP_LENGTH_MM + 0.3, -0.3, rs, _ANTI), (0.35, 0.9, rt, _ANTI_TIP)):
+        za = np.linspace(z0, z1, max(int((z1 - z0) * px_per_mm / spacing_px), 4))
+        Ca = t[None, :] + za[:, None] * axis[None, :]
+        ma = np.cross(axis[None, :], Ca)
+        ma /= np.linalg.norm(ma, axis=1, keepdims=True)
+        for sgn in (1.0, -1.0):
+            uva = camera.project(Ca + sgn * rad * ma)
+            tg = np.gradient(uva, axis=0)
+            sl = np.linalg.norm(tg, axis=1)
+            anti_pts.append(uva)
+            anti_nrm.append(np.stack([-tg[:, 1], tg[:, 0]], axis=1) / np.maximum(sl, 1e-9)[:, None])
+            anti_w.append(sl)
+            anti_part.append(np.full(len(uva), lab))
+            run = np.concatenate([[0.0], np.cumsum(sl)[:-1]])
+            ids = (run // chunk_px).astype(int)
+            anti_chunk.append(cid + ids)
+            cid += int(ids.max()) + 1
+    return anti_pts, anti_nrm, anti_w, anti_part, anti_chunk
+
+
 def project_silhouette(camera: CameraModel, T_tool_cam: np.ndarray, shaft_mm: float = 2.5,
                        spacing_px: float = 0.7, supersample: int = 8, chunk_px: float = 5.0) -> _Silhouette:
     """The instrument's outline as seen through ``T_tool_cam``: the boundary of the union of the
@@ -105,31 +178,7 @@ def project_silhouette(camera: CameraModel, T_tool_cam: np.ndarray, shaft_mm: fl
     phi = np.linspace(0.0, 2 * np.pi, 36, endpoint=False)
     ring = np.cos(phi)[:, None] * e1[None, :] + np.sin(phi)[:, None] * e2[None, :]
     P3 = t[None, None, :] + z[:, None, None] * axis[None, None, :] + r[:, None, None] * ring[None, :, :]
-    uv = camera.project(P3.reshape(-1, 3)).reshape(len(z), len(phi), 2)
-    S = int(supersample)
-    lo = np.floor(uv.reshape(-1, 2).min(axis=0)) - 3
-    hi = np.ceil(uv.reshape(-1, 2).max(axis=0)) + 3
-    size = ((hi - lo) * S).astype(int) + 1
-    mask = np.zeros((size[1], size[0]), np.uint8)
-    frac = 4  # cv2 fixed-point bits
-    polys = np.rint(rescale_px(uv - lo, S) * (1 << frac)).astype(np.int32)
-    cv2.fillPoly(mask, list(polys), 255, lineType=cv2.LINE_8, shift=frac)
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    if not contours:
-        raise ValueError("project_silhouette: the instrument does not project to an outline")
-    c = max(contours, key=len).reshape(-1, 2).astype(float)
-    c = rescale_px(c, S, inverse=True) + lo  # back to pixels (pixel-centre convention)
-    # resample the closed outline every ~spacing_px, smooth normals
-    seg = np.linalg.norm(np.diff(np.vstack([c, c[:1]]), axis=0), axis=1)
-    arc = np.concatenate([[0.0], np.cumsum(seg)])
-    n_out = max(int(arc[-1] / spacing_px), 16)
-    sa = np.linspace(0.0, arc[-1], n_out, endpoint=False)
-    closed = np.vstack([c, c[:1]])
-    pts = np.stack([np.interp(sa, arc, closed[:, 0]), np.interp(sa, arc, closed[:, 1])], axis=1)
-    k = 3
-    tang = np.roll(pts, -k, axis=0) - np.roll(pts, k, axis=0)
-    tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
-    nrm = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+    pts, nrm, step_px = _resample_closed(_outline_px(camera, P3, supersample), spacing_px)
     # the tool-frame station of each outline point: nearest projected axis point
     axis_uv = camera.project(t[None, :] + z[:, None] * axis[None, :])
     d2 = ((pts[:, None, :] - axis_uv[None, :, :]) ** 2).sum(-1)
@@ -137,49 +186,18 @@ def project_silhouette(camera: CameraModel, T_tool_cam: np.ndarray, shaft_mm: fl
     part = np.where(zp > -rt, _CAP, np.where(zp > -TIP_LENGTH_MM, _FINE,
                                              np.where(zp > -TIP_LENGTH_MM - TAPER_LENGTH_MM - 2 * rs, _TAPER, _SIDE)))
     keep = zp > z_end + 2 * rs  # drop the artificial cut at the far end of the modelled shaft
-    w = np.full(len(pts), arc[-1] / n_out)
+    w = np.full(len(pts), step_px)
     # start at a dropped point so that no piece wraps around the far cut
     start = int(np.argmin(keep)) if not keep.all() else 0
     order = np.roll(np.arange(len(pts)), -start)
     order = order[keep[order]]
     pts, nrm, part, w = pts[order], nrm[order], part[order], w[order]
-    gap = np.concatenate([[True], np.diff(order) != 1])
-    chunk = np.zeros(len(pts), int)
-    cid, run = -1, 0.0
-    for i in range(len(pts)):
-        if gap[i] or (i > 0 and part[i] != part[i - 1]) or run >= chunk_px:
-            cid, run = cid + 1, 0.0
-        chunk[i] = cid
-        run += w[i]
-    # "anti" lines: where the outline would be if the fit slid along the shaft (the shaft's sides
-    # continued past the shoulder towards the tip; the fine tip's sides continued past its end).
-    # They lie on background at the true pose and are scored negatively.
-    anti_pts, anti_nrm, anti_w, anti_chunk = [], [], [], []
-    cid = int(chunk.max()) + 1
-    anti_part = []
-    for z0, z1, rad, lab in ((-TIP_LENGTH_MM + 0.3, -0.3, rs, _ANTI), (0.35, 0.9, rt, _ANTI_TIP)):
-        za = np.linspace(z0, z1, max(int((z1 - z0) * px_per_mm / spacing_px), 4))
-        Ca = t[None, :] + za[:, None] * axis[None, :]
-        ma = np.cross(axis[None, :], Ca)
-        ma /= np.linalg.norm(ma, axis=1, keepdims=True)
-        for sgn in (1.0, -1.0):
-            uva = camera.project(Ca + sgn * rad * ma)
-            tg = np.gradient(uva, axis=0)
-            sl = np.linalg.norm(tg, axis=1)
-            anti_pts.append(uva)
-            anti_nrm.append(np.stack([-tg[:, 1], tg[:, 0]], axis=1) / np.maximum(sl, 1e-9)[:, None])
-            anti_w.append(sl)
-            anti_part.append(np.full(len(uva), lab))
-            run = np.concatenate([[0.0], np.cumsum(sl)[:-1]])
-            ids = (run // chunk_px).astype(int)
-            anti_chunk.append(cid + ids)
-            cid += int(ids.max()) + 1
-    pts = np.concatenate([pts] + anti_pts)
-    nrm = np.concatenate([nrm] + anti_nrm)
-    part = np.concatenate([part] + anti_part)
-    w = np.concatenate([w] + anti_w)
-    chunk = np.concatenate([chunk] + anti_chunk)
-    return _Silhouette(pts, nrm, part, w, chunk)
+    chunk = _chunk_ids(np.concatenate([[True], np.diff(order) != 1]), part, w, chunk_px)
+    a_pts, a_nrm, a_w, a_part, a_chunk = _anti_lines(camera, t, axis, px_per_mm, spacing_px, chunk_px,
+                                                     int(chunk.max()) + 1)
+    return _Silhouette(np.concatenate([pts] + a_pts), np.concatenate([nrm] + a_nrm),
+                       np.concatenate([part] + a_part), np.concatenate([w] + a_w),
+                       np.concatenate([chunk] + a_chunk))
 
 
 def _gray(rgb: np.ndarray) -> np.ndarray:
