@@ -172,9 +172,9 @@ def frames_report(args, W, H, trajs, rows, px, counts) -> str:
 # ----------------------------------------------------------------------------- loop: closed-loop trials
 def loop(args) -> str:
     from colibri_dock.cameras.foveated import FoveaConfig
-    from colibri_dock.sim.faults import DockFaults
-    from colibri_dock.sim.trial import TrialRunner
+    from colibri_dock.sim.trial import SimOptions, TrialRunner
     from colibri_dock.sim.world import sample_trial
+    from colibri_dock.stack import load_setup
 
     cfg, camera, geometry, kin, T_tool_cam = load()
     W, H = (int(x) for x in args.size.split("x"))
@@ -183,14 +183,12 @@ def loop(args) -> str:
              "| setting | docked | lateral mm (median) | axis deg (median) | TEP error mm (median) | s / trial | "
              "trials / 30 min | frames, reused, retried, whole | full-res pixels | shadow dTEP px / daxis deg (p95) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
-    from colibri_core.schemas import load_robot_config
-
-    robot_cfg = load_robot_config(cfg.files.robot)
+    setup = load_setup(cfg)
     for name in args.settings.split(","):
         fovea = FoveaConfig(**SETTINGS[name])
-        runner = TrialRunner(cfg, camera, geometry, robot_cfg, perception="render", faults=DockFaults(),
-                             models_dir=args.models,
+        options = SimOptions(perception="render", models_dir=args.models,
                              render_options={"width": W, "height": H, "samples": args.samples, "fovea": fovea})
+        runner = TrialRunner(cfg, setup, options)
         shadow = Shadow(runner, args.shadow) if args.shadow and fovea.mode != "full" else None
         res, walls = [], []
         for i in range(args.first, args.first + args.trials):

@@ -116,20 +116,10 @@ def sim(
 
     from rich.console import Console
 
-    from colibri_dock.sim.faults import DockFaults, FaultSpecError
     from colibri_dock.sim.metrics import summarize
     from colibri_dock.sim.report import markdown_summary
 
-    if perception not in PERCEPTIONS:
-        usage_error(f"--perception {perception!r}: expected one of {', '.join(PERCEPTIONS)}")
-    if robot not in ("inproc", "serial"):
-        usage_error(f"--robot {robot!r}: expected inproc or serial")
-    if depth is not None and depth not in ("ray", "hub", "fused"):
-        usage_error(f"--depth {depth!r}: expected ray, hub or fused")
-    try:
-        DockFaults.parse(faults)
-    except FaultSpecError as exc:
-        usage_error(str(exc))
+    _check_sim_choices(perception, robot, depth, faults)
     cfg = _load_config(config, depth, depth_speed)
     render_options = {}
     if perception == "render":
@@ -164,6 +154,22 @@ def sim(
     settings = {"trials": trials, "seed": seed, "perception": perception, "robot": robot, "faults": faults,
                 "first": first, "config": cfg.model_dump(mode="json")}
     _write_sim_outputs(results, summary, settings, json_out, plots, console)
+
+
+def _check_sim_choices(perception: str, robot: str, depth: str | None, faults: str) -> None:
+    """``sim``'s choices, each a usage error when it is none of the known ones."""
+    from colibri_dock.sim.faults import DockFaults, FaultSpecError
+
+    if perception not in PERCEPTIONS:
+        usage_error(f"--perception {perception!r}: expected one of {', '.join(PERCEPTIONS)}")
+    if robot not in ("inproc", "serial"):
+        usage_error(f"--robot {robot!r}: expected inproc or serial")
+    if depth is not None and depth not in ("ray", "hub", "fused"):
+        usage_error(f"--depth {depth!r}: expected ray, hub or fused")
+    try:
+        DockFaults.parse(faults)
+    except FaultSpecError as exc:
+        usage_error(str(exc))
 
 
 def _run_trials(cfg, trials: int, seed: int, sim_kwargs: dict, stream, extras, console, json_out: Path | None):
@@ -377,8 +383,8 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
     from colibri_dock.logging_jsonl import file_sha256
     from colibri_dock.robot.base import RobotError
     from colibri_dock.robot.session import Terminated, drives_off
-    from colibri_dock.runtime import BringUp, OperatorEnable, RigRuntime
-    from colibri_dock.stack import load_setup, make_planner
+    from colibri_dock.runtime import BringUp, OperatorEnable, RigOptions, RigRuntime
+    from colibri_dock.stack import DockStack, load_setup, make_planner
 
     cfg = _load_config(config)
     operator = OperatorEnable(assume_enabled=assume_enabled)
@@ -451,9 +457,10 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
                 console.print(line.ljust(console.width - 1)[: console.width - 1], end="\r", highlight=False)
         if extras.view is not None:
             extras.view.publisher.scene = scene
-        runtime = RigRuntime(cfg, robot, safety, planner, percept, camera=source, scene=scene, logger=logger,
-                             operator=operator, status=live_status, max_time_s=max_time, observer=extras.observer,
-                             bring_up=BringUp(home=home, q_start=None if spec is None else spec.q_start))
+        bring_up = BringUp(home=home, q_start=None if spec is None else spec.q_start)
+        runtime = RigRuntime(cfg, DockStack(robot, safety, planner, percept, camera=source),
+                             RigOptions(scene=scene, logger=logger, operator=operator, status=live_status,
+                                        max_time_s=max_time, observer=extras.observer, bring_up=bring_up))
         outcome = runtime.run()
         reason = runtime.reason
         code = EXIT_OK if outcome == "docked" else EXIT_INTERRUPTED if outcome == "interrupted" else EXIT_FAILURE

@@ -7,7 +7,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from colibri_dock.config import DockConfig
 from colibri_dock.loop import CommandExecutor, Cycle, DockingLoop, safety_violation_type
+from colibri_dock.stack import DockStack
 
 # ============================================================================== the rig loop
 
@@ -82,6 +84,24 @@ class OperatorEnable:
 
 
 @dataclass
+class RigOptions:
+    """How a :class:`RigRuntime` is driven and watched (all optional): ``scene`` (a
+    :class:`~colibri_dock.sim.scene.SimScene` instead of a camera: truth or rendered frames),
+    ``logger`` (the run's JSONL log), ``operator`` (the enable; default: enabled), ``status`` (the
+    live status line), ``max_time_s``, ``clock`` (default: the safety layer's), ``observer`` (once
+    per cycle: the live view, frame recording), ``bring_up`` (default: no homing, no start pose)."""
+
+    scene: object | None = None
+    logger: object | None = None
+    operator: OperatorEnable | None = None
+    status: object | None = None
+    max_time_s: float | None = None
+    clock: object | None = None
+    observer: object | None = None
+    bring_up: BringUp | None = None
+
+
+@dataclass
 class BringUp:
     """What the runtime does once the operator first enables, before docking, each step through
     the safety layer and stopped by a disable (SPACE) or quit: drives on, homing if the robot is
@@ -94,9 +114,10 @@ class BringUp:
 
 class RigRuntime:
     """``colibri-dock run``: camera -> perception -> planner -> safety layer -> robot, one
-    cycle per frame, every cycle logged. ``source`` is either a camera (real frames for the
-    learned perception) or a :class:`~colibri_dock.sim.scene.SimScene` (truth for oracle /
-    noisy perception, or rendered frames), so the runtime runs end to end without the rig.
+    cycle per frame, every cycle logged. The frames come from ``stack.camera`` (real frames for the
+    learned perception) or from ``options.scene``, a :class:`~colibri_dock.sim.scene.SimScene`
+    (truth for oracle / noisy perception, or rendered frames), so the runtime runs end to end
+    without the rig.
 
     Nothing moves before the operator's enable: until then the loop only waits (and shows its
     status); the first enable runs the :class:`BringUp`, then docking starts. Every exit
@@ -104,25 +125,21 @@ class RigRuntime:
     commanded stop and the drives disabled (``drives``: what
     :func:`~colibri_dock.robot.session.drives_off` reported)."""
 
-    def __init__(self, config, robot, safety, planner, perception, camera=None, scene=None, logger=None,
-                 operator: OperatorEnable | None = None, status=None, max_time_s: float | None = None,
-                 clock=None, observer=None, bring_up: BringUp | None = None) -> None:
+    def __init__(self, config: DockConfig, stack: DockStack, options: RigOptions | None = None) -> None:
+        opts = options or RigOptions()
         self.cfg = config
-        self.robot = robot
-        self.safety = safety
-        self.planner = planner
-        self.perception = perception
-        self.camera = camera
-        self.scene = scene
-        self.logger = logger
-        self.operator = operator or OperatorEnable(assume_enabled=True)
-        self.status = status
-        self.max_time_s = max_time_s
-        self.clock = clock or safety.clock
+        self.robot, self.safety, self.planner = stack.robot, stack.safety, stack.planner
+        self.perception, self.camera = stack.perception, stack.camera
+        self.scene = opts.scene
+        self.logger = opts.logger
+        self.operator = opts.operator or OperatorEnable(assume_enabled=True)
+        self.status = opts.status
+        self.max_time_s = opts.max_time_s
+        self.clock = opts.clock or stack.safety.clock
         # one cycle: perceive -> plan -> safety -> execute -> log (observer: the live view, frame recording)
-        self.loop = DockingLoop(planner, CommandExecutor(safety, config.control.velocity_ttl_s), perception,
-                                logger=logger, observer=observer)
-        self.bring_up = bring_up or BringUp()
+        self.loop = DockingLoop(stack.planner, CommandExecutor(stack.safety, config.control.velocity_ttl_s),
+                                stack.perception, logger=opts.logger, observer=opts.observer)
+        self.bring_up = opts.bring_up or BringUp()
         self.ready = False  # bring-up done: docking cycles run
         self.outcome = "running"
         self.reason = ""

@@ -29,6 +29,18 @@ class DockSetup:
     hand_eye_file: Path
 
 
+@dataclass
+class DockStack:
+    """The parts a docking cycle runs through: perception -> planner -> safety layer -> robot, and
+    the camera that gives the frames (None: a simulated scene gives them)."""
+
+    robot: object
+    safety: object
+    planner: object
+    perception: object
+    camera: object | None = None
+
+
 def load_setup(config: DockConfig, camera_file: Path | None = None, hand_eye_file: Path | None = None) -> DockSetup:
     """Camera intrinsics, trocar / eye geometry, robot config and the calibrated hand-eye from the
     config's ``files`` (None: the bundled defaults), ``camera_file`` / ``hand_eye_file`` overriding

@@ -31,7 +31,7 @@ from colibri_dock.sim.contact import ContactMonitor
 from colibri_dock.sim.faults import DockFaults
 from colibri_dock.sim.render_loop import PerceptionDelay, exposure_motion, perception_seconds
 from colibri_dock.sim.world import TrialSpec
-from colibri_dock.stack import make_planner
+from colibri_dock.stack import DockSetup, make_planner
 
 
 @dataclass
@@ -170,26 +170,41 @@ class _TrialWorld:
                              depth_mm=dict(self.contact.record.by_body))
 
 
-class TrialRunner:
-    """Runs trials for one setting (perception kind, robot kind, faults)."""
+@dataclass(frozen=True)
+class SimOptions:
+    """One simulation setting beyond the config: ``perception`` (oracle | noisy | learned | render),
+    ``robot`` (inproc | serial), ``faults`` (injected), ``models_dir`` (the learned perception's
+    models; None: the shipped ones), ``log_dir`` (one JSONL log per trial), ``render_options``
+    (:class:`~colibri_dock.cameras.foveated.FoveatedRenderCamera` keywords), ``serial_url``."""
 
-    def __init__(self, config: DockConfig, camera: CameraModel, geometry: TrocarEyeConfig,
-                 robot_cfg: RobotConfig, perception: str = "noisy", robot: str = "inproc",
-                 faults: DockFaults | None = None, models_dir: str | None = None,
-                 log_dir: str | Path | None = None, render_options: dict | None = None,
-                 serial_url: str | None = None, observer=None) -> None:
+    perception: str = "noisy"
+    robot: str = "inproc"
+    faults: DockFaults = field(default_factory=DockFaults)
+    models_dir: str | None = None
+    log_dir: Path | None = None
+    render_options: dict = field(default_factory=dict)
+    serial_url: str | None = None
+
+
+class TrialRunner:
+    """Runs trials for one setting (:class:`SimOptions`) on the rig ``setup`` describes (its camera,
+    trocar / eye geometry and robot; each trial brings its own hand-eye)."""
+
+    def __init__(self, config: DockConfig, setup: DockSetup, options: SimOptions | None = None,
+                 observer=None) -> None:
+        opts = options or SimOptions()
         self.cfg = config
-        self.camera = camera
-        self.geometry = geometry
-        self.robot_cfg = robot_cfg
-        self.kin = Kinematics(robot_cfg)
-        self.perception_kind = perception
-        self.robot_kind = robot
-        self.faults = faults or DockFaults()
-        self.models_dir = models_dir
-        self.log_dir = Path(log_dir) if log_dir else None
-        self.render_options = render_options or {}
-        self.serial_url = serial_url
+        self.camera: CameraModel = setup.camera
+        self.geometry: TrocarEyeConfig = setup.geometry
+        self.robot_cfg: RobotConfig = setup.robot
+        self.kin = Kinematics(setup.robot)
+        self.perception_kind = opts.perception
+        self.robot_kind = opts.robot
+        self.faults = opts.faults
+        self.models_dir = opts.models_dir
+        self.log_dir = Path(opts.log_dir) if opts.log_dir else None
+        self.render_options = opts.render_options
+        self.serial_url = opts.serial_url
         self.observer = observer  # called once per cycle (colibri_dock.view: the live view, frame recording)
         self._learned: Perception | None = None
         self._render_camera = None
@@ -460,12 +475,14 @@ def run_simulation(config: DockConfig, trials: int, seed: int, perception: str =
     ``progress(i, result)`` is called after each trial, ``observer`` once per cycle
     (:mod:`colibri_dock.view`)."""
     from colibri_dock.sim.world import sample_trial
+    from colibri_dock.stack import load_setup
 
-    camera, geometry, robot_cfg, T_tool_cam = load_sim_setup(config)
-    kin = Kinematics(robot_cfg)
-    runner = TrialRunner(config, camera, geometry, robot_cfg, perception=perception, robot=robot,
-                         faults=DockFaults.parse(faults), models_dir=models_dir, log_dir=log_dir,
-                         render_options=render_options, observer=observer)
+    setup = load_setup(config)
+    camera, geometry, T_tool_cam = setup.camera, setup.geometry, setup.T_tool_cam
+    kin = Kinematics(setup.robot)
+    options = SimOptions(perception=perception, robot=robot, faults=DockFaults.parse(faults), models_dir=models_dir,
+                         log_dir=Path(log_dir) if log_dir else None, render_options=render_options or {})
+    runner = TrialRunner(config, setup, options, observer=observer)
     results = []
     try:
         for i in range(first_index, first_index + trials):

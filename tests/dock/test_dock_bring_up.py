@@ -46,11 +46,12 @@ def make_runtime(url, tmp_path, operator, q_start=None, home=True, max_time_s=8.
     from colibri_dock.planning import StagedPlanner
     from colibri_dock.planning.limits import PlannerLimits
     from colibri_dock.robot.serial_robot import SerialRobot
-    from colibri_dock.runtime import BringUp, RigRuntime
+    from colibri_dock.runtime import BringUp, RigOptions, RigRuntime
     from colibri_dock.safety import SafetyLayer
     from colibri_dock.sim.scene import SimScene
     from colibri_dock.sim.trial import load_sim_setup
     from colibri_dock.sim.world import sample_trial
+    from colibri_dock.stack import DockStack
 
     cfg = DockConfig()
     camera, geometry, robot_cfg, T = load_sim_setup(cfg)
@@ -61,10 +62,11 @@ def make_runtime(url, tmp_path, operator, q_start=None, home=True, max_time_s=8.
     safety = SafetyLayer(robot, cfg.safety, robot.clock)
     limits = PlannerLimits.from_safety(safety, kin, 0.07, cfg.planner)
     planner = StagedPlanner(cfg, kin, camera, T, geometry.trocar, limits)
-    runtime = RigRuntime(cfg, robot, safety, planner, OraclePerception(camera, geometry.trocar),
-                         scene=SimScene(spec, kin, t0=robot.clock.now()), logger=JsonlLogger(tmp_path / "run.jsonl"),
-                         operator=operator, max_time_s=max_time_s,
-                         bring_up=BringUp(home=home, q_start=spec.q_start if q_start is None else q_start))
+    runtime = RigRuntime(cfg, DockStack(robot, safety, planner, OraclePerception(camera, geometry.trocar)),
+                         RigOptions(scene=SimScene(spec, kin, t0=robot.clock.now()),
+                                    logger=JsonlLogger(tmp_path / "run.jsonl"), operator=operator,
+                                    max_time_s=max_time_s,
+                                    bring_up=BringUp(home=home, q_start=spec.q_start if q_start is None else q_start)))
     return runtime, robot, spec
 
 

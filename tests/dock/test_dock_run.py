@@ -71,11 +71,12 @@ def test_interrupted_run_keeps_log_and_ends_in_commanded_stop(tmp_path):
     from colibri_dock.planning import StagedPlanner
     from colibri_dock.planning.limits import PlannerLimits
     from colibri_dock.robot.sim_robot import SimRobot
-    from colibri_dock.runtime import OperatorEnable, RigRuntime
+    from colibri_dock.runtime import OperatorEnable, RigOptions, RigRuntime
     from colibri_dock.safety import SafetyLayer
     from colibri_dock.sim.scene import SimScene
     from colibri_dock.sim.trial import load_sim_setup
     from colibri_dock.sim.world import sample_trial
+    from colibri_dock.stack import DockStack
 
     cfg = DockConfig()
     camera, geometry, robot_cfg, T = load_sim_setup(cfg)
@@ -101,9 +102,9 @@ def test_interrupted_run_keeps_log_and_ends_in_commanded_stop(tmp_path):
     safety = SafetyLayer(robot, cfg.safety, clock)
     planner = StagedPlanner(cfg, kin, camera, T, geometry.trocar, PlannerLimits.from_safety(safety, kin, 0.07))
     log = tmp_path / "int.jsonl"
-    rt = RigRuntime(cfg, robot, safety, planner, OraclePerception(camera, geometry.trocar),
-                    scene=InterruptingScene(spec, kin, t0=clock.now()), logger=JsonlLogger(log),
-                    operator=OperatorEnable(assume_enabled=True))
+    rt = RigRuntime(cfg, DockStack(robot, safety, planner, OraclePerception(camera, geometry.trocar)),
+                    RigOptions(scene=InterruptingScene(spec, kin, t0=clock.now()), logger=JsonlLogger(log),
+                               operator=OperatorEnable(assume_enabled=True)))
     assert rt.run() == "interrupted"
     recs = read_log(log)
     assert recs[-1]["type"] == "end" and recs[-1]["outcome"] == "interrupted"

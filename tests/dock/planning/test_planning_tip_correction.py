@@ -20,8 +20,9 @@ from colibri_dock.perception.noisy import NoisyPerception
 from colibri_dock.perception.oracle import OraclePerception
 from colibri_dock.planning import Stage, StagedPlanner
 from colibri_dock.planning.tip_correction import TipCorrector, corrected_T_tool_cam
-from colibri_dock.sim.trial import TrialRunner, load_sim_setup
+from colibri_dock.sim.trial import SimOptions, TrialRunner, load_sim_setup
 from colibri_dock.sim.world import sample_trial
+from colibri_dock.stack import load_setup
 
 CAM = CameraModel.from_yaml(default_config_path("camera.yaml"))
 T_CAL = load_transform_yaml(default_config_path("hand_eye.yaml"))
@@ -167,7 +168,7 @@ def test_closed_loop_with_a_large_hand_eye_error_docks_only_with_the_tip_correct
     spec = sample_trial(cfg.sim, Kinematics(robot_cfg), camera, geometry, T_tool_cam, seed=4, index=2)
     # ~0.6 deg + 0.11 mm: 23 px in the image, ~0.5 mm off the lumen centre without a correction
     spec = dataclasses.replace(spec, T_tool_cam_true=_off(T_tool_cam, (0.5, 0.3, 0.0), (0.1, -0.05, 0.0)))
-    res = TrialRunner(cfg, camera, geometry, robot_cfg, perception="oracle").run(spec)
+    res = TrialRunner(cfg, load_setup(cfg), SimOptions(perception="oracle")).run(spec)
     assert res.tip["calibration_error_px"] > 12.0
     if tip_on:
         assert res.success and not res.violations, (res.outcome, res.reason, res.lateral_mm)

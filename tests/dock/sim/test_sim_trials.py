@@ -11,8 +11,9 @@ from colibri_dock.cli import app
 from colibri_dock.config import DockConfig
 from colibri_dock.sim.faults import DockFaults, FaultSpecError
 from colibri_dock.sim.metrics import summarize, wilson_interval
-from colibri_dock.sim.trial import TrialRunner, load_sim_setup, run_simulation
+from colibri_dock.sim.trial import SimOptions, TrialRunner, load_sim_setup, run_simulation
 from colibri_dock.sim.world import sample_trial
+from colibri_dock.stack import load_setup
 
 
 def test_oracle_all_of_20_trials_dock():
@@ -164,7 +165,7 @@ def test_runner_rejects_unknown_robot():
     with pytest.raises(ValueError, match="unknown robot"):
         from colibri_core.kinematics import Kinematics
 
-        TrialRunner(cfg, camera, geometry, robot_cfg, robot="warp").run(
+        TrialRunner(cfg, load_setup(cfg), SimOptions(robot="warp")).run(
             sample_trial(cfg.sim, Kinematics(robot_cfg), camera, geometry, T, seed=0, index=0))
 
 

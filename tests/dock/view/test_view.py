@@ -220,11 +220,12 @@ def test_rig_runtime_calls_its_observer_once_per_cycle_with_the_operator_enable(
     from colibri_dock.planning import StagedPlanner
     from colibri_dock.planning.limits import PlannerLimits
     from colibri_dock.robot.sim_robot import SimRobot
-    from colibri_dock.runtime import OperatorEnable, RigRuntime
+    from colibri_dock.runtime import OperatorEnable, RigOptions, RigRuntime
     from colibri_dock.safety import SafetyLayer
     from colibri_dock.sim.scene import SimScene
     from colibri_dock.sim.trial import load_sim_setup
     from colibri_dock.sim.world import sample_trial
+    from colibri_dock.stack import DockStack
     from colibri_dock.view.server import view_state
 
     cfg = DockConfig()
@@ -251,8 +252,8 @@ def test_rig_runtime_calls_its_observer_once_per_cycle_with_the_operator_enable(
         if len(banners) == 15:
             operator.enabled = False  # the operator releases the enable (SPACE)
 
-    rt = RigRuntime(cfg, robot, safety, planner, OraclePerception(camera, geometry.trocar), scene=scene,
-                    operator=operator, max_time_s=1.0, observer=observer)
+    rt = RigRuntime(cfg, DockStack(robot, safety, planner, OraclePerception(camera, geometry.trocar)),
+                    RigOptions(scene=scene, operator=operator, max_time_s=1.0, observer=observer))
     assert rt.run() == "stopped"
     assert pub.error is None and pub.calls == rt.cycles == len(banners) > 20
     assert set(banners[:15]) == {"ENABLED"} and set(banners[16:]) == {"DISABLED"}
