@@ -256,9 +256,14 @@ def replay(
     frames: Path | None = typer.Option(None, "--frames", help="Recorded frames (default: LOG's .frames folder)."),
     sheet: Path | None = typer.Option(None, "--sheet", help="Write the summary sheet (PNG) here."),
     video_width: int = typer.Option(960, "--video-width", min=64, help="Video width (px) at most."),
+    replan: bool = typer.Option(False, "--replan", help="Run the log's cycles through a fresh planner again "
+                                                       "(the log's config, or --config) and compare the commands."),
+    config: Path | None = typer.Option(None, "--config", "-c", help="With --replan: this docking config instead "
+                                                                   "of the log's (what it would have commanded)."),
 ) -> None:
     """Summarize a run log and plot it (trajectory, errors per stage, speed); optionally its
-    annotated video and a one-page summary sheet."""
+    annotated video and a one-page summary sheet; with --replan the log's inputs through the
+    planner again (exit 1 when a command differs)."""
     from colibri_dock.logging_jsonl import LogFormatError
     from colibri_dock.replay import load_run, plot_run, summary_text
 
@@ -271,6 +276,8 @@ def replay(
     if len(run["skipped"]) > 5:
         typer.echo(f"warning: {len(run['skipped']) - 5} more records left out", err=True)
     typer.echo(summary_text(run))
+    if replan:
+        _replan(run, config)
     if plots is not None:
         for p in plot_run(run, plots):
             typer.echo(f"wrote {p}")
@@ -283,6 +290,22 @@ def replay(
         usage_error(exc_line(exc))
     except (RuntimeError, OSError) as exc:  # writing the video / sheet failed
         runtime_failure(exc_line(exc))
+
+
+def _replan(run: dict, config: Path | None) -> None:
+    """``replay --replan``: the re-planned commands against the log's; exit 1 at a difference."""
+    from colibri_dock.logging_jsonl import LogFormatError
+    from colibri_dock.replan import replan
+
+    cfg = _load_config(config, None, None) if config is not None else None
+    try:
+        result = replan(run, cfg)
+    except LogFormatError as exc:
+        usage_error(str(exc))
+    typer.echo(result.text())
+    if result.first_difference is not None and config is None:
+        print_error("the re-planned commands differ from the log's (the planner or the log is not what ran)")
+        raise typer.Exit(EXIT_FAILURE)
 
 
 def _run_log_path(log: Path | None) -> Path:

@@ -185,6 +185,8 @@ class DockingLoop:
         except RobotError as exc:  # outside the safety layer (it turns its own into violations)
             self.unlogged_violations.append(f"robot:{exc.code}")
             self.planner.abort(f"robot error: {exc}")
+            if self.logger:
+                self.logger.event(t, "robot_error", str(exc), code=exc.code)
             self.stop()
 
     def _log(self, cy: Cycle, record: Callable[[Cycle], dict] | None) -> None:

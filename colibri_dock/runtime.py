@@ -294,7 +294,7 @@ class RigRuntime:
 
     def _record(self, cy: Cycle) -> dict:
         t, frame, est, step, q, st = cy.t, cy.frame, cy.estimate, cy.step, cy.q, cy.robot_state
-        rec = {"type": "cycle", "t": float(t), "frame": None if frame is None else frame.index,
+        rec = {"type": "cycle", "t": float(t), "now": float(cy.now), "frame": None if frame is None else frame.index,
                "frame_time": None if est is None else est.timestamp,
                "estimate": None if est is None else est.to_json(), "stage": step.stage.value,
                "paused": step.paused, "enabled": self.operator.enabled, "command": step.command.to_json(),

@@ -317,7 +317,8 @@ class TrialRunner:
             logger = JsonlLogger(self.log_dir / f"trial_{spec.index:04d}.jsonl", mode="w")
             logger.header("sim", dump_config(cfg), trial=spec.to_json(), perception=self.perception_kind,
                           robot=self.robot_kind, faults=self.faults.names,
-                          calibration={"T_tool_cam": spec.T_tool_cam_calib, "T_tool_cam_true": spec.T_tool_cam_true})
+                          calibration={"T_tool_cam": spec.T_tool_cam_calib, "T_tool_cam_true": spec.T_tool_cam_true},
+                          insertion_depth_mm=planner.pc.insertion_depth_mm)
         return DockingLoop(planner, CommandExecutor(safety, cfg.control.velocity_ttl_s), perception,
                            logger=logger, observer=self.observer, faults=self.faults)
 
@@ -447,10 +448,12 @@ def capped_min_time(kin: Kinematics, q_from: np.ndarray, q_to: np.ndarray, v_tip
 def _cycle_record(cy: Cycle, planner: StagedPlanner, world: _TrialWorld) -> dict:
     st, est = cy.robot_state, cy.estimate
     return {
-        "type": "cycle", "t": float(cy.t), "frame": world.frame_index,
+        "type": "cycle", "t": float(cy.t), "now": float(cy.now), "frame": world.frame_index,
         "frame_time": None if est is None else est.timestamp,
         "estimate": None if est is None else est.to_json(), "stage": planner.stage.value, "paused": planner.paused,
-        "command": cy.command.to_json(), "q": [float(x) for x in cy.q], "tip_base": [float(x) for x in world.tip],
+        "command": cy.command.to_json(),
+        **({"planned": cy.step.command.to_json()} if cy.command is not cy.step.command else {}),  # a fault's
+        "q": [float(x) for x in cy.q], "tip_base": [float(x) for x in world.tip],
         "robot": {"enabled": st.enabled, "moving": st.moving, "fault": st.fault, "estop": st.estop,
                   "fault_reason": st.fault_reason},
         "plan": cy.step.telemetry,

@@ -116,10 +116,11 @@ def test_a_safety_violation_aborts_is_logged_and_ends_in_a_commanded_stop(record
 
 def test_a_robot_error_during_a_command_aborts_and_stops():
     ex = Executor(RobotError("LINK", "no reply"))
-    loop, _ = make_loop(ex)
+    loop, log = make_loop(ex)
     loop.cycle(0.0, 0.0, State(), no_frame)
     assert loop.planner.stage == Stage.ABORTED and loop.planner.reason == "robot error: LINK: no reply"
     assert loop.unlogged_violations == ["robot:LINK"] and ex.kinds[-1] == "stop"
+    assert ("robot_error", "LINK: no reply", {"code": "LINK"}) in log.events   # replay --replan raises it again
 
 
 @pytest.mark.parametrize("flag", ["fault", "estop", "watchdog"])

@@ -44,6 +44,10 @@ def test_run_docks_against_sim_robot_and_logs_every_cycle(sim_robot_url, tmp_pat
     # the log replays
     r = CliRunner().invoke(app, ["replay", str(log)])
     assert r.exit_code == 0 and "outcome: docked" in r.output
+    # ... and re-plans: the logged inputs through a fresh planner give every logged command again
+    r = CliRunner().invoke(app, ["replay", str(log), "--replan"])
+    assert r.exit_code == 0, r.output
+    assert f"re-planned {len(cycles)} cycles: {len(cycles)} commands identical" in r.output
     # logs are never overwritten
     r = CliRunner().invoke(app, ["run", "--port", sim_robot_url, "--camera", "sim", "--assume-enabled",
                                  "--log", str(log)])

@@ -1,0 +1,152 @@
+"""``colibri-dock replay LOG --replan``: a run log's cycles through :class:`~colibri_dock.loop.DockingLoop`
+again, with a fresh planner built from the log's header (or another config).
+
+Open loop: each cycle gets the logged robot state, the logged estimate and the logged ``now``, and
+the safety violations and robot errors the log records happen again at their cycles. With the
+log's own config every re-planned command must equal the logged one (the planner, the loop and the
+log are complete and deterministic: a rig log shows what the planner decided from what it saw);
+with another config it shows what that planner would have commanded on the same inputs until the
+first difference (after it the logged robot no longer follows the re-planned commands).
+"""
+
+from __future__ import annotations
+
+import types
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from colibri_dock.config import DockConfig
+from colibri_dock.logging_jsonl import LogFormatError
+from colibri_dock.perception.base import Estimate
+from colibri_dock.planning import Command
+from colibri_dock.robot.base import RobotState
+
+
+@dataclass
+class ReplanResult:
+    """Per cycle whether the re-planned command equals the logged one; the stage changes of both."""
+
+    cycles: int
+    identical: int
+    first_difference: dict | None
+    stages_logged: list[tuple[float, str]] = field(default_factory=list)
+    stages_replanned: list[tuple[float, str]] = field(default_factory=list)
+
+    def text(self) -> str:
+        lines = [f"re-planned {self.cycles} cycles: {self.identical} commands identical to the log's"]
+        d = self.first_difference
+        if d is not None:
+            lines.append(f"first difference at cycle {d['cycle']} (t {d['t']:.3f} s, stage {d['stage']}): "
+                         f"logged {d['logged']}, re-planned {d['replanned']}")
+        fmt = lambda st: ", ".join(f"{s} {t:.2f} s" for t, s in st)  # noqa: E731
+        lines.append(f"stages logged:     {fmt(self.stages_logged)}")
+        lines.append(f"stages re-planned: {fmt(self.stages_replanned)}")
+        return "\n".join(lines)
+
+
+def estimate_from_json(d: dict | None) -> Estimate | None:
+    """The inverse of :meth:`Estimate.to_json` (``hub_refused`` back into ``extra``)."""
+    if d is None:
+        return None
+    vec = lambda k: None if d.get(k) is None else np.asarray(d[k], float)  # noqa: E731
+    extra = {"hub_refused": d["hub_refused"]} if d.get("hub_refused") is not None else {}
+    return Estimate(found=bool(d["found"]), timestamp=float(d["t"]), tep_px=vec("tep_px"), axis_cam=vec("axis_cam"),
+                    confidence=float(d.get("confidence", 0.0)), hub_major_px=d.get("hub_major_px"),
+                    frame_index=int(d.get("frame", -1)), tip_px=vec("tip_px"), extra=extra)
+
+
+def _robot_state(rec: dict) -> RobotState:
+    r = rec.get("robot") or {}
+    return RobotState(q=np.asarray(rec["q"], float), enabled=bool(r.get("enabled", True)),
+                      homed=bool(r.get("homed", True)), moving=bool(r.get("moving", False)),
+                      fault=bool(r.get("fault", False)), estop=bool(r.get("estop", False)),
+                      watchdog=bool(r.get("watchdog", False)), fault_reason=str(r.get("fault_reason") or ""))
+
+
+class _ReplayExecutor:
+    """Sends nothing: the log's violation / robot error is raised again at the cycle it happened."""
+
+    def __init__(self, safety, events: list[dict]) -> None:
+        self.safety = safety
+        self.t = 0.0
+        self._due = [e for e in events if e.get("kind") in ("violation", "robot_error")]
+
+    def execute(self, cmd: Command) -> None:
+        while self._due and self._due[0]["t"] < self.t:   # an earlier cycle's (the loop raised it itself)
+            self._due.pop(0)
+        if cmd.kind == "hold" or not self._due or self._due[0]["t"] > self.t:
+            return
+        e = self._due.pop(0)
+        if e["kind"] == "violation":
+            from colibri_dock.safety import SafetyViolation
+
+            raise SafetyViolation(str(e.get("check") or "safety"), str(e.get("detail", "")))
+        from colibri_dock.robot.base import RobotError
+
+        raise RobotError(str(e.get("code") or "LOGGED"), str(e.get("detail", "")))
+
+
+def _planner_for(run: dict, config: DockConfig):
+    """The planner as the log's run built it (camera, calibrated hand-eye, trocar, safety limits)."""
+    from colibri_core.schemas import load_trocar_config
+    from colibri_dock.clock import SimClock
+    from colibri_dock.safety import SafetyLayer
+    from colibri_dock.stack import make_planner
+    from colibri_dock.view.video import replay_setup
+
+    setup = replay_setup(run)
+    safety = SafetyLayer(types.SimpleNamespace(kinematics=setup.kinematics, clock=SimClock()), config.safety)
+    planner = make_planner(config, setup.kinematics, setup.camera, setup.T_tool_cam,
+                           load_trocar_config(config.files.trocar).trocar, safety)
+    depth = (run["header"] or {}).get("insertion_depth_mm")
+    if depth is not None:   # the simulation's deep-insertion fault
+        planner.pc.insertion_depth_mm = float(depth)
+    return planner, safety
+
+
+def _header_config(run: dict) -> DockConfig:
+    from colibri_core.config import ConfigError, config_from_dict
+
+    try:
+        return config_from_dict((run["header"] or {}).get("config") or {}, DockConfig,
+                                source=f"{run['path']} header config")
+    except ConfigError as exc:
+        raise LogFormatError(f"{run['path']}: the header's config is not today's ({exc}); pass --config") from None
+
+
+def replan(run: dict, config: DockConfig | None = None) -> ReplanResult:
+    """Re-plan a log read by :func:`colibri_dock.replay.load_run` (``config``: None, the log's)."""
+    from colibri_dock.loop import DockingLoop
+
+    cycles = run["cycles"]
+    if any(not isinstance(c.get("now"), int | float) for c in cycles):
+        raise LogFormatError(f"{run['path']}: a cycle record has no 'now' (logs written before 2026-12-17): "
+                             "it cannot be re-planned")
+    planner, safety = _planner_for(run, config or _header_config(run))
+    executor = _ReplayExecutor(safety, sorted(run["events"], key=lambda e: e["t"]))
+    loop = DockingLoop(planner, executor, types.SimpleNamespace(want_tip=lambda wanted: None))
+    identical, first = 0, None
+    stages_logged, stages_new = [], []
+    for i, rec in enumerate(cycles):
+        executor.t = float(rec["t"])
+        est = estimate_from_json(rec.get("estimate"))
+        cy = loop.cycle(rec["t"], float(rec["now"]), _robot_state(rec), lambda now, q, e=est: (None, e),
+                        hold=not rec.get("enabled", True))
+        logged = rec.get("planned") or rec.get("command")
+        got = cy.step.command.to_json()
+        if got == logged:
+            identical += 1
+        elif first is None:
+            first = {"cycle": i, "t": float(rec["t"]), "stage": rec.get("stage"), "logged": logged, "replanned": got}
+        for st, stage in ((stages_logged, rec.get("stage")), (stages_new, planner.stage.value)):
+            if not st or st[-1][1] != stage:
+                st.append((float(rec["t"]), stage))
+    return ReplanResult(len(cycles), identical, first, stages_logged, stages_new)
+
+
+def replan_log(path: str | Path, config: DockConfig | None = None) -> ReplanResult:
+    from colibri_dock.replay import load_run
+
+    return replan(load_run(path), config)
