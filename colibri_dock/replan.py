@@ -88,6 +88,18 @@ class _ReplayExecutor:
         raise RobotError(str(e.get("code") or "LOGGED"), str(e.get("detail", "")))
 
 
+def _cycle_inputs(run: dict, i: int, rec: dict) -> tuple[Estimate | None, RobotState]:
+    """A cycle record's estimate and robot state; a record that does not hold them is a LogFormatError."""
+    try:
+        state = _robot_state(rec)
+        if state.q.shape != (5,):
+            raise ValueError(f"'q' has shape {state.q.shape}")
+        return estimate_from_json(rec.get("estimate")), state
+    except (KeyError, TypeError, ValueError) as exc:
+        raise LogFormatError(f"{run['path']}: cycle record {i} (t {rec.get('t')}) cannot be re-planned: "
+                             f"{type(exc).__name__}: {exc}") from None
+
+
 def _planner_for(run: dict, config: DockConfig):
     """The planner as the log's run built it (camera, calibrated hand-eye, trocar, safety limits)."""
     from colibri_core.schemas import load_trocar_config
@@ -129,10 +141,11 @@ def replan(run: dict, config: DockConfig | None = None) -> ReplanResult:
     loop = DockingLoop(planner, executor, types.SimpleNamespace(want_tip=lambda wanted: None))
     identical, first = 0, None
     stages_logged, stages_new = [], []
+    rig = (run["header"] or {}).get("source") == "run"   # the rig logs the step's stage, the sim the planner's after it
     for i, rec in enumerate(cycles):
         executor.t = float(rec["t"])
-        est = estimate_from_json(rec.get("estimate"))
-        cy = loop.cycle(rec["t"], float(rec["now"]), _robot_state(rec), lambda now, q, e=est: (None, e),
+        est, state = _cycle_inputs(run, i, rec)
+        cy = loop.cycle(rec["t"], float(rec["now"]), state, lambda now, q, e=est: (None, e),
                         hold=not rec.get("enabled", True))
         logged = rec.get("planned") or rec.get("command")
         got = cy.step.command.to_json()
@@ -140,7 +153,8 @@ def replan(run: dict, config: DockConfig | None = None) -> ReplanResult:
             identical += 1
         elif first is None:
             first = {"cycle": i, "t": float(rec["t"]), "stage": rec.get("stage"), "logged": logged, "replanned": got}
-        for st, stage in ((stages_logged, rec.get("stage")), (stages_new, planner.stage.value)):
+        stage_now = cy.step.stage.value if rig else planner.stage.value
+        for st, stage in ((stages_logged, rec.get("stage")), (stages_new, stage_now)):
             if not st or st[-1][1] != stage:
                 st.append((float(rec["t"]), stage))
     return ReplanResult(len(cycles), identical, first, stages_logged, stages_new)

@@ -86,3 +86,14 @@ def test_estimate_json_round_trip_keeps_what_the_planner_reads():
     back = estimate_from_json(json.loads(json.dumps(est.to_json())))
     assert back.to_json() == est.to_json() and back.extra == {"hub_refused": "defocused (blur 9 px)"}
     assert estimate_from_json(None) is None
+
+
+def test_a_cycle_without_its_inputs_is_one_line_not_a_traceback(logs, tmp_path):
+    recs = _records(logs["docked"])
+    cycles = [r for r in recs if r["type"] == "cycle" and r.get("estimate")]
+    del cycles[3]["estimate"]["found"]
+    cycles[5]["q"] = None
+    bad = tmp_path / "broken.jsonl"
+    bad.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    r = CliRunner().invoke(app, ["replay", str(bad), "--replan"])
+    assert r.exit_code == 2 and "cannot be re-planned" in r.output and "Traceback" not in r.output
