@@ -69,6 +69,13 @@ class PoseModelConfig(StrictModel):
     backbone_weights: str | None = None
 
 
+class PoseTrainConfig(TrainConfig):
+    """``train:`` with the axis regressor's defaults (a partial ``train:`` section keeps them)."""
+
+    batch: int = Field(16, ge=1)
+    lr: float = Field(3e-4, gt=0)
+
+
 class PoseConfig(StrictModel):
     """``configs/train/pose.yaml`` (the shape of ``tep.yaml``: :mod:`colibri_train.task_config`)."""
 
@@ -78,7 +85,7 @@ class PoseConfig(StrictModel):
     target: PoseTargetConfig = Field(default_factory=PoseTargetConfig)
     loss: Literal["mse", "cosine", "angle"] = "mse"
     augment: PoseAugmentConfig = Field(default_factory=PoseAugmentConfig)
-    train: TrainConfig = Field(default_factory=lambda: TrainConfig(batch=16, lr=3e-4))
+    train: PoseTrainConfig = Field(default_factory=PoseTrainConfig)
 
     @model_validator(mode="before")
     @classmethod

@@ -38,6 +38,8 @@ def test_both_tasks_configs_have_one_shape(name):
 
 def test_pose_defaults_without_the_yaml_are_the_yamls():
     assert dump_config(load_pose_config()) == dump_config(PoseConfig())
+    partial = PoseConfig.model_validate({"train": {"steps": 5}})   # a partial train section keeps pose's defaults
+    assert (partial.train.batch, partial.train.lr, partial.train.steps) == (16, 3e-4, 5)
 
 
 def test_a_flat_pose_config_maps_to_the_sections():
