@@ -294,14 +294,13 @@ def replay(
 
 def _replan(run: dict, config: Path | None) -> None:
     """``replay --replan``: the re-planned commands against the log's; exit 1 at a difference."""
-    from colibri_dock.logging_jsonl import LogFormatError
     from colibri_dock.replan import replan
 
     cfg = _load_config(config, None, None) if config is not None else None
     try:
         result = replan(run, cfg)
-    except LogFormatError as exc:
-        usage_error(str(exc))
+    except (ValueError, OSError) as exc:   # LogFormatError, ConfigError, a missing camera / trocar / robot file
+        usage_error(exc_line(exc))
     typer.echo(result.text())
     if result.first_difference is not None and config is None:
         print_error("the re-planned commands differ from the log's (the planner or the log is not what ran)")

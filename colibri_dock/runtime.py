@@ -3,6 +3,7 @@ around :class:`~colibri_dock.loop.DockingLoop`."""
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -211,7 +212,7 @@ class RigRuntime:
         from colibri_dock.planning import Stage
 
         cy = self.loop.cycle(t, now, self.safety.state(), self._frame_and_estimate, hold=not enabled,
-                             record=self._record, enabled=enabled)
+                             record=functools.partial(self._record, enabled=enabled), enabled=enabled)
         if self.status is not None:
             self.status(self._status_line(t, cy.estimate, cy.step, enabled))
         if self.loop.finished:
@@ -292,12 +293,14 @@ class RigRuntime:
                     drives_off=self.drives.confirmed, link=link_summary(self.robot))
             log.close()
 
-    def _record(self, cy: Cycle) -> dict:
+    def _record(self, cy: Cycle, enabled: bool) -> dict:
+        """The cycle's log record; ``enabled``: the operator's enable the cycle ran with (not re-read:
+        the operator's thread may flip it meanwhile, and ``replay --replan`` holds where it held)."""
         t, frame, est, step, q, st = cy.t, cy.frame, cy.estimate, cy.step, cy.q, cy.robot_state
         rec = {"type": "cycle", "t": float(t), "now": float(cy.now), "frame": None if frame is None else frame.index,
                "frame_time": None if est is None else est.timestamp,
                "estimate": None if est is None else est.to_json(), "stage": step.stage.value,
-               "paused": step.paused, "enabled": self.operator.enabled, "command": step.command.to_json(),
+               "paused": step.paused, "enabled": bool(enabled), "command": step.command.to_json(),
                "q": [float(x) for x in q], "tip_base": [float(x) for x in self.planner.kin.forward(q)[:3, 3]],
                "robot": {"enabled": st.enabled, "homed": st.homed, "moving": st.moving, "fault": st.fault,
                          "estop": st.estop, "watchdog": st.watchdog, "fault_reason": st.fault_reason},

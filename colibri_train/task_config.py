@@ -16,7 +16,14 @@ from typing import Any, Literal, TypeVar
 
 from pydantic import Field
 
-from colibri_core.config import StrictModel, config_from_dict, default_config_path, load_config, read_yaml
+from colibri_core.config import (
+    ConfigError,
+    StrictModel,
+    config_from_dict,
+    deep_update,
+    default_config_path,
+    read_yaml,
+)
 
 M = TypeVar("M", bound=StrictModel)
 
@@ -80,8 +87,10 @@ def parse_sets(items: Iterable[str]) -> dict:
 def set_key(d: dict, path: tuple[str, ...], value: Any) -> None:
     """``d[path[0]][path[1]]... = value``, making the inner dicts."""
     node = d
-    for p in path[:-1]:
+    for i, p in enumerate(path[:-1]):
         node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ValueError(f"config key {'.'.join(path)}: {'.'.join(path[:i + 1])} is set to a value, not a section")
     node[path[-1]] = value
 
 
@@ -107,7 +116,21 @@ def new_run_config(schema: type[M], default_yaml: str, config: Path | None, sets
     for _, path, value in flags:
         if value is not None:
             set_key(overrides, path, value)
-    return load_config(config or default_config_path(default_yaml), schema, overrides)
+    return load_task_config(schema, config or default_config_path(default_yaml), overrides)
+
+
+def load_task_config(schema: type[M], path: Path, overrides: dict | None = None) -> M:
+    """``path`` into ``schema``, ``overrides`` on top. A file of an older shape is brought to today's
+    first (the schema's ``from_older_shape``), so that the overrides land in today's sections."""
+    data = read_yaml(path)
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping of keys at the top level")
+    upgrade = getattr(schema, "from_older_shape", None)
+    if upgrade is not None:
+        data = upgrade(data)
+    return config_from_dict(deep_update(data, overrides or {}), schema, source=str(path))
 
 
 def resumed_run_config(schema: type[M], cfg_file: Path, flags: Iterable[Flag]) -> tuple[M, list[str]]:

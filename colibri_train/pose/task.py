@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from pydantic import Field, model_validator
 
-from colibri_core.config import StrictModel, config_from_dict, dump_config, load_config
+from colibri_core.config import StrictModel, config_from_dict, dump_config
 from colibri_core.rotations import rotation_from_axis
 from colibri_infer.crops import (
     CropJitter,
@@ -31,7 +31,7 @@ from colibri_train.data import DatasetError, FrameRecord, collect_frames, read_r
 from colibri_train.engine import Task
 from colibri_train.pose.losses import LOSSES, angle_error_rad, axis_loss, predicted_axis
 from colibri_train.pose.model import build_pose_model
-from colibri_train.task_config import DataConfig, TrainConfig
+from colibri_train.task_config import DataConfig, TrainConfig, load_task_config
 
 TASK_NAME = "pose"
 
@@ -39,7 +39,7 @@ TASK_NAME = "pose"
 class CropConfig(StrictModel):
     size_px: float = Field(256.0, gt=1)             # source pixels around the TEP at reference_width
     input_size: int = Field(128, ge=16)             # network input (square)
-    reference_width: int | None = Field(1280, gt=0)  # image width size_px refers to; None: as given
+    reference_width: int | None = Field(None, gt=0)  # image width size_px refers to; None: as given
     #                                                 (crops scale by width / reference_width)
 
 
@@ -96,6 +96,11 @@ class PoseConfig(StrictModel):
     def allocentric(self) -> bool:
         return self.target.rotation == "allocentric"
 
+    @staticmethod
+    def from_older_shape(d: dict) -> dict:
+        """A file of the flat shape before 2026-12-17 in today's sections (:func:`pose_config_from_flat`)."""
+        return pose_config_from_flat(d)
+
 
 _FLAT_DATA_KEYS = ("val", "val_fraction", "split_seed", "split_block", "cache_images")
 
@@ -108,19 +113,19 @@ def pose_config_from_flat(d: dict) -> dict:
             or any(k in d for k in (*_FLAT_DATA_KEYS, "jitter", "photometric", "p_hflip"))):
         return d
     out = {k: v for k, v in d.items() if k not in (*_FLAT_DATA_KEYS, "jitter", "photometric", "p_hflip")}
+    # a key given in today's sections (the CLI flags and --set land there) wins over its flat form
     data = d.get("data")
-    out["data"] = {"train": data, **{k: d[k] for k in _FLAT_DATA_KEYS if k in d}} if isinstance(data, list) \
-        else {**(data or {}), **{k: d[k] for k in _FLAT_DATA_KEYS if k in d}}
+    flat_data = {k: d[k] for k in _FLAT_DATA_KEYS if k in d}
+    out["data"] = {"train": data, **flat_data} if isinstance(data, list) else {**flat_data, **(data or {})}
     if isinstance(d.get("target"), str):
         out["target"] = {"rotation": d["target"]}
-    augment = dict(d.get("augment") or {})
     photometric = dict(d.get("photometric") or {})
-    if "enabled" in photometric:
-        augment["photometric"] = photometric.pop("enabled")
+    augment = {"photometric": photometric.pop("enabled")} if "enabled" in photometric else {}
     augment.update(photometric)
     augment.update(d.get("jitter") or {})
     if "p_hflip" in d:
         augment["p_hflip"] = d["p_hflip"]
+    augment.update(d.get("augment") or {})
     if augment:
         out["augment"] = augment
     return out
@@ -135,7 +140,7 @@ def load_pose_config(path: str | Path | None = None, overrides: dict | None = No
             path = default_config_path("train/pose.yaml")
         except Exception:
             return config_from_dict(overrides or {}, PoseConfig, "<pose defaults>")
-    return load_config(path, PoseConfig, overrides)
+    return load_task_config(PoseConfig, Path(path), overrides)
 
 
 def crop_size_for(cfg_crop: CropConfig | dict, image_width: int) -> float:

@@ -97,3 +97,10 @@ def test_a_cycle_without_its_inputs_is_one_line_not_a_traceback(logs, tmp_path):
     bad.write_text("".join(json.dumps(r) + "\n" for r in recs))
     r = CliRunner().invoke(app, ["replay", str(bad), "--replan"])
     assert r.exit_code == 2 and "cannot be re-planned" in r.output and "Traceback" not in r.output
+
+
+def test_a_config_naming_a_missing_file_is_one_line(logs, tmp_path):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text(yaml.safe_dump({"files": {"trocar": str(tmp_path / "missing_trocar.yaml")}}))
+    r = CliRunner().invoke(app, ["replay", str(logs["docked"]), "--replan", "--config", str(cfg)])
+    assert r.exit_code == 2 and "missing_trocar.yaml" in r.output and "Traceback" not in r.output

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from colibri_core.config import default_config_path, dump_config, read_yaml
 from colibri_train.cli import app
 from colibri_train.pose.task import PoseConfig, load_pose_config, pose_config_from_flat
-from colibri_train.task_config import DataConfig, TrainConfig, parse_sets, resumed_run_config
+from colibri_train.task_config import DataConfig, TrainConfig, new_run_config, parse_sets, resumed_run_config
 from colibri_train.tep.task import TepConfig
 
 torch.set_num_threads(1)
@@ -37,7 +37,8 @@ def test_both_tasks_configs_have_one_shape(name):
 
 
 def test_pose_defaults_without_the_yaml_are_the_yamls():
-    assert dump_config(load_pose_config()) == dump_config(PoseConfig())
+    # the bundled YAML is the schema's defaults, but for crop.reference_width (schema: None, as before)
+    assert dump_config(load_pose_config()) == dump_config(PoseConfig.model_validate({"crop": {"reference_width": 1280}}))
     partial = PoseConfig.model_validate({"train": {"steps": 5}})   # a partial train section keeps pose's defaults
     assert (partial.train.batch, partial.train.lr, partial.train.steps) == (16, 3e-4, 5)
 
@@ -53,6 +54,24 @@ def test_a_flat_pose_config_maps_to_the_sections():
     # today's shape passes through unchanged
     today = dump_config(cfg)
     assert pose_config_from_flat(today) == today
+
+
+def test_flags_and_sets_land_in_an_old_flat_config_file(tmp_path):
+    old = tmp_path / "old_pose.yaml"
+    old.write_text(yaml.safe_dump(FLAT_POSE))
+    flags = [("--val", ("data", "val"), ["/d/v"]), ("--p-hflip", ("augment", "p_hflip"), 0.25),
+             ("--data", ("data", "train"), None)]
+    cfg = new_run_config(PoseConfig, "train/pose.yaml", old, ["augment.p_blur=0.9", "data.val_fraction=0.3"], flags)
+    assert cfg.data.train == ["/d/a"] and cfg.data.val == ["/d/v"] and cfg.data.val_fraction == 0.3
+    assert cfg.augment.p_hflip == 0.25 and cfg.augment.p_blur == 0.9 and cfg.augment.shift_frac == 0.05
+
+
+def test_a_set_into_a_value_is_a_usage_error(tmp_path):
+    with pytest.raises(ValueError, match="is set to a value, not a section"):
+        new_run_config(PoseConfig, "train/pose.yaml", None, ["train=3"], [("--steps", ("train", "steps"), 2)])
+    r = CliRunner().invoke(app, ["pose", "--out", str(tmp_path / "r"), "--data", str(tmp_path), "--set", "train=3",
+                                 "--steps", "2"])
+    assert r.exit_code == 2 and "not a section" in r.output and "Traceback" not in r.output
 
 
 def test_parse_sets_nests_keys_and_refuses_a_bare_word():
