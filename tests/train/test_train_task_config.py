@@ -38,7 +38,8 @@ def test_both_tasks_configs_have_one_shape(name):
 
 def test_pose_defaults_without_the_yaml_are_the_yamls():
     # the bundled YAML is the schema's defaults, but for crop.reference_width (schema: None, as before)
-    assert dump_config(load_pose_config()) == dump_config(PoseConfig.model_validate({"crop": {"reference_width": 1280}}))
+    bundled = PoseConfig.model_validate({"crop": {"reference_width": 1280}})
+    assert dump_config(load_pose_config()) == dump_config(bundled)
     partial = PoseConfig.model_validate({"train": {"steps": 5}})   # a partial train section keeps pose's defaults
     assert (partial.train.batch, partial.train.lr, partial.train.steps) == (16, 3e-4, 5)
 
