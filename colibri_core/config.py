@@ -208,11 +208,14 @@ def deep_update(base: dict, overrides: dict) -> dict:
     return out
 
 
-def load_config(path: str | Path, model: type[M], overrides: dict | None = None) -> M:
-    """Load ``path`` into ``model``; ``overrides`` (nested dict, e.g. from CLI flags) win."""
+def load_config(path: str | Path, model: type[M], overrides: dict | None = None, upgrade=None) -> M:
+    """Load ``path`` into ``model``; ``overrides`` (nested dict, e.g. from CLI flags) win.
+    ``upgrade(dict) -> dict`` brings a file of an older shape to today's before the overrides."""
     data = read_yaml(path)
     if data is None:
         data = {}
+    if upgrade is not None and isinstance(data, dict):
+        data = upgrade(data)
     if overrides:
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: expected a mapping of keys at the top level")

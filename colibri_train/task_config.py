@@ -16,14 +16,7 @@ from typing import Any, Literal, TypeVar
 
 from pydantic import Field
 
-from colibri_core.config import (
-    ConfigError,
-    StrictModel,
-    config_from_dict,
-    deep_update,
-    default_config_path,
-    read_yaml,
-)
+from colibri_core.config import StrictModel, config_from_dict, default_config_path, load_config, read_yaml
 
 M = TypeVar("M", bound=StrictModel)
 
@@ -120,17 +113,9 @@ def new_run_config(schema: type[M], default_yaml: str, config: Path | None, sets
 
 
 def load_task_config(schema: type[M], path: Path, overrides: dict | None = None) -> M:
-    """``path`` into ``schema``, ``overrides`` on top. A file of an older shape is brought to today's
+    """``path`` into ``schema``, ``overrides`` on top; a file of an older shape is brought to today's
     first (the schema's ``from_older_shape``), so that the overrides land in today's sections."""
-    data = read_yaml(path)
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping of keys at the top level")
-    upgrade = getattr(schema, "from_older_shape", None)
-    if upgrade is not None:
-        data = upgrade(data)
-    return config_from_dict(deep_update(data, overrides or {}), schema, source=str(path))
+    return load_config(path, schema, overrides, upgrade=getattr(schema, "from_older_shape", None))
 
 
 def resumed_run_config(schema: type[M], cfg_file: Path, flags: Iterable[Flag]) -> tuple[M, list[str]]:

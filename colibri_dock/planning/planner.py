@@ -17,6 +17,12 @@ comes from :class:`~colibri_dock.planning.fusion.TepPointEstimator` (ray triangu
 monocular hub depth). The planner is pure computation: ``step``
 returns a :class:`Command` for the caller to send through the safety layer; it never touches
 the robot itself, so the same planner runs in the simulation and on the rig.
+
+The file is one class, :class:`StagedPlanner`, in sections marked by ``# ----`` rules, in the order a
+cycle uses them: state; what the planner knows (views, points, hand-eye); motion (servo, acceleration
+and speed caps); the steps' shapes (``_running`` / ``_stopped`` / ``_finished`` / ``_aborted``); the
+cycle (``step`` -> ``_dispatch``); the stages (one ``_step_<stage>`` handler each); the pre-insertion
+gate and the retreat; reachability; the insertion; helpers.
 """
 
 from __future__ import annotations
