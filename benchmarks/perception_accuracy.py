@@ -9,7 +9,7 @@ error of the network (crop at the detected TEP), of the fit where it holds, and 
 perception reports. Pixels are those of the dataset's camera.
 
     python benchmarks/perception_accuracy.py --data data/test720 [--models models] [--json out.json]
-        [--label NAME] [--no-fit] [--no-fallback] [--max-frames N]
+        [--label NAME] [--no-fit] [--no-fallback] [--no-weak-axis] [--max-frames N]
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def _angle_deg(a, b) -> float:
 
 
 def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | None, threads: int = 2,
-             fallback: bool | None = None) -> dict:
+             fallback: bool | None = None, weak_axis: bool = True) -> dict:
     from colibri_core.camera import CameraModel
     from colibri_core.dataset import read_labels, read_rgb
     from colibri_core.schemas import load_trocar_config
@@ -58,11 +58,12 @@ def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | N
     camera = CameraModel.from_dict(meta["camera"])
     trocar = load_trocar_config().trocar
     cfg = LearnedPerceptionConfig(models_dir=str(models) if models else None, filter_frames=1, tracking=False,
-                                  measure_tip=False, hub_every=1, min_confidence=0.3, fit={"enabled": use_fit},
-                                  whole_frame_fallback=fallback)
+                                  measure_tip=False, hub_every=1, min_confidence=0.3,
+                                  fit={"enabled": use_fit, "weak_axis": weak_axis}, whole_frame_fallback=fallback)
     p = LearnedPerception.from_config(camera, trocar, cfg)
     labels = read_labels(data)[: max_frames or None]
-    det_err, fin_err, fp, net_ax, fit_ax, out_ax, fit_ok, times = [], [], [], [], [], [], [], []
+    det_err, fin_err, fp, out_ax, times = [], [], [], [], []
+    net_ax, fit_ax, weak_ax, fit_ok, fit_weak = [], [], [], [], []
     for i, lab in enumerate(labels):
         rgb = read_rgb(data / lab.files["image"])
         p.reset()
@@ -84,15 +85,19 @@ def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | N
         out_ax.append(_angle_deg(est.axis_cam, axis_gt))
         if est.extra.get("net_axis_cam") is not None:
             net_ax.append(_angle_deg(est.extra["net_axis_cam"], axis_gt))
-        ok = est.extra.get("axis_source") == "fit"
+        ok, weak = est.extra.get("axis_source") == "fit", est.extra.get("axis_source") == "fit_weak"
         fit_ok.append(ok)
+        fit_weak.append(weak)
         if ok:
             fit_ax.append(out_ax[-1])
+        if weak:
+            weak_ax.append(out_ax[-1])
     return {"data": str(data), "models": str(models or "shipped"), "fit": use_fit, "frames": len(labels),
             "tep_detector": _summary_px(det_err), "tep_final": _summary_px(fin_err),
             "no_tep_frames": len(fp), "no_tep_detected": float(np.mean(fp)) if fp else None,
-            "axis_net": _summary_deg(net_ax), "axis_fit": _summary_deg(fit_ax), "axis_out": _summary_deg(out_ax),
-            "fit_share": float(np.mean(fit_ok)) if fit_ok else None,
+            "axis_net": _summary_deg(net_ax), "axis_fit": _summary_deg(fit_ax), "axis_fit_weak": _summary_deg(weak_ax),
+            "axis_out": _summary_deg(out_ax), "fit_share": float(np.mean(fit_ok)) if fit_ok else None,
+            "fit_weak_share": float(np.mean(fit_weak)) if fit_weak else None, "weak_axis": weak_axis,
             "ms_per_frame_median": 1000 * float(np.median(times))}
 
 
@@ -111,14 +116,17 @@ def _table(r: dict) -> str:
 
     neg = "-" if r["no_tep_detected"] is None else f"{100 * r['no_tep_detected']:.1f} % of {r['no_tep_frames']}"
     fit = "-" if r["fit_share"] is None else f"{100 * r['fit_share']:.0f} %"
+    weak = "-" if r.get("fit_weak_share") is None else f"{100 * r['fit_weak_share']:.0f} %"
     return "\n".join([
         f"{r['label'] or r['data']}: {r['frames']} frames, models {r['models']}, "
         f"{r['ms_per_frame_median']:.0f} ms per frame (median)",
         "| TEP | median px | PCK@2 | PCK@5 | failure |", "|---|---|---|---|---|",
         "| detector " + px(r["tep_detector"]), "| reported " + px(r["tep_final"]),
-        f"detections on frames without a visible TEP: {neg}; the fit decided the axis on {fit} of the found TEPs",
+        f"detections on frames without a visible TEP: {neg}; the fit decided the axis on {fit} of the found TEPs, "
+        f"a weak fit (refused on the tilt's evidence) gave it on {weak}",
         "| axis | n | median deg | < 5 deg | < 10 deg |", "|---|---|---|---|---|",
         "| network " + deg(r["axis_net"]), "| fit (where accepted) " + deg(r["axis_fit"]),
+        "| weak fit (where it gave the axis) " + deg(r.get("axis_fit_weak", {})),
         "| reported " + deg(r["axis_out"])])
 
 
@@ -130,10 +138,13 @@ def main() -> None:
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--no-fallback", action="store_true",
                     help="no whole-frame detector pass (the rig config's default); default: as exported")
+    ap.add_argument("--no-weak-axis", action="store_true",
+                    help="a refused fit never gives the axis (the network's instead; before 2026-12-17 (e))")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--label", default="")
     a = ap.parse_args()
-    r = evaluate(a.data, a.models, not a.no_fit, a.max_frames, fallback=False if a.no_fallback else None)
+    r = evaluate(a.data, a.models, not a.no_fit, a.max_frames, fallback=False if a.no_fallback else None,
+                 weak_axis=not a.no_weak_axis)
     r["whole_frame_fallback"] = "off" if a.no_fallback else "as exported"
     r["label"] = a.label
     print(_table(r))

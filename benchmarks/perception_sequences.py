@@ -10,7 +10,7 @@ robust axis mean (the planner's axis window). Reports the per-sequence fused err
 of sequences under 5 deg, beside the per-frame errors.
 
     python benchmarks/perception_sequences.py render --out data/seq720 --count 50 --frames 8
-    python benchmarks/perception_sequences.py eval --data data/seq720 [--models models] [--json f]
+    python benchmarks/perception_sequences.py eval --data data/seq720 [--models models] [--no-weak-axis] [--json f]
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ def render(out: Path, count: int, frames: int, seed: int, turn: float, samples: 
     (out / "camera.json").write_text(json.dumps(ctx.camera.to_dict()))
 
 
-def evaluate(data: Path, models: Path | None, use_fit: bool) -> dict:
+def evaluate(data: Path, models: Path | None, use_fit: bool, weak_axis: bool = True) -> dict:
     from colibri_core.camera import CameraModel
     from colibri_core.dataset import read_rgb
     from colibri_core.rotations import robust_axis_mean
@@ -83,9 +83,9 @@ def evaluate(data: Path, models: Path | None, use_fit: bool) -> dict:
 
     camera = CameraModel.from_dict(json.loads((data / "camera.json").read_text()))
     cfg = LearnedPerceptionConfig(models_dir=str(models) if models else None, measure_tip=False,
-                                  fit={"enabled": use_fit})
+                                  fit={"enabled": use_fit, "weak_axis": weak_axis})
     p = LearnedPerception.from_config(camera, load_trocar_config().trocar, cfg)
-    fused, per_frame, fit_share = [], [], []
+    fused, per_frame, fit_share, weak_share = [], [], [], []
     for f in sorted(data.glob("seq*.json")):
         if "_" in f.stem:
             continue
@@ -102,17 +102,20 @@ def evaluate(data: Path, models: Path | None, use_fit: bool) -> dict:
             axes.append(a)
             per_frame.append(float(np.degrees(np.arccos(np.clip(a @ axis_true, -1, 1)))))
             fit_share.append(est.extra.get("axis_source") == "fit")
+            weak_share.append(est.extra.get("axis_source") == "fit_weak")
         if not axes:
             fused.append(90.0)
             continue
         m, _ = robust_axis_mean(np.array(axes))
         fused.append(float(np.degrees(np.arccos(np.clip(m @ axis_true, -1, 1)))))
     f, e = np.array(fused), np.array(per_frame)
-    return {"data": str(data), "models": str(models or "shipped"), "fit": use_fit, "sequences": len(f),
+    return {"data": str(data), "models": str(models or "shipped"), "fit": use_fit, "weak_axis": weak_axis,
+            "sequences": len(f),
             "fused_median_deg": float(np.median(f)), "fused_under5": float(np.mean(f < 5)),
             "fused_under3": float(np.mean(f < 3)), "fused_max_deg": float(f.max()),
             "frame_median_deg": float(np.median(e)), "frame_under5": float(np.mean(e < 5)),
-            "fit_share": float(np.mean(fit_share)) if fit_share else None}
+            "fit_share": float(np.mean(fit_share)) if fit_share else None,
+            "fit_weak_share": float(np.mean(weak_share)) if weak_share else None}
 
 
 def main() -> None:
@@ -129,12 +132,13 @@ def main() -> None:
     e.add_argument("--data", type=Path, required=True)
     e.add_argument("--models", type=Path, default=None)
     e.add_argument("--no-fit", action="store_true")
+    e.add_argument("--no-weak-axis", action="store_true", help="a refused fit never gives the axis")
     e.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     if a.cmd == "render":
         render(a.out, a.count, a.frames, a.seed, a.turn, a.samples)
         return
-    res = evaluate(a.data, a.models, not a.no_fit)
+    res = evaluate(a.data, a.models, not a.no_fit, weak_axis=not a.no_weak_axis)
     print(json.dumps(res, indent=1))
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)

@@ -4,8 +4,9 @@
 detector (``colibri_infer.tep_detector.TepDetector``) -> crop around the TEP -> axis regressor
 (``colibri_infer.axis_regressor.AxisRegressor``) -> the trocar model fitted to the frame as captured,
 seeded by the network (:mod:`colibri_dock.perception.trocar_fit`: TEP, axis and hub size; the fit
-decides where the pixels allow it, else the networks' TEP and axis stand and the hub's apparent
-size comes from :func:`colibri_dock.perception.hub_fit.hub_major_from_image`) -> temporal filters
+decides where the pixels allow it, else the networks' TEP stands, the axis is the fit's where it was
+refused on the tilt's evidence alone (``fit_weak``) or the network's, and the hub's apparent size
+comes from :func:`colibri_dock.perception.hub_fit.hub_major_from_image`) -> temporal filters
 (``colibri_infer.temporal.TepTemporalFilter``, ``colibri_infer.averaging.make_axis_filter``) ->
 the instrument tip's pixel (:class:`colibri_dock.perception.tip.TipDetector`, for the planner's
 hand-eye correction; on frames with or without a TEP).
@@ -58,7 +59,7 @@ class LearnedPerception(Perception):
         self.passes = {"full": 0, "roi": 0}
         self.tip_detector = tip_detector
         self.optics = optics
-        self.fit_counts = {"fit": 0, "net": 0}   # which one gave the axis, per frame with a TEP
+        self.fit_counts = {"fit": 0, "fit_weak": 0, "net": 0}   # which one gave the axis, per frame with a TEP
         self.reset()
 
     @classmethod
@@ -171,7 +172,7 @@ class LearnedPerception(Perception):
         tep = self._tep_filter.update(meas["tep_px"])
         # a fit held within the filter's window outranks the network: its frames keep the window's fits
         self._fit_age = 0 if meas["source"] == "fit" else self._fit_age + 1
-        skip_net = meas["source"] == "net" and self._fit_age < self.cfg.filter_frames
+        skip_net = meas["source"] != "fit" and self._fit_age < self.cfg.filter_frames
         axis = self._axis_filter.update(None if skip_net else meas["axis_cam"], meas["axis_conf"])
         tep = meas["tep_px"] if tep is None else np.asarray(tep, float)
         axis = meas["axis_cam"] if axis is None else np.asarray(axis, float)
@@ -206,7 +207,8 @@ class LearnedPerception(Perception):
     def _measure(self, raw, rgb, cam_raw: CameraModel, tep_raw: np.ndarray) -> dict:
         """TEP, axis and hub size of one frame (pixels of ``raw``): the network's axis seeds the model
         fit, the fit decides when the pixels allow it (:mod:`colibri_dock.perception.trocar_fit`),
-        else the networks' TEP and axis stand and the hub fit measures the size."""
+        else the networks' TEP stands, the axis is a weak fit's (source ``fit_weak``) or the network's,
+        and the hub fit measures the size."""
         fc = self.cfg.fit
         self._fit_count += 1
         lock = self._fit_lock
@@ -223,11 +225,14 @@ class LearnedPerception(Perception):
         self._fit_lock = None
         if net is None:   # the fit was seeded by the last one and failed: the network after all
             net = self._net_axis(raw, rgb, tep_raw)
-        self.fit_counts["net"] += 1
         axis = np.asarray(net.axis_cam, float)
-        return {"tep_px": tep_raw, "axis_cam": axis, "axis_conf": float(net.confidence),
-                "hub_major_px": self._hub_size(raw, cam_raw, tep_raw, axis), "source": "net", "fit": fit, "net": net,
-                "detector_tep_px": tep_raw}
+        # a weak fit (on the trocar, its tilt not pinned down) still gives a better axis than the network's:
+        # the axis only, at the network's confidence; the TEP, the hub size and the next frame's seed stay the network's
+        source = "fit_weak" if fit is not None and fit.weak and fc.weak_axis else "net"
+        self.fit_counts[source] += 1
+        return {"tep_px": tep_raw, "axis_cam": np.asarray(fit.axis_cam, float) if source == "fit_weak" else axis,
+                "axis_conf": float(net.confidence), "hub_major_px": self._hub_size(raw, cam_raw, tep_raw, axis),
+                "source": source, "fit": fit, "net": net, "detector_tep_px": tep_raw}
 
     def _net_axis(self, raw, rgb, tep_raw: np.ndarray):
         """The axis regressor on the detector's input (``rgb``), the TEP given in ``raw``'s pixels."""

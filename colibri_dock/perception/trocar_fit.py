@@ -17,7 +17,8 @@ the camera frame and the axis; the roll about the axis is not observable):
 Two seeds are fitted, the given axis and its mirror about the line of sight (the two-fold
 ambiguity of a circle's pose), and the better-supported fit is kept. The result carries the
 pose covariance (axis and TEP standard deviations from the residuals), each edge group's
-support, and ``ok``: whether the pixels allow trusting it (:meth:`TrocarFitResult.accept`).
+support, ``ok``: whether the pixels allow trusting it, and ``weak``: refused only because the
+pixels do not pin the tilt down (its axis is still better than the network's seed).
 numpy + OpenCV only.
 """
 
@@ -68,6 +69,8 @@ class TrocarFitConfig(StrictModel):
     max_seed_deg: float = Field(90.0, gt=0)     # accept: the fitted axis within this of the seed (90: off)
     max_tep_shift_px: float = Field(12.0, gt=0)  # accept: the fitted TEP within this of the seed (image px)
     min_major_px: float = Field(20.0, gt=0)     # accept: the hub's apparent diameter (image px)
+    weak_axis: bool = True          # a fit refused on the tilt's evidence alone (edge support, collar, axis std)
+    #                                 still gives the axis, in place of the network's (test720: 4.7 vs 8.3 deg median)
 
 
 @dataclass
@@ -87,6 +90,8 @@ class TrocarFitResult:
     hub_major_px: float | None = None     # apparent hub diameter of the fitted pose (camera pixels)
     seed: str = ""                        # which seed won: "given" or "mirror"
     iterations: int = 0
+    weak: bool = False    # refused on the tilt's evidence alone: on the trocar (size, TEP and seed tests passed),
+    #                       its axis still nearer the truth than the network's; its TEP, size and depth not trusted
 
     @property
     def confidence(self) -> float:
@@ -551,24 +556,32 @@ def _result(pose: _Pose, which: str, cam: CameraModel, a_seed: np.ndarray, tep_s
     res = TrocarFitResult(True, "", tep, axis, pose.t.copy(), axis_std, float(np.sqrt(np.trace(tep_cov))),
                           float(np.sqrt(max(u @ cov[:3, :3] @ u, 0.0))), pose.support, pose.residual_px,
                           hub_major_px(cam, pose.t, axis, D), which, pose.iterations)
-    res.ok, res.reason = _accept(res, a_seed, tep_seed_px, cfg)
+    pose_refused = _refuse_pose(res, a_seed, tep_seed_px, cfg)
+    tilt_refused = "" if pose_refused else _refuse_tilt(res, cfg)
+    res.ok, res.reason, res.weak = not (pose_refused or tilt_refused), pose_refused or tilt_refused, bool(tilt_refused)
     return res
 
 
-def _accept(r: TrocarFitResult, a_seed: np.ndarray, tep_seed_px: np.ndarray, cfg: TrocarFitConfig) -> tuple[bool, str]:
-    """Whether the pixels allow trusting the fit, and why not."""
-    sup = min(r.support.get("lumen", 0.0), r.support.get("top", 0.0))
+def _refuse_pose(r: TrocarFitResult, a_seed: np.ndarray, tep_seed_px: np.ndarray, cfg: TrocarFitConfig) -> str:
+    """Why the fit is not on the seeded trocar at all ("" when it is): too small, or moved far."""
     ang = float(np.degrees(np.arccos(np.clip(abs(r.axis_cam @ a_seed), -1, 1))))
     if r.hub_major_px is None or r.hub_major_px < cfg.min_major_px:
-        return False, f"the hub is too small in the image ({r.hub_major_px or 0:.1f} px)"
-    if sup < cfg.min_support:
-        return False, f"weak edge support (lumen {r.support.get('lumen', 0):.2f}, top {r.support.get('top', 0):.2f})"
-    if r.support.get("collar", 0.0) < cfg.min_collar_support:
-        return False, f"weak collar edge (support {r.support.get('collar', 0.0):.2f})"
-    if r.axis_std_deg > cfg.max_axis_std_deg:
-        return False, f"axis uncertain ({r.axis_std_deg:.2f} deg std)"
+        return f"the hub is too small in the image ({r.hub_major_px or 0:.1f} px)"
     if r.seed == "given" and ang > cfg.max_seed_deg:
-        return False, f"the fit moved {ang:.1f} deg away from the seed"
+        return f"the fit moved {ang:.1f} deg away from the seed"
     if float(np.linalg.norm(r.tep_px - tep_seed_px)) > cfg.max_tep_shift_px:
-        return False, "the fitted TEP moved far from the seed"
-    return True, ""
+        return "the fitted TEP moved far from the seed"
+    return ""
+
+
+def _refuse_tilt(r: TrocarFitResult, cfg: TrocarFitConfig) -> str:
+    """Why the pixels do not pin the fit's tilt down ("" when they do): the edges' support, the
+    collar's (the tilt's main cue) and the fit's axis standard deviation."""
+    sup = min(r.support.get("lumen", 0.0), r.support.get("top", 0.0))
+    if sup < cfg.min_support:
+        return f"weak edge support (lumen {r.support.get('lumen', 0):.2f}, top {r.support.get('top', 0):.2f})"
+    if r.support.get("collar", 0.0) < cfg.min_collar_support:
+        return f"weak collar edge (support {r.support.get('collar', 0.0):.2f})"
+    if r.axis_std_deg > cfg.max_axis_std_deg:
+        return f"axis uncertain ({r.axis_std_deg:.2f} deg std)"
+    return ""

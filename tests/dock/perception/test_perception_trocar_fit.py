@@ -31,9 +31,10 @@ def _circle(R, t, r, z, n=180):
     return CAMERA.project(p @ R.T + t)
 
 
-def _draw_trocar(R: np.ndarray, t: np.ndarray, seed: int = 0) -> np.ndarray:
+def _draw_trocar(R: np.ndarray, t: np.ndarray, seed: int = 0, collar: int = 95) -> np.ndarray:
     """A synthetic frame: sclera-like background, the collar, the hub wall, the top face and the dark
-    lumen painted back to front (exact projections, 4x supersampled), plus sensor noise."""
+    lumen painted back to front (exact projections, 4x supersampled), plus sensor noise. ``collar``:
+    its shade (150: the background's, no collar edge)."""
     S = 4
     img = np.full((720 * S, 1280 * S), 150, np.uint8)
 
@@ -41,7 +42,7 @@ def _draw_trocar(R: np.ndarray, t: np.ndarray, seed: int = 0) -> np.ndarray:
         pts = np.round((uv + 0.5) * S - 0.5).astype(np.int32)
         cv2.fillPoly(img, [cv2.convexHull(pts)], int(value))
 
-    poly(_circle(R, t, 1.3, -1.1), 95)                                       # collar top
+    poly(_circle(R, t, 1.3, -1.1), collar)                                   # collar top
     wall = np.concatenate([_circle(R, t, 1.0, -1.1), _circle(R, t, 1.0, -0.08)])
     poly(wall, 60)                                                          # the hub wall (its hull)
     poly(_circle(R, t, 0.96, -0.04), 215)                                   # the top face
@@ -177,7 +178,7 @@ def test_learned_perception_reports_the_fit_and_seeds_it_from_the_network_every_
         assert np.degrees(np.arccos(np.clip(e.axis_cam @ R[:, 2], -1, 1))) < 1.0     # not the network's 8 deg
         assert e.hub_major_px == pytest.approx(2.0 * CAMERA.fx / np.linalg.norm(t), rel=0.05)
     assert reg.calls == 2            # frames 0 and 3 seed from the network, 1 and 2 from the last fit
-    assert p.fit_counts == {"fit": 4, "net": 0}
+    assert p.fit_counts == {"fit": 4, "fit_weak": 0, "net": 0}
     # the fit off: the network's axis is what comes out
     p2 = LearnedPerception(CAMERA, TrocarGeometry(), _TrueDetector(tep), _OffAxisRegressor(R[:, 2]),
                            LearnedPerceptionConfig(filter_frames=1, tracking=False, measure_tip=False,
@@ -206,3 +207,41 @@ def test_a_held_fit_outranks_the_network_in_the_axis_filter():
     err = [np.degrees(np.arccos(np.clip(e.axis_cam @ R[:, 2], -1, 1))) for e in out]
     assert max(err[:3]) < 1.0           # within the window the held fit is what comes out ...
     assert err[3] == pytest.approx(8.0, abs=0.05)   # ... after it, the network's axis
+
+
+def test_a_fit_without_the_tilts_evidence_is_weak_and_gives_the_axis_in_place_of_the_network():
+    from colibri_dock.cameras.base import Frame
+    from colibri_dock.config import LearnedPerceptionConfig
+    from colibri_dock.perception.learned import LearnedPerception
+
+    R, t = _pose(25.0, 0.3)
+    rgb = _draw_trocar(R, t, collar=150)          # the collar in the sclera's shade: no tilt cue there
+    tep = CAMERA.project(t[None])[0]
+    seed = _OffAxisRegressor(R[:, 2]).axis
+    r = fit_trocar(rgb, CAMERA, tep, seed, float(np.linalg.norm(t)))
+    assert not r.ok and r.weak and r.reason.startswith("weak collar edge"), r.reason
+
+    def run(weak_axis: bool):
+        cfg = LearnedPerceptionConfig(filter_frames=1, tracking=False, measure_tip=False,
+                                      fit={"weak_axis": weak_axis})
+        p = LearnedPerception(CAMERA, TrocarGeometry(), _TrueDetector(tep), _OffAxisRegressor(R[:, 2]), cfg)
+        e = p.process(frame=Frame(rgb, 0.0, 0), now=0.0)
+        return e, p.fit_counts, np.degrees(np.arccos(np.clip(e.axis_cam @ R[:, 2], -1, 1)))
+
+    e, counts, err = run(True)
+    assert e.extra["axis_source"] == "fit_weak" and counts == {"fit": 0, "fit_weak": 1, "net": 0}
+    assert err < 4.0                                              # the network's seed: 8 deg
+    assert np.allclose(e.tep_px, tep)                             # the TEP stays the detector's
+    assert e.confidence == pytest.approx(0.8)                     # at the network's confidence
+    e, counts, err = run(False)
+    assert e.extra["axis_source"] == "net" and err == pytest.approx(8.0, abs=0.01)
+
+
+def test_a_fit_off_the_trocar_is_not_weak():
+    R, t = _pose(25.0, 0.3)
+    rgb = _draw_trocar(R, t)
+    tep = CAMERA.project(t[None])[0]
+    small = cv2.resize(rgb, (320, 180), interpolation=cv2.INTER_AREA)     # the hub too small to trust at all
+    r = fit_trocar(small, CAMERA, (tep + 0.5) / 4 - 0.5, R[:, 2], float(np.linalg.norm(t)),
+                   cfg=TrocarFitConfig(min_major_px=30.0))
+    assert not r.ok and not r.weak and "too small" in r.reason, r.reason
