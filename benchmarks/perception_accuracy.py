@@ -9,7 +9,7 @@ error of the network (crop at the detected TEP), of the fit where it holds, and 
 perception reports. Pixels are those of the dataset's camera.
 
     python benchmarks/perception_accuracy.py --data data/test720 [--models models] [--json out.json]
-        [--label NAME] [--no-fit] [--no-fallback] [--no-weak-axis] [--max-frames N]
+        [--label NAME] [--no-fit] [--no-fallback] [--weak-axis] [--max-frames N]
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ def _angle_deg(a, b) -> float:
 
 
 def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | None, threads: int = 2,
-             fallback: bool | None = None, weak_axis: bool = True) -> dict:
+             fallback: bool | None = None, weak_axis: bool = False) -> dict:
     from colibri_core.camera import CameraModel
     from colibri_core.dataset import read_labels, read_rgb
     from colibri_core.schemas import load_trocar_config
@@ -138,13 +138,13 @@ def main() -> None:
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--no-fallback", action="store_true",
                     help="no whole-frame detector pass (the rig config's default); default: as exported")
-    ap.add_argument("--no-weak-axis", action="store_true",
-                    help="a refused fit never gives the axis (the network's instead; before 2026-12-17 (e))")
+    ap.add_argument("--weak-axis", action="store_true",
+                    help="a fit refused on the tilt's evidence alone gives the axis (fit.weak_axis; default off)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--label", default="")
     a = ap.parse_args()
     r = evaluate(a.data, a.models, not a.no_fit, a.max_frames, fallback=False if a.no_fallback else None,
-                 weak_axis=not a.no_weak_axis)
+                 weak_axis=a.weak_axis)
     r["whole_frame_fallback"] = "off" if a.no_fallback else "as exported"
     r["label"] = a.label
     print(_table(r))

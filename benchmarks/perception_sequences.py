@@ -10,7 +10,7 @@ robust axis mean (the planner's axis window). Reports the per-sequence fused err
 of sequences under 5 deg, beside the per-frame errors.
 
     python benchmarks/perception_sequences.py render --out data/seq720 --count 50 --frames 8
-    python benchmarks/perception_sequences.py eval --data data/seq720 [--models models] [--no-weak-axis] [--json f]
+    python benchmarks/perception_sequences.py eval --data data/seq720 [--models models] [--weak-axis] [--json f]
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ def render(out: Path, count: int, frames: int, seed: int, turn: float, samples: 
     (out / "camera.json").write_text(json.dumps(ctx.camera.to_dict()))
 
 
-def evaluate(data: Path, models: Path | None, use_fit: bool, weak_axis: bool = True) -> dict:
+def evaluate(data: Path, models: Path | None, use_fit: bool, weak_axis: bool = False) -> dict:
     from colibri_core.camera import CameraModel
     from colibri_core.dataset import read_rgb
     from colibri_core.rotations import robust_axis_mean
@@ -132,13 +132,13 @@ def main() -> None:
     e.add_argument("--data", type=Path, required=True)
     e.add_argument("--models", type=Path, default=None)
     e.add_argument("--no-fit", action="store_true")
-    e.add_argument("--no-weak-axis", action="store_true", help="a refused fit never gives the axis")
+    e.add_argument("--weak-axis", action="store_true", help="a weak fit gives the axis (fit.weak_axis)")
     e.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     if a.cmd == "render":
         render(a.out, a.count, a.frames, a.seed, a.turn, a.samples)
         return
-    res = evaluate(a.data, a.models, not a.no_fit, weak_axis=not a.no_weak_axis)
+    res = evaluate(a.data, a.models, not a.no_fit, weak_axis=a.weak_axis)
     print(json.dumps(res, indent=1))
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)

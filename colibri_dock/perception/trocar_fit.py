@@ -69,8 +69,9 @@ class TrocarFitConfig(StrictModel):
     max_seed_deg: float = Field(90.0, gt=0)     # accept: the fitted axis within this of the seed (90: off)
     max_tep_shift_px: float = Field(12.0, gt=0)  # accept: the fitted TEP within this of the seed (image px)
     min_major_px: float = Field(20.0, gt=0)     # accept: the hub's apparent diameter (image px)
-    weak_axis: bool = True          # a fit refused on the tilt's evidence alone (edge support, collar, axis std)
-    #                                 still gives the axis, in place of the network's (test720: 4.7 vs 8.3 deg median)
+    weak_axis: bool = False         # a fit refused on the tilt's evidence alone (edge support, collar, axis std)
+    #                                 gives the axis in place of the network's: per frame 4.7 vs 8.3 deg median
+    #                                 (test720), but not adopted for docking yet (BENCHMARKS.md, "The weak fit")
 
 
 @dataclass

@@ -67,7 +67,8 @@ perception:
       net_every: 5        # while the fit holds, the axis network runs on every N-th frame only (the fit tracks itself)
       min_collar_support: 0.7   # accept: the collar's edge found along 70 % of its visible length (the tilt's cue) ...
       max_axis_std_deg: 0.4     # ... and the fit's axis standard deviation below this; else the networks' TEP and axis,
-      weak_axis: true           # ... except that a fit refused on those tilt tests alone gives the axis (test720: 4.7 vs 8.3 deg)
+      weak_axis: false          # true: a fit refused on those tilt tests alone gives the axis (per frame 4.7 vs 8.3 deg on
+      #                           test720; the 40 render trials: 37/40 with 1 hub contact, trial 24's ray depth: not adopted)
 
 depth:
   mode: fused             # ray (the paper: triangulated from the rays of the moving camera) | hub | fused
