@@ -185,7 +185,8 @@ class LearnedPerception(Perception):
                  "net_axis_cam": None if meas["net"] is None else np.asarray(meas["net"].axis_cam, float)}
         if meas["fit"] is not None:
             f = meas["fit"]
-            extra["fit"] = {"ok": f.ok, "reason": f.reason, "axis_std_deg": f.axis_std_deg, "support": f.support}
+            extra["fit"] = {"ok": f.ok, "weak": f.weak, "reason": f.reason, "axis_std_deg": f.axis_std_deg,
+                            "support": f.support}
         return Estimate(found=True, timestamp=frame.timestamp, tep_px=rescale_px(tep, s),
                         axis_cam=axis / np.linalg.norm(axis), confidence=float(min(det.confidence, meas["axis_conf"])),
                         hub_major_px=hub, frame_index=frame.index, tip_px=self._tip_px(raw), extra=extra)

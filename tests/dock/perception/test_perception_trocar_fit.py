@@ -230,6 +230,7 @@ def test_a_fit_without_the_tilts_evidence_is_weak_and_gives_the_axis_in_place_of
 
     e, counts, err = run(True)
     assert e.extra["axis_source"] == "fit_weak" and counts == {"fit": 0, "fit_weak": 1, "net": 0}
+    assert e.extra["fit"]["weak"] and not e.extra["fit"]["ok"]
     assert err < 4.0                                              # the network's seed: 8 deg
     assert np.allclose(e.tep_px, tep)                             # the TEP stays the detector's
     assert e.confidence == pytest.approx(0.8)                     # at the network's confidence
