@@ -14,8 +14,8 @@ the camera frame and the axis; the roll about the axis is not observable):
 3. the normal offsets are the residuals; Tukey weights, a damped Gauss-Newton step on the
    pose; the search window shrinks as the fit converges.
 
-Two seeds are fitted, the given axis and its mirror about the line of sight (the two-fold
-ambiguity of a circle's pose), and the better-supported fit is kept. The result carries the
+With ``try_mirror`` (off by default) two seeds are fitted, the given axis and its mirror about the
+line of sight (the two-fold ambiguity of a circle's pose), and the better-supported fit is kept. The result carries the
 pose covariance (axis and TEP standard deviations from the residuals), each edge group's
 support, ``ok``: whether the pixels allow trusting it, and ``weak``: refused only because the
 pixels do not pin the tilt down (its axis is still better than the network's seed).
@@ -557,9 +557,11 @@ def _result(pose: _Pose, which: str, cam: CameraModel, a_seed: np.ndarray, tep_s
     res = TrocarFitResult(True, "", tep, axis, pose.t.copy(), axis_std, float(np.sqrt(np.trace(tep_cov))),
                           float(np.sqrt(max(u @ cov[:3, :3] @ u, 0.0))), pose.support, pose.residual_px,
                           hub_major_px(cam, pose.t, axis, D), which, pose.iterations)
-    pose_refused = _refuse_pose(res, a_seed, tep_seed_px, cfg)
-    tilt_refused = "" if pose_refused else _refuse_tilt(res, cfg)
-    res.ok, res.reason, res.weak = not (pose_refused or tilt_refused), pose_refused or tilt_refused, bool(tilt_refused)
+    res.reason = _refuse_pose(res, a_seed, tep_seed_px, cfg)
+    if not res.reason:                     # on the trocar: do the pixels pin its tilt down?
+        res.reason = _refuse_tilt(res, cfg)
+        res.weak = bool(res.reason)
+    res.ok = not res.reason
     return res
 
 
