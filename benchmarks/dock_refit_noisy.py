@@ -33,20 +33,29 @@ def _trial_truth(header: dict, cfg, camera, geometry, kin, T_tool_cam):
 
 
 def _frames(path: Path):
-    """(header, {frame index: cycle row}, [cycle rows with a new estimate])."""
-    header, by_frame, with_est, seen = None, {}, [], set()
+    """(header, {capture time: cycle row}, [cycle rows with a new estimate]).
+
+    An estimate is stamped with its frame's capture time (``estimate.t``), the ``now`` of the
+    cycle that took the frame: that row's joints are the capture pose. (A row's ``frame`` is the
+    count of frames taken so far, one more than the index of the frame it took: matching on it
+    put the truth one cycle early, a TEP error of one cycle's image motion on moving frames.)"""
+    header, by_time, with_est, seen = None, {}, [], set()
     for line in path.open():
         row = json.loads(line)
         if row.get("type") == "header":
             header = row
         elif row.get("type") == "cycle":
-            if row.get("frame") is not None:
-                by_frame.setdefault(row["frame"], row)
+            by_time.setdefault(_time_key(row["now"]), row)
             est = row.get("estimate")
             if est and est.get("frame") is not None and est["frame"] not in seen:
                 seen.add(est["frame"])
                 with_est.append(row)
-    return header, by_frame, with_est
+    return header, by_time, with_est
+
+
+def _time_key(t: float) -> int:
+    """A capture time as a dictionary key (microseconds: the logged floats of one time agree)."""
+    return round(float(t) * 1e6)
 
 
 def _gate_depths(path: Path) -> list[dict]:
@@ -74,12 +83,12 @@ def measure(log_dir: Path, hidden_px: float) -> dict:
     kin = Kinematics(robot_cfg)
     px_err, misses, hidden, n_frames, trials = [], 0, 0, 0, []
     for path in sorted(log_dir.glob("trial_*.jsonl")):
-        header, by_frame, rows = _frames(path)
+        header, by_time, rows = _frames(path)
         spec = _trial_truth(header, cfg, camera, geometry, kin, T_tool_cam)
         axes, hubs = [], []
         for row in rows:
             est = row["estimate"]
-            cap = by_frame.get(est["frame"])
+            cap = by_time.get(_time_key(est["t"]))
             if cap is None or "truth" not in cap:
                 continue
             n_frames += 1

@@ -118,7 +118,7 @@ def _planner_for(run: dict, config: DockConfig):
     return planner, safety
 
 
-def _header_config(run: dict) -> DockConfig:
+def header_config(run: dict) -> DockConfig:
     from colibri_core.config import ConfigError, config_from_dict
 
     try:
@@ -128,15 +128,17 @@ def _header_config(run: dict) -> DockConfig:
         raise LogFormatError(f"{run['path']}: the header's config is not today's ({exc}); pass --config") from None
 
 
-def replan(run: dict, config: DockConfig | None = None) -> ReplanResult:
-    """Re-plan a log read by :func:`colibri_dock.replay.load_run` (``config``: None, the log's)."""
+def replan(run: dict, config: DockConfig | None = None, on_cycle=None) -> ReplanResult:
+    """Re-plan a log read by :func:`colibri_dock.replay.load_run` (``config``: None, the log's);
+    ``on_cycle(record, planner)`` after each re-planned cycle (what the planner estimates from the
+    log's inputs; ``benchmarks/dock_depth_replay.py``)."""
     from colibri_dock.loop import DockingLoop
 
     cycles = run["cycles"]
     if any(not isinstance(c.get("now"), int | float) for c in cycles):
         raise LogFormatError(f"{run['path']}: a cycle record has no 'now' (logs written before 2026-12-17): "
                              "it cannot be re-planned")
-    planner, safety = _planner_for(run, config or _header_config(run))
+    planner, safety = _planner_for(run, config or header_config(run))
     executor = _ReplayExecutor(safety, sorted(run["events"], key=lambda e: e["t"]))
     loop = DockingLoop(planner, executor, types.SimpleNamespace(want_tip=lambda wanted: None))
     identical, first = 0, None
@@ -153,6 +155,8 @@ def replan(run: dict, config: DockConfig | None = None) -> ReplanResult:
             identical += 1
         elif first is None:
             first = {"cycle": i, "t": float(rec["t"]), "stage": rec.get("stage"), "logged": logged, "replanned": got}
+        if on_cycle is not None:
+            on_cycle(rec, planner)
         stage_now = cy.step.stage.value if rig else planner.stage.value
         for st, stage in ((stages_logged, rec.get("stage")), (stages_new, stage_now)):
             if not st or st[-1][1] != stage:

@@ -1,25 +1,27 @@
 # configs/dock/default.yaml with perception.noisy re-fitted to the 40-trial render run (seed 2026,
-# commit be674c6 = the adopted default.yaml; generated 2026-12-17):
+# 1280x720, commit 3af0d24 with perception.learned.fit.weak_axis on: the noisy model has no weak fit,
+# and the per-frame axis error in the loop is the same as at be674c6, 2.80 vs 2.81 deg median;
+# generated 2026-12-17 (f) after the re-fit's capture-time fix, benchmarks/dock_refit_noisy.py):
 #   .venv/bin/python benchmarks/dock_refit_noisy.py --logs <--log-dir of the render run> --yaml fit.yaml
 #   (this file = default.yaml deep-updated with fit.yaml, so `-c` gives the render loop's settings)
 # Use: colibri-dock sim --trials 200 --seed 2024 -c benchmarks/configs/dock_noisy_refit_renders.yaml
 # The fit (per frame / per trial, with the counts it came from):
 #   perception:
 #     noisy:
-#       tep_sigma_px: 0.9637   # robust std per axis; median error 1.71 px
+#       tep_sigma_px: 0.3914   # robust std per axis; median error 0.64 px
 #       outlier_prob: 0   # found > 20 px off
-#       dropout_prob: 0.04021   # 60 misses not hidden by the instrument
-#       axis_sigma_rad: 0.03034   # per frame, around the trial's mean
-#       axis_bias_sigma_rad: 0.03087   # per trial; median error 2.81 deg
+#       dropout_prob: 0.03929   # 60 misses not hidden by the instrument
+#       axis_sigma_rad: 0.03075   # per frame, around the trial's mean
+#       axis_bias_sigma_rad: 0.02905   # per trial; median error 2.80 deg
 #       axis_outlier_prob: 0   # in the scatter above
-#       hub_rel_sigma: 0.01561   # 492 hub sizes
-#       hub_bias_rel_sigma: 0.008113   # per trial, around the mean
-#       hub_bias_rel_mean: 0.0006413   # mean over trials (perception.learned.hub_scale 0.9994 of today's removes it)
+#       hub_rel_sigma: 0.01534   # 489 hub sizes
+#       hub_bias_rel_sigma: 0.007766   # per trial, around the mean
+#       hub_bias_rel_mean: -0.0005251   # mean over trials (perception.learned.hub_scale 1.0005 of today's removes it)
 #       hub_sigma_px: 0   # in the relative terms
 #       latency_s: 0.1   # sim.render.latency_s
 #       latency_jitter_s: 0   # fixed in the render loop
 #       rate_hz: 10   # one estimate per latency
-#       instrument_hides_px: 8   # 360 estimates hidden
+#       instrument_hides_px: 8   # 345 estimates hidden
 files:
   camera: null
   hand_eye: null
@@ -34,18 +36,18 @@ perception:
   kind: noisy
   stale_after_s: 0.3
   noisy:
-    tep_sigma_px: 0.9637
+    tep_sigma_px: 0.3914
     outlier_prob: 0
     outlier_sigma_px: 60.0
-    axis_sigma_rad: 0.03034
+    axis_sigma_rad: 0.03075
     axis_outlier_prob: 0
     axis_outlier_rad: 0.436
     hub_sigma_px: 0
-    hub_rel_sigma: 0.01561
-    hub_bias_rel_sigma: 0.008113
+    hub_rel_sigma: 0.01534
+    hub_bias_rel_sigma: 0.007766
     latency_s: 0.1
     latency_jitter_s: 0
-    dropout_prob: 0.04021
+    dropout_prob: 0.03929
     occlusion_rate_hz: 0.05
     occlusion_duration_s:
     - 0.2
@@ -55,8 +57,8 @@ perception:
     tip_bias_sigma_px: 1.0
     tip_outlier_prob: 0.05
     tip_outlier_sigma_px: 10.0
-    axis_bias_sigma_rad: 0.03087
-    hub_bias_rel_mean: 0.0006413
+    axis_bias_sigma_rad: 0.02905
+    hub_bias_rel_mean: -0.0005251
     rate_hz: 10
     instrument_hides_px: 8
   learned:
@@ -83,6 +85,7 @@ perception:
       net_every: 5
       min_collar_support: 0.7
       max_axis_std_deg: 0.4
+      weak_axis: false
 depth:
   mode: fused
   window_s: 1.0

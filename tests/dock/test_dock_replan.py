@@ -43,6 +43,20 @@ def test_the_logs_inputs_give_the_logged_commands_again(logs, name):
         assert any("planned" in c and c["planned"] != c["command"] for c in cycles)
 
 
+def test_on_cycle_sees_every_cycle_with_the_planners_estimate(logs):
+    """The hook the open-loop depth benchmark reads: once per cycle, the planner after that cycle,
+    whose TEP estimate is the one the log recorded."""
+    from colibri_dock.replan import replan
+    from colibri_dock.replay import load_run
+
+    run, seen = load_run(logs["docked"]), []
+    replan(run, on_cycle=lambda rec, planner: seen.append((rec, planner.tep_base)))
+    assert len(seen) == len(run["cycles"])
+    logged = [(np.asarray(r["plan"]["tep_base"]), tep) for r, tep in seen if (r.get("plan") or {}).get("tep_base")]
+    assert len(logged) > 20
+    assert all(tep is not None and np.allclose(want, tep) for want, tep in logged)
+
+
 def test_cli_replan_says_identical_and_exits_0(logs):
     r = CliRunner().invoke(app, ["replay", str(logs["docked"]), "--replan"])
     assert r.exit_code == 0, r.output
