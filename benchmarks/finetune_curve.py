@@ -10,7 +10,9 @@ imported with ``colibri-train import-coco``, the shipped detector is fine-tuned 
 ``colibri-train eval tep`` (coarse-to-fine, as the runtime). N = 0 is the shipped detector.
 
     python benchmarks/finetune_curve.py --pool data/shift_pool --test data/shift720 \
-        --out out/finetune --sizes 25 50 100 --steps 150
+        --out out/finetune --sizes 25 50 100 --steps 150 [--held-out-from 100]
+
+``--held-out-from K``: the pool's frames K.. (exact labels) join the test set(s); sizes <= K.
 """
 
 from __future__ import annotations
@@ -47,9 +49,11 @@ def write_noisy_coco(pool: Path, out_json: Path, noise_px: float, seed: int) -> 
     return len(data["images"])
 
 
-def subset_coco(src: Path, dst: Path, n: int) -> None:
+def subset_coco(src: Path, dst: Path, n: int, start: int = 0) -> None:
+    """The COCO file's images ``start .. start + n - 1`` (by id; ``n`` < 0: all from ``start``)."""
     data = json.loads(src.read_text())
-    images = sorted(data["images"], key=lambda im: im["id"])[:n]
+    ordered = sorted(data["images"], key=lambda im: im["id"])
+    images = ordered[start:] if n < 0 else ordered[start:start + n]
     keep = {im["id"] for im in images}
     data["images"] = images
     data["annotations"] = [a for a in data["annotations"] if a["image_id"] in keep]
@@ -59,7 +63,9 @@ def subset_coco(src: Path, dst: Path, n: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pool", type=Path, required=True, help="shifted-look frames standing for the lab's own")
-    ap.add_argument("--test", type=Path, required=True, help="held-out shifted-look test set")
+    ap.add_argument("--test", type=Path, nargs="+", required=True, help="held-out shifted-look test set(s)")
+    ap.add_argument("--held-out-from", type=int, default=None,
+                    help="the pool's frames from this index on: a further test set (exact labels), never tuned on")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--sizes", type=int, nargs="+", default=[25, 50, 100])
     ap.add_argument("--steps", type=int, default=150)
@@ -72,6 +78,19 @@ def main() -> None:
     ct = str(bin_dir / "colibri-train")
     coco = a.out / "pool_coco.json"
     n_pool = write_noisy_coco(a.pool, coco, a.label_noise_px, seed=0)
+    tests = list(a.test)
+    if a.held_out_from is not None:
+        n_pool = min(n_pool, a.held_out_from)
+        held = a.out / "held_out"
+        if not (held / "labels.jsonl").is_file():
+            from colibri_train.coco import export_coco
+
+            exact = a.out / "pool_exact_coco.json"
+            export_coco(a.pool, exact)
+            subset_coco(exact, a.out / "held_out_coco.json", -1, start=a.held_out_from)
+            _run([ct, "import-coco", str(a.out / "held_out_coco.json"), str(a.pool), str(held),
+                  "--camera", str(a.camera), "--v0", "negative"])
+        tests.append(held)
     results = []
     for n in [0] + [s for s in a.sizes if s <= n_pool]:
         run = a.out / f"ft_{n:03d}"
@@ -91,7 +110,8 @@ def main() -> None:
                       "--no-progress"] + (["--resume"] if (run / "last.pt").is_file() else []))
             ckpt = str(run / "best.pt")
         if not ev.is_file():
-            _run([ct, "eval", "tep", "--ckpt", ckpt, "--data", str(a.test), "--coarse-to-fine", "--coarse-fallback",
+            _run([ct, "eval", "tep", "--ckpt", ckpt, *[x for t in tests for x in ("--data", str(t))],
+                  "--coarse-to-fine", "--coarse-fallback",
                   "--crop-size", "128x128", "--max-frames", str(a.max_test_frames), "--json", str(ev)])
         results.append({"labelled_frames": n, **json.loads(ev.read_text())})
     (a.out / "curve.json").write_text(json.dumps(results, indent=1))
