@@ -10,9 +10,10 @@ imported with ``colibri-train import-coco``, the shipped detector is fine-tuned 
 ``colibri-train eval tep`` (coarse-to-fine, as the runtime). N = 0 is the shipped detector.
 
     python benchmarks/finetune_curve.py --pool data/shift_pool --test data/shift720 \
-        --out out/finetune --sizes 25 50 100 --steps 150 [--held-out-from 100]
+        --out out/finetune --sizes 25 50 --steps 200 --held-out-from 50
 
-``--held-out-from K``: the pool's frames K.. (exact labels) join the test set(s); sizes <= K.
+``--held-out-from K``: the pool's frames K.. (exact labels) join the test set(s), and only sizes <= K
+are fine-tuned (BENCHMARKS.md's run: a 100-frame pool, K = 50).
 """
 
 from __future__ import annotations

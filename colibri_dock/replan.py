@@ -12,8 +12,10 @@ first difference (after it the logged robot no longer follows the re-planned com
 from __future__ import annotations
 
 import types
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -128,7 +130,8 @@ def header_config(run: dict) -> DockConfig:
         raise LogFormatError(f"{run['path']}: the header's config is not today's ({exc}); pass --config") from None
 
 
-def replan(run: dict, config: DockConfig | None = None, on_cycle=None) -> ReplanResult:
+def replan(run: dict, config: DockConfig | None = None,
+           on_cycle: Callable[[dict, Any], None] | None = None) -> ReplanResult:
     """Re-plan a log read by :func:`colibri_dock.replay.load_run` (``config``: None, the log's);
     ``on_cycle(record, planner)`` after each re-planned cycle (what the planner estimates from the
     log's inputs; ``benchmarks/dock_depth_replay.py``)."""
