@@ -46,7 +46,7 @@ def _angle_deg(a, b) -> float:
 
 
 def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | None, threads: int = 2,
-             fallback: bool | None = None, weak_axis: bool = False) -> dict:
+             fallback: bool | None = None, weak_axis: bool = False, coarse_min_peak: float | None = None) -> dict:
     from colibri_core.camera import CameraModel
     from colibri_core.dataset import read_labels, read_rgb
     from colibri_core.schemas import load_trocar_config
@@ -59,7 +59,8 @@ def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | N
     trocar = load_trocar_config().trocar
     cfg = LearnedPerceptionConfig(models_dir=str(models) if models else None, filter_frames=1, tracking=False,
                                   measure_tip=False, hub_every=1, min_confidence=0.3,
-                                  fit={"enabled": use_fit, "weak_axis": weak_axis}, whole_frame_fallback=fallback)
+                                  fit={"enabled": use_fit, "weak_axis": weak_axis}, whole_frame_fallback=fallback,
+                                  coarse_min_peak=coarse_min_peak)
     p = LearnedPerception.from_config(camera, trocar, cfg)
     labels = read_labels(data)[: max_frames or None]
     det_err, fin_err, fp, out_ax, times = [], [], [], [], []
@@ -140,12 +141,15 @@ def main() -> None:
                     help="no whole-frame detector pass (the rig config's default); default: as exported")
     ap.add_argument("--weak-axis", action="store_true",
                     help="a fit refused on the tilt's evidence alone gives the axis (fit.weak_axis; default off)")
+    ap.add_argument("--coarse-min-peak", type=float, default=None,
+                    help="the coarse pass's peak threshold (perception.learned.coarse_min_peak; default: as exported)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--label", default="")
     a = ap.parse_args()
     r = evaluate(a.data, a.models, not a.no_fit, a.max_frames, fallback=False if a.no_fallback else None,
-                 weak_axis=a.weak_axis)
+                 weak_axis=a.weak_axis, coarse_min_peak=a.coarse_min_peak)
     r["whole_frame_fallback"] = "off" if a.no_fallback else "as exported"
+    r["coarse_min_peak"] = a.coarse_min_peak
     r["label"] = a.label
     print(_table(r))
     if a.json:

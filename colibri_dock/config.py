@@ -96,6 +96,9 @@ class LearnedPerceptionConfig(StrictModel):
     coarse_to_fine: bool | None = None               # whole-frame pass; None: as exported
     whole_frame_fallback: bool | None = None         # coarse-to-fine found nothing: the network on the whole
     #                                                  full-resolution frame (seconds on a CPU); None: as exported
+    coarse_min_peak: float | None = Field(None, gt=0, le=1)  # coarse pass's peak threshold (None: the
+    #                                                  exported decoder's); lower, it only proposes the window and
+    #                                                  the fine pass (its own threshold) decides
     measure_tip: bool = True                         # find the instrument tip in the image (hand-eye check)
     tip_search_px: float = Field(60.0, gt=0)         # ... this far (1280x720 px) around the calibrated prediction
     #                                                  (must exceed planner.tip.max_correction_px)

@@ -122,7 +122,8 @@ class TepDetector:
 
     def __init__(self, backend, decoder: DecoderSettings | None = None, expected_size: tuple[int, int] | None = None,
                  coarse_to_fine: bool = False, coarse_scale: float = 0.25, crop_size: tuple[int, int] = (256, 256),
-                 return_heatmap: bool = True, coarse_fallback: bool = False) -> None:
+                 return_heatmap: bool = True, coarse_fallback: bool = False,
+                 coarse_min_peak: float | None = None) -> None:
         if not 0 < coarse_scale <= 1:
             raise DetectorError(f"coarse_scale must be in (0, 1], got {coarse_scale}")
         self.backend = backend
@@ -135,6 +136,9 @@ class TepDetector:
         # coarse-to-fine: when the coarse pass finds nothing, run the whole-frame pass at full resolution
         # (a small trocar can vanish in the shrunk frame; costs a naive pass on frames without a trocar)
         self.coarse_fallback = bool(coarse_fallback)
+        # coarse-to-fine: the coarse pass's own peak threshold (None: the decoder's). Below the fine
+        # pass's, the shrunk frame only proposes the window and the full-resolution pass decides
+        self.coarse_min_peak = None if coarse_min_peak is None else float(coarse_min_peak)
 
     # -- construction
     @classmethod
@@ -227,7 +231,10 @@ class TepDetector:
         ws, hs = max(1, round(w * self.coarse_scale)), max(1, round(h * self.coarse_scale))
         small = cv2.resize(img, (ws, hs), interpolation=cv2.INTER_AREA)
         hm_c = self.heatmap(small)
-        tep_c, conf_c = decode(hm_c, DecoderSettings.from_dict({**self.decoder.to_dict(), "decoder": "subpixel"}))
+        coarse = {**self.decoder.to_dict(), "decoder": "subpixel"}
+        if self.coarse_min_peak is not None:
+            coarse["min_peak"] = self.coarse_min_peak
+        tep_c, conf_c = decode(hm_c, DecoderSettings.from_dict(coarse))
         t1 = time.perf_counter()
         if tep_c is None and self.coarse_fallback:
             return self._whole_frame(img, t0, {"coarse": t1 - t0})

@@ -58,6 +58,9 @@ perception:
     whole_frame_fallback: false  # coarse pass and its window found nothing: the whole 1280x720 frame at full
     #                       resolution (null: as exported). Off on a CPU: it blocks the loop 3.6-8 s per frame
     #                       (the link's hung-host guard stops the heartbeat after 5 s); on with a GPU
+    coarse_min_peak: 0.3  # the coarse pass's peak threshold (null: the exported decoder's 0.45): it only proposes
+    #                       the fine window, whose own 0.45 decides. Without the fallback, test720 (cold start, per
+    #                       frame): failure 22.1 -> 16.6 %, no-TEP detections 0/19 both (2026-12-17 (f))
     measure_tip: true     # find the instrument tip in the image (corrects the hand-eye; needs --hand-eye) ...
     tip_search_px: 60.0   # ... this far (1280x720 px) around where the calibration puts it (> planner.tip.max_correction_px)
     tip_every: 2          # ... on every N-th frame (~30 ms per call at 1280x720) ...

@@ -12,6 +12,7 @@ from train_fixtures import make_tep_dataset  # noqa: E402
 from typer.testing import CliRunner
 
 from colibri_core.dataset import Dataset
+from colibri_infer.decode import DecoderSettings
 from colibri_infer.tep_detector import DetectorError, TepDetector, preprocess
 from colibri_train.cli import app
 from colibri_train.engine import read_metrics
@@ -259,6 +260,38 @@ def test_coarse_fallback_also_runs_when_the_fine_window_finds_nothing():
     fb = TepDetector(be, coarse_to_fine=True, coarse_scale=0.25, coarse_fallback=True)(img)
     assert fb.found and np.linalg.norm(fb.tep_px - (900, 200)) < 0.5
     assert be.calls == [(320, 192), (256, 256), (1280, 736)] and {"fine", "fallback"} <= set(fb.timings_s)
+
+
+class _FaintWhenShrunk(_FakeBackend):
+    """Peaks at 0.38 on the shrunk frame and at 0.48 on a full-resolution window (trial 28 of the
+    render runs: a defocused trocar the coarse pass sees too faintly for the fine pass's 0.45)."""
+
+    def __call__(self, x):
+        out = super().__call__(x)
+        return out * (0.38 if x.shape[-2:] == (192, 320) else 0.48)
+
+
+def test_a_lower_coarse_threshold_lets_the_fine_pass_decide():
+    import cv2
+
+    img = np.full((720, 1280, 3), 40, np.uint8)
+    cv2.circle(img, (900, 200), 48, (255, 255, 255), -1)
+    settings = DecoderSettings(min_peak=0.45)
+    be = _FaintWhenShrunk()
+    plain = TepDetector(be, settings, coarse_to_fine=True, coarse_scale=0.25)(img)
+    assert not plain.found and be.calls == [(320, 192)]          # the coarse peak 0.38 < 0.45: no window
+    be2 = _FaintWhenShrunk()
+    low = TepDetector(be2, settings, coarse_to_fine=True, coarse_scale=0.25, coarse_min_peak=0.3)(img)
+    assert low.found and np.linalg.norm(low.tep_px - (900, 200)) < 0.5
+    assert low.confidence == pytest.approx(0.48, abs=0.01)
+    assert be2.calls == [(320, 192), (256, 256)]
+    # the fine pass keeps its own threshold: a window below it is still "not found"
+    class _FaintEverywhere(_FakeBackend):
+        def __call__(self, x):
+            return super().__call__(x) * 0.38
+
+    none = TepDetector(_FaintEverywhere(), settings, coarse_to_fine=True, coarse_min_peak=0.3)(img)
+    assert not none.found
 
 
 def test_export_records_the_coarse_fallback_for_the_runtime(trained, tmp_path):
