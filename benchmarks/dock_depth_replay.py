@@ -21,25 +21,20 @@ import json
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
-    """``"name: a.b=1, c.d=x"`` -> ``(name, {"a": {"b": 1}, "c": {"d": "x"}})`` (values read as YAML)."""
+    """``"name: a.b=1, c.d=x"`` -> ``(name, {"a": {"b": 1}, "c": {"d": "x"}})`` (the training CLIs'
+    ``--set`` parser, :func:`colibri_train.task_config.parse_sets`, on the comma-separated items)."""
+    from colibri_train.task_config import parse_sets
+
     name, _, body = text.partition(":")
     if not body.strip():
         raise SystemExit(f"--variant {text!r}: expected 'name: key.path=value[, ...]'")
-    overrides: dict = {}
-    for item in body.split(","):
-        key, eq, value = item.strip().partition("=")
-        if not eq or not key:
-            raise SystemExit(f"--variant {text!r}: {item.strip()!r} is not key.path=value")
-        node = overrides
-        *path, last = key.strip().split(".")
-        for part in path:
-            node = node.setdefault(part, {})
-        node[last] = yaml.safe_load(value)
-    return name.strip(), overrides
+    try:
+        return name.strip(), parse_sets(item.strip() for item in body.split(","))
+    except ValueError as exc:
+        raise SystemExit(f"--variant {text!r}: {exc}") from None
 
 
 def _along(point: np.ndarray | None, truth: np.ndarray, u: np.ndarray) -> float | None:
@@ -81,7 +76,7 @@ def summarize(rows: list[dict]) -> dict:
 
 
 def main() -> None:
-    from colibri_core.config import config_from_dict, deep_update, dump_config
+    from colibri_core.config import ConfigError, config_from_dict, deep_update, dump_config
     from colibri_dock.config import DockConfig
     from colibri_dock.logging_jsonl import LogFormatError
     from colibri_dock.replan import header_config
@@ -106,7 +101,10 @@ def main() -> None:
             continue
         cells = []
         for name, overrides in variants:
-            cfg = config_from_dict(deep_update(dump_config(base), overrides), DockConfig, source=f"variant {name}")
+            try:
+                cfg = config_from_dict(deep_update(dump_config(base), overrides), DockConfig, source=f"variant {name}")
+            except ConfigError as exc:
+                raise SystemExit(str(exc)) from None
             row = at_insertion(run, cfg)
             per_trial[name][path.stem] = row
             cells.append("no insertion" if row is None else f"{name} {row['fused_mm']:+.2f} "
