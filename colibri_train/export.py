@@ -2,8 +2,10 @@
 
 ``models.json`` (format ``colibridoc-models``, version 2; read by :mod:`colibri_infer.model_files`):
 
-* top level: ``created`` (UTC), ``git`` (``commit``, ``dirty``) of the exporting checkout, ``files``
-  (``{name: {"sha256", "size_bytes"}}``, what the loaders check), ``total_size_bytes``;
+* top level: ``created`` (UTC), ``written_by`` (``colibri-train export``, or ``colibri-train card``
+  when :func:`update_card` rewrote the card's content only), ``git`` (``commit``, ``dirty``) of the
+  writing checkout, ``files`` (``{name: {"sha256", "size_bytes"}}``, what the loaders check),
+  ``total_size_bytes``, ``card_extra`` (:mod:`colibri_train.model_card`);
 * ``tep``: everything :class:`colibri_infer.tep_detector.TepDetector` needs: the ONNX file, the input
   (NCHW float32 RGB in [0, 1]), where normalisation happens (inside the model), the input size
   policy (edge-pad to a multiple of 32, crop the output back; the expected camera size), the output
@@ -322,10 +324,11 @@ def compare_tep_precision(section: dict, fp32: bytes, fp16: bytes, records: list
 
 
 def write_models_json(out_dir: str | Path, sections: dict[str, dict], merge: bool = True,
-                      card_extra: dict | None = None) -> Path:
+                      card_extra: dict | None = None, written_by: str = "colibri-train export") -> Path:
     """Write ``out_dir/models.json`` (atomically) with ``sections`` (merged into the existing ones
     with ``merge``), the ``files`` table hashed from the folder and the card's supplied content
-    (:mod:`colibri_train.model_card`; kept from the existing file when None); returns its path."""
+    (:mod:`colibri_train.model_card`; kept from the existing file when None); ``written_by`` is
+    the command that wrote it (the card's header says so); returns its path."""
     out_dir = Path(out_dir)
     path = out_dir / MODELS_JSON
     meta: dict = {}
@@ -347,11 +350,39 @@ def write_models_json(out_dir: str | Path, sections: dict[str, dict], merge: boo
             raise ExportError(f"{f}: does not match the sha256 its '{key}' section records (changed after export)")
         sec["sha256"], sec["size_bytes"] = files[sec["file"]]["sha256"], files[sec["file"]]["size_bytes"]
     doc = {"format": MODELS_FORMAT, "format_version": MODELS_VERSION,
-           "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "git": git_state(),
+           "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"), "written_by": written_by,
+           "git": git_state(),
            "files": files, "total_size_bytes": sum(f["size_bytes"] for f in files.values()),
            "card_extra": card_extra, **meta}
     atomic_write_json(path, doc)
     return path
+
+
+# ----------------------------------------------------------------------------- colibri-train card
+
+
+def update_card(export_dir: str | Path, card_extra: str | Path) -> dict:
+    """``colibri-train card``: replace the supplied part of ``export_dir``'s card (``--card-extra``)
+    without re-exporting: the folder is checked first (every sha256), then ``models.json`` is
+    rewritten with the new ``card_extra`` (every model section, file and hash kept) and after it
+    ``MODEL_CARD.md``, each atomically: an interruption or failure leaves a loadable folder (at
+    worst the new ``models.json`` beside the old card). Returns the written ``models.json``."""
+    from colibri_train import model_card
+
+    d = Path(export_dir)
+    meta = read_models_json(d)                  # not an export folder: one line
+    extra = model_card.load_card_extra(card_extra)
+    hashes = verify_models_dir(d)               # a file missing or changed: refused, nothing written
+    named = {v["file"] for v in meta.values() if isinstance(v, dict) and isinstance(v.get("file"), str)}
+    if named != set(hashes):                    # write_models_json keeps the sections' files only
+        raise ExportError(f"{d / MODELS_JSON}: lists files no model section names "
+                          f"({', '.join(sorted(set(hashes) - named))}); re-export the folder")
+    write_models_json(d, {}, merge=True, card_extra=extra, written_by="colibri-train card")
+    meta = read_models_json(d)
+    if {n: e["sha256"] for n, e in meta["files"].items()} != hashes:   # (write_models_json checks this too)
+        raise ExportError(f"{d / MODELS_JSON}: the rewritten file table differs from the verified one")
+    model_card.write_model_card(d, meta)
+    return meta
 
 
 # ----------------------------------------------------------------------------- the command

@@ -1,4 +1,4 @@
-"""``colibri-train tep | import-coco | extract-frames | export | eval tep``.
+"""``colibri-train tep | import-coco | extract-frames | export | card | verify-models | eval tep``.
 
 Heavy imports (torch, smp, onnx) happen inside the commands, so ``colibri-train --help`` is fast.
 Every expected failure ends with one ``error: ...`` line on stderr: exit 2 for bad input, 1 for a
@@ -251,6 +251,32 @@ def verify_models_cmd(
         typer.echo(f"ok  {d / name}  {sha}")
 
 
+def card_cmd(
+    models: Path = typer.Argument(None, help="Export folder (default: the shipped models)."),
+    card_extra: Path = typer.Option(..., "--card-extra", help="Markdown or JSON with the data / training "
+                                    "commands and accuracy tables (as for export; docs/training_tep.md)."),
+) -> None:
+    """Rewrite MODEL_CARD.md (and models.json's card_extra) of an export folder; the models are not re-exported."""
+    from colibri_infer.model_files import MODEL_CARD, MODELS_JSON, resolve_models_dir
+
+    d = models
+    try:
+        d = resolve_models_dir(models)
+        from colibri_train.export import update_card
+
+        meta = update_card(d, card_extra)
+    except KeyboardInterrupt:
+        interrupted(f"interrupted: {d} still loads (models.json and MODEL_CARD.md are each written whole); "
+                    "run the command again")
+    except ValueError as exc:  # not an export folder, a changed model file, a bad --card-extra: nothing written
+        usage_error(exc_line(exc))
+    except OSError as exc:
+        runtime_failure(exc_line(exc))
+    kept = ", ".join(sorted(meta.get("files") or {}))
+    typer.echo(f"wrote {d / MODELS_JSON} and {d / MODEL_CARD} (card extra from {card_extra}; "
+               f"{kept} unchanged, sha256 checked)")
+
+
 def eval_tep_cmd(
     ckpt: Path = typer.Option(None, "--ckpt", help="TEP checkpoint or export folder (default: the shipped "
                               "models)."),
@@ -305,6 +331,7 @@ def register(app: typer.Typer, eval_app: typer.Typer) -> None:
     app.command("extract-frames")(extract_frames_cmd)
     app.command("export")(export_cmd)
     app.command("verify-models")(verify_models_cmd)
+    app.command("card")(card_cmd)
     eval_app.command("tep")(eval_tep_cmd)
 
 
