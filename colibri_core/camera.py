@@ -362,6 +362,12 @@ class CameraOptics:
         defocus = np.abs(1.0 / np.asarray(z_mm, float) - 1.0 / self.focus_distance_mm)
         return camera.fx * 2.0 * self.pinhole_aperture_radius_mm(camera) * defocus
 
+    def sharp_far_mm(self, camera: CameraModel, blur_px: float) -> float:
+        """The farthest depth imaged with a blur disc of at most ``blur_px`` (inf: all beyond the
+        focus distance are; the inverse of :meth:`blur_px` behind the focus)."""
+        inv = 1.0 / self.focus_distance_mm - blur_px / (camera.fx * 2.0 * self.pinhole_aperture_radius_mm(camera))
+        return float(np.inf) if inv <= 0 else float(1.0 / inv)
+
 
 def read_camera_optics(path: str | Path) -> CameraOptics | None:
     """The optics fields of an OpenCV FileStorage camera file; None when it has none (all three or

@@ -222,6 +222,9 @@ class PlannerConfig(StrictModel):
     hub_standoff_mm: float = Field(1.5, ge=0)         # while the gate waits for a focused hub size, align-xy keeps
     #                                                   the tip this far beside the camera->TEP ray, across the
     #                                                   shaft's image, so the instrument does not hide the hub; 0: off
+    hub_focus_blur_px: float = Field(3.5, ge=0)       # ... and the tip closes in (the rays' own margin kept) until
+    #                                                   the camera is where the lens (the camera file's optics) images
+    #                                                   the TEP with a blur disc this small; 0 / no optics: off
     gain_rot: float = Field(8.0, gt=0)                # 1/s on the axis angle
     gain_lateral: float = Field(6.0, gt=0)            # 1/s on the tip-to-ray offset while approaching
     depth_margin_sigma: float = Field(2.0, ge=0)      # approach stops this many depth stds short

@@ -107,13 +107,15 @@ def _planner_for(run: dict, config: DockConfig):
     from colibri_core.schemas import load_trocar_config
     from colibri_dock.clock import SimClock
     from colibri_dock.safety import SafetyLayer
+    from colibri_dock.sim.trial import render_optics
     from colibri_dock.stack import make_planner
     from colibri_dock.view.video import replay_setup
 
     setup = replay_setup(run)
     safety = SafetyLayer(types.SimpleNamespace(kinematics=setup.kinematics, clock=SimClock()), config.safety)
     planner = make_planner(config, setup.kinematics, setup.camera, setup.T_tool_cam,
-                           load_trocar_config(config.files.trocar).trocar, safety)
+                           load_trocar_config(config.files.trocar).trocar, safety,
+                           optics=render_optics(config, str((run["header"] or {}).get("perception", ""))))
     depth = (run["header"] or {}).get("insertion_depth_mm")
     if depth is not None:   # the simulation's deep-insertion fault
         planner.pc.insertion_depth_mm = float(depth)

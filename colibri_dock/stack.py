@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from colibri_core.camera import CameraModel
+from colibri_core.camera import CameraModel, CameraOptics
 from colibri_core.kinematics import Kinematics
 from colibri_core.schemas import RobotConfig, TrocarEyeConfig, TrocarGeometry
 from colibri_dock.config import DockConfig
@@ -59,10 +59,11 @@ def load_setup(config: DockConfig, camera_file: Path | None = None, hand_eye_fil
 
 
 def make_planner(config: DockConfig, kinematics: Kinematics, camera: CameraModel, T_tool_cam: np.ndarray,
-                 trocar: TrocarGeometry, safety):
+                 trocar: TrocarGeometry, safety, optics: CameraOptics | None = None):
     """The staged planner with the calibrated hand-eye, its motion inside what ``safety`` accepts
-    (:meth:`~colibri_dock.planning.limits.PlannerLimits.from_safety`)."""
+    (:meth:`~colibri_dock.planning.limits.PlannerLimits.from_safety`); ``optics``: the lens the
+    frames come through (its depth of field), None when unknown or the frames are sharp."""
     from colibri_dock.planning import PlannerLimits, StagedPlanner
 
     limits = PlannerLimits.from_safety(safety, kinematics, config.control.velocity_ttl_s, config.planner)
-    return StagedPlanner(config, kinematics, camera, T_tool_cam, trocar, limits)
+    return StagedPlanner(config, kinematics, camera, T_tool_cam, trocar, limits, optics=optics)

@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from colibri_core.camera import CameraModel
+from colibri_core.camera import CameraModel, CameraOptics
 from colibri_core.kinematics import Kinematics
 from colibri_core.rotations import angle_between_axes
 from colibri_core.schemas import TrocarGeometry
@@ -73,18 +73,24 @@ class StagedPlanner:
     (:mod:`colibri_dock.planning.tip_correction`) and ``self.T_tool_cam`` is the corrected one.
     ``limits`` (:class:`~colibri_dock.planning.limits.PlannerLimits`: joint velocity and acceleration
     caps, tip speed, joint range; default: the kinematics' limits x 0.9) keep the commands inside
-    what the safety layer accepts (:meth:`PlannerLimits.from_safety`).
+    what the safety layer accepts (:meth:`PlannerLimits.from_safety`). ``optics`` (the camera file's
+    lens, :class:`~colibri_core.camera.CameraOptics`; None: none known) tells how near the camera
+    must come for a hub the depth of field blurred (``planner.hub_focus_blur_px``).
     """
 
     REACH_MIN_RAYS = 10   # rays behind an estimate before its reachability counts
     REACH_CONFIRM = 10    # consecutive out-of-reach verdicts that abort while aligning
 
     def __init__(self, config: DockConfig, kinematics: Kinematics, camera: CameraModel,
-                 T_tool_cam: np.ndarray, trocar: TrocarGeometry, limits: PlannerLimits | None = None) -> None:
+                 T_tool_cam: np.ndarray, trocar: TrocarGeometry, limits: PlannerLimits | None = None,
+                 optics: CameraOptics | None = None) -> None:
         self.cfg = config
         self.pc = config.planner
         self.kin = kinematics
         self.camera = camera
+        # where the lens images the TEP sharp enough for a hub size (the pending hub's hold; None: no optics)
+        blur = self.pc.hub_focus_blur_px
+        self.sharp_far_mm = optics.sharp_far_mm(camera, blur) if optics is not None and blur > 0 else None
         self.T_tool_cam_calibrated = np.asarray(T_tool_cam, float)
         self.trocar = trocar
         self.dt = 1.0 / config.control.rate_hz
@@ -266,7 +272,7 @@ class StagedPlanner:
         x = float((tep_est.point - p) @ w_hat)
         margin = pc.depth_margin_sigma * tep_est.along_std_mm
         if not self._depth_ok:  # the hub depth not yet confirmed by the rays: as if it erred by its worst
-            margin += pc.gate.hub_error_rel * float(np.linalg.norm(tep_est.point - self.T_base_cam(q)[:3, 3]))
+            margin += self._unconfirmed_hub_mm(q, tep_est.point, x - margin - pc.overlap_standoff_mm)
         room = x - margin - pc.overlap_standoff_mm
         axis_err = tel.get("axis_err_rad", np.pi)
         scale = 1.0
@@ -278,6 +284,18 @@ class StagedPlanner:
         v_along = scale * self._speed(room, v_cap) if room > 0 else 0.0
         tel.update(remaining_mm=x, lateral_mm=lateral)
         return self._velocity_to(offset) + w_hat * v_along
+
+    def _unconfirmed_hub_mm(self, q: np.ndarray, tep: np.ndarray, rays_room_mm: float) -> float:
+        """The extra stand-off while the rays have not confirmed the hub depth: the hub's worst error
+        (``gate.hub_error_rel`` of the camera's distance). While a hub the depth of field blurred is
+        waited for (no hub depth to err yet), no more than keeps the camera out beyond
+        ``sharp_far_mm``, where the lens images it sharp enough to measure, ``rays_room_mm`` (the
+        room the rays' own margin leaves) permitting; else the hold may never see it focus."""
+        distance = float(np.linalg.norm(tep - self.T_base_cam(q)[:3, 3]))
+        worst = self.pc.gate.hub_error_rel * distance
+        if not self._hub_pending or self.sharp_far_mm is None:
+            return worst
+        return min(worst, max(0.0, rays_room_mm - (distance - self.sharp_far_mm)))
 
     def _velocity(self, qdot: np.ndarray) -> Command:
         self._qdot_prev = qdot

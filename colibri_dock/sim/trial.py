@@ -130,6 +130,17 @@ def make_safety(robot, config: DockConfig, clock):
     return SafetyLayer(robot, config.safety, clock)
 
 
+def render_optics(config: DockConfig, perception_kind: str):
+    """The camera file's lens (:class:`~colibri_core.camera.CameraOptics`) when the simulated
+    frames are renders with its depth of field; None when they are sharp (or not rendered)."""
+    if perception_kind != "render" or not config.sim.render.depth_of_field:
+        return None
+    from colibri_core.camera import read_camera_optics
+    from colibri_core.config import default_config_path
+
+    return read_camera_optics(config.files.camera or default_config_path("camera.yaml"))
+
+
 class _TrialWorld:
     """The simulated world of one trial, updated at each cycle's robot state (:meth:`observe`): the
     trocar's pose (eye motion), the tool and tip, the tip in the trocar frame and its crossing of the
@@ -231,12 +242,7 @@ class TrialRunner:
 
     def _optics(self):
         """The camera file's lens when the renders have its depth of field (else None: sharp)."""
-        if self.perception_kind != "render" or not self.cfg.sim.render.depth_of_field:
-            return None
-        from colibri_core.camera import read_camera_optics
-        from colibri_core.config import default_config_path
-
-        return read_camera_optics(self.cfg.files.camera or default_config_path("camera.yaml"))
+        return render_optics(self.cfg, self.perception_kind)
 
     def _renderer(self):
         if self._render_camera is None:
@@ -302,7 +308,8 @@ class TrialRunner:
         """The perception, the planner inside the safety layer's limits, the trial's log."""
         cfg = self.cfg
         perception = self._perception(spec)
-        planner = make_planner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar, safety)
+        planner = make_planner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar, safety,
+                               optics=self._optics())
         limits = planner.limits
         result.t_min_capped_s = capped_min_time(self.kin, spec.q_start, spec.q_docked,
                                                 min(planner.v_tip_max, limits.tip_speed_max),

@@ -117,6 +117,7 @@ planner:
   combine_alignment: false  # true: align axis and XY in one stage
   probe_mm: 4.0           # ray mode: sideways probe for parallax
   hub_standoff_mm: 1.5    # while the gate waits for a focused hub: align-xy keeps the tip this far beside the ray
+  hub_focus_blur_px: 3.5  # ... and closes in (the rays' margin kept) to where the lens blurs the TEP this little
   gain_rot: 8.0           # 1/s on the axis angle
   gain_lateral: 6.0       # 1/s on the tip-to-ray offset during the approach
   overlap_approach: true  # move along the camera->TEP ray already while aligning (axis, XY) ...

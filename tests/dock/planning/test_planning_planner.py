@@ -571,3 +571,26 @@ def test_align_xy_keeps_the_tip_beside_the_ray_until_a_focused_hub_confirms_the_
         assert loop.planner.estimates.hub_depths > 0
     else:
         assert loop.planner.stage == Stage.ABORTED and "lost" in loop.planner.reason
+
+
+@pytest.mark.parametrize("with_optics", [True, False])
+def test_waiting_for_a_defocused_hub_the_tip_closes_in_to_where_the_lens_images_it_sharp(with_optics):
+    """The hub only measurable within 43 mm of the camera: holding the hub's worst error (10 % of
+    the distance) from the TEP keeps the camera beyond that, so align-xy waits until it times out.
+    Knowing the lens, the hold closes in to where the blur disc is ``hub_focus_blur_px`` (42.3 mm
+    here), the rays' own margin kept: the hub focuses, the gate confirms it, the tip docks."""
+    from colibri_core.camera import read_camera_optics
+
+    optics = read_camera_optics(default_config_path("camera.yaml"))
+    loop = Loop()
+    if with_optics:
+        loop.planner = StagedPlanner(loop.cfg, KIN, CAM, T_TOOL_CAM, GEO.trocar, optics=optics)
+        assert loop.planner.sharp_far_mm == pytest.approx(optics.sharp_far_mm(CAM, 3.5)) and \
+            loop.planner.sharp_far_mm < 43.0
+    _defocused_far(loop, 43.0)
+    loop.run_until(Stage.DONE, max_s=40.0)
+    if with_optics:
+        assert loop.planner.stage == Stage.DONE, loop.planner.reason
+        assert loop.planner.estimates.hub_depths > 0 and Stage.RETREAT not in loop.transitions
+    else:
+        assert loop.planner.stage == Stage.ABORTED and "align_xy timed out" in loop.planner.reason

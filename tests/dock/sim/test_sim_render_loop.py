@@ -70,6 +70,15 @@ def test_the_shipped_camera_file_has_optics_and_the_thin_lens_blur():
     assert 1.0 < near < 6.0 and 1.0 < far < 6.0   # a magnifier camera: a few mm of depth of field
 
 
+def test_the_sharp_far_limit_inverts_the_blur_behind_the_focus():
+    o = read_camera_optics(CAM_FILE)
+    for blur in (1.0, 3.5, 7.0):
+        z = o.sharp_far_mm(CAM, blur)
+        assert z > o.focus_distance_mm and o.blur_px(CAM, z) == pytest.approx(blur, rel=1e-9)
+    assert o.sharp_far_mm(CAM, 3.5) < o.sharp_far_mm(CAM, 7.0)
+    assert o.sharp_far_mm(CAM, 1e6) == float("inf")   # a disc that large: sharp enough at any depth behind
+
+
 def test_optics_fields_are_all_or_nothing(tmp_path):
     text = CAM_FILE.read_text()
     bare = tmp_path / "bare.yaml"
