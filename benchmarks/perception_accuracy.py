@@ -10,6 +10,7 @@ perception reports. Pixels are those of the dataset's camera.
 
     python benchmarks/perception_accuracy.py --data data/test720 [--models models] [--json out.json]
         [--label NAME] [--no-fit] [--no-fallback] [--weak-axis] [--max-frames N]
+        [--coarse-min-peak P] [--coarse-peaks K]
 """
 
 from __future__ import annotations
@@ -46,7 +47,8 @@ def _angle_deg(a, b) -> float:
 
 
 def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | None, threads: int = 2,
-             fallback: bool | None = None, weak_axis: bool = False, coarse_min_peak: float | None = None) -> dict:
+             fallback: bool | None = None, weak_axis: bool = False, coarse_min_peak: float | None = None,
+             coarse_peaks: int = 1) -> dict:
     from colibri_core.camera import CameraModel
     from colibri_core.dataset import read_labels, read_rgb
     from colibri_core.schemas import load_trocar_config
@@ -60,7 +62,7 @@ def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | N
     cfg = LearnedPerceptionConfig(models_dir=str(models) if models else None, filter_frames=1, tracking=False,
                                   measure_tip=False, hub_every=1, min_confidence=0.3,
                                   fit={"enabled": use_fit, "weak_axis": weak_axis}, whole_frame_fallback=fallback,
-                                  coarse_min_peak=coarse_min_peak)
+                                  coarse_min_peak=coarse_min_peak, coarse_peaks=coarse_peaks)
     p = LearnedPerception.from_config(camera, trocar, cfg)
     labels = read_labels(data)[: max_frames or None]
     det_err, fin_err, fp, out_ax, times = [], [], [], [], []
@@ -143,13 +145,16 @@ def main() -> None:
                     help="a fit refused on the tilt's evidence alone gives the axis (fit.weak_axis; default off)")
     ap.add_argument("--coarse-min-peak", type=float, default=None,
                     help="the coarse pass's peak threshold (perception.learned.coarse_min_peak; default: as exported)")
+    ap.add_argument("--coarse-peaks", type=int, default=1,
+                    help="windows at up to this many coarse maxima (perception.learned.coarse_peaks; default 1)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--label", default="")
     a = ap.parse_args()
     r = evaluate(a.data, a.models, not a.no_fit, a.max_frames, fallback=False if a.no_fallback else None,
-                 weak_axis=a.weak_axis, coarse_min_peak=a.coarse_min_peak)
+                 weak_axis=a.weak_axis, coarse_min_peak=a.coarse_min_peak, coarse_peaks=a.coarse_peaks)
     r["whole_frame_fallback"] = "off" if a.no_fallback else "as exported"
     r["coarse_min_peak"] = a.coarse_min_peak
+    r["coarse_peaks"] = a.coarse_peaks
     r["label"] = a.label
     print(_table(r))
     if a.json:

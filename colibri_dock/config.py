@@ -99,6 +99,9 @@ class LearnedPerceptionConfig(StrictModel):
     coarse_min_peak: float | None = Field(None, gt=0, le=1)  # coarse pass's peak threshold (None: the
     #                                                  exported decoder's); lower, it only proposes the window and
     #                                                  the fine pass (its own threshold) decides
+    coarse_peaks: int = Field(1, ge=1)               # the fine window at up to this many of the shrunk frame's
+    #                                                  local maxima above coarse_min_peak, strongest first, until one
+    #                                                  detects (1: the top one only, as exported)
     measure_tip: bool = True                         # find the instrument tip in the image (hand-eye check)
     tip_search_px: float = Field(60.0, gt=0)         # ... this far (1280x720 px) around the calibrated prediction
     #                                                  (must exceed planner.tip.max_correction_px)

@@ -123,7 +123,7 @@ class TepDetector:
     def __init__(self, backend, decoder: DecoderSettings | None = None, expected_size: tuple[int, int] | None = None,
                  coarse_to_fine: bool = False, coarse_scale: float = 0.25, crop_size: tuple[int, int] = (256, 256),
                  return_heatmap: bool = True, coarse_fallback: bool = False,
-                 coarse_min_peak: float | None = None) -> None:
+                 coarse_min_peak: float | None = None, coarse_peaks: int = 1) -> None:
         if not 0 < coarse_scale <= 1:
             raise DetectorError(f"coarse_scale must be in (0, 1], got {coarse_scale}")
         self.backend = backend
@@ -139,6 +139,11 @@ class TepDetector:
         # coarse-to-fine: the coarse pass's own peak threshold (None: the decoder's). Below the fine
         # pass's, the shrunk frame only proposes the window and the full-resolution pass decides
         self.coarse_min_peak = None if coarse_min_peak is None else float(coarse_min_peak)
+        # coarse-to-fine: when the window at the coarse peak finds nothing, the windows at the shrunk
+        # frame's next local maxima above that threshold, strongest first, up to this many in all
+        if int(coarse_peaks) < 1:
+            raise DetectorError(f"coarse_peaks must be >= 1, got {coarse_peaks}")
+        self.coarse_peaks = int(coarse_peaks)
 
     # -- construction
     @classmethod
@@ -243,11 +248,33 @@ class TepDetector:
             return TepResult(None, conf_c, full, False, None, {"coarse": t1 - t0, "total": t1 - t0})
         tep_c = rescale_px(tep_c, (w / ws, h / hs))
         tep, conf, full = self._window(img, tep_c, self.crop_size)
+        for centre in self._next_peaks(hm_c, tep_c, coarse["min_peak"], (w / ws, h / hs)) if tep is None else ():
+            tep, conf, full = self._window(img, centre, self.crop_size)
+            if tep is not None:
+                tep_c = centre
+                break
         t2 = time.perf_counter()
         if tep is None and self.coarse_fallback:  # the coarse peak was not the TEP: the whole frame
             return self._whole_frame(img, t0, {"coarse": t1 - t0, "fine": t2 - t1})
         return TepResult(tep, conf, full, tep is not None, tep_c, {"coarse": t1 - t0, "fine": t2 - t1,
                                                                    "total": t2 - t0})
+
+    def _next_peaks(self, hm_c: np.ndarray, first_px: np.ndarray, min_peak: float, scale: tuple[float, float]):
+        """Frame pixels of the coarse heatmap's local maxima (over 11 coarse pixels) above
+        ``min_peak``, strongest first, after the one at ``first_px`` (tried already): at most
+        ``coarse_peaks - 1`` of them."""
+        import cv2
+
+        if self.coarse_peaks <= 1:
+            return []
+        hm = np.asarray(hm_c, np.float32)
+        is_max = (hm >= cv2.dilate(hm, np.ones((11, 11), np.uint8))) & (hm >= min_peak)
+        ys, xs = np.nonzero(is_max)
+        centres = [rescale_px(np.array([x, y], float), scale) for x, y in zip(xs, ys, strict=True)]
+        order = np.argsort(-hm[ys, xs], kind="stable")
+        near = 5.0 * max(scale)   # the first peak's own maximum (sub-pixel there)
+        found = [centres[j] for j in order if np.linalg.norm(centres[j] - first_px) > near]
+        return found[: self.coarse_peaks - 1]
 
     def _whole_frame(self, img: np.ndarray, t0: float, timings: dict) -> TepResult:
         """The coarse-to-fine fallback: the network on the whole full-resolution frame (seconds on

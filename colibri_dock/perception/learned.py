@@ -86,7 +86,8 @@ class LearnedPerception(Perception):
         # no frame-sized heatmap per call (the perception only uses the TEP and its confidence)
         fallback = {} if config.whole_frame_fallback is None else {"coarse_fallback": config.whole_frame_fallback}
         detector = TepDetector.from_export(d, backend=backend, coarse_to_fine=config.coarse_to_fine,
-                                           return_heatmap=False, coarse_min_peak=config.coarse_min_peak, **fallback)
+                                           return_heatmap=False, coarse_min_peak=config.coarse_min_peak,
+                                           coarse_peaks=config.coarse_peaks, **fallback)
         regressor = AxisRegressor.from_export(d, backend=backend, flip_check=config.flip_check)
         tip = None
         if config.measure_tip and T_tool_cam is not None:

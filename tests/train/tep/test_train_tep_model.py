@@ -294,6 +294,40 @@ def test_a_lower_coarse_threshold_lets_the_fine_pass_decide():
     assert not none.found
 
 
+class _Distracted(_FakeBackend):
+    """On the shrunk frame a strong distractor (0.9 at coarse (100, 50)) and the trocar fainter
+    (0.4 at (225, 50)); full-resolution windows see the bright disk only (the distractor's is empty)."""
+
+    def __call__(self, x):
+        from colibri_core.heatmap import gaussian_heatmap
+
+        _, _, h, w = x.shape
+        if (w, h) != (320, 192):
+            return super().__call__(x)
+        self.calls.append((w, h))
+        hm = 0.9 * gaussian_heatmap(w, h, (100, 50), sigma=1.0, radius=15)
+        return (hm + 0.4 * gaussian_heatmap(w, h, (225, 50), sigma=1.0, radius=15))[None, None]
+
+
+@pytest.mark.parametrize("peaks, min_peak, found", [(1, 0.3, False), (3, 0.3, True), (3, 0.5, False)])
+def test_the_windows_at_the_next_coarse_peaks_find_the_trocar_beside_a_distractor(peaks, min_peak, found):
+    import cv2
+
+    img = np.full((720, 1280, 3), 40, np.uint8)
+    cv2.circle(img, (900, 200), 30, (255, 255, 255), -1)
+    be = _Distracted()
+    r = TepDetector(be, DecoderSettings(min_peak=0.45), coarse_to_fine=True, coarse_scale=0.25, crop_size=(128, 128),
+                    coarse_min_peak=min_peak, coarse_peaks=peaks)(img)
+    assert r.found == found
+    if found:   # the distractor's window first, then the trocar's (a peak above the threshold)
+        assert np.linalg.norm(r.tep_px - (900, 200)) < 0.5 and be.calls == [(320, 192), (128, 128), (128, 128)]
+        assert np.linalg.norm(r.coarse_tep_px - (900, 200)) < 4
+    else:       # the top peak's window only: the next peak is not tried, or is under the threshold
+        assert be.calls == [(320, 192), (128, 128)]
+    with pytest.raises(DetectorError):
+        TepDetector(be, coarse_peaks=0)
+
+
 def test_export_records_the_coarse_fallback_for_the_runtime(trained, tmp_path):
     ds, run = trained
     out = tmp_path / "export_fb"
