@@ -72,7 +72,9 @@ def render(out: Path, count: int, frames: int, seed: int, turn: float, samples: 
     (out / "camera.json").write_text(json.dumps(ctx.camera.to_dict()))
 
 
-def evaluate(data: Path, models: Path | None, use_fit: bool, weak_axis: bool = False) -> dict:
+def evaluate(data: Path, models: Path | None, use_fit: bool, weak_axis: bool = False, axis_fit_min: int = 0) -> dict:
+    """``axis_fit_min`` > 0: a second fused axis per sequence, of the fitted axes alone where the
+    sequence has that many (``planner.axis_fit_min``), else of all (``fused_fit_min_*``)."""
     from colibri_core.camera import CameraModel
     from colibri_core.dataset import read_rgb
     from colibri_core.rotations import robust_axis_mean
@@ -85,14 +87,14 @@ def evaluate(data: Path, models: Path | None, use_fit: bool, weak_axis: bool = F
     cfg = LearnedPerceptionConfig(models_dir=str(models) if models else None, measure_tip=False,
                                   fit={"enabled": use_fit, "weak_axis": weak_axis})
     p = LearnedPerception.from_config(camera, load_trocar_config().trocar, cfg)
-    fused, per_frame, fit_share, weak_share = [], [], [], []
+    fused, fused_fit, per_frame, fit_share, weak_share = [], [], [], [], []
     for f in sorted(data.glob("seq*.json")):
         if "_" in f.stem:
             continue
         seq = json.loads(f.read_text())
         axis_true = np.asarray(seq["T_eye_trocar"])[:3, 2]
         p.reset()
-        axes = []
+        axes, fitted = [], []
         for k, fr in enumerate(seq["frames"]):
             est = p.process(frame=Frame(read_rgb(data / fr["image"]), k / 30.0, k), now=k / 30.0)
             if not est.found:
@@ -100,22 +102,31 @@ def evaluate(data: Path, models: Path | None, use_fit: bool, weak_axis: bool = F
             R_eye_cam = np.linalg.inv(np.asarray(fr["T_cam_eye"]))[:3, :3]
             a = R_eye_cam @ est.axis_cam
             axes.append(a)
+            if est.extra.get("axis_source") == "fit":
+                fitted.append(a)
             per_frame.append(float(np.degrees(np.arccos(np.clip(a @ axis_true, -1, 1)))))
             fit_share.append(est.extra.get("axis_source") == "fit")
             weak_share.append(est.extra.get("axis_source") == "fit_weak")
         if not axes:
             fused.append(90.0)
+            fused_fit.append(90.0)
             continue
         m, _ = robust_axis_mean(np.array(axes))
         fused.append(float(np.degrees(np.arccos(np.clip(m @ axis_true, -1, 1)))))
-    f, e = np.array(fused), np.array(per_frame)
+        if axis_fit_min > 0 and len(fitted) >= axis_fit_min:
+            m, _ = robust_axis_mean(np.array(fitted))
+        fused_fit.append(float(np.degrees(np.arccos(np.clip(m @ axis_true, -1, 1)))))
+    f, e, ff = np.array(fused), np.array(per_frame), np.array(fused_fit)
     return {"data": str(data), "models": str(models or "shipped"), "fit": use_fit, "weak_axis": weak_axis,
             "sequences": len(f),
             "fused_median_deg": float(np.median(f)), "fused_under5": float(np.mean(f < 5)),
             "fused_under3": float(np.mean(f < 3)), "fused_max_deg": float(f.max()),
             "frame_median_deg": float(np.median(e)), "frame_under5": float(np.mean(e < 5)),
             "fit_share": float(np.mean(fit_share)) if fit_share else None,
-            "fit_weak_share": float(np.mean(weak_share)) if weak_share else None}
+            "fit_weak_share": float(np.mean(weak_share)) if weak_share else None,
+            **({"axis_fit_min": axis_fit_min, "fused_fit_min_median_deg": float(np.median(ff)),
+                "fused_fit_min_under5": float(np.mean(ff < 5)), "fused_fit_min_under3": float(np.mean(ff < 3)),
+                "fused_fit_min_max_deg": float(ff.max())} if axis_fit_min > 0 else {})}
 
 
 def main() -> None:
@@ -133,12 +144,14 @@ def main() -> None:
     e.add_argument("--models", type=Path, default=None)
     e.add_argument("--no-fit", action="store_true")
     e.add_argument("--weak-axis", action="store_true", help="a weak fit gives the axis (fit.weak_axis)")
+    e.add_argument("--axis-fit-min", type=int, default=0,
+                   help="also fuse the fitted axes alone where a sequence has this many (planner.axis_fit_min)")
     e.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
     if a.cmd == "render":
         render(a.out, a.count, a.frames, a.seed, a.turn, a.samples)
         return
-    res = evaluate(a.data, a.models, not a.no_fit, weak_axis=a.weak_axis)
+    res = evaluate(a.data, a.models, not a.no_fit, weak_axis=a.weak_axis, axis_fit_min=a.axis_fit_min)
     print(json.dumps(res, indent=1))
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)

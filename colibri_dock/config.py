@@ -198,6 +198,9 @@ class PlannerConfig(StrictModel):
     acquire_frames: int = Field(3, ge=1)
     min_confidence: float = Field(0.3, ge=0, le=1)
     axis_window: int = Field(30, ge=1)                # frames averaged (base frame) for the trocar axis
+    axis_fit_min: int = Field(0, ge=0)                # > 0: with this many axes of the trocar-model fit in the
+    #                                                   window (axis_source "fit"), its mean is theirs alone (the
+    #                                                   network's errs per view); 0: every axis alike
     axis_tol_rad: float = Field(3.0 * DEG, gt=0)      # align-axis convergence (approach refines)
     xy_tol_mm: float = Field(0.3, gt=0)               # align-XY convergence (tip to ray; approach refines)
     approach_tol_mm: float = Field(0.05, gt=0)        # remaining distance that ends the approach

@@ -49,11 +49,11 @@ class ReplanResult:
 
 
 def estimate_from_json(d: dict | None) -> Estimate | None:
-    """The inverse of :meth:`Estimate.to_json` (``hub_refused`` back into ``extra``)."""
+    """The inverse of :meth:`Estimate.to_json` (``hub_refused``, ``axis_source`` back into ``extra``)."""
     if d is None:
         return None
     vec = lambda k: None if d.get(k) is None else np.asarray(d[k], float)  # noqa: E731
-    extra = {"hub_refused": d["hub_refused"]} if d.get("hub_refused") is not None else {}
+    extra = {k: d[k] for k in ("hub_refused", "axis_source") if d.get(k) is not None}
     return Estimate(found=bool(d["found"]), timestamp=float(d["t"]), tep_px=vec("tep_px"), axis_cam=vec("axis_cam"),
                     confidence=float(d.get("confidence", 0.0)), hub_major_px=d.get("hub_major_px"),
                     frame_index=int(d.get("frame", -1)), tip_px=vec("tip_px"), extra=extra)

@@ -42,6 +42,7 @@ class Estimate:
             "hub_major_px": None if self.hub_major_px is None else float(self.hub_major_px),
             "tip_px": None if self.tip_px is None else [float(x) for x in self.tip_px],
             **({"hub_refused": str(self.extra["hub_refused"])} if self.extra.get("hub_refused") else {}),
+            **({"axis_source": str(self.extra["axis_source"])} if self.extra.get("axis_source") else {}),
         }
 
 

@@ -65,11 +65,12 @@ class InsertionGate:
         return None
 
     def axis(self, est: BaseFrameEstimates, values: dict) -> str | None:
-        """The latest axes (the outliers the window refused included) agree with the axis in use,
+        """The latest axes (the outliers the window refused included; the fitted ones alone while
+        the window's mean is theirs, ``planner.axis_fit_min``) agree with the axis in use,
         and the axes seen from the views farthest apart agree with each other: a flipped axis
         (mirrored about the viewing ray) turns with the view, and aligning the tool with it turns
         the view by more than the camera's angle to the tool (~23 deg here)."""
-        seen, mean = np.asarray(est.seen_axes), est.axis_base
+        seen, mean = est.checked_axes(), est.axis_base
         if mean is None or len(seen) < self.MIN_AXES:
             return None
         limit = self.cfg.max_axis_spread_rad

@@ -91,7 +91,8 @@ class BaseFrameEstimates:
                                  tc.max_spread_px, tc.max_correction_px) if tc.enabled else None)
         self.points = self._new_points()
         self._q_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=256)
-        self._axes: deque[tuple[float, np.ndarray]] = deque(maxlen=max(1, config.planner.axis_window))
+        # (capture time, axis, from the trocar-model fit?)
+        self._axes: deque[tuple[float, np.ndarray, bool]] = deque(maxlen=max(1, config.planner.axis_window))
         self._axis_cache: np.ndarray | None = None
         self._placed: deque[list] = deque(maxlen=4096)  # [t, q_f, estimate, accepted]: re-placed on a correction
         self.hand_eye_revision = 0   # +1 per tip correction of T_tool_cam (logged by the callers)
@@ -102,6 +103,8 @@ class BaseFrameEstimates:
         self.recent: deque[tuple[float, np.ndarray, np.ndarray | None]] = deque(maxlen=64)  # (t, tep_px, tip_px)
         self.views = AxisViews()                 # every axis seen since the acquire, with its ray (the gate)
         self.seen_axes: deque[np.ndarray] = deque(maxlen=max(1, config.planner.axis_window))  # outliers included
+        self.seen_fitted: deque[np.ndarray] = deque(maxlen=max(1, config.planner.axis_window))  # ... of the fit
+        self.axis_from_fit = False   # the window's mean is of its fitted axes alone (planner.axis_fit_min)
 
     def _new_points(self) -> TepPointEstimator:
         d = self.cfg.depth
@@ -149,11 +152,15 @@ class BaseFrameEstimates:
     # ------------------------------------------------------------------ estimates
     @property
     def axis_base(self) -> np.ndarray | None:
-        """The trocar axis (+Z, out of the eye) in the base frame: robust mean of the window."""
+        """The trocar axis (+Z, out of the eye) in the base frame: robust mean of the window (of its
+        fitted axes alone when it holds ``planner.axis_fit_min`` of them)."""
         if not self._axes:
             return None
         if self._axis_cache is None:
-            A = np.stack([a for _, a in self._axes])
+            fit_min = self.cfg.planner.axis_fit_min
+            fitted = [a for _, a, fit in self._axes if fit]
+            self.axis_from_fit = fit_min > 0 and len(fitted) >= fit_min
+            A = np.stack(fitted if self.axis_from_fit else [a for _, a, _ in self._axes])
             m = A.mean(axis=0)
             self._axis_cache = robust_axis_mean(A)[0] if len(A) >= 3 else m / np.linalg.norm(m)
         return self._axis_cache
@@ -212,9 +219,11 @@ class BaseFrameEstimates:
             self.hub_depths += 1
         if ok:
             self.seen_axes.append(seen_axis)
+            if (est.extra or {}).get("axis_source") == "fit":
+                self.seen_fitted.append(seen_axis)
             self.views.add(ray, seen_axis)
         if ok and axis is not None:
-            self._axes.append((t, axis))
+            self._axes.append((t, axis, (est.extra or {}).get("axis_source") == "fit"))
             self._axis_cache = None
         return ok
 
@@ -231,6 +240,7 @@ class BaseFrameEstimates:
         self._axis_cache = None
         self.views.clear()
         self.seen_axes.clear()
+        self.seen_fitted.clear()
         self.hub_depths = 0
         for entry in self._placed:
             t, q_f, est, was_ok = entry
@@ -239,9 +249,16 @@ class BaseFrameEstimates:
                 self.rejected_frames += int(was_ok) - int(ok)
                 entry[3] = ok
 
+    def checked_axes(self) -> np.ndarray:
+        """The latest axes seen (outliers included) of the kind the window's mean is made of: the
+        fitted ones while it uses those alone (the gate's spread check), else all."""
+        mean = self.axis_base   # (sets axis_from_fit)
+        seen = self.seen_fitted if mean is not None and self.axis_from_fit else self.seen_axes
+        return np.asarray(seen)
+
     def axes(self) -> np.ndarray:
         """The axis window (N, 3), base frame."""
-        return np.stack([a for _, a in self._axes]) if self._axes else np.zeros((0, 3))
+        return np.stack([a for _, a, _ in self._axes]) if self._axes else np.zeros((0, 3))
 
     def forget_trocar(self) -> None:
         """Start the trocar estimates afresh (re-acquire after a failed gate); the joints history
@@ -253,6 +270,7 @@ class BaseFrameEstimates:
         self.recent.clear()
         self.views.clear()
         self.seen_axes.clear()
+        self.seen_fitted.clear()
         self.hub_depths = 0
         self.hub_defocused = 0
 

@@ -61,6 +61,9 @@ perception:
     coarse_min_peak: 0.3  # the coarse pass's peak threshold (null: the exported decoder's 0.45): it only proposes
     #                       the fine window, whose own 0.45 decides. Without the fallback, test720 (cold start, per
     #                       frame): failure 22.1 -> 16.6 %, no-TEP detections 0/19 both (2026-12-17 (f))
+    coarse_peaks: 1       # > 1: the fine window at up to this many coarse maxima above coarse_min_peak, strongest
+    #                       first, until one detects; 1: the top one only. Per cold frame (2026-12-17 (g), 5 with
+    #                       coarse_min_peak 0.05): more found, some wrong (BENCHMARKS.md); off in the loop
     measure_tip: true     # find the instrument tip in the image (corrects the hand-eye; needs --hand-eye) ...
     tip_search_px: 60.0   # ... this far (1280x720 px) around where the calibration puts it (> planner.tip.max_correction_px)
     tip_every: 2          # ... on every N-th frame (~30 ms per call at 1280x720) ...

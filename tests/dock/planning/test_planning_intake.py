@@ -1,0 +1,54 @@
+"""The planner's intake: the trocar axis window and where its axes come from."""
+
+import numpy as np
+import pytest
+
+from colibri_core.camera import CameraModel
+from colibri_core.config import default_config_path
+from colibri_core.kinematics import Kinematics
+from colibri_core.rotations import angle_between_axes
+from colibri_core.schemas import load_trocar_config
+from colibri_core.transforms import invert_T, load_transform_yaml
+from colibri_dock.config import DockConfig
+from colibri_dock.perception.base import Estimate
+from colibri_dock.planning import Stage
+from colibri_dock.planning.intake import BaseFrameEstimates
+from colibri_dock.replan import estimate_from_json
+
+CAM = CameraModel.from_yaml(default_config_path("camera.yaml"))
+KIN = Kinematics()
+T_TOOL_CAM = load_transform_yaml(default_config_path("hand_eye.yaml"))
+TROCAR = load_trocar_config().trocar
+
+
+def _tilted(axis: np.ndarray, deg: float) -> np.ndarray:
+    side = np.cross(axis, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    out = np.cos(np.radians(deg)) * axis + np.sin(np.radians(deg)) * side
+    return out / np.linalg.norm(out)
+
+
+@pytest.mark.parametrize("fit_min, expect_deg", [(0, (3.0, 9.0)), (5, (0.0, 0.05)), (20, (3.0, 9.0))])
+def test_the_axis_window_uses_the_fitted_axes_alone_once_it_holds_enough(fit_min, expect_deg):
+    """20 network axes 8 deg off (they err per view) and 6 fitted ones on the truth: the window's
+    mean is the network's unless ``axis_fit_min`` lets the 6 fitted axes decide (not with 20)."""
+    cfg = DockConfig()
+    cfg.planner.axis_fit_min = fit_min
+    est = BaseFrameEstimates(cfg, KIN, CAM, T_TOOL_CAM, TROCAR)
+    q = np.zeros(5)
+    est.record_joints(0.0, q)
+    T_cam_base = invert_T(est.T_base_cam(q))
+    tep_cam = np.array([0.5, -0.3, 42.0])
+    axis_cam = -tep_cam / np.linalg.norm(tep_cam)
+    axis_cam = _tilted(axis_cam, 20.0)                    # the trocar tilted to the view
+    tep_px = CAM.project(tep_cam[None])[0]
+    for i in range(26):
+        fitted = i % 4 == 0 and i < 24                    # 6 of them, spread through the window
+        a = axis_cam if fitted else _tilted(axis_cam, 8.0)
+        e = Estimate(True, 0.01 * i, tep_px, a, 0.9, extra={"axis_source": "fit" if fitted else "net"})
+        est.ingest(estimate_from_json(e.to_json()), 0.01 * i, Stage.ALIGN_AXIS)   # as logged and replayed
+    truth_base = T_cam_base[:3, :3].T @ axis_cam
+    err = np.degrees(angle_between_axes(est.axis_base, truth_base))
+    assert expect_deg[0] <= err <= expect_deg[1]
+    # the gate's spread check looks at the axes the mean is made of
+    assert len(est.checked_axes()) == (6 if est.axis_from_fit else 26) and est.axis_from_fit == (fit_min == 5)
