@@ -128,6 +128,7 @@ class StagedPlanner:
         self._insert_reference: dict | None = None
         self._insert_sent = False
         self._aligned = 0
+        self._aligned_since: float | None = None   # when the approach last became aligned (the gate's fresh frames)
         self._remaining_mm = np.inf   # the approach's last remaining distance to the TEP ...
         self._on_ray = False          # ... and whether the tip was on the ray and the axis aligned (align tolerances)
         self._blind = False           # approaching on the base-frame estimate while the tool hides the TEP
@@ -284,6 +285,14 @@ class StagedPlanner:
         v_along = scale * self._speed(room, v_cap) if room > 0 else 0.0
         tel.update(remaining_mm=x, lateral_mm=lateral)
         return self._velocity_to(offset) + w_hat * v_along
+
+    def _seen_since_aligned(self) -> bool:
+        """The gate's tip check compares the latest ``gate.tip_frames`` TEP detections with the tip:
+        they must have been captured since the tip came onto the ray (a detection from while it
+        moved there, the frame's latency ago, puts the TEP beside the tip)."""
+        t0 = self._aligned_since
+        fresh = sum(1 for t, _, _ in self.estimates.recent if t0 is not None and t >= t0)
+        return fresh >= self.pc.gate.tip_frames
 
     def _unconfirmed_hub_mm(self, q: np.ndarray, tep: np.ndarray, rays_room_mm: float) -> float:
         """The extra stand-off while the rays have not confirmed the hub depth: the hub's worst error
@@ -596,13 +605,16 @@ class StagedPlanner:
         if near:  # near (within the depth uncertainty): slow
             v_cap = min(v_cap, pc.v_near_mm_s)
         aligned = lateral < pc.approach_lateral_tol_mm and tel["axis_err_rad"] < pc.approach_axis_tol_rad
+        if aligned and self._aligned == 0:
+            self._aligned_since = cy.now
         self._aligned = self._aligned + 1 if aligned else 0
         # the gate: checked once aligned within gate.lead_mm of the near zone; until it passes the
         # tip goes no closer than the near zone's edge
         standoff = margin + pc.near_mm
         pending = self.gate is not None and not self._gate_passed
         gate_now = (not self._depth_ok or self._blind
-                    or (self._aligned >= pc.settle_cycles and x - standoff < pc.gate.lead_mm))
+                    or (self._aligned >= pc.settle_cycles and self._seen_since_aligned()
+                        and x - standoff < pc.gate.lead_mm))
         if pending and gate_now:
             if (failed := self._run_gate(cy.now, q, p, cy.d, tel)) is not None:
                 return failed

@@ -594,3 +594,22 @@ def test_waiting_for_a_defocused_hub_the_tip_closes_in_to_where_the_lens_images_
         assert loop.planner.estimates.hub_depths > 0 and Stage.RETREAT not in loop.transitions
     else:
         assert loop.planner.stage == Stage.ABORTED and "align_xy timed out" in loop.planner.reason
+
+
+def test_the_gate_waits_for_tep_detections_captured_since_the_tip_came_onto_the_ray():
+    """A detection is a latency old: taken while the tip still moved onto the ray, it puts the TEP
+    beside the seen tip and fails the gate's tip check. The approach holds the gate until
+    ``gate.tip_frames`` detections were captured since it became aligned."""
+    loop = Loop()
+    p = loop.planner
+    need = p.pc.gate.tip_frames
+    p._aligned_since = 2.0
+    px = np.array([640.0, 360.0])
+    for t in (1.7, 1.8, 1.9, 2.0):          # the last one at the aligning moment itself counts
+        p.estimates.recent.append((t, px, None))
+    assert p._seen_since_aligned() == (1 >= need)
+    for k in range(need - 1):
+        p.estimates.recent.append((2.1 + 0.1 * k, px, None))
+    assert p._seen_since_aligned()
+    p._aligned_since = None                  # never aligned: no fresh frames
+    assert not p._seen_since_aligned()
