@@ -42,6 +42,18 @@ def make_tiny_checkpoints(root: Path) -> dict[str, Path]:
             "pose_ckpt": root / "pose_run" / "best.pt"}
 
 
+def write_card_extra(root: Path) -> Path:
+    """A JSON ``--card-extra`` file (commands, one accuracy table, notes) under ``root``."""
+    import json
+
+    card = root / "results.json"
+    card.write_text(json.dumps({"data_command": "colibri-gen --config gen.yaml --out data/train",
+                                "train_command": ["colibri-train tep --data data/train --out runs/tep"],
+                                "tables": {"TEP on held-out renders": [{"model": "shipped", "median px": 0.61}]},
+                                "notes": "Measured on 2 cores."}))
+    return card
+
+
 def folder_hashes(d: Path) -> dict[str, str]:
     """sha256 of every file under ``d`` (relative names), to show a folder did not change."""
     return {str(p.relative_to(d)): hashlib.sha256(p.read_bytes()).hexdigest()

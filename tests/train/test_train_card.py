@@ -11,7 +11,7 @@ import shutil
 
 import pytest
 import torch
-from export_fixtures import folder_hashes, make_tiny_checkpoints, train_cli
+from export_fixtures import folder_hashes, make_tiny_checkpoints, train_cli, write_card_extra
 
 from colibri_infer.model_files import read_models_json, verify_models_dir
 from colibri_train.model_card import load_card_extra
@@ -34,10 +34,7 @@ def exported(tmp_path_factory):
     """One tiny export (both models) with a JSON card extra, as tests/train/test_train_export.py's."""
     root = tmp_path_factory.mktemp("card")
     c = make_tiny_checkpoints(root)
-    card = root / "results.json"
-    card.write_text(json.dumps({"train_command": "colibri-train tep --data data/train --out runs/tep",
-                                "tables": {"TEP on held-out renders": [{"model": "shipped", "median px": 0.61}]},
-                                "notes": "Measured on 2 cores."}))
+    card = write_card_extra(root)
     r = train_cli("export", "--tep", c["tep_ckpt"], "--pose", c["pose_ckpt"], "--out", root / "m", "--card-extra", card)
     assert r.exit_code == 0, r.output
     return root / "m"

@@ -11,7 +11,7 @@ import os
 import numpy as np
 import pytest
 import torch
-from export_fixtures import folder_hashes, leftovers, make_tiny_checkpoints, train_cli
+from export_fixtures import folder_hashes, leftovers, make_tiny_checkpoints, train_cli, write_card_extra
 
 from colibri_core.dataset import Dataset
 from colibri_infer.model_files import read_models_json, verify_models_dir
@@ -25,11 +25,7 @@ torch.set_num_threads(1)
 def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("export")
     c = make_tiny_checkpoints(root)
-    card = root / "results.json"
-    card.write_text(json.dumps({"data_command": "colibri-gen --config gen.yaml --out data/train",
-                                "train_command": ["colibri-train tep --data data/train --out runs/tep"],
-                                "tables": {"TEP on held-out renders": [{"model": "shipped", "median px": 0.61}]},
-                                "notes": "Measured on 2 cores."}))
+    card = write_card_extra(root)
     for name, extra in (("m32", []), ("m16", ["--weights-dtype", "fp16", "--check-data", c["tep_data"]])):
         r = train_cli("export", "--tep", c["tep_ckpt"], "--pose", c["pose_ckpt"], "--out", root / name,
                       "--card-extra", card, *extra)

@@ -607,7 +607,7 @@ def test_the_gate_waits_for_tep_detections_captured_since_the_tip_came_onto_the_
     px = np.array([640.0, 360.0])
     for t in (1.7, 1.8, 1.9, 2.0):          # the last one at the aligning moment itself counts
         p.estimates.recent.append((t, px, None))
-    assert p._seen_since_aligned() == (1 >= need)
+    assert p._seen_since_aligned() == (need <= 1)
     for k in range(need - 1):
         p.estimates.recent.append((2.1 + 0.1 * k, px, None))
     assert p._seen_since_aligned()
