@@ -14,6 +14,10 @@ likewise (`hub_bias_rel_mean` and `hub_bias_rel_sigma` over trials, `hub_rel_sig
 rate come from the render loop's config (`sim.render.latency_s`), not from the logs. The JSON also
 has the passed pre-insertion gates' hub-minus-ray depths (`gate_hub_minus_ray_mm`, per trial in
 `gate_per_trial`): a hub size bias shows there as a shift of the hub depth against the rays.
+Per axis source (`axis_by_source`: the network, the trocar-model fit) the per-frame axis error, and
+per trial the planner's axis window when the insertion began (`axis_window`: the robust mean of the
+last `--axis-window` axes in the base frame, restarted by a retreat, vs that of the fitted ones
+alone where there are `--axis-fit-min`; `planner.axis_fit_min`), against the truth.
 """
 
 from __future__ import annotations
@@ -71,7 +75,42 @@ def _gate_depths(path: Path) -> list[dict]:
     return rows
 
 
-def measure(log_dir: Path, hidden_px: float) -> dict:
+def _window_errors(window: list[tuple[str, np.ndarray, np.ndarray]], fit_min: int) -> dict:
+    """The axis window's robust mean (base frame) vs the truth of its newest frame, deg: of all
+    its axes, and of the fitted ones alone (None with fewer than ``fit_min``)."""
+    from colibri_core.rotations import angle_between_axes, robust_axis_mean
+
+    def err(axes: list[np.ndarray]) -> float:
+        A = np.stack(axes)
+        mean = robust_axis_mean(A)[0] if len(A) >= 3 else A.mean(axis=0)
+        return float(np.degrees(angle_between_axes(mean, window[-1][2])))
+
+    fitted = [a for src, a, _ in window if src == "fit"]
+    return {"n": len(window), "fitted": len(fitted), "all_deg": err([a for _, a, _ in window]),
+            "fit_only_deg": err(fitted) if fitted and len(fitted) >= max(1, fit_min) else None}
+
+
+def _insertion_window(rows: list[dict], by_time: dict, spec, kin, size: int, fit_min: int) -> dict | None:
+    """The planner's axis window when the insertion began: the last ``size`` found estimates captured
+    since the last retreat (which restarts it), as (source, axis, true axis) in the base frame."""
+    window: list[tuple[str, np.ndarray, np.ndarray]] = []
+    for row in rows:
+        if row.get("stage") == "insert":
+            break
+        if row.get("stage") == "retreat":
+            window.clear()
+        est = row["estimate"]
+        cap = by_time.get(_time_key(est["t"]))
+        if not est.get("found") or est.get("axis_cam") is None or cap is None or "truth" not in cap:
+            continue
+        R_base_cam = (kin.forward(np.asarray(cap["q"], float)) @ spec.T_tool_cam_true)[:3, :3]
+        window.append((str(est.get("axis_source", "unknown")), R_base_cam @ np.asarray(est["axis_cam"], float),
+                       np.asarray(cap["truth"]["axis_base"], float)))
+        del window[:-size]
+    return _window_errors(window, fit_min) if window else None
+
+
+def measure(log_dir: Path, hidden_px: float, axis_window: int = 30, axis_fit_min: int = 2) -> dict:
     from colibri_core.kinematics import Kinematics
     from colibri_core.transforms import invert_T
     from colibri_dock.config import DockConfig
@@ -85,7 +124,7 @@ def measure(log_dir: Path, hidden_px: float) -> dict:
     for path in sorted(log_dir.glob("trial_*.jsonl")):
         header, by_time, rows = _frames(path)
         spec = _trial_truth(header, cfg, camera, geometry, kin, T_tool_cam)
-        axes, hubs = [], []
+        axes, hubs, sources = [], [], []
         for row in rows:
             est = row["estimate"]
             cap = by_time.get(_time_key(est["t"]))
@@ -105,10 +144,13 @@ def measure(log_dir: Path, hidden_px: float) -> dict:
             px_err.append(np.asarray(est["tep_px"], float) - camera.project(tep_cam[None])[0])
             a = np.asarray(est["axis_cam"], float)
             axes.append((a / np.linalg.norm(a), axis_cam))
+            sources.append(str(est.get("axis_source", "unknown")))
             if est.get("hub_major_px"):
                 true_major = hub_major_px(camera, tep_cam, axis_cam, geometry.trocar.hub_diameter_mm)
                 hubs.append(est["hub_major_px"] / true_major)
-        trials.append({"index": header["trial"]["index"], "axes": axes, "hubs": hubs, "gate": _gate_depths(path)})
+        trials.append({"index": header["trial"]["index"], "axes": axes, "sources": sources, "hubs": hubs,
+                       "gate": _gate_depths(path),
+                       "window": _insertion_window(rows, by_time, spec, kin, axis_window, axis_fit_min)})
     return _summarize(np.asarray(px_err).reshape(-1, 2), misses, hidden, n_frames, trials)
 
 
@@ -133,12 +175,28 @@ def _axis_split(trials: list[dict]) -> tuple[float, float, list[float]]:
     return _rms(b), _rms(s), angles
 
 
+def _axis_sources(trials: list[dict]) -> dict:
+    """Per-frame axis error per source, and the insertion windows' errors (all axes / fitted alone)."""
+    by_source: dict[str, list[float]] = {}
+    for t in trials:
+        for (est, true), src in zip(t["axes"], t["sources"], strict=True):
+            by_source.setdefault(src, []).append(float(np.degrees(np.arccos(np.clip(est @ true, -1, 1)))))
+    windows = {t["index"]: t["window"] for t in trials if t.get("window")}
+    fit_only = [w["fit_only_deg"] for w in windows.values() if w["fit_only_deg"] is not None]
+    # the planner's choice (planner.axis_fit_min): the fitted axes' mean where there are enough, else all
+    chosen = [w["all_deg"] if w["fit_only_deg"] is None else w["fit_only_deg"] for w in windows.values()]
+    return {"axis_by_source": {k: _quantiles(v) for k, v in sorted(by_source.items())},
+            "axis_window": {"all": _quantiles([w["all_deg"] for w in windows.values()]),
+                            "fit_only": _quantiles(fit_only), "fit_only_else_all": _quantiles(chosen),
+                            "per_trial": windows}}
+
+
 def _quantiles(x: list[float]) -> dict:
-    """n, median, 10th / 90th percentile (None without values)."""
+    """n, median, 10th / 90th / 95th percentile, max (None without values)."""
     if not x:
-        return {"n": 0, "median": None, "p10": None, "p90": None}
+        return {"n": 0, "median": None, "p10": None, "p90": None, "p95": None, "max": None}
     return {"n": len(x), "median": float(np.median(x)), "p10": float(np.percentile(x, 10)),
-            "p90": float(np.percentile(x, 90))}
+            "p90": float(np.percentile(x, 90)), "p95": float(np.percentile(x, 95)), "max": float(np.max(x))}
 
 
 def _rms(x: np.ndarray) -> float:
@@ -168,6 +226,7 @@ def _summarize(px: np.ndarray, misses: int, hidden: int, n_frames: int, trials: 
         "hub_rel_sigma": float(np.std(hub_frame)) if len(hub_frame) else 0.0,
         "gate_hub_minus_ray_mm": _quantiles([g["hub_minus_ray_mm"] for t in trials for g in t["gate"]]),
         "gate_per_trial": {t["index"]: t["gate"] for t in trials if t["gate"]},
+        **_axis_sources(trials),
         "trials": len(trials),
     }
 
@@ -198,12 +257,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--logs", type=Path, required=True)
     ap.add_argument("--hidden-px", type=float, default=8.0)
+    ap.add_argument("--axis-window", type=int, default=30, help="the planner's axis window (planner.axis_window)")
+    ap.add_argument("--axis-fit-min", type=int, default=2, help="fitted axes for a fit-only window mean")
     ap.add_argument("--yaml", type=Path)
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     from colibri_dock.config import DockConfig
 
-    m = measure(args.logs, args.hidden_px)
+    m = measure(args.logs, args.hidden_px, args.axis_window, args.axis_fit_min)
     latency = DockConfig().sim.render.latency_s or 0.1
     text = to_yaml(m, latency, args.hidden_px)
     print(json.dumps(m, indent=1))

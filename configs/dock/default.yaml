@@ -97,6 +97,9 @@ planner:
   acquire_frames: 3       # good frames before moving
   min_confidence: 0.3
   axis_window: 30         # axis estimates averaged in the base frame
+  axis_fit_min: 2         # with >= 2 axes of the accepted trocar-model fit in the window, the mean is theirs alone
+  #                         (the network errs per view): 40 render trials seed 2026 38/40 -> 40/40, axis at the entry
+  #                         max 7.0 -> 4.0 deg; noisy trials unchanged (2026-12-17 (h); 0: every axis alike)
   axis_tol_rad: 0.0524    # 3 deg: align-axis done (the approach keeps refining)
   xy_tol_mm: 0.3          # align-XY done: tip within this of the camera->TEP ray
   approach_tol_mm: 0.05   # approach done: remaining distance to the TEP ...

@@ -5,6 +5,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 from typer.testing import CliRunner
 
 from colibri_dock.cli import app
@@ -31,3 +32,21 @@ def test_oracle_estimates_match_the_truth_at_their_capture_pose(tmp_path):
     m = _refit_module().measure(logs, hidden_px=8.0)
     assert m["found"] > 50
     assert m["tep_px_median"] < 0.01 and m["tep_sigma_px"] < 0.01, m
+    # the axis window at the insertion, placed in the base frame at the capture joints: exact too
+    w = m["axis_window"]
+    assert w["all"]["n"] >= 1 and w["all"]["max"] < 0.01, w["all"]
+    assert w["fit_only"]["n"] == 0   # an oracle's axes are not the trocar-model fit's
+    assert set(m["axis_by_source"]) == {"unknown"}
+
+
+def test_the_fit_only_window_mean_uses_the_fitted_axes_alone():
+    from colibri_core.rotations import perpendicular_basis
+
+    true = np.array([0.0, 0.0, 1.0])
+    e1, _ = perpendicular_basis(true)
+    off = np.cos(np.radians(5)) * true + np.sin(np.radians(5)) * e1   # the network's axes: 5 deg off
+    window = [("net", off, true)] * 6 + [("fit", true, true)] * 2
+    errors = _refit_module()._window_errors(window, fit_min=2)
+    assert errors["fitted"] == 2 and errors["all_deg"] > 4.0
+    assert errors["fit_only_deg"] < 1e-6
+    assert _refit_module()._window_errors(window, fit_min=3)["fit_only_deg"] is None
