@@ -154,16 +154,19 @@ def measure(log_dir: Path, hidden_px: float, axis_window: int = 30, axis_fit_min
     return _summarize(np.asarray(px_err).reshape(-1, 2), misses, hidden, n_frames, trials)
 
 
-def _axis_split(trials: list[dict]) -> tuple[float, float, list[float]]:
-    """Per-trial mean axis error (tangent components, rad) and the scatter around it."""
+def _axis_split(trials: list[dict], fitted: bool | None = None) -> tuple[float, float, list[float]]:
+    """Per-trial mean axis error (tangent components, rad) and the scatter around it: of every
+    axis (``fitted`` None), of the trocar-model fit's alone (True) or of the others (False)."""
     from colibri_core.rotations import perpendicular_basis
 
     biases, scatter, angles = [], [], []
     for t in trials:
-        if len(t["axes"]) < 3:
+        axes = [a for a, src in zip(t["axes"], t["sources"], strict=True)
+                if fitted is None or (src == "fit") == fitted]
+        if len(axes) < 3:
             continue
         d = []
-        for est, true in t["axes"]:
+        for est, true in axes:
             e1, e2 = perpendicular_basis(true / np.linalg.norm(true))
             d.append([est @ e1, est @ e2])
             angles.append(float(np.degrees(np.arccos(np.clip(est @ true, -1, 1)))))
@@ -207,7 +210,10 @@ def _summarize(px: np.ndarray, misses: int, hidden: int, n_frames: int, trials: 
     r = np.linalg.norm(px, axis=1)
     inl = px[r <= 20.0]
     mad = 1.4826 * np.median(np.abs(inl - np.median(inl, axis=0)), axis=0) if len(inl) else np.zeros(2)
-    bias_rad, frame_rad, angles = _axis_split(trials)
+    n_fit = sum(src == "fit" for t in trials for src in t["sources"])
+    # with the fit's axes in the logs the model has both sources (perception.noisy.fit_axis_*)
+    bias_rad, frame_rad, angles = _axis_split(trials, False if n_fit else None)
+    fit_bias_rad, fit_frame_rad, fit_angles = _axis_split(trials, True)
     hub_bias = [np.mean(t["hubs"]) - 1.0 for t in trials if len(t["hubs"]) >= 3]
     hub_frame = np.concatenate([np.asarray(t["hubs"]) - np.mean(t["hubs"]) for t in trials if len(t["hubs"]) >= 3]) \
         if hub_bias else np.zeros(0)
@@ -220,6 +226,9 @@ def _summarize(px: np.ndarray, misses: int, hidden: int, n_frames: int, trials: 
         "dropout_prob": misses / seen if seen else 0.0,
         "axis_deg_median": float(np.median(angles)) if angles else None,
         "axis_bias_sigma_rad": bias_rad, "axis_sigma_rad": frame_rad,
+        "fit_axis_prob": n_fit / found if found else 0.0,
+        "fit_axis_deg_median": float(np.median(fit_angles)) if fit_angles else None,
+        "fit_axis_bias_sigma_rad": fit_bias_rad, "fit_axis_sigma_rad": fit_frame_rad,
         "hub_frames": int(sum(len(t["hubs"]) for t in trials)),
         "hub_bias_rel_sigma": float(np.std(hub_bias)) if hub_bias else 0.0,   # around the mean below
         "hub_bias_rel_mean": float(np.mean(hub_bias)) if hub_bias else 0.0,
@@ -241,6 +250,10 @@ def to_yaml(m: dict, latency_s: float, hidden_px: float) -> str:
             ("axis_bias_sigma_rad", m["axis_bias_sigma_rad"],
              f"per trial; median error {m['axis_deg_median']:.2f} deg"),
             ("axis_outlier_prob", 0.0, "in the scatter above"),
+            ("fit_axis_prob", m["fit_axis_prob"], "found frames with the trocar-model fit's axis"),
+            ("fit_axis_sigma_rad", m["fit_axis_sigma_rad"], "its scatter per frame"),
+            ("fit_axis_bias_sigma_rad", m["fit_axis_bias_sigma_rad"],
+             f"... per trial; median error {m['fit_axis_deg_median'] or 0:.2f} deg"),
             ("hub_rel_sigma", m["hub_rel_sigma"], f"{m['hub_frames']} hub sizes"),
             ("hub_bias_rel_sigma", m["hub_bias_rel_sigma"], "per trial, around the mean"),
             ("hub_bias_rel_mean", m["hub_bias_rel_mean"], "mean over trials (perception.learned.hub_scale "

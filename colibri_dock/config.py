@@ -53,6 +53,10 @@ class NoisyPerceptionConfig(StrictModel):
     axis_outlier_prob: float = Field(0.02, ge=0, le=1)
     axis_outlier_rad: float = Field(25.0 * DEG, ge=0)
     axis_bias_sigma_rad: float = Field(0.0, ge=0)    # a per-trial axis error (the learned axis errs per view)
+    fit_axis_prob: float = Field(0.0, ge=0, le=1)     # a found frame's axis is the trocar-model fit's with this
+    #                                                   probability (axis_source "fit", planner.axis_fit_min); 0: never
+    fit_axis_sigma_rad: float = Field(1.0 * DEG, ge=0)  # ... its error per frame (instead of the axis_* above)
+    fit_axis_bias_sigma_rad: float = Field(0.0, ge=0)   # ... and per trial
     rate_hz: float | None = Field(None, gt=0)         # estimates at this rate (the frames between are not
     #                                                   processed); None: every camera frame
     instrument_hides_px: float = Field(0.0, ge=0)     # the TEP is missed while the instrument tip's pixel is

@@ -1,27 +1,31 @@
-# configs/dock/default.yaml with perception.noisy re-fitted to the 40-trial render run (seed 2026,
-# 1280x720, commit 3af0d24 with perception.learned.fit.weak_axis on: the noisy model has no weak fit,
-# and the per-frame axis error in the loop is the same as at be674c6, 2.80 vs 2.81 deg median;
-# generated 2026-12-17 (f) after the re-fit's capture-time fix, benchmarks/dock_refit_noisy.py):
+# configs/dock/default.yaml with perception.noisy re-fitted to the 40-trial render run of the adopted
+# default (seed 2026, 1280x720, commit 7b26ba0: planner.axis_fit_min 2, 40/40 docked), generated
+# 2026-12-17 (h) by benchmarks/dock_refit_noisy.py, which now models the trocar-model fit's axes apart
+# from the network's (fit_axis_*: the planner's fitted-axis window needs them):
 #   .venv/bin/python benchmarks/dock_refit_noisy.py --logs <--log-dir of the render run> --yaml fit.yaml
 #   (this file = default.yaml deep-updated with fit.yaml, so `-c` gives the render loop's settings)
 # Use: colibri-dock sim --trials 200 --seed 2024 -c benchmarks/configs/dock_noisy_refit_renders.yaml
+# Predicted vs measured (seed 2026, 40 trials): 40/40 vs 40/40 with axis_fit_min 2; 39/40 vs 38/40 with 0.
 # The fit (per frame / per trial, with the counts it came from):
 #   perception:
 #     noisy:
-#       tep_sigma_px: 0.3914   # robust std per axis; median error 0.64 px
+#       tep_sigma_px: 0.4309   # robust std per axis; median error 0.63 px
 #       outlier_prob: 0   # found > 20 px off
-#       dropout_prob: 0.03929   # 60 misses not hidden by the instrument
-#       axis_sigma_rad: 0.03075   # per frame, around the trial's mean
-#       axis_bias_sigma_rad: 0.02905   # per trial; median error 2.80 deg
+#       dropout_prob: 0.0008006   # 1 misses not hidden by the instrument
+#       axis_sigma_rad: 0.03274   # per frame, around the trial's mean
+#       axis_bias_sigma_rad: 0.03168   # per trial; median error 3.13 deg
 #       axis_outlier_prob: 0   # in the scatter above
-#       hub_rel_sigma: 0.01534   # 489 hub sizes
-#       hub_bias_rel_sigma: 0.007766   # per trial, around the mean
-#       hub_bias_rel_mean: -0.0005251   # mean over trials (perception.learned.hub_scale 1.0005 of today's removes it)
+#       fit_axis_prob: 0.2396   # found frames with the trocar-model fit's axis
+#       fit_axis_sigma_rad: 0.02037   # its scatter per frame
+#       fit_axis_bias_sigma_rad: 0.02498   # ... per trial; median error 2.24 deg
+#       hub_rel_sigma: 0.01405   # 451 hub sizes
+#       hub_bias_rel_sigma: 0.005869   # per trial, around the mean
+#       hub_bias_rel_mean: -0.008685   # mean over trials (perception.learned.hub_scale 1.0088 of today's removes it)
 #       hub_sigma_px: 0   # in the relative terms
 #       latency_s: 0.1   # sim.render.latency_s
 #       latency_jitter_s: 0   # fixed in the render loop
 #       rate_hz: 10   # one estimate per latency
-#       instrument_hides_px: 8   # 345 estimates hidden
+#       instrument_hides_px: 8   # 263 estimates hidden
 files:
   camera: null
   hand_eye: null
@@ -36,18 +40,18 @@ perception:
   kind: noisy
   stale_after_s: 0.3
   noisy:
-    tep_sigma_px: 0.3914
+    tep_sigma_px: 0.4309
     outlier_prob: 0
     outlier_sigma_px: 60.0
-    axis_sigma_rad: 0.03075
+    axis_sigma_rad: 0.03274
     axis_outlier_prob: 0
     axis_outlier_rad: 0.436
     hub_sigma_px: 0
-    hub_rel_sigma: 0.01534
-    hub_bias_rel_sigma: 0.007766
+    hub_rel_sigma: 0.01405
+    hub_bias_rel_sigma: 0.005869
     latency_s: 0.1
     latency_jitter_s: 0
-    dropout_prob: 0.03929
+    dropout_prob: 0.0008006
     occlusion_rate_hz: 0.05
     occlusion_duration_s:
     - 0.2
@@ -57,8 +61,11 @@ perception:
     tip_bias_sigma_px: 1.0
     tip_outlier_prob: 0.05
     tip_outlier_sigma_px: 10.0
-    axis_bias_sigma_rad: 0.02905
-    hub_bias_rel_mean: -0.0005251
+    axis_bias_sigma_rad: 0.03168
+    fit_axis_prob: 0.2396
+    fit_axis_sigma_rad: 0.02037
+    fit_axis_bias_sigma_rad: 0.02498
+    hub_bias_rel_mean: -0.008685
     rate_hz: 10
     instrument_hides_px: 8
   learned:
@@ -76,6 +83,8 @@ perception:
     flip_check: false
     coarse_to_fine: null
     whole_frame_fallback: false
+    coarse_min_peak: 0.3
+    coarse_peaks: 1
     measure_tip: true
     tip_search_px: 60.0
     tip_every: 2
@@ -101,6 +110,7 @@ planner:
   acquire_frames: 3
   min_confidence: 0.3
   axis_window: 30
+  axis_fit_min: 2
   axis_tol_rad: 0.0524
   xy_tol_mm: 0.3
   approach_tol_mm: 0.05
@@ -124,6 +134,7 @@ planner:
   combine_alignment: false
   probe_mm: 4.0
   hub_standoff_mm: 1.5
+  hub_focus_blur_px: 3.5
   gain_rot: 8.0
   gain_lateral: 6.0
   overlap_approach: true

@@ -9,7 +9,9 @@ the frame captured at ``t`` becomes available at ``t + latency``. Set the parame
 (``colibri-train eval``): ``tep_sigma_px`` from the robust std of the pixel error,
 ``outlier_prob`` from the failure rate (> 20 px), ``axis_sigma_rad`` from the median angle error
 (median of a 2D Rayleigh ~ 1.18 sigma), ``axis_bias_sigma_rad`` from the part of it that is
-systematic per view (a fixed rotation per trial, which no averaging removes), ``rate_hz`` from
+systematic per view (a fixed rotation per trial, which no averaging removes); with ``fit_axis_prob``
+a share of the found frames carries the trocar-model fit's axis instead (``axis_source`` "fit",
+``fit_axis_sigma_rad`` per frame, ``fit_axis_bias_sigma_rad`` per trial; the others "net"), ``rate_hz`` from
 the perception's measured rate (the camera frames in between give no estimate). The instrument
 tip pixel is seen with probability ``tip_detect_prob`` per frame, with Gaussian noise,
 occasional outliers and a per-trial bias (``tip_bias_sigma_px`` per image axis: what the tip
@@ -74,6 +76,10 @@ class NoisyPerception(Perception):
         axis_bias = float(getattr(self.config, "axis_bias_sigma_rad", 0.0))
         self.axis_bias_rotvec = np.random.default_rng([self.seed, 10]).normal(0.0, axis_bias, 3) if axis_bias else None
         self._next_frame_t = -np.inf   # rate_hz: the next capture time the perception is free
+        # the trocar-model fit's axes (fit_axis_prob): streams of their own, the others unchanged
+        self._fit_rng = np.random.default_rng([self.seed, 11])
+        fit_bias = float(getattr(self.config, "fit_axis_bias_sigma_rad", 0.0))
+        self.fit_bias_rotvec = np.random.default_rng([self.seed, 12]).normal(0.0, fit_bias, 3) if fit_bias else None
 
     def inject(self, wrong) -> None:
         """A wrong-but-confident perception under the noise (``oracle.WrongPerception``)."""
@@ -104,6 +110,8 @@ class NoisyPerception(Perception):
         axis = perturb_axis(axis, c.axis_sigma_rad, rng)
         if rng.random() < c.axis_outlier_prob:
             axis = perturb_axis(axis, c.axis_outlier_rad, rng)
+        fit_axis, source = self._fitted_axis(est.axis_cam)
+        axis = axis if fit_axis is None else fit_axis
         hub = None
         if est.hub_major_px is not None:
             scale = (1.0 + self.hub_bias_rel) * (1.0 + rng.normal(0.0, c.hub_rel_sigma))
@@ -111,9 +119,21 @@ class NoisyPerception(Perception):
         if not self.camera.in_image(tep[None])[0]:
             return Estimate.missing(est.timestamp, est.frame_index, reason="out_of_image")
         conf = float(np.clip(rng.normal(0.9, 0.05), 0.0, 1.0)) if not outlier else float(rng.uniform(0.3, 0.9))
+        extra = {"outlier": bool(outlier), **({"axis_source": source} if source else {})}
         return Estimate(found=True, timestamp=est.timestamp, tep_px=tep, axis_cam=axis, confidence=conf,
-                        hub_major_px=hub, frame_index=est.frame_index, extra={"outlier": bool(outlier)},
+                        hub_major_px=hub, frame_index=est.frame_index, extra=extra,
                         tip_px=self._corrupt_tip(est.tip_px))
+
+    def _fitted_axis(self, true_axis: np.ndarray) -> tuple[np.ndarray | None, str | None]:
+        """(the trocar-model fit's axis, "fit") on ``fit_axis_prob`` of the found frames, (None, "net")
+        on the others (the network's axis stays); (None, None) without the fit in the model."""
+        c = self.config
+        if c.fit_axis_prob <= 0:
+            return None, None
+        if self._fit_rng.random() >= c.fit_axis_prob:
+            return None, "net"
+        axis = true_axis if self.fit_bias_rotvec is None else _rotated(true_axis, self.fit_bias_rotvec)
+        return perturb_axis(axis, c.fit_axis_sigma_rad, self._fit_rng), "fit"
 
     def process(self, frame=None, truth: FrameTruth | None = None, now: float | None = None) -> Estimate | None:
         c, rng = self.config, self.rng

@@ -50,3 +50,20 @@ def test_the_fit_only_window_mean_uses_the_fitted_axes_alone():
     assert errors["fitted"] == 2 and errors["all_deg"] > 4.0
     assert errors["fit_only_deg"] < 1e-6
     assert _refit_module()._window_errors(window, fit_min=3)["fit_only_deg"] is None
+
+
+def test_the_refit_models_the_fit_axes_apart_from_the_network_s():
+    from colibri_core.rotations import perpendicular_basis
+
+    true = np.array([0.0, 0.0, 1.0])
+    e1, e2 = perpendicular_basis(true)
+    tilt = lambda deg, e: np.cos(np.radians(deg)) * true + np.sin(np.radians(deg)) * e  # noqa: E731
+    # per trial: network axes 4 deg off one way (a bias), fitted axes exact
+    trials = [{"axes": [(tilt(4, e1 if k % 2 else e2), true)] * 6 + [(true, true)] * 3,
+               "sources": ["net"] * 6 + ["fit"] * 3} for k in range(4)]
+    net_bias, net_scatter, _ = _refit_module()._axis_split(trials, fitted=False)
+    fit_bias, fit_scatter, _ = _refit_module()._axis_split(trials, fitted=True)
+    assert np.degrees(net_bias) > 2.0 and net_scatter < 1e-9
+    assert fit_bias < 1e-9 and fit_scatter < 1e-9
+    mixed_bias, _, _ = _refit_module()._axis_split(trials)   # both alike: the bias diluted
+    assert mixed_bias < net_bias

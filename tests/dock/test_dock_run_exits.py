@@ -140,6 +140,10 @@ def test_link_loss_ends_in_the_device_stop_and_the_next_run_starts_without_clear
         res = run(sim.url, tmp_path / "l.jsonl", "--home", "--max-time", "30")
         assert res.exit_code == 1 and "LINK" in res.output, res.output
         assert "drives: NOT confirmed off" in res.output and "watchdog 50 ms" in res.output
+        # the model integrates lazily (on each frame it gets and when its server finds the link quiet:
+        # on a loaded machine the host's dropped frames can keep the server from both until after
+        # the host gave up); the host is gone, so integrating up to now is exact
+        dev.advance()
         assert dev.watchdog_fires == 1 and not dev.moving()  # the device stopped itself
         while time.monotonic() - sim.server.channel.t0 < 7.6:  # until the link is back
             time.sleep(0.1)
