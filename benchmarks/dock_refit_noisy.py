@@ -180,10 +180,12 @@ def _axis_split(trials: list[dict], fitted: bool | None = None) -> tuple[float, 
 
 def _axis_sources(trials: list[dict]) -> dict:
     """Per-frame axis error per source, and the insertion windows' errors (all axes / fitted alone)."""
+    from colibri_core.rotations import angle_between_axes
+
     by_source: dict[str, list[float]] = {}
     for t in trials:
         for (est, true), src in zip(t["axes"], t["sources"], strict=True):
-            by_source.setdefault(src, []).append(float(np.degrees(np.arccos(np.clip(est @ true, -1, 1)))))
+            by_source.setdefault(src, []).append(float(np.degrees(angle_between_axes(est, true))))
     windows = {t["index"]: t["window"] for t in trials if t.get("window")}
     fit_only = [w["fit_only_deg"] for w in windows.values() if w["fit_only_deg"] is not None]
     # the planner's choice (planner.axis_fit_min): the fitted axes' mean where there are enough, else all
