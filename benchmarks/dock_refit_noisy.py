@@ -23,6 +23,7 @@ alone where there are `--axis-fit-min`; `planner.axis_fit_min`), against the tru
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 from pathlib import Path
 
@@ -34,6 +35,24 @@ def _trial_truth(header: dict, cfg, camera, geometry, kin, T_tool_cam):
 
     t = header["trial"]
     return sample_trial(cfg.sim, kin, camera, geometry, T_tool_cam, seed=int(t["seed"]), index=int(t["index"]))
+
+
+@functools.cache
+def _setup_of(config_json: str):
+    from colibri_core.config import config_from_dict
+    from colibri_core.kinematics import Kinematics
+    from colibri_dock.config import DockConfig
+    from colibri_dock.sim.trial import load_sim_setup
+
+    cfg = config_from_dict(json.loads(config_json), DockConfig, source="the trial log's header config")
+    camera, geometry, robot_cfg, T_tool_cam = load_sim_setup(cfg)
+    return cfg, camera, geometry, Kinematics(robot_cfg), T_tool_cam
+
+
+def _log_setup(header: dict):
+    """The run's config, camera, trocar, kinematics and nominal hand-eye, from the log's header (its
+    camera file: the truth is projected with the intrinsics the trial was rendered with)."""
+    return _setup_of(json.dumps(header.get("config") or {}, sort_keys=True))
 
 
 def _frames(path: Path):
@@ -111,18 +130,13 @@ def _insertion_window(rows: list[dict], by_time: dict, spec, kin, size: int, fit
 
 
 def measure(log_dir: Path, hidden_px: float, axis_window: int = 30, axis_fit_min: int = 2) -> dict:
-    from colibri_core.kinematics import Kinematics
     from colibri_core.transforms import invert_T
-    from colibri_dock.config import DockConfig
     from colibri_dock.perception.geometry import hub_major_px
-    from colibri_dock.sim.trial import load_sim_setup
 
-    cfg = DockConfig()
-    camera, geometry, robot_cfg, T_tool_cam = load_sim_setup(cfg)
-    kin = Kinematics(robot_cfg)
     px_err, misses, hidden, n_frames, trials = [], 0, 0, 0, []
     for path in sorted(log_dir.glob("trial_*.jsonl")):
         header, by_time, rows = _frames(path)
+        cfg, camera, geometry, kin, T_tool_cam = _log_setup(header)
         spec = _trial_truth(header, cfg, camera, geometry, kin, T_tool_cam)
         axes, hubs, sources = [], [], []
         for row in rows:

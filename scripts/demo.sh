@@ -67,7 +67,7 @@ for t in json.load(open(sys.argv[1]))["trials"]:
 PY
 echo "(each estimate reaches the planner 0.1 s after its frame, the tracking rate alone: sim.render.latency_s;"
 echo " depth of field, motion blur, eye motion and the instrument are in the frames. 40 such trials docked"
-echo " 40/40 with no safety violation with this config (planner.axis_fit_min 2; 25 min on 2 cores; 38/40 without it):"
+echo " 40/40 with no safety violation with this config (two seeds: 80/80; 25 min per 40 on 2 cores; without planner.axis_fit_min 38/40):"
 echo " BENCHMARKS.md, Docking from rendered frames)"
 t_shipped=$(( $(date +%s) - t_start ))
 echo "(part A took ${t_shipped} s)"
