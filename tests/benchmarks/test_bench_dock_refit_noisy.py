@@ -39,6 +39,20 @@ def test_oracle_estimates_match_the_truth_at_their_capture_pose(tmp_path):
     assert set(m["axis_by_source"]) == {"unknown"}
 
 
+def test_the_truth_is_projected_with_the_camera_the_run_used(tmp_path):
+    import yaml
+
+    cfg = yaml.safe_load((ROOT / "configs" / "dock" / "default.yaml").read_text())
+    cfg["files"]["camera"] = str(ROOT / "benchmarks" / "configs" / "camera_shifted.yaml")   # 1655 px, not 1812
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    logs = tmp_path / "logs"
+    r = CliRunner().invoke(app, ["sim", "-c", str(tmp_path / "c.yaml"), "--trials", "1", "--seed", "3",
+                                 "--perception", "oracle", "--log-dir", str(logs)])
+    assert r.exit_code == 0, r.output
+    m = _refit_module().measure(logs, hidden_px=8.0)
+    assert m["found"] > 20 and m["tep_px_median"] < 0.01, m   # the bundled camera's projection: ~20 px off
+
+
 def test_the_fit_only_window_mean_uses_the_fitted_axes_alone():
     from colibri_core.rotations import perpendicular_basis
 
