@@ -2,13 +2,16 @@
 
 Each frame goes through the shipped detector as the runtime's CPU config runs it (coarse-to-fine,
 no whole-frame fallback, ``--coarse-min-peak``). For every frame it misses, the shrunk frame's
-heatmap is searched for its local maxima above ``--floor`` (non-maximum suppression over 11 coarse
-pixels), strongest first, and the full-resolution window is run at each in turn until one detects
+heatmap is searched for its local maxima at or above ``--floor`` (the detector's ``coarse_maxima``,
+over 11 coarse pixels), strongest first, and the full-resolution window is run at each in turn until one detects
 (at most ``--peaks``): what a "next peaks" fallback would find, and what it would get wrong. Per
 window it records the coarse peak, its distance to the labelled TEP, the fine heatmap's maximum
 and where that lies.
 
     python benchmarks/tep_miss_anatomy.py --data data/test720 [--models DIR] [--json out.json]
+
+(results/perception/miss_anatomy_*.json were written with an equivalent scipy maximum filter, before
+the detector had `coarse_maxima`; the same maxima on 50 random smooth heatmaps.)
 """
 
 from __future__ import annotations
@@ -22,21 +25,12 @@ import numpy as np
 HIT_PX = 20.0   # a detection within this of the label is the TEP (perception_accuracy's failure limit)
 
 
-def coarse_peaks(heatmap: np.ndarray, floor: float, k: int) -> list[tuple[int, int, float]]:
-    """The ``k`` strongest local maxima (x, y, value) of a coarse heatmap above ``floor``."""
-    from scipy.ndimage import maximum_filter
-
-    is_max = (heatmap == maximum_filter(heatmap, size=11)) & (heatmap > floor)
-    ys, xs = np.nonzero(is_max)
-    order = np.argsort(-heatmap[ys, xs])[:k]
-    return [(int(xs[j]), int(ys[j]), float(heatmap[ys[j], xs[j]])) for j in order]
-
-
 def try_windows(det, rgb: np.ndarray, gt: np.ndarray | None, floor: float, k: int) -> list[dict]:
     """The fine window at each coarse peak, strongest first, until one detects."""
     import cv2
 
     from colibri_core.camera import rescale_px
+    from colibri_infer.tep_detector import coarse_maxima
 
     h, w = rgb.shape[:2]
     ws, hs = max(1, round(w * det.coarse_scale)), max(1, round(h * det.coarse_scale))
@@ -47,7 +41,7 @@ def try_windows(det, rgb: np.ndarray, gt: np.ndarray | None, floor: float, k: in
         return None if gt is None else float(np.linalg.norm(np.asarray(p, float) - gt))
 
     out = []
-    for x, y, value in coarse_peaks(heat, floor, k):
+    for x, y, value in coarse_maxima(heat, floor)[:k]:   # the detector's own candidates (coarse_peaks)
         centre = rescale_px(np.array([x, y], float), (w / ws, h / hs))
         tep, _, _ = det._window(rgb, centre, det.crop_size)
         x0 = int(np.clip(round(centre[0] - cw / 2), 0, w - cw))

@@ -263,17 +263,11 @@ class TepDetector:
         """Frame pixels of the coarse heatmap's local maxima (over 11 coarse pixels) above
         ``min_peak``, strongest first, after the one at ``first_px`` (tried already): at most
         ``coarse_peaks - 1`` of them."""
-        import cv2
-
         if self.coarse_peaks <= 1:
             return []
-        hm = np.asarray(hm_c, np.float32)
-        is_max = (hm >= cv2.dilate(hm, np.ones((11, 11), np.uint8))) & (hm >= min_peak)
-        ys, xs = np.nonzero(is_max)
-        centres = [rescale_px(np.array([x, y], float), scale) for x, y in zip(xs, ys, strict=True)]
-        order = np.argsort(-hm[ys, xs], kind="stable")
+        centres = [rescale_px(np.array([x, y], float), scale) for x, y, _ in coarse_maxima(hm_c, min_peak)]
         near = 5.0 * max(scale)   # the first peak's own maximum (sub-pixel there)
-        found = [centres[j] for j in order if np.linalg.norm(centres[j] - first_px) > near]
+        found = [c for c in centres if np.linalg.norm(c - first_px) > near]
         return found[: self.coarse_peaks - 1]
 
     def _whole_frame(self, img: np.ndarray, t0: float, timings: dict) -> TepResult:
@@ -318,6 +312,18 @@ class TepDetector:
         tep, conf, full = self._window(img, np.asarray(centre_px, float).reshape(2), size)
         return TepResult(tep, conf, full, tep is not None, None, {"roi": time.perf_counter() - t0,
                                                                   "total": time.perf_counter() - t0})
+
+
+def coarse_maxima(heatmap: np.ndarray, min_peak: float, size: int = 11) -> list[tuple[int, int, float]]:
+    """The local maxima (x, y, value) of a heatmap over ``size`` pixels at or above ``min_peak``,
+    strongest first (the coarse pass's candidate windows)."""
+    import cv2
+
+    hm = np.asarray(heatmap, np.float32)
+    is_max = (hm >= cv2.dilate(hm, np.ones((size, size), np.uint8))) & (hm >= min_peak)
+    ys, xs = np.nonzero(is_max)
+    order = np.argsort(-hm[ys, xs], kind="stable")
+    return [(int(xs[j]), int(ys[j]), float(hm[ys[j], xs[j]])) for j in order]
 
 
 def _section_settings(sec: dict, decoder: str | None, coarse_to_fine: bool | None, kwargs: dict):
