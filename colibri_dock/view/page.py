@@ -99,6 +99,7 @@ function alertBox(text, cls) {
 
 function render(s) {
   lastState = s;
+  if (frames > 0) zoomTo($("cam").src);  // the inset needs both: a state may come after its frame
   document.body.dataset.stateSeq = s.seq;
   document.body.dataset.stage = s.stage;
   const b = $("banner"); b.textContent = s.banner; b.className = s.banner;

@@ -90,6 +90,22 @@ def test_page_loads_updates_and_follows_the_state():
         assert np.hypot(*(marker - a_px)) > 100
 
 
+def test_the_zoom_inset_comes_when_the_state_arrives_after_its_frame():
+    """The page polls frames and states apart: a first frame loaded before the first state has no
+    TEP to zoom to; the state's arrival must then show the inset (it waited for the next frame, which
+    a paused run never sends: the flake of this file's first test under load)."""
+    slot = LatestSlot()
+    slot.put(snapshot("align_axis", [-4.0, -2.0, 40.0]))
+    with ViewServer(slot, "127.0.0.1", 0) as server, HeadlessChromium(1200, 700) as browser:
+        browser.goto(server.url)
+        browser.wait_for("document.body.dataset.frames >= 1 && document.getElementById('zoom').style.display")
+        shown = browser.evaluate("(() => { const s = lastState; lastState = null;"
+                                 " zoomTo(document.getElementById('cam').src);"   # the frame first: hidden
+                                 " const before = document.getElementById('zoom').style.display;"
+                                 " render(s); return [before, document.getElementById('zoom').style.display]; })()")
+        assert shown == ["none", "block"]
+
+
 def test_page_says_stale_then_connection_lost():
     slot = LatestSlot()
     slot.put(snapshot("approach", [0.0, 0.0, 40.0]))
