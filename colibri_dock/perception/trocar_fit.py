@@ -292,8 +292,9 @@ def _search_edges(img: _EdgeImage, uv: np.ndarray, nrm: np.ndarray, pol: np.ndar
     k = np.clip(k, 1, len(sd) - 2)
     rows = np.arange(len(uv))
     y0, y1, y2 = resp[rows, k - 1], resp[rows, k], resp[rows, k + 1]
-    den = y0 - 2 * y1 + y2
-    frac = np.where(np.isfinite(den) & (den < 0), 0.5 * (y0 - y2) / np.where(den < 0, den, -1.0), 0.0)
+    with np.errstate(invalid="ignore"):   # -inf responses (off the image): masked out below
+        den = y0 - 2 * y1 + y2
+        frac = np.where(np.isfinite(den) & (den < 0), 0.5 * (y0 - y2) / np.where(den < 0, den, -1.0), 0.0)
     off = sd[k] + np.clip(frac, -0.5, 0.5) * step
     found = np.isfinite(y1) & (y1 * step * 2 >= min_step) & (np.abs(off) < half_px)
     return off, found
