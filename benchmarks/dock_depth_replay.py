@@ -11,7 +11,12 @@ compared with the simulator's true TEP along the camera->TEP ray. Seconds per va
 Open loop: the logged joints and estimates, so each variant sees the rays the logged run took (after
 a different decision the logged robot no longer follows the variant's commands; a variant that
 retreats where the log did not forgets its rays there). Per variant: |error| median / p90 / max, the
-trials over 0.5 mm, and the RMS of error / claimed std (1 for an honest std).
+trials over 0.5 mm, the RMS of error / claimed std (1 for an honest std), each source's bias and
+spread, and where the pass-through would leave the camera ray (the estimate plus the planner's
+overshoot, measured from the true entry; its lateral offset from the true axis is that times the
+ray-axis angle's sine: the part of the inside-cannula excursion built before the insertion). A
+variant that changes ``perception.learned.hub_scale`` rescales the logged hub sizes
+(:func:`colibri_dock.replan.hub_rescale`).
 """
 
 from __future__ import annotations
@@ -54,7 +59,12 @@ def at_insertion(run: dict, config) -> dict | None:
         u = truth - planner.T_base_cam(np.asarray(rec["q"], float))[:3, 3]
         u /= np.linalg.norm(u)
         est, ray, hub = planner.points.estimate, planner.points.ray_only(), planner.points.hub_only()
+        pc = planner.pc
+        exit_mm = _along(est.point, truth, u) + min(pc.pass_through_overshoot_sigma * est.along_std_mm,
+                                                    pc.pass_through_overshoot_max_mm)
+        sin_ray_axis = float(np.linalg.norm(np.cross(u, np.asarray(rec["truth"]["axis_base"], float))))
         seen.update(t=float(rec["t"]), fused_mm=_along(est.point, truth, u), fused_std_mm=est.along_std_mm,
+                    exit_mm=exit_mm, exit_lateral_mm=abs(exit_mm) * sin_ray_axis,
                     ray_mm=_along(None if ray is None else ray.point, truth, u),
                     ray_std_mm=None if ray is None else ray.along_std_mm,
                     hub_mm=_along(None if hub is None else hub[0], truth, u),
@@ -65,14 +75,25 @@ def at_insertion(run: dict, config) -> dict | None:
 
 
 def summarize(rows: list[dict]) -> dict:
-    e = np.array([r["fused_mm"] for r in rows if r], float)
-    s = np.array([r["fused_std_mm"] for r in rows if r], float)
+    """|error| of the fused depth, its honesty (z RMS), each source's bias (mean) and spread, and
+    where the pass-through would leave the ray (``exit``: + past the true entry)."""
+    rows = [r for r in rows if r]
+    e = np.array([r["fused_mm"] for r in rows], float)
+    s = np.array([r["fused_std_mm"] for r in rows], float)
     if not len(e):
         return {"trials": 0}
     a = np.abs(e)
-    return {"trials": int(len(e)), "abs_median_mm": float(np.median(a)), "abs_p90_mm": float(np.percentile(a, 90)),
-            "abs_max_mm": float(a.max()), "over_0p5_mm": int((a > 0.5).sum()),
-            "z_rms": float(np.sqrt(np.mean((e / s) ** 2)))}
+    out = {"trials": int(len(e)), "abs_median_mm": float(np.median(a)), "abs_p90_mm": float(np.percentile(a, 90)),
+           "abs_max_mm": float(a.max()), "over_0p5_mm": int((a > 0.5).sum()),
+           "z_rms": float(np.sqrt(np.mean((e / s) ** 2)))}
+    for src in ("fused", "ray", "hub"):
+        v = np.array([r[f"{src}_mm"] for r in rows if r.get(f"{src}_mm") is not None], float)
+        if len(v):
+            out[f"{src}_mean_mm"], out[f"{src}_std_mm"] = float(v.mean()), float(v.std())
+    if all("exit_mm" in r for r in rows):
+        out["exit_lateral_p95_mm"] = float(np.percentile([r["exit_lateral_mm"] for r in rows], 95))
+        out["exit_min_mm"] = float(min(r["exit_mm"] for r in rows))
+    return out
 
 
 def main() -> None:
@@ -111,11 +132,18 @@ def main() -> None:
                          f"({row['fused_std_mm']:.2f})" + (" R" if row["retreated"] else ""))
         print(path.stem, " | ".join(cells), flush=True)
     summary = {name: summarize(list(rows.values())) for name, rows in per_trial.items()}
-    print("\n| variant | trials | abs median mm | p90 | max | > 0.5 mm | z RMS |\n|---|---|---|---|---|---|---|")
+    print("\n| variant | trials | abs median mm | p90 | max | > 0.5 mm | z RMS | bias fused / ray / hub mm "
+          "| std fused / ray / hub mm | exit lateral p95 mm | shallowest exit mm |\n|" + "---|" * 11)
     for name, s in summary.items():
         if s["trials"]:
+            def f(k: str, s: dict = s) -> str:
+                return "-" if k not in s else f"{s[k]:+.3f}" if k.endswith("mean_mm") else f"{s[k]:.3f}"
+
             print(f"| {name} | {s['trials']} | {s['abs_median_mm']:.3f} | {s['abs_p90_mm']:.3f} "
-                  f"| {s['abs_max_mm']:.3f} | {s['over_0p5_mm']} | {s['z_rms']:.2f} |")
+                  f"| {s['abs_max_mm']:.3f} | {s['over_0p5_mm']} | {s['z_rms']:.2f} "
+                  f"| {f('fused_mean_mm')} / {f('ray_mean_mm')} / {f('hub_mean_mm')} "
+                  f"| {f('fused_std_mm')} / {f('ray_std_mm')} / {f('hub_std_mm')} "
+                  f"| {f('exit_lateral_p95_mm')} | {f('exit_min_mm')} |")
     if a.json:
         out = {"variants": dict(variants), "summary": summary, "per_trial": per_trial}
         a.json.write_text(json.dumps(out, indent=1))

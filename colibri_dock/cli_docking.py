@@ -468,7 +468,8 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
             from colibri_dock.cameras import open_camera
 
             source = open_camera(camera, cam_model.width, cam_model.height)
-        planner = make_planner(cfg, kin, cam_model, T_tool_cam, geometry.trocar, safety, optics=optics)
+        planner = make_planner(cfg, kin, cam_model, T_tool_cam, geometry.trocar, safety, optics=optics,
+                               perception=perception)
         if operator.tty and not assume_enabled:
             console.print("[bold]SPACE[/bold]: enable motion (drives on"
                           f"{', homing' if home else ''}{', start pose' if spec is not None else ''}, docking) / "

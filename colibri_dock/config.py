@@ -190,6 +190,9 @@ class GateConfig(StrictModel):
     min_hub: int = Field(5, ge=1)                     # hub depths needed in the window ...
     hub_within_frames: int = Field(30, ge=1)          # ... within this many good frames, else fail at once
     max_tip_offset_mm: float = Field(0.2, gt=0)       # seen tip vs detected TEP pixel (as mm at the tip)
+    min_fit_axes: int = Field(0, ge=0)                # > 0, where the perception fits the trocar model: the axis
+    #                                                   in use must be the mean of this many of the fit's axes
+    #                                                   (planner.axis_fit_min), not the network's alone; 0: off
     tip_frames: int = Field(3, ge=1)                  # latest TEP detections (median) compared with the tip
     lead_mm: float = Field(1.0, ge=0)                 # checked this far before the near zone (while moving)
     retreat_mm: float = Field(3.0, gt=0)              # back along the tool axis after a failed gate
@@ -288,6 +291,9 @@ class RenderLoopConfig(StrictModel):
     exposure_s: float = Field(0.01, ge=0)             # motion blur over this exposure at the joint speeds; 0: off
     depth_of_field: bool = True                       # the camera file's f_number / focus_distance_mm / pixel_pitch_um
     instrument: bool = True                           # the instrument in the frames (it occludes the trocar)
+    look: str | None = None                           # a generator config (configs/gen/*.yaml): each trial draws
+    #                                                   its materials, lights, background (that config's folder)
+    #                                                   and post effects from it; null: one neutral look on black
 
 
 class SimConfig(StrictModel):

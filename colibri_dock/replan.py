@@ -6,7 +6,9 @@ the safety violations and robot errors the log records happen again at their cyc
 log's own config every re-planned command must equal the logged one (the planner, the loop and the
 log are complete and deterministic: a rig log shows what the planner decided from what it saw);
 with another config it shows what that planner would have commanded on the same inputs until the
-first difference (after it the logged robot no longer follows the re-planned commands).
+first difference (after it the logged robot no longer follows the re-planned commands). A learned
+perception's log re-planned with another ``perception.learned.hub_scale`` gets its hub sizes
+rescaled to it (:func:`hub_rescale`).
 """
 
 from __future__ import annotations
@@ -90,13 +92,17 @@ class _ReplayExecutor:
         raise RobotError(str(e.get("code") or "LOGGED"), str(e.get("detail", "")))
 
 
-def _cycle_inputs(run: dict, i: int, rec: dict) -> tuple[Estimate | None, RobotState]:
-    """A cycle record's estimate and robot state; a record that does not hold them is a LogFormatError."""
+def _cycle_inputs(run: dict, i: int, rec: dict, hub_rescale: float = 1.0) -> tuple[Estimate | None, RobotState]:
+    """A cycle record's estimate (its hub size x ``hub_rescale``) and robot state; a record that does
+    not hold them is a LogFormatError."""
     try:
         state = _robot_state(rec)
         if state.q.shape != (5,):
             raise ValueError(f"'q' has shape {state.q.shape}")
-        return estimate_from_json(rec.get("estimate")), state
+        est = estimate_from_json(rec.get("estimate"))
+        if est is not None and est.hub_major_px is not None and hub_rescale != 1.0:
+            est.hub_major_px = float(est.hub_major_px) * hub_rescale
+        return est, state
     except (KeyError, TypeError, ValueError) as exc:
         raise LogFormatError(f"{run['path']}: cycle record {i} (t {rec.get('t')}) cannot be re-planned: "
                              f"{type(exc).__name__}: {exc}") from None
@@ -115,11 +121,28 @@ def _planner_for(run: dict, config: DockConfig):
     safety = SafetyLayer(types.SimpleNamespace(kinematics=setup.kinematics, clock=SimClock()), config.safety)
     planner = make_planner(config, setup.kinematics, setup.camera, setup.T_tool_cam,
                            load_trocar_config(config.files.trocar).trocar, safety,
-                           optics=render_optics(config, str((run["header"] or {}).get("perception", ""))))
+                           optics=render_optics(config, str((run["header"] or {}).get("perception", ""))),
+                           perception=logged_perception(run))
     depth = (run["header"] or {}).get("insertion_depth_mm")
     if depth is not None:   # the simulation's deep-insertion fault
         planner.pc.insertion_depth_mm = float(depth)
     return planner, safety
+
+
+def logged_perception(run: dict) -> str:
+    """The perception kind the log's run planned from (the header's, else its config's)."""
+    header = run["header"] or {}
+    return str(header.get("perception") or ((header.get("config") or {}).get("perception") or {}).get("kind", ""))
+
+
+def hub_rescale(run: dict, config: DockConfig) -> float:
+    """What re-planning with ``config`` multiplies the logged hub sizes by: the learned perception
+    logs its hub sizes times ``perception.learned.hub_scale``, so another scale (a recalibration
+    screened on old logs) is ``new / logged``; 1 for the noisy / oracle perceptions' logs."""
+    if logged_perception(run) not in ("render", "learned"):
+        return 1.0
+    logged = header_config(run).perception.learned.hub_scale
+    return float(config.perception.learned.hub_scale) / float(logged)
 
 
 def header_config(run: dict) -> DockConfig:
@@ -143,7 +166,9 @@ def replan(run: dict, config: DockConfig | None = None,
     if any(not isinstance(c.get("now"), int | float) for c in cycles):
         raise LogFormatError(f"{run['path']}: a cycle record has no 'now' (logs written before 2026-12-17): "
                              "it cannot be re-planned")
-    planner, safety = _planner_for(run, config or header_config(run))
+    config = config or header_config(run)
+    planner, safety = _planner_for(run, config)
+    rescale = hub_rescale(run, config)
     executor = _ReplayExecutor(safety, sorted(run["events"], key=lambda e: e["t"]))
     loop = DockingLoop(planner, executor, types.SimpleNamespace(want_tip=lambda wanted: None))
     identical, first = 0, None
@@ -151,7 +176,7 @@ def replan(run: dict, config: DockConfig | None = None,
     rig = (run["header"] or {}).get("source") == "run"   # the rig logs the step's stage, the sim the planner's after it
     for i, rec in enumerate(cycles):
         executor.t = float(rec["t"])
-        est, state = _cycle_inputs(run, i, rec)
+        est, state = _cycle_inputs(run, i, rec, rescale)
         cy = loop.cycle(rec["t"], float(rec["now"]), state, lambda now, q, e=est: (None, e),
                         hold=not rec.get("enabled", True))
         logged = rec.get("planned") or rec.get("command")

@@ -59,11 +59,14 @@ def load_setup(config: DockConfig, camera_file: Path | None = None, hand_eye_fil
 
 
 def make_planner(config: DockConfig, kinematics: Kinematics, camera: CameraModel, T_tool_cam: np.ndarray,
-                 trocar: TrocarGeometry, safety, optics: CameraOptics | None = None):
+                 trocar: TrocarGeometry, safety, optics: CameraOptics | None = None, perception: str = ""):
     """The staged planner with the calibrated hand-eye, its motion inside what ``safety`` accepts
     (:meth:`~colibri_dock.planning.limits.PlannerLimits.from_safety`); ``optics``: the lens the
-    frames come through (its depth of field), None when unknown or the frames are sharp."""
+    frames come through (its depth of field), None when unknown or the frames are sharp;
+    ``perception``: the kind it plans from (whether it fits the trocar model: the gate's fit check)."""
+    from colibri_dock.perception import fits_trocar
     from colibri_dock.planning import PlannerLimits, StagedPlanner
 
     limits = PlannerLimits.from_safety(safety, kinematics, config.control.velocity_ttl_s, config.planner)
-    return StagedPlanner(config, kinematics, camera, T_tool_cam, trocar, limits, optics=optics)
+    return StagedPlanner(config, kinematics, camera, T_tool_cam, trocar, limits, optics=optics,
+                         fits_trocar=fits_trocar(perception, config.perception))

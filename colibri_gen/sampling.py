@@ -22,6 +22,7 @@ from colibri_core.transforms import apply_T, invert_T, load_transform_yaml, make
 from colibri_gen.config import GenConfig, resolve_path
 
 STREAM_POSE, STREAM_APPEARANCE, STREAM_BACKGROUND, STREAM_POST, STREAM_RENDER = range(5)
+STREAM_LOOK = 5   # sample_look's three draws: STREAM_LOOK .. STREAM_LOOK + 2
 
 
 @dataclass
@@ -251,12 +252,12 @@ def _camera_outside_eye(ctx: GenContext, T_e_cam: np.ndarray) -> bool:
     return float(np.linalg.norm(T_e_cam[:3, 3])) > ctx.geometry.eye.globe_radius_mm + 2.0
 
 
-def _sample_background(cfg: GenConfig, ctx: GenContext, rng: np.random.Generator) -> dict:
-    use_proc = ctx.n_photos == 0 or rng.uniform() < cfg.background.procedural_fraction
+def _sample_background(cfg: GenConfig, n_photos: int, rng: np.random.Generator) -> dict:
+    use_proc = n_photos == 0 or rng.uniform() < cfg.background.procedural_fraction
     crop_scale = float(rng.uniform(0.4, 1.0))
     bg = {
         "kind": "procedural" if use_proc else "photo",
-        "index": int(rng.integers(0, max(ctx.n_photos, 1))) if not use_proc else -1,
+        "index": int(rng.integers(0, max(n_photos, 1))) if not use_proc else -1,
         "crop_scale": crop_scale,
         "crop_x": float(rng.uniform()),
         "crop_y": float(rng.uniform()),
@@ -351,12 +352,23 @@ def sample_frame_params(cfg: GenConfig, master_seed: int | None, frame_index: in
     for k in ("T_eye_trocar", "T_eye_tool", "T_eye_cam"):
         pose[k] = np.asarray(pose[k]).tolist()
     app = _sample_appearance(cfg, _rng(seed, frame_index, STREAM_APPEARANCE))
-    bg = _sample_background(cfg, ctx, _rng(seed, frame_index, STREAM_BACKGROUND))
+    bg = _sample_background(cfg, ctx.n_photos, _rng(seed, frame_index, STREAM_BACKGROUND))
     post = _sample_post(cfg, _rng(seed, frame_index, STREAM_POST))
     render_seed = int(_rng(seed, frame_index, STREAM_RENDER).integers(0, 2**31 - 1))
     return FrameParams(frame_id=int(frame_index), seed=frame_seed(seed, frame_index), hard_case=kind != HARD_NONE,
                        attempts=attempts, eye_visible=eye_visible, instrument_visible=instrument_visible,
                        background=bg, post=post, render_seed=render_seed, hard_case_kind=kind, **pose, **app)
+
+
+def sample_look(cfg: GenConfig, seed: int, index: int, n_photos: int) -> dict:
+    """One scene's appearance drawn as the dataset's frames draw theirs (materials, eye, lights,
+    ambient, background from ``n_photos`` photographs or procedural, post effects), a function of
+    ``(seed, index)`` on streams of its own: the look a simulated trial renders with
+    (``sim.render.look``), as :meth:`FrameParams.to_dict` holds it."""
+    app = _sample_appearance(cfg, _rng(seed, index, STREAM_LOOK))
+    app["lights"] = [asdict(light) for light in app["lights"]]
+    return {**app, "background": _sample_background(cfg, n_photos, _rng(seed, index, STREAM_LOOK + 1)),
+            "post": _sample_post(cfg, _rng(seed, index, STREAM_LOOK + 2))}
 
 
 def sample_many(cfg: GenConfig, frame_ids, ctx: GenContext | None = None) -> list[FrameParams]:

@@ -176,6 +176,7 @@ planner:
     hub_within_frames: 30
     max_tip_offset_mm: 0.2
     tip_frames: 3
+    min_fit_axes: 2
     lead_mm: 1.0
     retreat_mm: 3.0
     max_retries: 2

@@ -317,6 +317,7 @@ class _Shot:
 
     frame: Frame
     covered: np.ndarray          # (H, W) bool: full-resolution pixels
+    clean: np.ndarray            # frame.rgb before the look's post effects (what a retry renders into)
     coarse_index: int            # frame index of the coarse frame underneath
     T_cam_trocar: np.ndarray
     trial: tuple[int, int]       # (seed, index) of the trial it belongs to
@@ -329,8 +330,9 @@ class FoveatedRenderCamera(RenderCamera):
 
     def __init__(self, camera: CameraModel, width: int | None = None, height: int | None = None,
                  engine: str | None = "cycles", samples: int | None = 2, gen_cfg=None, params=None,
-                 fovea: FoveaConfig | None = None) -> None:
-        super().__init__(camera, width, height, engine=engine, samples=samples, gen_cfg=gen_cfg, params=params)
+                 fovea: FoveaConfig | None = None, backgrounds=None) -> None:
+        super().__init__(camera, width, height, engine=engine, samples=samples, gen_cfg=gen_cfg, params=params,
+                         backgrounds=backgrounds)
         from colibri_gen.post import DistortionWarp
 
         self.fovea = fovea or FoveaConfig()
@@ -346,6 +348,7 @@ class FoveatedRenderCamera(RenderCamera):
         self._shot: _Shot | None = None
         self._coarse: np.ndarray | None = None
         self._coarse_index = -1
+        self._clean: np.ndarray | None = None
         self.stats = _new_stats()
 
     # -- the per-cycle call
@@ -434,25 +437,27 @@ class FoveatedRenderCamera(RenderCamera):
         else:
             plan = extra
         frame, covered = self.render_plan(plan, T_cam_trocar, spec, T_cam_tool, timestamp, index,
-                                          base=None if base is None else (base.frame.rgb, base.covered))
+                                          base=None if base is None else (base.clean, base.covered))
         coarse_index = index if plan.full else self._coarse_index
-        return _Shot(frame, covered, coarse_index, np.array(T_cam_trocar, float), (spec.seed, spec.index))
+        return _Shot(frame, covered, self._clean, coarse_index, np.array(T_cam_trocar, float), (spec.seed, spec.index))
 
     def render_plan(self, plan: ReadPlan, T_cam_trocar, spec, T_cam_tool=None, timestamp: float = 0.0,
                     index: int = 0, base: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[Frame, np.ndarray]:
         """A frame with ``plan``'s boxes at full resolution over the coarse frame (rendered when
         ``plan.coarse`` or none is there yet), or whole (``plan.full``); and the (H, W) bool mask
-        of its full-resolution pixels. ``base``: (rgb, mask) of this state rendered already, kept."""
+        of its full-resolution pixels. ``base``: (rgb, mask) of this state rendered already (before
+        the post effects), kept. The look's post effects (blur, noise, JPEG) act on the assembled
+        frame, as the camera's on a whole one; :attr:`_clean` keeps it without them."""
         t0 = time.perf_counter()
         r = self.renderer
-        app = _appearance(self.params)
+        app = _appearance(self.frame_params(index))
         post = app.get("post") or {}
-        if any(post.get(k) for k in ("blur_sigma_px", "noise_std", "jpeg_quality")):
-            raise ValueError("foveated render: post effects (blur, noise, JPEG) act on whole frames; "
-                             "use --render-mode full")
+        app = {**app, "post": {}}
         covered = np.zeros((self.height, self.width), bool)
         if plan.full:
-            rgb = RenderCamera.render_frame(self, T_cam_trocar, spec, 0.0, T_cam_tool, timestamp, index).rgb
+            T_cam_eye = np.asarray(T_cam_trocar, float) @ invert_T(spec.T_eye_trocar)
+            self.last = r.render(T_cam_eye, spec.T_eye_trocar, T_cam_tool=T_cam_tool, eye_visible=True, params=app)
+            rgb = self.last.rgb
             covered[:] = True
             self._coarse, self._coarse_index = None, -1
             self.stats["full"] += 1
@@ -475,6 +480,11 @@ class FoveatedRenderCamera(RenderCamera):
                     covered[b.slices()] = True
                     self.stats["windows"] += 1
                     self.stats["pixels"] += b.area
+        self._clean = rgb
+        if any(post.get(k) for k in ("blur_sigma_px", "noise_std", "jpeg_quality")):
+            from colibri_gen.post import apply_post_effects
+
+            rgb = apply_post_effects(rgb.astype(np.float32) / np.float32(255.0), post)
         self.stats["frames"] += 1
         self.stats["render_s"] += time.perf_counter() - t0
         return Frame(rgb=rgb, timestamp=float(timestamp), index=index), covered

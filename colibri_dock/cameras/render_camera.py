@@ -15,18 +15,21 @@ class RenderCamera(Camera):
     ``camera``: the calibrated camera model (rendered at ``width x height``, default its own
     size; intrinsics are rescaled with the pixel-centre convention). ``engine``: cycles | eevee |
     workbench (default Cycles, 2 samples: EEVEE needs a GPU context and took 85 s per 320x180 frame
-    on a CPU-only machine), ``samples``: render samples. ``read()`` renders the pose last set with
-    :meth:`set_pose` (for use as a plain :class:`Camera`)."""
+    on a CPU-only machine), ``samples``: render samples. ``params``: the appearance (a
+    ``FrameParams`` dict's look keys, :meth:`set_look`; None: the neutral look on black);
+    ``gen_cfg`` the generator config, ``backgrounds`` a loaded pool (default: its folder's).
+    ``read()`` renders the pose last set with :meth:`set_pose` (for use as a plain :class:`Camera`)."""
 
     def __init__(self, camera: CameraModel, width: int | None = None, height: int | None = None,
-                 engine: str | None = "cycles", samples: int | None = 2, gen_cfg=None, params=None) -> None:
+                 engine: str | None = "cycles", samples: int | None = 2, gen_cfg=None, params=None,
+                 backgrounds=None) -> None:
         from colibri_gen.renderer import SceneRenderer
 
         self.model = camera
         self.width = int(width or camera.width)
         self.height = int(height or camera.height)
         self.renderer = SceneRenderer(gen_cfg=gen_cfg, camera=camera, width=self.width, height=self.height,
-                                      engine=engine, samples=samples)
+                                      engine=engine, samples=samples, backgrounds=backgrounds)
         self.params = params
         self._pose = None
         self._index = 0
@@ -36,13 +39,26 @@ class RenderCamera(Camera):
                      timestamp: float = 0.0, index: int | None = None) -> Frame:
         """Render the trial's eye + trocar seen with ``T_cam_trocar`` (and the instrument at
         ``T_cam_tool``)."""
+        i = self._index if index is None else index
         T_cam_eye = T_cam_trocar @ np.linalg.inv(spec.T_eye_trocar)
         res = self.renderer.render(T_cam_eye, spec.T_eye_trocar, T_cam_tool=T_cam_tool, eye_visible=True,
-                                   params=self.params)
+                                   params=self.frame_params(i))
         self.last = res
-        i = self._index if index is None else index
         self._index = i + 1
         return Frame(rgb=res.rgb, timestamp=float(timestamp), index=i)
+
+    def set_look(self, params: dict | None) -> None:
+        """The appearance of the frames from now on: a trial's draw
+        (:func:`colibri_gen.sampling.sample_look`), None: the neutral look."""
+        self.params = params
+
+    def frame_params(self, index: int):
+        """The appearance of frame ``index``: the look, its sensor noise drawn anew per frame."""
+        p = self.params
+        post = p.get("post") if isinstance(p, dict) else None
+        if not post or not post.get("noise_std"):
+            return p
+        return {**p, "post": {**post, "noise_seed": int(post.get("noise_seed", 0)) + int(index)}}
 
     def set_optics(self, optics) -> None:
         """Depth of field from a :class:`~colibri_core.camera.CameraOptics` (None: all sharp)."""

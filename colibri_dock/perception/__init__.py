@@ -6,7 +6,18 @@
 
 from colibri_dock.perception.base import Estimate, FrameTruth, Perception
 
-__all__ = ["Estimate", "FrameTruth", "Perception", "make_perception"]
+__all__ = ["Estimate", "FrameTruth", "Perception", "fits_trocar", "make_perception"]
+
+
+def fits_trocar(kind: str, config) -> bool:
+    """Whether a perception of ``kind`` with ``config`` (``DockConfig.perception``) labels some of
+    its axes as the trocar-model fit's (``axis_source`` "fit"): the learned one with the fit on,
+    the noisy one with ``fit_axis_prob`` > 0 (the gate's ``min_fit_axes`` applies to those only)."""
+    if kind in ("learned", "render"):
+        return bool(config.learned.fit.enabled)
+    if kind == "noisy":
+        return config.noisy.fit_axis_prob > 0
+    return False
 
 
 def make_perception(kind: str, camera, trocar, config, models_dir=None, seed: int = 0,

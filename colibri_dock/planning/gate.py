@@ -2,11 +2,15 @@
 
 A perception can be wrong and confident (locked on a vessel beside the trocar, a flipped axis, a
 biased hub size). Before the tip goes the last stretch to the TEP and into the insertion, the
-estimate must pass four checks, each its own function:
+estimate must pass five checks, each its own function:
 
 * **rays**: the TEP rays kept from all views (``TepPointEstimator.ray_spread_mm``) pass close to
   one point;
 * **axis**: the trocar axes of the window agree (a flipped or wandering axis changes between views);
+* **fit**: where the perception fits the trocar model, the axis in use is the fit's
+  (``min_fit_axes`` of its axes in the window), not the axis network's alone, whose error per view
+  is consistent across views (the axis check cannot see it) and reached 8-10 deg on the
+  generator's randomized looks, where the fit read none of the frames;
 * **depth**: the monocular hub-size depth agrees with the triangulated ray depth within their
   joint uncertainty, and a hub was measured at all (a detection off the trocar shows no hub);
 * **tip**: the instrument tip is seen where the TEP is detected (the latest TEP pixels vs the
@@ -45,12 +49,13 @@ class InsertionGate:
 
     MIN_AXES = 10   # axes seen before the axis checks count
 
-    def __init__(self, config: GateConfig) -> None:
+    def __init__(self, config: GateConfig, fits_trocar: bool = False) -> None:
         self.cfg = config
+        self.fits_trocar = fits_trocar   # the perception labels the trocar-model fit's axes (the fit check)
 
     def check(self, est: BaseFrameEstimates) -> GateVerdict:
         values: dict = {}
-        for check in (self.rays, self.axis, self.depth, self.tip):
+        for check in (self.rays, self.axis, self.fit, self.depth, self.tip):
             why = check(est, values)
             if why:
                 return GateVerdict(False, why, values)
@@ -83,6 +88,19 @@ class InsertionGate:
         if axis_change > limit:
             return (f"the trocar axis turns with the view: {np.degrees(axis_change):.1f} deg between views "
                     f"{np.degrees(view_change):.1f} deg apart (limit {np.degrees(limit):.1f} deg; a flipped axis?)")
+        return None
+
+    def fit(self, est: BaseFrameEstimates, values: dict) -> str | None:
+        """The axis in use rests on ``min_fit_axes`` of the trocar-model fit's axes (checked only
+        where the perception fits the model and the planner averages the fit's axes apart)."""
+        need = self.cfg.min_fit_axes
+        if need <= 0 or not self.fits_trocar:
+            return None
+        n = est.fitted_axes()
+        values["fit_axes"] = n
+        if n < need or not est.axis_from_fit:
+            return (f"the trocar axis rests on the axis network alone ({n} of the {need} axes of the trocar-model "
+                    "fit needed): not confirmed by the trocar's outline")
         return None
 
     def watch(self, est: BaseFrameEstimates, values: dict) -> tuple[str, str]:

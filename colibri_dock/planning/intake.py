@@ -249,6 +249,11 @@ class BaseFrameEstimates:
                 self.rejected_frames += int(was_ok) - int(ok)
                 entry[3] = ok
 
+    def fitted_axes(self) -> int:
+        """The trocar-model fit's axes in the axis window."""
+        self.axis_base   # noqa: B018 (sets axis_from_fit)
+        return sum(1 for _, _, fit in self._axes if fit)
+
     def checked_axes(self) -> np.ndarray:
         """The latest axes seen (outliers included) of the kind the window's mean is made of: the
         fitted ones while it uses those alone (the gate's spread check), else all."""

@@ -75,7 +75,8 @@ class StagedPlanner:
     caps, tip speed, joint range; default: the kinematics' limits x 0.9) keep the commands inside
     what the safety layer accepts (:meth:`PlannerLimits.from_safety`). ``optics`` (the camera file's
     lens, :class:`~colibri_core.camera.CameraOptics`; None: none known) tells how near the camera
-    must come for a hub the depth of field blurred (``planner.hub_focus_blur_px``).
+    must come for a hub the depth of field blurred (``planner.hub_focus_blur_px``). ``fits_trocar``:
+    the perception labels the trocar-model fit's axes (the gate's ``min_fit_axes`` check applies).
     """
 
     REACH_MIN_RAYS = 10   # rays behind an estimate before its reachability counts
@@ -83,7 +84,7 @@ class StagedPlanner:
 
     def __init__(self, config: DockConfig, kinematics: Kinematics, camera: CameraModel,
                  T_tool_cam: np.ndarray, trocar: TrocarGeometry, limits: PlannerLimits | None = None,
-                 optics: CameraOptics | None = None) -> None:
+                 optics: CameraOptics | None = None, fits_trocar: bool = False) -> None:
         self.cfg = config
         self.pc = config.planner
         self.kin = kinematics
@@ -101,6 +102,7 @@ class StagedPlanner:
         self.v_tip_max = min(self.pc.v_max_mm_s, tip_cap) if tip_cap else self.pc.v_max_mm_s
         self.ttl_s = config.control.velocity_ttl_s
         self.q_lo, self.q_hi = self.limits.q_lo, self.limits.q_hi   # the docked + inserted pose's joint range
+        self.fits_trocar = fits_trocar   # the perception labels the trocar-model fit's axes (the gate's fit check)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -137,7 +139,7 @@ class StagedPlanner:
         self.pauses = 0
         self.stage_times: dict[str, float] = {}
         self.t_start: float | None = None
-        self.gate = InsertionGate(self.pc.gate) if self.pc.gate.enabled else None
+        self.gate = InsertionGate(self.pc.gate, self.fits_trocar) if self.pc.gate.enabled else None
         self.gate_events: list[dict] = []   # every gate verdict (t, ok, reason, what it measured)
         self.gate_failures = 0
         self._gate_passed = False

@@ -25,7 +25,7 @@ from colibri_dock.config import DockConfig
 from colibri_dock.loop import CommandExecutor, Cycle, DockingLoop
 from colibri_dock.perception.base import FrameTruth, Perception
 from colibri_dock.perception.geometry import calibrated_tip_px
-from colibri_dock.planning import StagedPlanner
+from colibri_dock.planning import Stage, StagedPlanner
 from colibri_dock.robot.base import RobotError
 from colibri_dock.sim.contact import ContactMonitor
 from colibri_dock.sim.faults import DockFaults
@@ -130,6 +130,38 @@ def make_safety(robot, config: DockConfig, clock):
     return SafetyLayer(robot, config.safety, clock)
 
 
+def trial_outcome(entered: bool, crossed: bool, inserted: bool, violated: bool, outcome: str) -> tuple[bool, str]:
+    """``(success, outcome)`` of a trial: docked = the planner finished its insertion (``inserted``)
+    with the tip's last crossing of the entry plane inside the lumen and the axis within tolerance
+    (``entered``) and no violation; a crossing the planner then retreated from (a check failed on the
+    way in) is its abort, not a docking; ``outcome`` is the loop's so far (``timeout`` is kept)."""
+    if entered and inserted and not violated:
+        return True, "docked"
+    if violated:
+        return False, "violation"
+    if crossed and inserted:
+        return False, "missed"
+    return False, outcome if outcome == "timeout" else "aborted"
+
+
+def _load_look(path: str | None):
+    """``sim.render.look``: the generator config and its background pool (every image checked
+    before the first trial), None without one. The look is the appearance only: the renderer's
+    settings (denoising, bounces, threads) stay the bundled config's, the samples the sim's."""
+    if path is None:
+        return None
+    from colibri_gen.backgrounds import BackgroundPool
+    from colibri_gen.config import load_gen_config, resolve_path
+
+    bundled = load_gen_config()
+    gen_cfg = load_gen_config(resolve_path(path)).model_copy(update={"render": bundled.render,
+                                                                     "workers": bundled.workers})
+    folder = gen_cfg.background.folder
+    pool = BackgroundPool(None if folder is None else resolve_path(folder))
+    pool.check_all()
+    return gen_cfg, pool
+
+
 def render_optics(config: DockConfig, perception_kind: str):
     """The camera file's lens (:class:`~colibri_core.camera.CameraOptics`) when the simulated
     frames are renders with its depth of field; None when they are sharp (or not rendered)."""
@@ -156,7 +188,7 @@ class _TrialWorld:
         self._prev_tip_tr: np.ndarray | None = None
 
     def observe(self, t: float, q: np.ndarray, stage: str, result: TrialResult, logger) -> None:
-        """The world at ``t`` with the robot at ``q``: the crossing (``t_dock_s``, ``lateral_mm``,
+        """The world at ``t`` with the robot at ``q``: the last crossing (``t_dock_s``, ``lateral_mm``,
         ``axis_err_rad``) and the deepest excursion inside the cannula go to ``result``, contacts
         to the log."""
         self.t = t
@@ -166,7 +198,7 @@ class _TrialWorld:
         self.tip = T_base_tool[:3, 3]
         self.tip_tr = tip_tr = (invert_T(T_bt) @ np.append(self.tip, 1.0))[:3]
         prev = self._prev_tip_tr
-        if prev is not None and result.t_dock_s is None and prev[2] > 0 >= tip_tr[2]:
+        if prev is not None and prev[2] > 0 >= tip_tr[2]:   # the last crossing counts (a retreat may come back)
             w = prev[2] / (prev[2] - tip_tr[2])
             cross = prev + w * (tip_tr - prev)
             result.t_dock_s = float(t - self.dt * (1 - w))
@@ -219,6 +251,7 @@ class TrialRunner:
         self.observer = observer  # called once per cycle (colibri_dock.view: the live view, frame recording)
         self._learned: Perception | None = None
         self._render_camera = None
+        self._look = _load_look(config.sim.render.look) if opts.perception == "render" else None
 
     # ------------------------------------------------------------------ parts
     def _perception(self, spec: TrialSpec) -> Perception:
@@ -249,7 +282,8 @@ class TrialRunner:
             from colibri_dock.cameras.foveated import FoveatedRenderCamera
 
             # render_options["fovea"]: a cameras.foveated.FoveaConfig (default: foveated frames)
-            self._render_camera = FoveatedRenderCamera(self.camera, **self.render_options)
+            look = {} if self._look is None else {"gen_cfg": self._look[0], "backgrounds": self._look[1]}
+            self._render_camera = FoveatedRenderCamera(self.camera, **look, **self.render_options)
             if self.cfg.sim.render.depth_of_field:
                 self._render_camera.set_optics(self._optics())
         return self._render_camera
@@ -308,8 +342,12 @@ class TrialRunner:
         """The perception, the planner inside the safety layer's limits, the trial's log."""
         cfg = self.cfg
         perception = self._perception(spec)
+        if self._look is not None:
+            from colibri_gen.sampling import sample_look
+
+            self._renderer().set_look(sample_look(self._look[0], spec.seed, spec.index, len(self._look[1])))
         planner = make_planner(cfg, self.kin, self.camera, spec.T_tool_cam_calib, self.geometry.trocar, safety,
-                               optics=self._optics())
+                               optics=self._optics(), perception=self.perception_kind)
         limits = planner.limits
         result.t_min_capped_s = capped_min_time(self.kin, spec.q_start, spec.q_docked,
                                                 min(planner.v_tip_max, limits.tip_speed_max),
@@ -401,19 +439,12 @@ class TrialRunner:
         est_pt = planner.tep_base
         if est_pt is not None:
             result.tep_err_mm = float(np.linalg.norm(est_pt - spec.T_base_trocar(t_end)[:3, 3]))
-        result.success = bool(
-            result.lateral_mm is not None
-            and result.lateral_mm <= 0.5 * self.geometry.trocar.lumen_diameter_mm - cfg.success.lumen_margin_mm
-            and result.axis_err_rad <= cfg.success.axis_tol_rad
-            and not result.violations)
-        if result.success:
-            result.outcome = "docked"
-        elif result.violations:
-            result.outcome = "violation"
-        elif result.lateral_mm is not None:
-            result.outcome = "missed"
-        elif result.outcome != "timeout":
-            result.outcome = "aborted"
+        lumen_r = 0.5 * self.geometry.trocar.lumen_diameter_mm - cfg.success.lumen_margin_mm
+        entered = bool(result.lateral_mm is not None and result.lateral_mm <= lumen_r
+                       and result.axis_err_rad <= cfg.success.axis_tol_rad)
+        result.success, result.outcome = trial_outcome(entered, result.lateral_mm is not None,
+                                                       planner.stage == Stage.DONE, bool(result.violations),
+                                                       result.outcome)
         if loop.logger:
             loop.logger.end(t_end, result.outcome, result.reason, result=result.to_json())
 

@@ -163,6 +163,9 @@ planner:
     hub_within_frames: 30 # ... within this many good frames, else refused at once
     max_tip_offset_mm: 0.2  # the seen instrument tip within this of the detected TEP (as mm at the tip) ...
     tip_frames: 3         # ... median of the latest TEP detections
+    min_fit_axes: 2       # where the perception fits the trocar model: the axis in use is the mean of >= 2 of the
+    #                       fit's axes (axis_fit_min), not the network's alone (8-10 deg off on randomized looks the
+    #                       fit could not read: 2 bad insertions in 20 trials; the neutral look's 80 logs: unchanged)
     lead_mm: 1.0          # checked this far before the near zone, while moving; the tip waits there until it passes
     retreat_mm: 3.0       # a failed check: back along the tool axis (shortened inside the joint range) ...
     max_retries: 2        # ... and acquire afresh, this many times; then abort (commanded stop)
@@ -198,6 +201,8 @@ sim:                      # randomized trials
     exposure_s: 0.01      # motion blur over this exposure at the joint speeds; 0: off
     depth_of_field: true  # the camera file's f_number / focus_distance_mm / pixel_pitch_um (the hub fit knows them)
     instrument: true      # the instrument in the frames (it occludes the trocar)
+    look: null            # a generator config (configs/gen/default.yaml, benchmarks/configs/gen_shifted_look.yaml):
+    #                       each trial draws materials, lights, a background and post effects from it; null: one neutral look
 
 safety: {}                # colibri_dock.safety.SafetyConfig (issue 6); empty = its defaults
 

@@ -118,3 +118,42 @@ def test_a_config_naming_a_missing_file_is_one_line(logs, tmp_path):
     cfg.write_text(yaml.safe_dump({"files": {"trocar": str(tmp_path / "missing_trocar.yaml")}}))
     r = CliRunner().invoke(app, ["replay", str(logs["docked"]), "--replan", "--config", str(cfg)])
     assert r.exit_code == 2 and "missing_trocar.yaml" in r.output and "Traceback" not in r.output
+
+
+def test_a_learned_logs_hub_sizes_follow_another_hub_scale(logs, tmp_path):
+    """A hub_scale recalibration screened on old logs: the learned perception logged its hub sizes
+    times the logged scale, so re-planning with another one rescales them (the hub depths move by
+    the inverse ratio); a noisy log's hub sizes are not the learned fit's and stay as logged."""
+    from colibri_core.config import config_from_dict, deep_update, dump_config
+    from colibri_dock.replan import header_config, hub_rescale, replan
+    from colibri_dock.replay import load_run
+
+    recs = _records(logs["docked"])
+    recs[0]["perception"] = "render"
+    learned = tmp_path / "learned.jsonl"
+    learned.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    noisy_run, learned_run = load_run(logs["docked"]), load_run(learned)
+    base = header_config(learned_run)
+    scale = base.perception.learned.hub_scale * 1.05
+    change = {"perception": {"learned": {"hub_scale": scale}}}
+    cfg = config_from_dict(deep_update(dump_config(base), change), DockConfig)
+    assert hub_rescale(learned_run, cfg) == pytest.approx(1.05)
+    assert hub_rescale(noisy_run, cfg) == 1.0 and hub_rescale(learned_run, base) == 1.0
+
+    def hub_points(run, config):
+        """Per cycle with hub depths: the mean hub point and the camera centre of that cycle."""
+        out = []
+
+        def on_cycle(rec, planner):
+            if (hub := planner.points.hub_only()) is not None:
+                out.append((np.asarray(hub[0]), planner.T_base_cam(np.asarray(rec["q"], float))[:3, 3]))
+        replan(run, config, on_cycle=on_cycle)
+        return out
+
+    logged, rescaled = hub_points(learned_run, base), hub_points(learned_run, cfg)
+    assert len(logged) > 10 and len(rescaled) == len(logged)
+    (p0, o0), (p1, o1) = logged[0], rescaled[0]   # the first hub depth alone: distance ~ 1 / size
+    assert np.allclose(o0, o1)
+    assert np.linalg.norm(p1 - o1) / np.linalg.norm(p0 - o0) == pytest.approx(1 / 1.05, rel=2e-3)
+    same = zip(hub_points(noisy_run, cfg), hub_points(noisy_run, base), strict=True)
+    assert all(np.allclose(a[0], b[0]) for a, b in same)

@@ -121,6 +121,34 @@ def _perception(world, models):
                            T_tool_cam=world["spec"].T_tool_cam_calib)
 
 
+def test_a_looks_windows_are_its_whole_render_with_noise_drawn_per_frame(world, fovea_camera):
+    """``sim.render.look``: a trial's draw from the generator config (lights, materials, a
+    background, post effects) on the foveated frames; the post effects act on the assembled frame
+    as on a whole render (the same pixels), the sensor noise anew per frame index."""
+    from colibri_gen.config import load_gen_config
+    from colibri_gen.sampling import sample_look
+
+    cam, spec = fovea_camera, world["spec"]
+    look = sample_look(load_gen_config(), seed=11, index=3, n_photos=len(cam.renderer.backgrounds))
+    assert look == sample_look(load_gen_config(), seed=11, index=3, n_photos=len(cam.renderer.backgrounds))
+    assert look != sample_look(load_gen_config(), seed=11, index=4, n_photos=len(cam.renderer.backgrounds))
+    look["post"].update(noise_std=0.02, blur_sigma_px=0.0, jpeg_quality=0)
+    T, windows = world["pose"](0), [Box(40, 20, 120, 84)]
+    neutral, _ = cam.render_plan(ReadPlan(windows, coarse=True), T, spec, world["T_cam_tool"], 0.0, 7)
+    cam.set_look(look)
+    try:
+        frame, covered = cam.render_plan(ReadPlan(windows, coarse=True), T, spec, world["T_cam_tool"], 0.0, 7)
+        full = cam.render_frame(T, spec, 0.0, world["T_cam_tool"], index=7).rgb
+        later, _ = cam.render_plan(ReadPlan(windows, coarse=True), T, spec, world["T_cam_tool"], 0.0, 8)
+    finally:
+        cam.set_look(None)
+    diff = np.abs(frame.rgb.astype(int) - full.astype(int))
+    assert np.percentile(diff[covered], 99) <= 1 and diff[covered].max() <= 3   # quantized once more
+    assert np.abs(frame.rgb.astype(int) - neutral.rgb.astype(int))[covered].mean() > 3   # another look
+    noise = np.abs(later.rgb.astype(int) - frame.rgb.astype(int))[covered]
+    assert 0.02 * 255 * 0.5 < noise.mean() < 0.02 * 255 * 2   # two independent draws of 5 levels' noise
+
+
 def test_the_perception_estimates_the_same_on_foveated_and_whole_frames(world, fovea_camera, tiny_models):
     """Frame by frame, the learned perception on foveated frames and a second one on whole renders
     of the same states: the same TEP and axis. Both start from the same whole first frame (a

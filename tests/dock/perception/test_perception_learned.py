@@ -205,6 +205,40 @@ def test_sim_render_closes_the_loop_through_cycles_frames_and_the_exported_model
     assert "Saved:" not in capfd.readouterr().out   # Blender's per-render line is silenced
 
 
+def test_sim_render_with_a_look_draws_each_trial_from_the_generator_config(models_dir, tmp_path):
+    """``sim.render.look``: the trials render with a generator config's randomized look (here its
+    backgrounds from a folder of photographs); a folder with an unreadable image is one line
+    before any trial, not a traceback after one."""
+    import cv2
+    from typer.testing import CliRunner
+
+    from colibri_dock.cli import app
+    from colibri_dock.logging_jsonl import read_log
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        cv2.imwrite(str(photos / f"p{i}.png"), rng.integers(0, 255, (40, 60, 3), dtype=np.uint8))
+    look = tmp_path / "look.yaml"
+    look.write_text(f"background: {{folder: {photos}, procedural_fraction: 0.0}}\n"
+                    "post: {noise_fraction: 1.0, jpeg_fraction: 1.0}\n")
+    cfg = tmp_path / "dock.yaml"
+    cfg.write_text(f"sim: {{time_limit_s: 0.1, render: {{latency_s: 0.0, look: {look}}}}}\n"
+                   "perception: {learned: {min_confidence: 0.0, measure_hub: false}}\n")
+    args = ["sim", "--perception", "render", "--trials", "1", "--models", str(models_dir), "--config", str(cfg),
+            "--render-size", "64x36", "--render-samples", "1"]
+    r = CliRunner().invoke(app, [*args, "--log-dir", str(tmp_path / "logs")])
+    assert r.exit_code == 0, r.output
+    header = next(x for x in read_log(tmp_path / "logs" / "trial_0000.jsonl") if x["type"] == "header")
+    assert header["config"]["sim"]["render"]["look"] == str(look)
+    assert len([x for x in read_log(tmp_path / "logs" / "trial_0000.jsonl") if x["type"] == "cycle"]) >= 3
+    (photos / "broken.png").write_bytes(b"not an image")
+    r = CliRunner().invoke(app, [*args, "--log-dir", str(tmp_path / "logs2")])
+    assert r.exit_code == 2 and "broken.png" in r.output and "Traceback" not in r.output, r.output
+    assert not (tmp_path / "logs2" / "trial_0000.jsonl").exists()
+
+
 class _BlobNet:
     """A stand-in network: the 'heatmap' is a Gaussian-blurred red channel (peak on the bright
     red spot), so the detector's window / frame coordinate bookkeeping can be checked exactly."""

@@ -3,6 +3,7 @@
 touches the eye or the trocar outside the lumen; without the gate the same perception inserts into
 the sclera. Few trials each: the 200-trial figures are benchmarks/dock_sim.py's."""
 
+import numpy as np
 import pytest
 
 from colibri_dock.config import DockConfig
@@ -54,3 +55,42 @@ def test_wrong_perception_faults_parse_and_need_a_simulated_truth():
         DockFaults.parse("tep_bias")
     with pytest.raises(ValueError, match="oracle or noisy"):
         run_simulation(DockConfig(), trials=1, seed=0, perception="render", faults="axis_flip")
+
+
+def _axis_bias_config(fit_axis_prob: float, min_fit_axes: int) -> DockConfig:
+    """The axis network wrong by a per-trial ~9 deg that every view shares (what the randomized
+    looks showed: the axis check cannot see it), the trocar-model fit exact where it is accepted."""
+    cfg = _config()
+    n = cfg.perception.noisy
+    n.axis_bias_sigma_rad, n.axis_sigma_rad, n.axis_outlier_prob = 0.11, 0.01, 0.0
+    n.fit_axis_prob, n.fit_axis_sigma_rad, n.fit_axis_bias_sigma_rad = fit_axis_prob, 0.005, 0.0
+    cfg.planner.axis_fit_min = 2
+    cfg.planner.gate.min_fit_axes = min_fit_axes
+    return cfg
+
+
+def test_no_insertion_on_the_axis_networks_word_alone():
+    """gate.min_fit_axes: where the perception fits the trocar model but the fit read no frame, the
+    gate refuses the network's axis (a clean abort, nothing touched); with the fit's axes in the
+    window the same biased network docks; without the check the biased axis goes into the insertion."""
+    never_fitted = run_simulation(_axis_bias_config(1e-6, 2), trials=2, seed=2024, perception="noisy")
+    for r in never_fitted:
+        assert r.stage == "aborted" and r.stopped and not r.contact["checks"], (r.outcome, r.reason)
+        assert "pre-insertion gate failed" in r.reason and any(
+            "axis network alone" in e["reason"] for e in r.gate["events"] if not e["ok"]), r.reason
+    fitted = run_simulation(_axis_bias_config(0.3, 2), trials=2, seed=2024, perception="noisy")
+    assert all(r.success for r in fitted), [(r.outcome, r.reason) for r in fitted]
+    unchecked = run_simulation(_axis_bias_config(1e-6, 0), trials=2, seed=2024, perception="noisy")
+    assert all(r.stage == "done" for r in unchecked)                          # inserted on the network's axis
+    assert max(r.axis_err_rad for r in unchecked) > np.radians(5.0)
+
+
+def test_which_perceptions_fit_the_trocar_model():
+    from colibri_dock.perception import fits_trocar
+
+    p = DockConfig().perception
+    assert fits_trocar("learned", p) and fits_trocar("render", p)
+    assert not fits_trocar("oracle", p) and not fits_trocar("noisy", p)   # the noisy default: one axis source
+    p.noisy.fit_axis_prob = 0.2
+    p.learned.fit.enabled = False
+    assert fits_trocar("noisy", p) and not fits_trocar("learned", p)

@@ -2,6 +2,7 @@
 late estimates on the simulated clock, the exposure's camera motion, the thin-lens blur; and, in
 Blender (tiny renders), the instrument in the frames, depth of field and motion blur."""
 
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -12,6 +13,8 @@ from colibri_core.config import default_config_path
 from colibri_core.kinematics import Kinematics
 from colibri_core.transforms import load_transform_yaml
 from colibri_dock.sim.render_loop import PerceptionDelay, exposure_motion, perception_seconds
+
+ROOT = Path(__file__).resolve().parents[3]
 
 CAM_FILE = default_config_path("camera.yaml")
 CAM = CameraModel.from_yaml(CAM_FILE)
@@ -203,3 +206,31 @@ def test_motion_blur_smears_the_scene_along_the_camera_motion(render_cam):
     assert err(along_x) < 0.7 * err(sharp) and err(along_x) < 0.7 * err(along_y)   # smeared along x, by n px
     again = _render(render_cam, tool=False)
     assert np.mean(np.abs(again - sharp)[y0:y1, x0:x1]) < 3.0   # and still again afterwards
+
+
+def test_a_look_brings_its_appearance_not_its_render_settings(tmp_path):
+    """``sim.render.look`` = the shifted look (denoised 8-spp renders, photographs from a folder):
+    the trials take its materials / lights / backgrounds / post effects, but render with the sim's
+    settings (the look's denoising would change the time per frame, not the look)."""
+    import cv2
+    import yaml
+
+    from colibri_dock.sim.trial import _load_look
+    from colibri_gen.config import load_gen_config
+    from colibri_gen.sampling import sample_look
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for i in range(3):
+        cv2.imwrite(str(photos / f"p{i}.png"), np.full((30, 40, 3), 40 * i, np.uint8))
+    look = yaml.safe_load((ROOT / "benchmarks" / "configs" / "gen_shifted_look.yaml").read_text())
+    look["background"]["folder"] = str(photos)
+    look_path = tmp_path / "look.yaml"
+    look_path.write_text(yaml.safe_dump(look))
+    gen_cfg, pool = _load_look(str(look_path))
+    shifted, bundled = load_gen_config(look_path), load_gen_config()
+    assert shifted.render.denoise and gen_cfg.render == bundled.render and gen_cfg.workers == bundled.workers
+    assert gen_cfg.lights == shifted.lights and gen_cfg.post == shifted.post and len(pool) == 3
+    drawn = sample_look(gen_cfg, 7, 0, len(pool))
+    assert set(drawn) == {"material", "eye", "lights", "ambient", "background", "post"}
+    assert 1 <= len(drawn["lights"]) <= 4 and drawn["background"]["kind"] in ("photo", "procedural")

@@ -183,3 +183,17 @@ def test_instrument_hiding_the_tep_ends_the_approach_blind():
     cfg.planner.blind_finish_mm = 0.0
     paused = run_simulation(cfg, trials=1, seed=7, perception="noisy")[0]
     assert not paused.success and "trocar lost" in paused.reason and paused.stopped
+
+
+def test_a_crossing_the_planner_retreated_from_is_not_a_docking():
+    """Scored from the planner's end and the tip's last crossing of the entry plane: the shifted
+    look's trial 14 (seed 2029) crossed inside the lumen on its approach, the gate's watch then
+    retreated it and it aborted later: an abort, not a docking (it had been counted docked)."""
+    from colibri_dock.sim.trial import trial_outcome
+
+    assert trial_outcome(True, True, True, False, "aborted") == (True, "docked")
+    assert trial_outcome(True, True, False, False, "aborted") == (False, "aborted")   # crossed, then retreated
+    assert trial_outcome(False, True, True, False, "aborted") == (False, "missed")    # inserted beside / tilted
+    assert trial_outcome(True, True, True, True, "aborted") == (False, "violation")
+    assert trial_outcome(False, False, False, False, "timeout") == (False, "timeout")
+    assert trial_outcome(False, True, False, False, "timeout") == (False, "timeout")
