@@ -3,8 +3,9 @@
 :class:`PlannerLimits` holds the joint velocity and acceleration caps, the tip-speed cap and the
 joint range, derived from the safety layer (:meth:`PlannerLimits.from_safety`: its caps scaled
 down, so that the planner's commands pass its checks) or from the kinematics alone
-(:meth:`PlannerLimits.from_kinematics`). :func:`docked_q` and :func:`unreachable_reason` say whether
-the docked and the inserted pose lie inside that range.
+(:meth:`PlannerLimits.from_kinematics`). :func:`range_scale` keeps a velocity command's rest position
+inside that range; :func:`docked_q` and :func:`unreachable_reason` say whether the docked and the
+inserted pose lie inside it.
 """
 
 from __future__ import annotations
@@ -49,6 +50,22 @@ class PlannerLimits:
         return cls(v_limit=v, a_limit=a, rest_dt_s=float(safety.config.accel_min_dt_s),
                    tip_speed_max=pc.limit_fraction * float(safety.config.max_tip_speed_mm_s),
                    q_lo=np.asarray(safety.q_lo, float), q_hi=np.asarray(safety.q_hi, float))
+
+
+def range_scale(limits: PlannerLimits, q: np.ndarray, qdot: np.ndarray, ttl_s: float) -> float:
+    """The largest ``s`` in [0, 1] for which ``s * qdot`` held for ``ttl_s`` and then braked at the
+    planner's acceleration caps comes to rest inside the joint range (the safety layer predicts the
+    same with its larger deceleration and refuses a command whose rest position is outside)."""
+    q, v = np.asarray(q, float), np.asarray(qdot, float)
+    room = np.where(v > 0, limits.q_hi - q, np.where(v < 0, q - limits.q_lo, np.inf))
+    speed = np.abs(v)
+    s = 1.0
+    for i in np.nonzero(speed > 0)[0]:
+        A, B, C = speed[i] ** 2 / (2.0 * limits.a_limit[i]), speed[i] * ttl_s, room[i]
+        if A + B <= C:
+            continue
+        s = min(s, 0.0 if C <= 0 else (2.0 * C / (B + np.sqrt(B * B + 4.0 * A * C))))
+    return float(s)
 
 
 def docked_q(kin: Kinematics, tep: np.ndarray, axis: np.ndarray, depth_mm: float = 0.0) -> np.ndarray:
