@@ -2,25 +2,13 @@
 logged insertion; with exact perception the depth is exact and the pass-through's exit is the
 planner's overshoot past the true entry, offset from the axis by the ray-axis angle."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 from typer.testing import CliRunner
 
 from colibri_dock.cli import app
 
-ROOT = Path(__file__).resolve().parents[2]
 
-
-def _module():
-    spec = importlib.util.spec_from_file_location("dock_depth_replay", ROOT / "benchmarks" / "dock_depth_replay.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_exact_perception_gives_exact_depth_and_the_overshoot_as_exit(tmp_path):
+def test_exact_perception_gives_exact_depth_and_the_overshoot_as_exit(tmp_path, benchmark_module):
     from colibri_dock.replan import header_config
     from colibri_dock.replay import load_run
 
@@ -31,7 +19,7 @@ def test_exact_perception_gives_exact_depth_and_the_overshoot_as_exit(tmp_path):
     r = CliRunner().invoke(app, ["sim", "--trials", "1", "--seed", "5", "--perception", "oracle",
                                  "--config", str(cfg_file), "--log-dir", str(logs)])
     assert r.exit_code == 0, r.output
-    mod = _module()
+    mod = benchmark_module("dock_depth_replay")
     run = load_run(logs / "trial_0000.jsonl")
     cfg = header_config(run)
     row = mod.at_insertion(run, cfg)
