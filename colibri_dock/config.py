@@ -192,7 +192,7 @@ class GateConfig(StrictModel):
     max_tip_offset_mm: float = Field(0.2, gt=0)       # seen tip vs detected TEP pixel (as mm at the tip)
     min_fit_axes: int = Field(0, ge=0)                # > 0, where the perception fits the trocar model: the axis
     #                                                   in use must be the mean of this many of the fit's axes
-    #                                                   (planner.axis_fit_min), not the network's alone; 0: off
+    #                                                   (needs planner.axis_fit_min > 0), not the network's alone; 0: off
     tip_frames: int = Field(3, ge=1)                  # latest TEP detections (median) compared with the tip
     lead_mm: float = Field(1.0, ge=0)                 # checked this far before the near zone (while moving)
     retreat_mm: float = Field(3.0, gt=0)              # back along the tool axis after a failed gate
@@ -255,6 +255,13 @@ class PlannerConfig(StrictModel):
     limit_fraction: float = Field(0.97, gt=0, le=1)   # share of the safety layer's speed / step caps used
     accel_fraction: float = Field(0.9, gt=0, le=1)    # share of its acceleration caps used
     decel_mm_s2: float = Field(0.0, ge=0)             # > 0: brake like a trapezoid (sqrt(2 a x)) before the gain tail
+
+    @model_validator(mode="after")
+    def _fit_check_has_a_fitted_window(self) -> PlannerConfig:
+        if self.gate.min_fit_axes > 0 and self.axis_fit_min == 0:
+            raise ValueError("gate.min_fit_axes > 0 needs planner.axis_fit_min > 0 (the axis window must average "
+                             "the trocar-model fit's axes apart, or the gate's fit check never passes)")
+        return self
 
 
 class SuccessConfig(StrictModel):

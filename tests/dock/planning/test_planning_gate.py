@@ -94,3 +94,12 @@ def test_which_perceptions_fit_the_trocar_model():
     p.noisy.fit_axis_prob = 0.2
     p.learned.fit.enabled = False
     assert fits_trocar("noisy", p) and not fits_trocar("learned", p)
+
+
+def test_the_fit_check_without_a_fitted_window_is_a_config_error():
+    from colibri_core.config import ConfigError, config_from_dict
+
+    with pytest.raises(ConfigError, match="needs planner.axis_fit_min > 0"):
+        config_from_dict({"planner": {"gate": {"min_fit_axes": 2}}}, DockConfig, source="dock.yaml")
+    ok = config_from_dict({"planner": {"axis_fit_min": 2, "gate": {"min_fit_axes": 2}}}, DockConfig, source="dock.yaml")
+    assert ok.planner.gate.min_fit_axes == 2
