@@ -192,7 +192,7 @@ class GateConfig(StrictModel):
     max_tip_offset_mm: float = Field(0.2, gt=0)       # seen tip vs detected TEP pixel (as mm at the tip)
     min_fit_axes: int = Field(0, ge=0)                # > 0, where the perception fits the trocar model: the axis
     #                                                   in use must be the mean of this many of the fit's axes
-    #                                                   (needs planner.axis_fit_min > 0), not the network's alone; 0: off
+    #                                                   (planner.axis_fit_min > 0), not the network's alone; 0: off
     tip_frames: int = Field(3, ge=1)                  # latest TEP detections (median) compared with the tip
     lead_mm: float = Field(1.0, ge=0)                 # checked this far before the near zone (while moving)
     retreat_mm: float = Field(3.0, gt=0)              # back along the tool axis after a failed gate
