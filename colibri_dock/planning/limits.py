@@ -4,8 +4,8 @@
 joint range, derived from the safety layer (:meth:`PlannerLimits.from_safety`: its caps scaled
 down, so that the planner's commands pass its checks) or from the kinematics alone
 (:meth:`PlannerLimits.from_kinematics`). :func:`range_scale` keeps a velocity command's rest position
-inside that range; :func:`docked_q` and :func:`unreachable_reason` say whether the docked and the
-inserted pose lie inside it.
+inside that range (:func:`range_clip` per joint, after the acceleration caps); :func:`docked_q` and
+:func:`unreachable_reason` say whether the docked and the inserted pose lie inside it.
 """
 
 from __future__ import annotations
@@ -66,6 +66,17 @@ def range_scale(limits: PlannerLimits, q: np.ndarray, qdot: np.ndarray, ttl_s: f
             continue
         s = min(s, 0.0 if C <= 0 else (2.0 * C / (B + np.sqrt(B * B + 4.0 * A * C))))
     return float(s)
+
+
+def range_clip(limits: PlannerLimits, q: np.ndarray, qdot: np.ndarray, ttl_s: float) -> np.ndarray:
+    """``qdot`` with each joint's speed towards its limit at most the speed from which holding it for
+    ``ttl_s`` and braking at the acceleration cap still ends inside the range (per joint: where the
+    uniform :func:`range_scale` was undone by the acceleration caps)."""
+    q, v = np.asarray(q, float), np.asarray(qdot, float)
+    room = np.maximum(np.where(v > 0, limits.q_hi - q, q - limits.q_lo), 0.0)
+    a = limits.a_limit
+    bound = a * (np.sqrt(ttl_s * ttl_s + 2.0 * room / a) - ttl_s)
+    return np.sign(v) * np.minimum(np.abs(v), bound)
 
 
 def docked_q(kin: Kinematics, tep: np.ndarray, axis: np.ndarray, depth_mm: float = 0.0) -> np.ndarray:

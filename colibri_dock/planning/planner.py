@@ -41,7 +41,7 @@ from colibri_dock.perception.base import Estimate
 from colibri_dock.planning.fusion import PointEstimate
 from colibri_dock.planning.gate import CONFIRMED, CONTRADICTED, WAITING, InsertionGate
 from colibri_dock.planning.intake import TIP_STAGES, BaseFrameEstimates
-from colibri_dock.planning.limits import PlannerLimits, docked_q, range_scale, unreachable_reason
+from colibri_dock.planning.limits import PlannerLimits, docked_q, range_clip, range_scale, unreachable_reason
 from colibri_dock.planning.types import MOTION_STAGES, Command, PlanStep, Stage, adaptive_gain, rotate_towards
 
 __all__ = ["MOTION_STAGES", "TIP_STAGES", "Command", "PlanStep", "Stage", "StagedPlanner", "adaptive_gain"]
@@ -236,7 +236,8 @@ class StagedPlanner:
         r = np.max(np.abs(qdot) / self.v_limit)
         if r > 1.0:
             qdot = qdot / r
-        return self._accel_limited(qdot * range_scale(self.limits, q, qdot, self.ttl_s))
+        qdot = self._accel_limited(qdot * range_scale(self.limits, q, qdot, self.ttl_s))
+        return range_clip(self.limits, q, qdot, self.ttl_s)   # where the acceleration caps undid the scale
 
     def _accel_limited(self, qdot: np.ndarray) -> np.ndarray:
         """``qdot`` with its change from the previous command within the acceleration caps."""

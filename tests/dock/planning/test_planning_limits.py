@@ -60,3 +60,18 @@ def test_the_planner_turning_the_tool_into_a_soft_limit_slows_to_rest_there():
         q = q + qdot * planner.dt
         seen_b.append(q[4])
     assert 0.025 < seen_b[-1] <= 0.03 and abs(seen_b[-1] - seen_b[-20]) < 1e-4   # came to rest at the limit
+
+
+def test_the_per_joint_clip_holds_where_the_acceleration_caps_undo_the_scale():
+    """The render trial of seed 2031 (trial 3): joint a 0.03 rad from its limit at 0.3 rad/s while
+    another joint accelerates at its cap, so the uniform acceleration limit kept a's speed: the
+    clip after it leaves each joint a speed it can still stop from inside the range."""
+    from colibri_dock.planning.limits import range_clip
+
+    q = np.array([0.0, 0.0, 3.0, LIM.q_lo[3] + 0.03, 0.0])
+    qdot = np.array([0.0, 2.5, 0.0, -0.3, 0.0])
+    out = range_clip(LIM, q, qdot, TTL)
+    assert _rest(q, out)[3] >= LIM.q_lo[3] - 1e-9 and _rest(q, qdot)[3] < LIM.q_lo[3]
+    assert out[1] == qdot[1] and -0.3 < out[3] < 0.0                       # only the joint at its limit
+    far = np.array([0.0, 0.0, 3.0, 0.0, 0.0])
+    assert np.array_equal(range_clip(LIM, far, qdot, TTL), qdot)
