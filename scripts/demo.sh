@@ -69,7 +69,7 @@ echo "(each estimate reaches the planner 0.1 s after its frame, the tracking rat
 echo " depth of field, motion blur, eye motion and the instrument are in the frames. 40 such trials docked"
 echo " 40/40 with no safety violation with this config (two seeds: 80/80; 25 min per 40 on 2 cores; without planner.axis_fit_min 38/40)."
 echo " That is one neutral look: on the generator's randomized looks (sim.render.look) the shipped perception"
-echo " docks far less often (6-12 of 20 trials): BENCHMARKS.md, Docking from rendered frames, (i))"
+echo " docks far less often (18 of 40 on the training look, 4 of 20 on the shifted look): BENCHMARKS.md, Docking from rendered frames, (i))"
 t_shipped=$(( $(date +%s) - t_start ))
 echo "(part A took ${t_shipped} s)"
 if [[ "$CHAIN" == 0 ]]; then exit 0; fi
