@@ -141,8 +141,14 @@ def hub_rescale(run: dict, config: DockConfig) -> float:
     screened on old logs) is ``new / logged``; 1 for the noisy / oracle perceptions' logs."""
     if logged_perception(run) not in ("render", "learned"):
         return 1.0
-    logged = header_config(run).perception.learned.hub_scale
-    return float(config.perception.learned.hub_scale) / float(logged)
+    # the header's own value (not its whole config: a log of an older schema re-planned with --config)
+    learned = (((run["header"] or {}).get("config") or {}).get("perception") or {}).get("learned") or {}
+    logged = learned.get("hub_scale", DockConfig().perception.learned.hub_scale)
+    try:
+        return float(config.perception.learned.hub_scale) / float(logged)
+    except (TypeError, ValueError, ZeroDivisionError):
+        raise LogFormatError(f"{run['path']}: the header's perception.learned.hub_scale {logged!r} is not a "
+                             "positive number") from None
 
 
 def header_config(run: dict) -> DockConfig:

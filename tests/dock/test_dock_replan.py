@@ -139,6 +139,9 @@ def test_a_learned_logs_hub_sizes_follow_another_hub_scale(logs, tmp_path):
     cfg = config_from_dict(deep_update(dump_config(base), change), DockConfig)
     assert hub_rescale(learned_run, cfg) == pytest.approx(1.05)
     assert hub_rescale(noisy_run, cfg) == 1.0 and hub_rescale(learned_run, base) == 1.0
+    old_schema = load_run(learned)
+    old_schema["header"]["config"]["perception"]["learned"]["retired_key"] = 1   # not today's schema
+    assert hub_rescale(old_schema, cfg) == pytest.approx(1.05)                  # its scale still read
 
     def hub_points(run, config):
         """Per cycle with hub depths: the mean hub point and the camera centre of that cycle."""
