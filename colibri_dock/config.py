@@ -238,6 +238,9 @@ class PlannerConfig(StrictModel):
     hub_focus_blur_px: float = Field(3.5, ge=0)       # ... and the tip closes in (the rays' own margin kept) until
     #                                                   the camera is where the lens (the camera file's optics) images
     #                                                   the TEP with a blur disc this small; 0 / no optics: off
+    fit_focus_s: float = Field(0.0, ge=0)             # > 0: while the gate's fit check lacks the trocar-model fit's
+    #                                                   axes, align-xy holds the same way (beside the ray, closing in to
+    #                                                   the focused distance) until they come, or this long there; 0: off
     gain_rot: float = Field(8.0, gt=0)                # 1/s on the axis angle
     gain_lateral: float = Field(6.0, gt=0)            # 1/s on the tip-to-ray offset while approaching
     depth_margin_sigma: float = Field(2.0, ge=0)      # approach stops this many depth stds short
@@ -318,7 +321,9 @@ class SimConfig(StrictModel):
     trocar_motion_amplitude_mm: float = Field(0.1, ge=0)
     trocar_motion_period_s: tuple[float, float] = (4.0, 10.0)
     time_limit_s: float = Field(60.0, gt=0)
-    image_margin_px: float = Field(40.0, ge=0)        # TEP inside the image at the start
+    image_margin_px: float = Field(40.0, ge=0)        # TEP inside the image at the start ...
+    start_view_clearance: float = Field(0.5, ge=0)    # ... and the instrument this many hub radii off the line of
+    #                                                   sight to it (sim.world.view_clearance; 0: may touch the TEP)
     min_start_clearance_mm: float = Field(1.0, ge=0)  # tip outside globe + trocar at the start
     contact: ContactConfig = ContactConfig()
     render: RenderLoopConfig = RenderLoopConfig()

@@ -145,6 +145,8 @@ class StagedPlanner:
         self._gate_passed = False
         self._depth_ok = self.gate is None   # the gate's depth cross-check holds (updated every cycle)
         self._hub_pending = False   # ... it waits for a hub size the depth of field hid so far
+        self._fit_pending = False   # ... or for the trocar-model fit's axes (planner.fit_focus_s)
+        self._fit_focused_since: float | None = None   # when that wait reached the focused distance
         self._retreat_target: np.ndarray | None = None
 
     # ------------------------------------------------------------------ what the planner knows
@@ -306,7 +308,7 @@ class StagedPlanner:
         room the rays' own margin leaves) permitting; else the hold may never see it focus."""
         distance = float(np.linalg.norm(tep - self.T_base_cam(q)[:3, 3]))
         worst = self.pc.gate.hub_error_rel * distance
-        if not self._hub_pending or self.sharp_far_mm is None:
+        if not self._focus_pending or self.sharp_far_mm is None:
             return worst
         return min(worst, max(0.0, rays_room_mm - (distance - self.sharp_far_mm)))
 
@@ -582,7 +584,7 @@ class StagedPlanner:
         self._remaining_mm = tel.get("remaining_mm", np.inf)
         self._on_ray = lateral_ray < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad
         # a hub the depth of field blurred: aligned, the overlap approach closes in until it focuses
-        ok = self._on_ray and not need_parallax and not self._hub_pending
+        ok = self._on_ray and not need_parallax and not self._focus_pending
         if self._converged(ok):
             if self._check_reach(tep_est, cy.axis, force=True):
                 return self._finished(tel)
@@ -708,11 +710,35 @@ class StagedPlanner:
         self._depth_ok = state == CONFIRMED
         self._hub_pending = (state == WAITING and values.get("hub_depths", 0) < self.pc.gate.min_hub
                              and self.estimates.hub_defocused > 0)
+        self._fit_pending = self._wants_fit_axes(now, q)
         tel["depth_check"] = state
         if state != CONTRADICTED:
             return None
         self.gate_events.append({"t": float(now), "ok": False, "reason": why, "stage": self.stage.value, **values})
         return self._fail_gate(now, q, p, d, why, tel)
+
+    @property
+    def _focus_pending(self) -> bool:
+        """The gate waits for what only a focused view gives: a hub size the depth of field hid
+        (``_hub_pending``) or the trocar-model fit's axes (``_fit_pending``); align-xy holds beside
+        the ray, closing in to ``sharp_far_mm``."""
+        return self._hub_pending or self._fit_pending
+
+    def _wants_fit_axes(self, now: float, q: np.ndarray) -> bool:
+        """``planner.fit_focus_s``: align-xy's hold while the gate's fit check lacks the fit's axes,
+        until ``fit_focus_s`` after the camera came within ``sharp_far_mm`` of the TEP (then the
+        gate decides as before)."""
+        need = self.pc.gate.min_fit_axes
+        if (self.pc.fit_focus_s <= 0 or self.gate is None or not self.fits_trocar or need <= 0
+                or self.sharp_far_mm is None or self.stage != Stage.ALIGN_XY or self.tep_base is None):
+            return False
+        if self.estimates.fitted_axes() >= need and self.estimates.axis_from_fit:
+            return False
+        if float(np.linalg.norm(self.tep_base - self.T_base_cam(q)[:3, 3])) > self.sharp_far_mm + 0.1:
+            return self._fit_focused_since is None or now - self._fit_focused_since < self.pc.fit_focus_s
+        if self._fit_focused_since is None:
+            self._fit_focused_since = now
+        return now - self._fit_focused_since < self.pc.fit_focus_s
 
     def _fail_gate(self, now: float, q: np.ndarray, p: np.ndarray, d: np.ndarray, why: str, tel: dict) -> PlanStep:
         """Count the failure and start the retreat: ``gate.retreat_mm`` back along the tool axis,
@@ -751,6 +777,7 @@ class StagedPlanner:
             return self._aborted(f"pre-insertion gate failed {self.gate_failures} times, last: {self.reason}", tel)
         self.estimates.forget_trocar()
         self._good_streak = 0
+        self._fit_focused_since = None
         self._gate_passed = False
         self._depth_ok = self.gate is None
         self._aligned = self._unreachable = 0
@@ -841,10 +868,10 @@ class StagedPlanner:
         return tep - s * w - p
 
     def _hub_standoff(self, q: np.ndarray, tep: np.ndarray, on_ray_offset: np.ndarray) -> np.ndarray:
-        """While the gate waits for a focused hub (``_hub_pending``): ``hub_standoff_mm`` beside the
+        """While the gate waits for a focused view (``_focus_pending``): ``hub_standoff_mm`` beside the
         camera->TEP ray, across the plane of the tool axis and that ray (the shaft's image runs in
         it, so it stays off the hub), on the side the tip is already on; else zero."""
-        if not self._hub_pending or self.pc.hub_standoff_mm <= 0:
+        if not self._focus_pending or self.pc.hub_standoff_mm <= 0:
             return np.zeros(3)
         T = self.kin.forward(q)
         d, c = T[:3, 2], self.T_base_cam(q)[:3, 3]

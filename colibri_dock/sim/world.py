@@ -18,7 +18,7 @@ from colibri_core.rotations import perpendicular_basis, rotation_from_axis
 from colibri_core.schemas import TrocarEyeConfig
 from colibri_core.transforms import invert_T, make_T
 from colibri_dock.config import SimConfig
-from colibri_dock.sim.contact import ContactMonitor, segment_sphere_distance
+from colibri_dock.sim.contact import ContactMonitor, instrument_spheres, segment_sphere_distance
 
 
 @dataclass
@@ -84,11 +84,28 @@ def perturb_transform(T: np.ndarray, t_sigma_mm: float, r_sigma_rad: float, rng:
     return T @ E
 
 
+def view_clearance(T_cam_tool: np.ndarray, tep_cam: np.ndarray, hub_radius_mm: float,
+                   shaft_mm: float = 30.0) -> float:
+    """How far the instrument (tip, taper, ``shaft_mm`` of shaft) stays from the camera's line of
+    sight to the TEP, in hub radii at the TEP's depth: < 0 where it hides the TEP, < 1 where it
+    covers part of the hub around it; inf where no part of it is between the camera and the TEP."""
+    s, r = instrument_spheres(shaft_mm)
+    P = (np.asarray(T_cam_tool, float) @ np.c_[np.zeros((len(s), 2)), -s, np.ones(len(s))].T).T[:, :3]
+    depth = float(np.linalg.norm(tep_cam))
+    u = np.asarray(tep_cam, float) / depth
+    along = P @ u
+    front = (along > 0) & (along < depth)
+    if not front.any():
+        return float("inf")
+    perp = np.linalg.norm(P[front] - along[front, None] * u, axis=1)
+    return float(np.min((perp - r[front]) * depth / along[front]) / hub_radius_mm)
+
+
 def sample_trial(sim: SimConfig, kin: Kinematics, camera: CameraModel, geometry: TrocarEyeConfig,
                  T_tool_cam: np.ndarray, seed: int, index: int, max_tries: int = 500) -> TrialSpec:
     """Draw trial ``index``: a trocar on the eye placed in the robot's workspace, a start pose
     ``start_distance_mm`` from the TEP with the tool axis up to ``start_axis_error_rad`` off,
-    the TEP visible, the instrument clear of the globe and the trocar, all joints inside the limits; a hand-eye error
+    the TEP in the image and not behind the instrument (``start_view_clearance``), the instrument clear of the globe and the trocar, all joints inside the limits; a hand-eye error
     (the true ``T_tool_cam`` is the nominal one perturbed; the planner gets the nominal)."""
     rng = np.random.default_rng([int(seed), int(index), 7])
     eye, trocar = geometry.eye, geometry.trocar
@@ -132,6 +149,9 @@ def sample_trial(sim: SimConfig, kin: Kinematics, camera: CameraModel, geometry:
         uv = camera.project(tep_cam[None])
         if not camera.in_image(uv, sim.image_margin_px)[0]:
             continue
+        if view_clearance(invert_T(T_true), tep_cam, 0.5 * trocar.hub_diameter_mm,
+                          sim.contact.shaft_mm) < sim.start_view_clearance:
+            continue  # the instrument hides the TEP (or most of the hub around it) from the camera
         clearance = R_eye + sim.min_start_clearance_mm
         if (np.linalg.norm(tip - eye_centre) < clearance or np.linalg.norm(T_base_cam[:3, 3] - eye_centre) < clearance
                 or segment_sphere_distance(tip, tep, eye_centre) < R_eye + 0.5 * trocar.height_above_sclera_mm):

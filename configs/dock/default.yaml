@@ -188,6 +188,7 @@ sim:                      # randomized trials
   trocar_motion_period_s: [4.0, 10.0]
   time_limit_s: 60.0
   image_margin_px: 40.0
+  start_view_clearance: 0.5  # the instrument at the start this many hub radii off the line of sight to the TEP
   min_start_clearance_mm: 1.0
   contact:                # the instrument (tip + 23G shaft) vs the globe and the trocar (colibri_dock/sim/contact.py)
     max_lumen_push_mm: 0.5  # inside the lumen, reaching this far past its wall is allowed (the eye gives); beyond: a violation

@@ -596,6 +596,56 @@ def test_waiting_for_a_defocused_hub_the_tip_closes_in_to_where_the_lens_images_
         assert loop.planner.stage == Stage.ABORTED and "align_xy timed out" in loop.planner.reason
 
 
+def _fitted_near(loop, distance_mm: float, bias_deg: float = 9.0) -> None:
+    """The loop's oracle as a perception that fits the trocar model: within ``distance_mm`` of the
+    camera the fit's exact axis (``axis_source`` "fit"), farther the axis network's, wrong by
+    ``bias_deg`` about the trocar's own x axis (the per-trial error every view shares)."""
+    process = loop.oracle.process
+    R_bias = make_T(np.eye(3), np.zeros(3))[:3, :3]
+    c, s = np.cos(np.radians(bias_deg)), np.sin(np.radians(bias_deg))
+    R_bias[1:, 1:] = [[c, -s], [s, c]]
+
+    def fitted(*args, **kwargs):
+        est = process(*args, **kwargs)
+        T_ct = kwargs["truth"].T_cam_trocar
+        if est is not None and est.found:
+            near = np.linalg.norm(T_ct[:3, 3]) <= distance_mm
+            est.axis_cam = T_ct[:3, 2] if near else T_ct[:3, :3] @ R_bias[:, 2]
+            est.extra = {**(est.extra or {}), "axis_source": "fit" if near else "net"}
+        return est
+
+    loop.oracle.process = fitted
+
+
+@pytest.mark.parametrize("fit_focus_s", [2.0, 0.0])
+def test_waiting_for_the_fits_axes_the_tip_holds_beside_the_ray_where_the_lens_focuses(fit_focus_s):
+    """The trocar-model fit holds only within 42.6 mm of the camera (defocused beyond), the tip on
+    the ray hides the trocar, the axis network is 9 deg off: aligned on the ray from afar, the fit
+    never reads a frame and the gate refuses the network's axis (retreats, abort). With
+    ``planner.fit_focus_s`` align-xy waits beside the ray, closing in to the focused distance: the
+    fit's axes come, the gate passes on them, it docks on the true axis."""
+    from colibri_core.camera import read_camera_optics
+
+    cfg = DockConfig()
+    cfg.planner.axis_fit_min, cfg.planner.gate.min_fit_axes = 2, 2
+    cfg.planner.gate.max_retries = 1
+    cfg.planner.fit_focus_s = fit_focus_s
+    loop = Loop(cfg)
+    optics = read_camera_optics(default_config_path("camera.yaml"))
+    loop.planner = StagedPlanner(cfg, KIN, CAM, T_TOOL_CAM, GEO.trocar, optics=optics, fits_trocar=True)
+    assert loop.planner.sharp_far_mm < 42.6
+    _fitted_near(loop, 42.6)
+    _hidden_by_the_tip(loop)
+    loop.run_until(Stage.DONE, max_s=40.0)
+    p = loop.planner
+    if fit_focus_s > 0:
+        assert p.stage == Stage.DONE, p.reason
+        assert p.gate_events[-1]["ok"] and p.gate_events[-1]["fit_axes"] >= 2
+        assert np.degrees(angle_between_axes(-KIN.forward(loop.q)[:3, 2], loop.T_bt[:3, 2])) < 1.0
+    else:
+        assert p.stage == Stage.ABORTED and "axis network alone" in p.reason, p.reason
+
+
 def test_the_gate_waits_for_tep_detections_captured_since_the_tip_came_onto_the_ray():
     """A detection is a latency old: taken while the tip still moved onto the ray, it puts the TEP
     beside the seen tip and fails the gate's tip check. The approach holds the gate until

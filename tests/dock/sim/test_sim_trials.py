@@ -114,6 +114,37 @@ def test_trial_sampling_is_deterministic_and_in_range():
         assert kin.within_limits(s.q_start).all() and kin.within_limits(s.q_docked).all()
 
 
+def test_start_poses_leave_the_tep_in_view_of_the_instrument():
+    """Seed 2031's trial 1 drew a start where the shaft covered the trocar (no perception can
+    acquire it): the sampler now redraws such starts; the clearance helper measures the cover."""
+    from colibri_core.kinematics import Kinematics
+    from colibri_core.transforms import invert_T
+    from colibri_dock.config import load_dock_config
+    from colibri_dock.sim.world import view_clearance
+
+    cfg = load_dock_config()   # the rig's YAML: the trials of the render benchmarks
+    camera, geometry, robot_cfg, T = load_sim_setup(cfg)
+    kin = Kinematics(robot_cfg)
+    hub_r = 0.5 * geometry.trocar.hub_diameter_mm
+
+    def clearance(spec):
+        T_base_cam = kin.forward(spec.q_start) @ spec.T_tool_cam_true
+        tep_cam = (invert_T(T_base_cam) @ spec.T_base_trocar0)[:3, 3]
+        return view_clearance(invert_T(spec.T_tool_cam_true), tep_cam, hub_r, cfg.sim.contact.shaft_mm)
+
+    hidden = sample_trial(cfg.sim.model_copy(update={"start_view_clearance": -np.inf}), kin, camera, geometry, T,
+                          seed=2031, index=1)
+    assert clearance(hidden) < 0.5            # without the check: the instrument covers the TEP's surroundings
+    redrawn = sample_trial(cfg.sim, kin, camera, geometry, T, seed=2031, index=1)
+    assert clearance(redrawn) >= cfg.sim.start_view_clearance
+    # the helper: a tool looking straight at the TEP with its tip on the line of sight hides it
+    T_cam_tool = np.eye(4)
+    T_cam_tool[:3, 3] = [0.0, 0.0, 30.0]
+    assert view_clearance(T_cam_tool, np.array([0.0, 0.0, 40.0]), hub_r) < 0
+    T_cam_tool[:3, 3] = [5.0, 0.0, 30.0]      # 5 mm beside it, the shaft running away from the camera
+    assert view_clearance(T_cam_tool, np.array([0.0, 0.0, 40.0]), hub_r) > 1
+
+
 def test_wilson_interval_known_values():
     lo, hi = wilson_interval(198, 200)
     assert lo == pytest.approx(0.9643, abs=1e-3) and hi == pytest.approx(0.9972, abs=1e-3)
