@@ -238,9 +238,10 @@ class PlannerConfig(StrictModel):
     hub_focus_blur_px: float = Field(3.5, ge=0)       # ... and the tip closes in (the rays' own margin kept) until
     #                                                   the camera is where the lens (the camera file's optics) images
     #                                                   the TEP with a blur disc this small; 0 / no optics: off
-    fit_focus_s: float = Field(0.0, ge=0)             # > 0: while the gate's fit check lacks the trocar-model fit's
-    #                                                   axes, align-xy holds the same way (beside the ray, closing in to
-    #                                                   the focused distance) until they come, or this long there; 0: off
+    fit_focus_s: float = Field(0.0, ge=0)             # > 0: while the gate's fit check lacks the trocar-model
+    #                                                   fit's axes, align-xy holds the same way (beside the ray, closing
+    #                                                   in to the focused distance) until they come, or this long
+    #                                                   there; 0: off
     gain_rot: float = Field(8.0, gt=0)                # 1/s on the axis angle
     gain_lateral: float = Field(6.0, gt=0)            # 1/s on the tip-to-ray offset while approaching
     depth_margin_sigma: float = Field(2.0, ge=0)      # approach stops this many depth stds short

@@ -105,7 +105,8 @@ def sample_trial(sim: SimConfig, kin: Kinematics, camera: CameraModel, geometry:
                  T_tool_cam: np.ndarray, seed: int, index: int, max_tries: int = 500) -> TrialSpec:
     """Draw trial ``index``: a trocar on the eye placed in the robot's workspace, a start pose
     ``start_distance_mm`` from the TEP with the tool axis up to ``start_axis_error_rad`` off,
-    the TEP in the image and not behind the instrument (``start_view_clearance``), the instrument clear of the globe and the trocar, all joints inside the limits; a hand-eye error
+    the TEP in the image and not behind the instrument (``start_view_clearance``), the
+    instrument clear of the globe and the trocar, all joints inside the limits; a hand-eye error
     (the true ``T_tool_cam`` is the nominal one perturbed; the planner gets the nominal)."""
     rng = np.random.default_rng([int(seed), int(index), 7])
     eye, trocar = geometry.eye, geometry.trocar
