@@ -70,6 +70,10 @@ class TepPointEstimator:
     ``max_reject_run`` consecutive
     rejections restart the estimate (it was poisoned by an early outlier, or the trocar moved).
 
+    ``mode``: ``fused`` (both), ``ray`` (the rays alone; the hub depths kept for the checks) or
+    ``hub`` (monocular: the depth along the newest ray is the window's hub depth, the rays give only
+    the position across it).
+
     ``depth_window_s`` (> ``window_s``) keeps the measurements that left the lateral window for
     longer, but uses them only *along the newest ray*: the depth information from the wide
     baseline of the alignment moves (the approach itself moves the camera along its own TEP ray,
@@ -303,12 +307,22 @@ class TepPointEstimator:
         except np.linalg.LinAlgError:
             return self._est
         p = cov @ b
+        if use_hub and self.mode == "hub" and self._seen_hub:
+            p, cov = self._monocular(p, cov, u_last)
         along = float(np.sqrt(max(u_last @ cov @ u_last, 0.0)))
         n = len(self._meas)
         mean_dir = self._dir_sum / max(np.linalg.norm(self._dir_sum), 1e-12)
         # spread of the ray directions (from the running mean; 0 for one ray)
         baseline = 2.0 * float(np.arccos(np.clip(u_last @ mean_dir, -1.0, 1.0))) if n > 1 else 0.0
         return PointEstimate(point=p, cov=cov, along_std_mm=along, n=n, baseline_rad=baseline)
+
+    def _monocular(self, p: np.ndarray, cov: np.ndarray, u_last: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``hub`` mode: the depth along the newest ray is the hub's alone (:meth:`hub_only`), the
+        position across it the rays'; so no triangulated depth enters."""
+        hub_point, hub_std, _ = self.hub_only()
+        uu = np.outer(u_last, u_last)
+        P = np.eye(3) - uu
+        return p + u_last * float((hub_point - p) @ u_last), P @ cov @ P + uu * hub_std ** 2
 
     @property
     def estimate(self) -> PointEstimate | None:

@@ -207,7 +207,26 @@ def test_the_two_depth_cues_are_read_apart(mode):
     if mode == "ray":
         assert np.linalg.norm(est.estimate.point - ray.point) < 1e-6   # the hub does not enter the estimate
     else:
-        assert (est.estimate.point - ray.point) @ u < -0.05            # ... here it pulls it near
+        assert -4.0 < (est.estimate.point - ray.point) @ u < -0.05     # ... here it pulls it near
+
+
+@pytest.mark.parametrize("mode", ["hub", "fused"])
+def test_hub_mode_takes_the_depth_from_the_hub_alone(mode):
+    """``depth.mode: hub`` is monocular: with a hub reading 2 % near (0.9 mm) its depth is the hub's
+    and its std the hub's, the rays placing the TEP only across the ray; fused, the 8 mm baseline's
+    triangulation outweighs the hub (before 2026-12-18 hub mode was the fused estimate)."""
+    tep = np.array([1.0, -2.0, 10.0])
+    est = _bundle(TepPointEstimator(mode=mode, ray_sigma_rad=1e-3, hub_bias_rel_sigma=0.01, window_s=10.0), tep, 0.98)
+    point, std, _ = est.hub_only()
+    u = est.newest_ray
+    P = np.eye(3) - np.outer(u, u)
+    e = est.estimate
+    assert np.linalg.norm(P @ (e.point - tep)) < 0.05                  # across the ray: the rays'
+    if mode == "hub":
+        assert (e.point - point) @ u == pytest.approx(0.0, abs=1e-6) and (e.point - tep) @ u < -0.8
+        assert e.along_std_mm == pytest.approx(std, rel=1e-6)
+    else:
+        assert abs((e.point - tep) @ u) < 0.3 and e.along_std_mm < std
 
 
 def test_ray_spread_is_small_for_one_point_and_large_for_a_view_dependent_one():
