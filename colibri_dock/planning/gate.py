@@ -72,7 +72,7 @@ class InsertionGate:
     def axis(self, est: BaseFrameEstimates, values: dict) -> str | None:
         """The latest axes (the outliers the window refused included; the fitted ones alone while
         the window's mean is theirs, ``planner.axis_fit_min``) agree with the axis in use,
-        and the axes seen from the views farthest apart agree with each other: a flipped axis
+        and the axes (of that kind) seen from the views farthest apart agree with each other: a flipped axis
         (mirrored about the viewing ray) turns with the view, and aligning the tool with it turns
         the view by more than the camera's angle to the tool (~23 deg here)."""
         seen, mean = est.checked_axes(), est.axis_base
@@ -80,7 +80,7 @@ class InsertionGate:
             return None
         limit = self.cfg.max_axis_spread_rad
         spread = float(np.median(np.arccos(np.clip(seen @ mean, -1.0, 1.0))))
-        view_change, axis_change = est.views.spread()
+        view_change, axis_change = est.checked_views().spread()
         values.update(axis_spread_rad=spread, view_change_rad=view_change, axis_change_rad=axis_change)
         if spread > limit:
             return (f"the trocar axis differs between views by {np.degrees(spread):.1f} deg (median, limit "

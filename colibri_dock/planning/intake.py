@@ -102,6 +102,7 @@ class BaseFrameEstimates:
         self.hub_defocused = 0       # good frames whose hub fit refused a defocused hub (no evidence either way)
         self.recent: deque[tuple[float, np.ndarray, np.ndarray | None]] = deque(maxlen=64)  # (t, tep_px, tip_px)
         self.views = AxisViews()                 # every axis seen since the acquire, with its ray (the gate)
+        self.views_fitted = AxisViews()          # ... the trocar-model fit's alone
         self.seen_axes: deque[np.ndarray] = deque(maxlen=max(1, config.planner.axis_window))  # outliers included
         self.seen_fitted: deque[np.ndarray] = deque(maxlen=max(1, config.planner.axis_window))  # ... of the fit
         self.axis_from_fit = False   # the window's mean is of its fitted axes alone (planner.axis_fit_min)
@@ -206,9 +207,14 @@ class BaseFrameEstimates:
         ray = R @ self.camera.unproject(np.asarray(est.tep_px, float)[None])[0]
         axis = R @ (np.asarray(est.axis_cam, float) / np.linalg.norm(est.axis_cam))
         seen_axis = axis
+        fitted = (est.extra or {}).get("axis_source") == "fit"
         mean_axis = self.axis_base if gate_axis is None else gate_axis
-        if mean_axis is not None and len(self._axes) >= 3 and angle_between_axes(axis, mean_axis) > AXIS_GATE_RAD:
-            axis = None  # an axis outlier: keep the TEP, drop the axis
+        # an axis outlier (keep the TEP, drop the axis); not a fitted axis: the fit's own acceptance
+        # decided it, and against a mean of the first fits it would lock the window on them (render
+        # trial 2030/11: two wrong fits 17 deg off, then every true one refused as an outlier)
+        if (not fitted and mean_axis is not None and len(self._axes) >= 3
+                and angle_between_axes(axis, mean_axis) > AXIS_GATE_RAD):
+            axis = None
         dist = None
         if est.hub_major_px is not None:  # in ray mode too: the gate compares it with the rays
             axis_cam_for_hub = R.T @ (mean_axis if mean_axis is not None else axis if axis is not None else ray)
@@ -219,11 +225,13 @@ class BaseFrameEstimates:
             self.hub_depths += 1
         if ok:
             self.seen_axes.append(seen_axis)
-            if (est.extra or {}).get("axis_source") == "fit":
+            if fitted:
                 self.seen_fitted.append(seen_axis)
             self.views.add(ray, seen_axis)
+            if fitted:
+                self.views_fitted.add(ray, seen_axis)
         if ok and axis is not None:
-            self._axes.append((t, axis, (est.extra or {}).get("axis_source") == "fit"))
+            self._axes.append((t, axis, fitted))
             self._axis_cache = None
         return ok
 
@@ -239,6 +247,7 @@ class BaseFrameEstimates:
         self._axes.clear()
         self._axis_cache = None
         self.views.clear()
+        self.views_fitted.clear()
         self.seen_axes.clear()
         self.seen_fitted.clear()
         self.hub_depths = 0
@@ -261,6 +270,13 @@ class BaseFrameEstimates:
         seen = self.seen_fitted if mean is not None and self.axis_from_fit else self.seen_axes
         return np.asarray(seen)
 
+    def checked_views(self) -> AxisViews:
+        """The views of the kind of axes the window's mean is made of (as :meth:`checked_axes`): the
+        gate's turn check. The network's axes may turn with the view while the fit's, in use, do not
+        (its error per view is what the fit replaces)."""
+        mean = self.axis_base   # (sets axis_from_fit)
+        return self.views_fitted if mean is not None and self.axis_from_fit else self.views
+
     def axes(self) -> np.ndarray:
         """The axis window (N, 3), base frame."""
         return np.stack([a for _, a, _ in self._axes]) if self._axes else np.zeros((0, 3))
@@ -274,6 +290,7 @@ class BaseFrameEstimates:
         self._placed.clear()
         self.recent.clear()
         self.views.clear()
+        self.views_fitted.clear()
         self.seen_axes.clear()
         self.seen_fitted.clear()
         self.hub_depths = 0

@@ -52,3 +52,29 @@ def test_the_axis_window_uses_the_fitted_axes_alone_once_it_holds_enough(fit_min
     assert expect_deg[0] <= err <= expect_deg[1]
     # the gate's spread check looks at the axes the mean is made of
     assert len(est.checked_axes()) == (6 if est.axis_from_fit else 26) and est.axis_from_fit == (fit_min == 5)
+
+
+def test_the_first_fitted_axes_do_not_lock_the_window_against_the_later_ones():
+    """Render trial 2030/11: the fit's first two axes 18 deg off (a wrong minimum), then six on the
+    truth. The outlier gate used to measure the later ones against the mean of the first two and drop
+    them all, so the window's mean stayed 18 deg off and went into the insertion; a fitted axis is now
+    kept (the fit's acceptance decided it) and the robust mean of the fitted axes finds the truth. A
+    network axis that far off is still dropped."""
+    cfg = DockConfig()
+    cfg.planner.axis_fit_min = 2
+    est = BaseFrameEstimates(cfg, KIN, CAM, T_TOOL_CAM, TROCAR)
+    q = np.zeros(5)
+    est.record_joints(0.0, q)
+    T_cam_base = invert_T(est.T_base_cam(q))
+    tep_cam = np.array([0.5, -0.3, 42.0])
+    axis_cam = _tilted(-tep_cam / np.linalg.norm(tep_cam), 20.0)
+    tep_px = CAM.project(tep_cam[None])[0]
+    axes = [("net", _tilted(axis_cam, 8.0))] * 4 + [("fit", _tilted(axis_cam, 18.0))] * 2 + [("fit", axis_cam)] * 6
+    axes.append(("net", _tilted(axis_cam, 30.0)))      # a network outlier, 12+ deg from the window
+    for i, (src, a) in enumerate(axes):
+        e = Estimate(True, 0.01 * i, tep_px, a, 0.9, extra={"axis_source": src})
+        est.ingest(e, 0.01 * i, Stage.ALIGN_XY)
+    truth_base = T_cam_base[:3, :3].T @ axis_cam
+    assert est.axis_from_fit and est.fitted_axes() == 8
+    assert np.degrees(angle_between_axes(est.axis_base, truth_base)) < 0.5
+    assert len(est.axes()) == 12                        # the network outlier's axis dropped, its TEP kept
