@@ -58,12 +58,14 @@ perception:
     whole_frame_fallback: false  # coarse pass and its window found nothing: the whole 1280x720 frame at full
     #                       resolution (null: as exported). Off on a CPU: it blocks the loop 3.6-8 s per frame
     #                       (the link's hung-host guard stops the heartbeat after 5 s); on with a GPU
-    coarse_min_peak: 0.3  # the coarse pass's peak threshold (null: the exported decoder's 0.45): it only proposes
+    coarse_min_peak: 0.1  # the coarse pass's peak threshold (null: the exported decoder's 0.45): it only proposes
     #                       the fine window, whose own 0.45 decides. Without the fallback, test720 (cold start, per
-    #                       frame): failure 22.1 -> 16.6 %, no-TEP detections 0/19 both (2026-12-17 (f))
-    coarse_peaks: 1       # > 1: the fine window at up to this many coarse maxima above coarse_min_peak, strongest
-    #                       first, until one detects; 1: the top one only. Per cold frame (2026-12-17 (g), 5 with
-    #                       coarse_min_peak 0.05): more found, some wrong (BENCHMARKS.md); off in the loop
+    #                       frame): failure 22.1 -> 16.6 % at 0.3, no-TEP detections 0/19 (2026-12-17 (f)); 0.1 with
+    #                       3 peaks (2026-12-18): a defocused start (7-13 px blur) peaks at 0.12-0.27 in the shrunk
+    #                       frame while its fine window finds it at 0.51-0.54 (render trials' acquire timeouts)
+    coarse_peaks: 3       # > 1: the fine window at up to this many coarse maxima above coarse_min_peak, strongest
+    #                       first, until one detects; 1: the top one only. Loop-pose frames of the training look:
+    #                       found 56 -> 63 of 80 (seed 2030), 47 -> 48 (2031), none at a wrong place (BENCHMARKS.md)
     measure_tip: true     # find the instrument tip in the image (corrects the hand-eye; needs --hand-eye) ...
     tip_search_px: 60.0   # ... this far (1280x720 px) around where the calibration puts it (> planner.tip.max_correction_px)
     tip_every: 2          # ... on every N-th frame (~30 ms per call at 1280x720) ...
@@ -124,6 +126,8 @@ planner:
   probe_mm: 4.0           # ray mode: sideways probe for parallax
   hub_standoff_mm: 1.5    # while the gate waits for a focused hub: align-xy keeps the tip this far beside the ray
   hub_focus_blur_px: 3.5  # ... and closes in (the rays' margin kept) to where the lens blurs the TEP this little
+  fit_focus_s: 2.0        # the same hold while the gate's fit check lacks the fit's axes (the fit needs < ~7 px of
+  #                         blur), up to this long at the focused distance; 0: off
   gain_rot: 8.0           # 1/s on the axis angle
   gain_lateral: 6.0       # 1/s on the tip-to-ray offset during the approach
   overlap_approach: true  # move along the camera->TEP ray already while aligning (axis, XY) ...
