@@ -66,10 +66,11 @@ for t in json.load(open(sys.argv[1]))["trials"]:
     print(f"  trial {t['index']}: {t['outcome']} ({t['reason'] or 'docked'}); safety violations {len(t['violations'])}")
 PY
 echo "(each estimate reaches the planner 0.1 s after its frame, the tracking rate alone: sim.render.latency_s;"
-echo " depth of field, motion blur, eye motion and the instrument are in the frames. 40 such trials docked"
-echo " 40/40 with no safety violation with this config (two seeds: 80/80; 25 min per 40 on 2 cores; without planner.axis_fit_min 38/40)."
-echo " That is one neutral look: on the generator's randomized looks (sim.render.look) the shipped perception"
-echo " docks far less often (18 of 40 on the training look, 4 of 20 on the shifted look): BENCHMARKS.md, Docking from rendered frames, (i))"
+echo " depth of field, motion blur, eye motion and the instrument are in the frames. 80 such trials docked"
+echo " 80/80 with no safety violation (two seeds, 25 min per 40 on 2 cores; with this config's newer settings 20/20 of"
+echo " seed 2026 so far). That is one neutral look: on the generator's randomized looks (sim.render.look) the shipped"
+echo " perception docks far less often (23 of 40 on the training look, 5 of 20 on the shifted look): BENCHMARKS.md,"
+echo " Docking from rendered frames, (j))"
 t_shipped=$(( $(date +%s) - t_start ))
 echo "(part A took ${t_shipped} s)"
 if [[ "$CHAIN" == 0 ]]; then exit 0; fi
