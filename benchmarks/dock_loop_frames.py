@@ -7,7 +7,7 @@ not the loop's foveated frames); ``eval`` runs every frame through ``LearnedPerc
 per frame: the coarse pass, no tracking, as at the acquisition or after a loss) and reports, against
 the truth: found / missed (and whether the instrument's tip covered the TEP), the TEP error, the axis
 network's and the trocar-model fit's errors, the fit's acceptance by the depth of field's blur at the
-TEP, why the fit or the hub fit refused. ``--set KEY=VALUE`` overrides the docking config (JSON
+TEP, why the fit or the hub fit refused. ``--set KEY=VALUE`` overrides the docking config (YAML
 values), e.g. ``perception.learned.coarse_peaks=3``, so settings can be screened on the same frames.
 
     .venv/bin/python benchmarks/dock_loop_frames.py render --logs DIR --out FRAMES.npz [--per-trial 4]
@@ -80,27 +80,13 @@ def render(logs: Path, out: Path, per_trial: int, samples: int, size: tuple[int,
 
 
 def _overrides(pairs: list[str]) -> dict:
-    out: dict = {}
-    for kv in pairs:
-        key, sep, value = kv.partition("=")
-        if not sep:
-            raise SystemExit(f"error: --set {kv!r}: expected KEY=VALUE")
-        node = out
-        *parents, leaf = key.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        try:
-            node[leaf] = json.loads(value)
-        except json.JSONDecodeError:
-            node[leaf] = value
-    return out
+    """``--set KEY=VALUE`` items as a nested dict (the training CLIs' parser); one line when malformed."""
+    from colibri_train.task_config import parse_sets
 
-
-def _deep_merge(base: dict, over: dict) -> dict:
-    merged = dict(base)
-    for k, v in over.items():
-        merged[k] = _deep_merge(base.get(k) or {}, v) if isinstance(v, dict) else v
-    return merged
+    try:
+        return parse_sets(pairs)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}") from None
 
 
 def _frame_row(per, camera, optics, img: np.ndarray, m: dict, i: int) -> dict:
@@ -134,7 +120,7 @@ def _frame_row(per, camera, optics, img: np.ndarray, m: dict, i: int) -> dict:
 
 def evaluate(frames: Path, config: str | None, sets: list[str]) -> dict:
     from colibri_core.camera import read_camera_optics
-    from colibri_core.config import config_from_dict, default_config_path
+    from colibri_core.config import config_from_dict, deep_update, default_config_path
     from colibri_dock.config import DockConfig, load_dock_config
     from colibri_dock.perception import make_perception
     from colibri_dock.sim.trial import load_sim_setup
@@ -145,7 +131,7 @@ def evaluate(frames: Path, config: str | None, sets: list[str]) -> dict:
     if config is not None:
         cfg = load_dock_config(config, over or None)
     else:   # the logged run's config, with the overrides
-        cfg = config_from_dict(_deep_merge(meta[0]["config"], over), DockConfig, source=f"{frames}: the run's config")
+        cfg = config_from_dict(deep_update(meta[0]["config"], over), DockConfig, source=f"{frames}: the run's config")
     camera, geometry, _, _ = load_sim_setup(cfg)
     optics = read_camera_optics(cfg.files.camera or default_config_path("camera.yaml")) \
         if cfg.sim.render.depth_of_field else None
@@ -207,6 +193,11 @@ def main() -> None:
     if args.cmd == "render":
         if not args.logs.is_dir():
             raise SystemExit(f"error: {args.logs}: not a folder of trial logs")
+        try:
+            for path in sorted(args.logs.glob("trial_*.jsonl")):
+                _frames(path)   # every log readable before any render
+        except (json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise SystemExit(f"error: {path}: not a colibri-dock sim trial log ({exc})") from None
         size = None
         if args.size:
             try:

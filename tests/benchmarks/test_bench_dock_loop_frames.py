@@ -41,8 +41,13 @@ def test_frames_at_the_logged_poses_and_their_cold_evaluation(trial_logs, tmp_pa
         assert row["depth_mm"] > 10 and row["blur_px"] >= 0 and ("tep_err_px" in row) == row["found"]
 
 
-def test_bad_overrides_are_one_line(benchmark_module):
+def test_bad_input_is_one_line(benchmark_module, tmp_path, monkeypatch):
     lf = benchmark_module("dock_loop_frames")
     with pytest.raises(SystemExit, match="expected KEY=VALUE"):
         lf._overrides(["perception.learned.coarse_peaks"])
     assert lf._overrides(["a.b=3", "a.c=x"]) == {"a": {"b": 3, "c": "x"}}
+    (tmp_path / "trial_0000.jsonl").write_text("not json\n")
+    monkeypatch.setattr("sys.argv", ["dock_loop_frames.py", "render", "--logs", str(tmp_path), "--out", "x.npz"])
+    with pytest.raises(SystemExit, match="trial_0000.jsonl: not a colibri-dock sim trial log"):
+        lf.main()
+    assert not (tmp_path / "x.npz").exists()
