@@ -97,6 +97,8 @@ class LearnedPerceptionConfig(StrictModel):
     tracking_roi_px: int = Field(256, ge=32)         # ROI side (full-resolution pixels)
     tracking_full_every: int = Field(30, ge=1)       # a whole-frame pass at least every N frames
     flip_check: bool = False                         # pose net: second pass on the flipped crop (confidence)
+    pose_precision: Literal["auto", "int8", "fp"] = "auto"   # auto: the export's int8 pose file where it has
+    #                                                  one (colibri-train quantize), else pose.onnx
     coarse_to_fine: bool | None = None               # whole-frame pass; None: as exported
     whole_frame_fallback: bool | None = None         # coarse-to-fine found nothing: the network on the whole
     #                                                  full-resolution frame (seconds on a CPU); None: as exported

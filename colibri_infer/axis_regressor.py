@@ -34,11 +34,14 @@ from colibri_infer.model_files import (
     check_file_name,
     read_models_json,
     read_verified,
+    sha256_bytes,
     verify_file,
 )
 
 CONFIDENCE_SCALE_RAD = np.deg2rad(10.0)
 POSE_JSON = "pose.json"
+INT8_KEY = "pose_int8"            # models.json's section of the int8 runtime file (colibri-train quantize)
+PRECISIONS = ("auto", "int8", "fp")
 
 
 class PoseModelError(ValueError):
@@ -98,6 +101,7 @@ class AxisRegressor:
         self.spec = spec
         self.flip_check = bool(flip_check)
         self.backend = backend
+        self.model_file = ""   # the export's file it runs (from_export), e.g. pose_int8.onnx
 
     # -- construction
     @classmethod
@@ -125,15 +129,19 @@ class AxisRegressor:
 
     @classmethod
     def from_export(cls, export_dir: str | Path, backend: str = "onnx", flip_check: bool = True,
-                    threads: int | None = None) -> AxisRegressor:
+                    threads: int | None = None, precision: str = "auto") -> AxisRegressor:
         """From an export folder: ``models.json``'s ``pose`` section (the combined export) or
         ``pose.json`` (:func:`colibri_train.pose.export.export_pose`), with ``pose.onnx``, whose
         sha256 is checked against the JSON (a mismatch is refused, one line). ``backend``: ``onnx``
         (onnxruntime, no torch) or ``torch`` (the checkpoint the export came from, re-loaded with
-        torch; its sha256 checked where recorded)."""
+        torch; its sha256 checked where recorded). ``precision`` (onnx): ``auto`` runs the int8
+        file ``colibri-train quantize`` added (``pose_int8``) where it was made from this
+        ``pose.onnx``, else the reference; ``int8`` requires it; ``fp`` the reference."""
         d = Path(export_dir)
         if backend not in ("onnx", "torch"):
             raise PoseModelError(f"backend '{backend}': expected 'onnx' or 'torch'")
+        if precision not in PRECISIONS:
+            raise PoseModelError(f"precision '{precision}': expected one of {', '.join(PRECISIONS)}")
         meta, section, source = _read_pose_meta(d)
         spec = _spec(section, source)
         if backend == "torch":
@@ -152,9 +160,15 @@ class AxisRegressor:
         try:
             name = check_file_name(section.get("file", "pose.onnx"), f"{source}: 'file'")
             model = read_verified(d, name, meta, source)
+            int8 = _int8_section(meta, name, sha256_bytes(model), precision, source)
+            if int8 is not None:
+                name = check_file_name(int8["file"], f"{source}: 'pose_int8' 'file'")
+                model = read_verified(d, name, meta, source)
         except ModelFilesError as exc:
             raise PoseModelError(str(exc)) from None
-        return cls.from_onnx(model, spec, flip_check, threads, source=d / name)
+        reg = cls.from_onnx(model, spec, flip_check, threads, source=d / name)
+        reg.model_file = name
+        return reg
 
     @classmethod
     def from_onnx(cls, model: bytes | Path, spec: PoseSpec, flip_check: bool = True, threads: int | None = None,
@@ -246,6 +260,20 @@ def _read_json(path: Path) -> dict:
     if not isinstance(obj, dict):
         raise PoseModelError(f"{path}: expected a JSON object")
     return obj
+
+
+def _int8_section(meta: dict, reference: str, reference_sha256: str, precision: str, source: Path) -> dict | None:
+    """The ``pose_int8`` section to load instead of ``reference`` (None: the reference): made from
+    the reference's bytes (its recorded sha256), wanted by ``precision``; ``int8`` without one is
+    refused (one line)."""
+    sec = meta.get(INT8_KEY) if precision != "fp" else None
+    ok = (isinstance(sec, dict) and isinstance(sec.get("file"), str)
+          and (sec.get("quantized_from") or {}).get("sha256") == reference_sha256)
+    if precision == "int8" and not ok:
+        why = "none" if not isinstance(sec, dict) else f"its '{INT8_KEY}' was made from another {reference}"
+        raise PoseModelError(f"{source}: precision 'int8' needs an int8 axis regressor ({why}; "
+                             "make one with colibri-train quantize)")
+    return sec if ok else None
 
 
 def _spec(section: dict, source: Path) -> PoseSpec:

@@ -468,12 +468,17 @@ def _existing_export(out: Path, replacing: set[str]) -> dict | None:
 
 def _carry_over(out: Path, tmp: Path, old: dict | None, sections: dict) -> dict:
     """Copy what is kept from the old export into ``tmp``: the sections not re-exported (their files
-    checked against their hashes) and any other file; returns the kept sections."""
+    checked against their hashes; not the int8 pose file of a re-exported pose) and any other file;
+    returns the kept sections."""
+    from colibri_infer.axis_regressor import INT8_KEY
+
     if old is None:
         return {}
+    # a re-exported pose model drops the int8 file made from the old one (colibri-train quantize)
+    gone = set(sections) | ({INT8_KEY} if "pose" in sections else set())
     kept = {k: v for k, v in old.items() if isinstance(v, dict) and isinstance(v.get("file"), str)
-            and k not in sections}
-    replaced = {v["file"] for k, v in old.items() if isinstance(v, dict) and k in sections
+            and k not in gone}
+    replaced = {v["file"] for k, v in old.items() if isinstance(v, dict) and k in gone
                 and isinstance(v.get("file"), str)}
     written = {p.name for p in tmp.iterdir()} | {MODELS_JSON, MODEL_CARD, "pose.json"}
     for src in out.iterdir():

@@ -115,10 +115,34 @@ def _mb(n: int | None) -> str:
 
 def _weights(sec: dict) -> str:
     w = sec.get("weights") or {}
-    return "fp16 storage, fp32 compute" if w.get("dtype") == "fp16" else "fp32"
+    return {"fp16": "fp16 storage, fp32 compute", "int8": "int8 (static QDQ), stem + head fp32"}.get(w.get("dtype"),
+                                                                                                    "fp32")
+
+
+def _int8_lines(sec: dict) -> list[str]:
+    """An int8 runtime file (``colibri-train quantize``): what it was made from and measured on."""
+    w = sec.get("weights") or {}
+    m, cal, src = w.get("int8_vs_reference") or {}, w.get("calibration") or {}, sec.get("quantized_from") or {}
+    git = sec.get("git") or {}
+    out = [f"## Axis regressor, int8 runtime file (`{sec.get('file')}`)", "",
+           f"- Made by `colibri-train quantize` on {sec.get('created', '?')} (commit `{git.get('commit', 'unknown')}`"
+           + (", uncommitted changes" if git.get("dirty") else "") + f") from `{src.get('file')}` "
+           f"(sha256 `{src.get('sha256')}`): {w.get('scheme', 'int8')}; kept fp32: "
+           + ", ".join(f"`{n}`" for n in w.get("fp32_nodes") or []),
+           f"- Calibrated on {cal.get('frames')} crops of {', '.join(cal.get('data') or [])}; the runtime loads it "
+           "instead of the reference (`perception.learned.pose_precision: auto`; `fp`: the reference)"]
+    if m:
+        out.append(f"- int8 vs the reference on {m.get('frames')} held-out crops of {', '.join(m.get('data') or [])}: "
+                   f"axis difference median {m.get('axis_deg_diff_median', 0):.3f} deg, max "
+                   f"{m.get('axis_deg_diff_max', 0):.3f} deg (refused above {m.get('tolerance_deg')} deg); error "
+                   f"against the labels (median) {m.get('reference_median_error_deg', float('nan')):.2f} deg "
+                   f"(reference) vs {m.get('int8_median_error_deg', float('nan')):.2f} deg (int8)")
+    return out + [""]
 
 
 def _model_lines(key: str, sec: dict) -> list[str]:
+    if sec.get("quantized_from"):
+        return _int8_lines(sec)
     title = {"tep": "TEP detector", "pose": "Axis regressor"}.get(key, key)
     tr = sec.get("training") or {}
     git = sec.get("git") or {}

@@ -88,7 +88,8 @@ class LearnedPerception(Perception):
         detector = TepDetector.from_export(d, backend=backend, coarse_to_fine=config.coarse_to_fine,
                                            return_heatmap=False, coarse_min_peak=config.coarse_min_peak,
                                            coarse_peaks=config.coarse_peaks, **fallback)
-        regressor = AxisRegressor.from_export(d, backend=backend, flip_check=config.flip_check)
+        regressor = AxisRegressor.from_export(d, backend=backend, flip_check=config.flip_check,
+                                              precision=config.pose_precision)
         tip = None
         if config.measure_tip and T_tool_cam is not None:
             from colibri_core.transforms import invert_T

@@ -483,14 +483,30 @@ class TipDetector:
         s = _sample_signed(gx, gy, ox, oy, P[None, :, :] + shifts[:, None, :], Nr[None])
         return s @ mdl["M"]
 
-    def _score(self, gx, gy, ox, oy, mdl, shifts, angle, kappa: float, mask: np.ndarray | None = None) -> np.ndarray:
-        """Sum over outline pieces of their saturated coherent edge strength ``a / (a + kappa)``
-        (``a``: the piece's mean signed response, in magnitude), times their length; the anti lines
-        count negatively. Saturation keeps strong background edges (shadow borders, the hub's rim)
-        from outweighing a faint but complete instrument outline."""
-        a = np.abs(self._chunk_sums(gx, gy, ox, oy, mdl, shifts, angle)) / mdl["chunk_w"]
+    @staticmethod
+    def _angle_chunk_sums(gx, gy, ox, oy, mdl, shift: np.ndarray, angles: np.ndarray) -> np.ndarray:
+        """(n_angles, n_chunks): :meth:`_chunk_sums` of one ``shift`` at each of ``angles``, in one
+        sampling pass (the rotation search's candidates)."""
+        sil = mdl["sil"]
+        c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]
+        q, n = sil.pts - mdl["tip"], sil.normals
+        P = mdl["tip"] + np.stack([c * q[:, 0] - s * q[:, 1], s * q[:, 0] + c * q[:, 1]], axis=-1)
+        N = np.stack([c * n[:, 0] - s * n[:, 1], s * n[:, 0] + c * n[:, 1]], axis=-1)
+        return _sample_signed(gx, gy, ox, oy, P + shift, N) @ mdl["M"]
+
+    @staticmethod
+    def _saturated(C: np.ndarray, mdl, kappa: float, mask: np.ndarray | None = None) -> np.ndarray:
+        """Sum over outline pieces (chunk sums ``C``, (..., n_chunks)) of their saturated coherent
+        edge strength ``a / (a + kappa)`` (``a``: the piece's mean signed response, in magnitude),
+        times their length; the anti lines count negatively. Saturation keeps strong background
+        edges (shadow borders, the hub's rim) from outweighing a faint but complete instrument outline."""
+        a = np.abs(C) / mdl["chunk_w"]
         w = mdl["chunk_sign"] * mdl["chunk_w"]
         return (a / (a + kappa)) @ (w if mask is None else w * mask)
+
+    def _score(self, gx, gy, ox, oy, mdl, shifts, angle, kappa: float, mask: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`_saturated` score of each of ``shifts`` at ``angle``."""
+        return self._saturated(self._chunk_sums(gx, gy, ox, oy, mdl, shifts, angle), mdl, kappa, mask)
 
     def _refine(self, gx, gy, ox, oy, mdl, shift, coarse_step: float):
         def grid(half: float, step: float) -> np.ndarray:
@@ -508,7 +524,7 @@ class TipDetector:
         g2, n2 = grid(0.75, 0.25)
         for _ in range(2):
             if len(angles) > 1:
-                sc = np.array([self._score(gx, gy, ox, oy, mdl, shift[None], a, kappa)[0] for a in angles])
+                sc = self._saturated(self._angle_chunk_sums(gx, gy, ox, oy, mdl, shift, angles), mdl, kappa)
                 j = int(np.argmax(sc))
                 da = 0.0
                 if 0 < j < len(angles) - 1:

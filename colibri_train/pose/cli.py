@@ -273,9 +273,40 @@ def eval_pipeline_cmd(
     _pipeline(tep, pose, data, json_out, plots, device, window, sequence_key, consecutive)
 
 
+def quantize_cmd(
+    models: Path = typer.Argument(None, help="Export folder (default: the shipped models)."),
+    data: list[Path] = typer.Option(..., "--data", help="Labelled frames (colibri-gen folders, repeatable): the "
+                                    "calibration crops, and the check crops unless --check-data is given."),
+    check_data: list[Path] = typer.Option(None, "--check-data", help="Held-out frames the int8 file is measured "
+                                          "on against pose.onnx (default: every other frame of --data)."),
+    frames: int = typer.Option(48, "--frames", min=4, help="Calibration crops (and at most as many check crops)."),
+    max_axis_diff_deg: float = typer.Option(1.0, "--max-axis-diff-deg", min=0.0,
+                                            help="Refuse when int8 moves the axis further on a check crop [deg]."),
+    max_total_mb: float = typer.Option(None, "--max-total-mb", min=0.0,
+                                       help="Refuse when the folder's model files would exceed this."),
+) -> None:
+    """Add an int8 axis regressor (pose_int8.onnx, the runtime's faster file) to an export folder."""
+    from colibri_infer.model_files import resolve_models_dir
+
+    def run():
+        from colibri_train.quantize import QuantizeOptions, quantize_pose
+
+        d = resolve_models_dir(models)
+        opts = QuantizeOptions(models=d, data=list(data), check_data=list(check_data or []), frames=frames,
+                               max_axis_diff_deg=max_axis_diff_deg, max_total_mb=max_total_mb)
+        return d, quantize_pose(opts)
+
+    d, sec = _run(run)
+    m = sec["weights"]["int8_vs_reference"]
+    typer.echo(f"wrote {d / sec['file']}: axis vs {sec['quantized_from']['file']} on {m['frames']} check crops "
+               f"median {m['axis_deg_diff_median']:.3f} deg, max {m['axis_deg_diff_max']:.3f} deg; error against "
+               f"the labels {m['reference_median_error_deg']:.2f} -> {m['int8_median_error_deg']:.2f} deg (median)")
+
+
 def register(app: typer.Typer, eval_app: typer.Typer) -> None:
     """Add this module's commands to the colibri-train app."""
     app.command("pose")(pose_cmd)
+    app.command("quantize")(quantize_cmd)
     app.command("label-marker")(label_marker_cmd)
     eval_app.command("pose")(eval_pose_cmd)
     eval_app.callback(invoke_without_command=True)(eval_callback)

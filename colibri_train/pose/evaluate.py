@@ -62,7 +62,8 @@ def evaluate_pose(regressor: AxisRegressor, data: list[str], progress=None, reco
     err = np.array([f["error_deg"] for f in frames])
     conf = np.array([f["confidence"] for f in frames])
     return {"summary": angle_summary_deg(err), "confidence_error_spearman": spearman(conf, err),
-            "backend": regressor.backend, "allocentric": regressor.spec.allocentric,
+            "backend": regressor.backend, "model_file": getattr(regressor, "model_file", ""),
+            "allocentric": regressor.spec.allocentric,
             "crop": {"size_px": regressor.spec.crop_size_px, "input_size": regressor.spec.input_size,
                      "reference_width": regressor.spec.reference_width},
             "data": [str(d) for d in data], "frames": frames}

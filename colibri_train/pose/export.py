@@ -98,16 +98,17 @@ def _pose_section(cfg: dict, ckpt: dict, ckpt_path: Path) -> dict:
     }
 
 
-def compare_pose_precision(spec, fp32: bytes, fp16: bytes, records: list, tolerance) -> dict:
-    """fp16-stored vs fp32 regressor (ONNX Runtime, the runtime's crops and mirrored-crop check):
-    the axis difference on ``records`` (crops at the labelled TEP); refused beyond ``tolerance``."""
+def compare_pose_precision(spec, fp32: bytes, fp16: bytes, records: list, tolerance, what: str = "fp16") -> dict:
+    """fp16-stored (or ``what``: another lower-precision) vs fp32 regressor (ONNX Runtime, the
+    runtime's crops and mirrored-crop check): the axis difference on ``records`` (crops at the
+    labelled TEP); refused beyond ``tolerance``."""
     from colibri_core.rotations import angle_between_axes
     from colibri_infer.axis_regressor import AxisRegressor
     from colibri_train.data import read_rgb
     from colibri_train.export import ExportError
 
     r32 = AxisRegressor.from_onnx(fp32, spec, flip_check=True, source="pose fp32")
-    r16 = AxisRegressor.from_onnx(fp16, spec, flip_check=True, source="pose fp16")
+    r16 = AxisRegressor.from_onnx(fp16, spec, flip_check=True, source=f"pose {what}")
     x = np.random.default_rng(1).random((4, 3, spec.input_size, spec.input_size), dtype=np.float32)
     deg, conf = [], []
     for rec in records:
@@ -122,7 +123,7 @@ def compare_pose_precision(spec, fp32: bytes, fp16: bytes, records: list, tolera
                 "axis_deg_diff_median": float(np.median(deg)) if deg else 0.0,
                 "confidence_diff_max": max(conf, default=0.0), "tolerance_deg": tolerance.axis_deg}
     if measured["axis_deg_diff_max"] > tolerance.axis_deg:
-        raise ExportError(f"pose: fp16 weights move the axis by up to {measured['axis_deg_diff_max']:.3f} deg on "
-                          f"{len(records)} check frames (tolerance {tolerance.axis_deg} deg); export refused: "
-                          "keep --weights-dtype fp32")
+        advice = "export refused: keep --weights-dtype fp32" if what == "fp16" else "nothing written"
+        raise ExportError(f"pose: {what} weights move the axis by up to {measured['axis_deg_diff_max']:.3f} deg on "
+                          f"{len(records)} check frames (tolerance {tolerance.axis_deg} deg); {advice}")
     return measured

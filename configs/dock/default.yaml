@@ -51,9 +51,11 @@ perception:
     hub_scale: 0.989      # x both measured hub sizes (hub fit, model fit): their mean bias in the render-in-the-loop
     #                       trials (+1.1 %, benchmarks/dock_refit_noisy.py; static sharp renders: -0.7 %); recalibrate on the rig
     tracking: true        # after a detection: the detector runs on an ROI around the last filtered TEP ...
-    tracking_roi_px: 128  # ... of this side (full-resolution pixels: the shipped detector's fine crop) ...
+    tracking_roi_px: 96   # ... of this side (full-resolution pixels; 128 = the shipped detector's fine crop: 96 is 1.1-1.4x
+    #                       the whole perception's rate at the same TEP error, BENCHMARKS.md "Rate") ...
     tracking_full_every: 30   # ... with a whole-frame pass at least every N frames (and whenever the ROI loses it)
     flip_check: false     # pose net: also the flipped crop (confidence from the disagreement; 2x the cost)
+    pose_precision: auto  # auto: models/pose_int8.onnx where the export has it (colibri-train quantize; ~2x faster), fp: pose.onnx
     coarse_to_fine: null  # whole-frame detector pass: true | false | null (as exported)
     whole_frame_fallback: false  # coarse pass and its window found nothing: the whole 1280x720 frame at full
     #                       resolution (null: as exported). Off on a CPU: it blocks the loop 3.6-8 s per frame
