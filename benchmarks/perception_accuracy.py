@@ -48,7 +48,7 @@ def _angle_deg(a, b) -> float:
 
 def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | None, threads: int = 2,
              fallback: bool | None = None, weak_axis: bool = False, coarse_min_peak: float | None = None,
-             coarse_peaks: int = 1) -> dict:
+             coarse_peaks: int = 1, pose_precision: str = "auto") -> dict:
     from colibri_core.camera import CameraModel
     from colibri_core.dataset import read_labels, read_rgb
     from colibri_core.schemas import load_trocar_config
@@ -62,7 +62,8 @@ def evaluate(data: Path, models: Path | None, use_fit: bool, max_frames: int | N
     cfg = LearnedPerceptionConfig(models_dir=str(models) if models else None, filter_frames=1, tracking=False,
                                   measure_tip=False, hub_every=1, min_confidence=0.3,
                                   fit={"enabled": use_fit, "weak_axis": weak_axis}, whole_frame_fallback=fallback,
-                                  coarse_min_peak=coarse_min_peak, coarse_peaks=coarse_peaks)
+                                  coarse_min_peak=coarse_min_peak, coarse_peaks=coarse_peaks,
+                                  pose_precision=pose_precision)
     p = LearnedPerception.from_config(camera, trocar, cfg)
     labels = read_labels(data)[: max_frames or None]
     det_err, fin_err, fp, out_ax, times = [], [], [], [], []
@@ -147,11 +148,15 @@ def main() -> None:
                     help="the coarse pass's peak threshold (perception.learned.coarse_min_peak; default: as exported)")
     ap.add_argument("--coarse-peaks", type=int, default=1,
                     help="windows at up to this many coarse maxima (perception.learned.coarse_peaks; default 1)")
+    ap.add_argument("--pose-precision", choices=("auto", "int8", "fp"), default="auto",
+                    help="the axis regressor's file (perception.learned.pose_precision; auto: int8 where shipped)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--label", default="")
     a = ap.parse_args()
     r = evaluate(a.data, a.models, not a.no_fit, a.max_frames, fallback=False if a.no_fallback else None,
-                 weak_axis=a.weak_axis, coarse_min_peak=a.coarse_min_peak, coarse_peaks=a.coarse_peaks)
+                 weak_axis=a.weak_axis, coarse_min_peak=a.coarse_min_peak, coarse_peaks=a.coarse_peaks,
+                 pose_precision=a.pose_precision)
+    r["pose_precision"] = a.pose_precision
     r["whole_frame_fallback"] = "off" if a.no_fallback else "as exported"
     r["coarse_min_peak"] = a.coarse_min_peak
     r["coarse_peaks"] = a.coarse_peaks

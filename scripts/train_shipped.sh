@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
 # Retrain the models shipped in models/ from scratch on a 2-core CPU machine (no GPU, no
 # pretrained weights): render the training set, train the TEP detector and the axis regressor
-# side by side (one thread each), export both (fp16 weights, fp32 compute) into $MODELS.
+# side by side (one thread each), export both (fp16 weights, fp32 compute) into $MODELS, add the
+# int8 axis regressor the runtime runs (colibri-train quantize).
 #
 #   scripts/train_shipped.sh            # ~2 h 45 min on the 2-core development machine (quiet)
 #   DATA=/big/disk MODELS=out/models scripts/train_shipped.sh
 #
 # Resumable: run it again after an interruption (Ctrl-C, a reboot): the render continues with
-# --resume, each training continues from its last.pt, the export is redone. Needs `make install`
-# (or the venv's bin on PATH). What it ran and measured: models/MODEL_CARD.md, BENCHMARKS.md.
+# --resume, each training continues from its last.pt, the export and the quantization are redone.
+# Needs `make install` (or the venv's bin on PATH). What it ran and measured: models/MODEL_CARD.md, BENCHMARKS.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -55,9 +56,14 @@ if [[ $rc -ne 0 ]]; then
     exit "$rc"
 fi
 
-step "3/3 export both (coarse-to-fine, fp16 weights) -> $MODELS"
+step "3/4 export both (coarse-to-fine, fp16 weights) -> $MODELS"
 colibri-train export --tep "$RUNS/tep/best.pt" --pose "$RUNS/pose/best.pt" --out "$MODELS" \
     --coarse-to-fine --crop 128x128 --coarse-fallback --min-peak 0.45 --weights-dtype fp16 --check-data "$TRAIN" \
     --card-extra configs/train/shipped/card.md
+
+step "4/4 the int8 axis regressor the runtime runs (calibrated on 48 other renders, seed 909) -> $MODELS"
+colibri-gen render --out "$DATA/calib720" --count 48 --seed 909 --width 1280 --height 720 --samples 2 \
+    --workers 2 --resume --quiet
+colibri-train quantize "$MODELS" --data "$DATA/calib720" --check-data "$TRAIN" --max-total-mb 120
 
 step "done in $(( $(date +%s) - t0 )) s: $MODELS (colibri-dock, colibri-train eval use it without a path)"
