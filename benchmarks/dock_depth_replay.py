@@ -30,8 +30,8 @@ import numpy as np
 
 def parse_variant(text: str) -> tuple[str, dict]:
     """``"name: a.b=1, c.d=x"`` -> ``(name, {"a": {"b": 1}, "c": {"d": "x"}})`` (the training CLIs'
-    ``--set`` parser, :func:`colibri_train.task_config.parse_sets`, on the comma-separated items)."""
-    from colibri_train.task_config import parse_sets
+    ``--set`` parser, :func:`colibri_core.config.parse_sets`, on the comma-separated items)."""
+    from colibri_core.config import parse_sets
 
     name, _, body = text.partition(":")
     if not body.strip():

@@ -81,7 +81,7 @@ def render(logs: Path, out: Path, per_trial: int, samples: int, size: tuple[int,
 
 def _overrides(pairs: list[str]) -> dict:
     """``--set KEY=VALUE`` items as a nested dict (the training CLIs' parser); one line when malformed."""
-    from colibri_train.task_config import parse_sets
+    from colibri_core.config import parse_sets
 
     try:
         return parse_sets(pairs)

@@ -58,7 +58,7 @@ def _tip_tep_px(camera, m: dict) -> float:
 
 def _variant(text: str) -> tuple[str, dict]:
     """``NAME: KEY=VALUE, ...`` -> (NAME, nested update of ``perception.learned``); one line if malformed."""
-    from colibri_train.task_config import parse_sets
+    from colibri_core.config import parse_sets
 
     name, _, body = text.partition(":")
     if not name.strip() or not body.strip():

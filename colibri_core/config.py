@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import types
 import typing
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar, Union
 
@@ -206,6 +207,31 @@ def deep_update(base: dict, overrides: dict) -> dict:
         else:
             out[k] = v
     return out
+
+
+def parse_sets(items: Iterable[str]) -> dict:
+    """``--set a.b=VALUE`` items as a nested override dict (values parsed as YAML)."""
+    out: dict = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. augment.p_blur=0.5")
+        key, raw = item.split("=", 1)
+        try:
+            value = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            value = raw
+        set_key(out, tuple(key.strip().split(".")), value)
+    return out
+
+
+def set_key(d: dict, path: tuple[str, ...], value: Any) -> None:
+    """``d[path[0]][path[1]]... = value``, making the inner dicts."""
+    node = d
+    for i, p in enumerate(path[:-1]):
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ValueError(f"config key {'.'.join(path)}: {'.'.join(path[:i + 1])} is set to a value, not a section")
+    node[path[-1]] = value
 
 
 def load_config(path: str | Path, model: type[M], overrides: dict | None = None, upgrade=None) -> M:

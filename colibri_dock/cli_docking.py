@@ -24,19 +24,30 @@ from colibri_core.cli_errors import (
 PERCEPTIONS = ("oracle", "noisy", "render")
 
 
-def _load_config(path: Path | None, depth: str | None = None, depth_speed: bool | None = None):
-    from colibri_core.config import ConfigError
+def _load_config(path: Path | None, depth: str | None = None, depth_speed: bool | None = None,
+                 sets: list[str] | None = None):
+    """The docking config: the file (default ``configs/dock/default.yaml``), then ``--set KEY=VALUE``
+    items, then the command's own flags; a bad file or item is one line and exit 2."""
+    from colibri_core.config import ConfigError, parse_sets
     from colibri_dock.config import load_dock_config
 
-    overrides: dict = {}
+    try:
+        overrides = parse_sets(sets or [])
+    except ValueError as exc:
+        usage_error(str(exc))
     if depth is not None:
         overrides.setdefault("depth", {})["mode"] = depth
     if depth_speed is not None:
         overrides.setdefault("planner", {})["use_depth_speed"] = depth_speed
     try:
         return load_dock_config(path, overrides or None)
-    except ConfigError as exc:
+    except (ConfigError, ValueError) as exc:
         usage_error(str(exc))
+
+
+def _set_option():
+    return typer.Option(None, "--set", help="Override a config key, repeatable: --set KEY=VALUE (YAML value), "
+                                            "e.g. --set sim.render.look=configs/gen/default.yaml.")
 
 
 def _shipped_models() -> Path:
@@ -86,6 +97,7 @@ def sim(
     faults: str = typer.Option("", "--faults", help="Injected faults, e.g. 'overspeed@2,stall:z@3' (docs/docking.md)."),
     config: Path | None = typer.Option(None, "--config", "-c",
                                        help="Docking config (default configs/dock/default.yaml)."),
+    sets: list[str] | None = _set_option(),
     depth: str | None = typer.Option(None, "--depth", help="Override depth.mode: ray | hub | fused."),
     depth_speed: bool | None = typer.Option(None, "--depth-speed/--no-depth-speed",
                                             help="Override planner.use_depth_speed."),
@@ -120,7 +132,7 @@ def sim(
     from colibri_dock.sim.report import markdown_summary
 
     _check_sim_choices(perception, robot, depth, faults)
-    cfg = _load_config(config, depth, depth_speed)
+    cfg = _load_config(config, depth, depth_speed, sets)
     render_options = {}
     if perception == "render":
         if models is None and cfg.perception.learned.models_dir is None:
@@ -353,6 +365,7 @@ def run(
     camera: str = typer.Option(..., "--camera", help="Device index (0), video/folder path or replay:PATH, "
                                                      "or sim[:SEED[:INDEX]] (a simulated scene on the live robot)."),
     config: Path | None = typer.Option(None, "--config", "-c", help="Docking config (configs/dock/default.yaml)."),
+    sets: list[str] | None = _set_option(),
     models: Path | None = typer.Option(None, "--models", help="Exported models (colibri-train export; default: "
                                                              "the config's, else the shipped models)."),
     calib: Path | None = typer.Option(None, "--calib", help="Camera intrinsics (OpenCV FileStorage YAML)."),
@@ -380,7 +393,7 @@ def run(
 
     try:
         with sigterm_as_interrupt():
-            code = _run_rig(port, camera, config, models, calib, hand_eye, perception, log, assume_enabled, home,
+            code = _run_rig(port, camera, config, sets, models, calib, hand_eye, perception, log, assume_enabled, home,
                             max_time, view, record_frames)
     except KeyboardInterrupt as exc:  # before the robot was connected: nothing moved
         interrupted(f"interrupted ({'SIGTERM' if isinstance(exc, Terminated) else 'Ctrl-C'}) before the robot "
@@ -389,7 +402,7 @@ def run(
         exit_with(code)
 
 
-def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, assume_enabled, home, max_time,
+def _run_rig(port, camera, config, sets, models, calib, hand_eye, perception, log, assume_enabled, home, max_time,
              view, record_frames) -> int:  # noqa: C901 - the command's steps in order
     """``run``'s body: every input checked before the robot is touched; the exit code. Long on
     purpose: the rig session's steps in their order under one try / finally that owns the robot, the
@@ -408,7 +421,7 @@ def _run_rig(port, camera, config, models, calib, hand_eye, perception, log, ass
     from colibri_dock.runtime import BringUp, OperatorEnable, RigOptions, RigRuntime
     from colibri_dock.stack import DockStack, load_setup, make_planner
 
-    cfg = _load_config(config)
+    cfg = _load_config(config, sets=sets)
     operator = OperatorEnable(assume_enabled=assume_enabled)
     if not operator.tty and not assume_enabled:
         usage_error("no terminal for the operator enable (SPACE): refusing to move; pass --assume-enabled to allow it")

@@ -16,7 +16,15 @@ from typing import Any, Literal, TypeVar
 
 from pydantic import Field
 
-from colibri_core.config import StrictModel, config_from_dict, default_config_path, load_config, read_yaml
+from colibri_core.config import (
+    StrictModel,
+    config_from_dict,
+    default_config_path,
+    load_config,
+    parse_sets,
+    read_yaml,
+    set_key,
+)
 
 M = TypeVar("M", bound=StrictModel)
 
@@ -58,33 +66,6 @@ class TrainConfig(StrictModel):
     workers: int = Field(0, ge=0)
     seed: int = 0
     amp: bool = False
-
-
-def parse_sets(items: Iterable[str]) -> dict:
-    """``--set a.b=VALUE`` items as a nested override dict (values parsed as YAML)."""
-    import yaml
-
-    out: dict = {}
-    for item in items:
-        if "=" not in item:
-            raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. augment.p_blur=0.5")
-        key, raw = item.split("=", 1)
-        try:
-            value = yaml.safe_load(raw)
-        except yaml.YAMLError:
-            value = raw
-        set_key(out, tuple(key.strip().split(".")), value)
-    return out
-
-
-def set_key(d: dict, path: tuple[str, ...], value: Any) -> None:
-    """``d[path[0]][path[1]]... = value``, making the inner dicts."""
-    node = d
-    for i, p in enumerate(path[:-1]):
-        node = node.setdefault(p, {})
-        if not isinstance(node, dict):
-            raise ValueError(f"config key {'.'.join(path)}: {'.'.join(path[:i + 1])} is set to a value, not a section")
-    node[path[-1]] = value
 
 
 def run_config(schema: type[M], default_yaml: str, out: Path, resume: bool, config: Path | None,

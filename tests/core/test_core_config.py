@@ -3,7 +3,7 @@
 import pytest
 from pydantic import ValidationError
 
-from colibri_core.config import ConfigError, config_dir, load_config, save_config
+from colibri_core.config import ConfigError, config_dir, load_config, parse_sets, save_config
 from colibri_core.schemas import RobotConfig, TrocarEyeConfig, load_robot_config, load_trocar_config
 
 
@@ -144,3 +144,10 @@ def test_every_bundled_config_loads_through_its_schema():
         key = max((k for k in loaders if rel.startswith(k)), key=len, default=None)
         assert key is not None, f"{rel}: no schema known for this bundled config"
         loaders[key](path)  # raises on any problem
+
+
+def test_parse_sets_nests_keys_and_refuses_a_bare_word():
+    assert parse_sets(["augment.p_blur=0.5", "train.batch=4", "data.train=[a, b]"]) == {
+        "augment": {"p_blur": 0.5}, "train": {"batch": 4}, "data": {"train": ["a", "b"]}}
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_sets(["augment.p_blur"])

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from colibri_core.config import default_config_path, dump_config, read_yaml
 from colibri_train.cli import app
 from colibri_train.pose.task import PoseConfig, load_pose_config, pose_config_from_flat
-from colibri_train.task_config import DataConfig, TrainConfig, new_run_config, parse_sets, resumed_run_config
+from colibri_train.task_config import DataConfig, TrainConfig, new_run_config, resumed_run_config
 from colibri_train.tep.task import TepConfig
 
 torch.set_num_threads(1)
@@ -73,13 +73,6 @@ def test_a_set_into_a_value_is_a_usage_error(tmp_path):
     r = CliRunner().invoke(app, ["pose", "--out", str(tmp_path / "r"), "--data", str(tmp_path), "--set", "train=3",
                                  "--steps", "2"])
     assert r.exit_code == 2 and "not a section" in r.output and "Traceback" not in r.output
-
-
-def test_parse_sets_nests_keys_and_refuses_a_bare_word():
-    assert parse_sets(["augment.p_blur=0.5", "train.batch=4", "data.train=[a, b]"]) == {
-        "augment": {"p_blur": 0.5}, "train": {"batch": 4}, "data": {"train": ["a", "b"]}}
-    with pytest.raises(ValueError, match="KEY=VALUE"):
-        parse_sets(["augment.p_blur"])
 
 
 def test_resume_keeps_the_runs_settings_and_names_the_ignored_flags(tmp_path):

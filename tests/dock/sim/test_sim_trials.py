@@ -181,6 +181,22 @@ def test_sim_cli_bad_input_is_one_line():
     assert r.exit_code == 2 and "unknown" in r.output
 
 
+def test_sim_cli_set_overrides_the_config_and_its_errors_are_one_line(tmp_path):
+    """``--set KEY=VALUE`` lands in the config the trials run (and log); a bad item is one line, exit 2."""
+    runner = CliRunner()
+    logs = tmp_path / "logs"
+    r = runner.invoke(app, ["sim", "--trials", "1", "--seed", "1", "--perception", "oracle", "--log-dir", str(logs),
+                            "--set", "control.rate_hz=20", "--set", "planner.fit_focus_s=1.5"])
+    assert r.exit_code == 0, r.output
+    header = json.loads((logs / "trial_0000.jsonl").read_text().splitlines()[0])
+    assert header["config"]["control"]["rate_hz"] == 20.0 and header["config"]["planner"]["fit_focus_s"] == 1.5
+    for item, words in (("control.rate_hz", "KEY=VALUE"), ("sim.render.lok=1", "sim.render.lok"),
+                        ("control=3", "control"), ("control.rate_hz=-1", "rate_hz")):
+        r = runner.invoke(app, ["sim", "--trials", "1", "--perception", "oracle", "--set", item])
+        assert r.exit_code == 2 and words in r.output and "Traceback" not in r.output, (item, r.output)
+        assert len(r.output.strip().splitlines()) == 1, r.output
+
+
 def test_sim_serial_over_pty():
     """Two trials in real time through SerialRobot and a `colibri-dock sim-robot --pty` process."""
     cfg = DockConfig()
