@@ -199,6 +199,8 @@ class GateConfig(StrictModel):
     lead_mm: float = Field(1.0, ge=0)                 # checked this far before the near zone (while moving)
     retreat_mm: float = Field(3.0, gt=0)              # back along the tool axis after a failed gate
     max_retries: int = Field(2, ge=0)                 # failed gates re-acquired before the clean abort
+    rays_after_hub_contradiction: bool = True         # a hub size the rays contradicted: the retries take the
+    #                                                   rays' depth alone (ray mode; the hub's presence still checked)
 
 
 class PlannerConfig(StrictModel):

@@ -12,7 +12,10 @@ estimate must pass five checks, each its own function:
   is consistent across views (the axis check cannot see it) and reached 8-10 deg on the
   generator's randomized looks, where the fit read none of the frames;
 * **depth**: the monocular hub-size depth agrees with the triangulated ray depth within their
-  joint uncertainty, and a hub was measured at all (a detection off the trocar shows no hub);
+  joint uncertainty, and a hub was measured at all (a detection off the trocar shows no hub); once
+  the hub size contradicted the rays, the retries take the rays' depth alone
+  (``rays_after_hub_contradiction``: a hub model wrong for this trocar or look stays wrong) and the
+  hub sizes count only as the trocar's presence;
 * **tip**: the instrument tip is seen where the TEP is detected (the latest TEP pixels vs the
   seen tip pixel: with the tip on the camera->TEP ray they coincide in the image).
 
@@ -133,6 +136,9 @@ class InsertionGate:
             defocus = f", {est.hub_defocused} defocused" if est.hub_defocused else ""
             return state, (f"no hub measured around the detected TEP ({n_hub} hub sizes in {frames} frames"
                            f"{defocus}, need {c.min_hub}): the detection is not confirmed by the trocar's shape")
+        if est.hub_distrusted:   # it contradicted the rays before: its presence counts, not its size
+            values["hub_distrusted"] = True
+            return CONFIRMED, ""
         std = np.inf if ray is None else ray.along_std_mm
         values["ray_depth_std_mm"] = std
         if std > c.max_ray_std_mm:
@@ -142,6 +148,7 @@ class InsertionGate:
         joint = float(np.hypot(hub[1], std))
         values.update(hub_minus_ray_mm=diff, hub_depth_std_mm=hub[1])
         if abs(diff) > c.depth_sigma * joint + c.depth_tol_mm:
+            values["hub_contradicted"] = True
             return CONTRADICTED, (f"the hub size puts the TEP {diff:+.2f} mm along the ray from where the rays "
                                   f"do (joint std {joint:.2f} mm, limit {c.depth_sigma:g} stds + "
                                   f"{c.depth_tol_mm:g} mm)")

@@ -89,6 +89,8 @@ class BaseFrameEstimates:
         tc = config.planner.tip
         self.tip = (TipCorrector(camera, self.T_tool_cam_calibrated, tc.min_frames, tc.refine_frames,
                                  tc.max_spread_px, tc.max_correction_px) if tc.enabled else None)
+        self.depth_mode = config.depth.mode   # "ray" for the rest of the trial once the hub size is distrusted
+        self.hub_distrusted = False  # the hub size contradicted the rays (:meth:`distrust_hub`)
         self.points = self._new_points()
         self._q_hist: deque[tuple[float, np.ndarray]] = deque(maxlen=256)
         # (capture time, axis, from the trocar-model fit?)
@@ -109,7 +111,8 @@ class BaseFrameEstimates:
 
     def _new_points(self) -> TepPointEstimator:
         d = self.cfg.depth
-        return TepPointEstimator(mode=d.mode, window_s=d.window_s, ray_sigma_rad=d.ray_sigma_px / self.camera.fx,
+        return TepPointEstimator(mode=self.depth_mode, window_s=d.window_s,
+                                 ray_sigma_rad=d.ray_sigma_px / self.camera.fx,
                                  hub_rel_sigma=d.hub_rel_sigma, hub_bias_rel_sigma=d.hub_bias_rel_sigma,
                                  depth_window_s=d.depth_window_s, point_motion_mm=d.point_motion_mm)
 
@@ -221,7 +224,7 @@ class BaseFrameEstimates:
             dist = hub_depth(self.camera, est.tep_px, axis_cam_for_hub, est.hub_major_px,
                              self.trocar.hub_diameter_mm, iterations=1)
         ok = self.points.add(t, c, ray, dist)
-        if ok and dist is not None and self.cfg.depth.mode != "ray":
+        if ok and dist is not None and self.depth_mode != "ray":
             self.hub_depths += 1
         if ok:
             self.seen_axes.append(seen_axis)
@@ -295,6 +298,13 @@ class BaseFrameEstimates:
         self.seen_fitted.clear()
         self.hub_depths = 0
         self.hub_defocused = 0
+
+    def distrust_hub(self) -> None:
+        """The hub size contradicted the triangulated depth (the gate's depth check): a hub model
+        wrong for this trocar or look stays wrong, so from the next acquisition on the depth is the
+        rays' alone (``ray`` mode; the hub sizes still count as the trocar's presence)."""
+        self.hub_distrusted = True
+        self.depth_mode = "ray"
 
     # ------------------------------------------------------------------ hand-eye
     def wants_tip(self, stage: Stage) -> bool:

@@ -556,7 +556,7 @@ class StagedPlanner:
         # triangulated depth only (ray mode, or no hub measurements, e.g. learned perception
         # with measure_hub off): wait for enough parallax; not while a hub the depth of field
         # blurred is waited for (closing in, beside the ray, focuses it)
-        ray_only = self.cfg.depth.mode == "ray" or (self.hub_depths == 0 and not self._hub_pending)
+        ray_only = self.estimates.depth_mode == "ray" or (self.hub_depths == 0 and not self._hub_pending)
         need_std = self.cfg.depth.max_along_std_mm if ray_only else self.cfg.depth.max_along_std_fused_mm
         depth_parallax = need_std > 0 and tep_est.along_std_mm > need_std
         need_parallax = depth_parallax or self._gate_needs_parallax()
@@ -697,7 +697,8 @@ class StagedPlanner:
         if verdict.ok:
             self._gate_passed = True
             return None
-        return self._fail_gate(now, q, p, d, verdict.reason, tel)
+        return self._fail_gate(now, q, p, d, verdict.reason, tel,
+                               hub_contradicted=verdict.values.get("hub_contradicted", False))
 
     def _watch_estimate(self, now: float, q: np.ndarray, p: np.ndarray, d: np.ndarray, tel: dict) -> PlanStep | None:
         """Every cycle while aligning / approaching: the gate's axis and depth checks. Sets
@@ -715,7 +716,7 @@ class StagedPlanner:
         if state != CONTRADICTED:
             return None
         self.gate_events.append({"t": float(now), "ok": False, "reason": why, "stage": self.stage.value, **values})
-        return self._fail_gate(now, q, p, d, why, tel)
+        return self._fail_gate(now, q, p, d, why, tel, hub_contradicted=values.get("hub_contradicted", False))
 
     @property
     def _focus_pending(self) -> bool:
@@ -740,11 +741,15 @@ class StagedPlanner:
             self._fit_focused_since = now
         return now - self._fit_focused_since < self.pc.fit_focus_s
 
-    def _fail_gate(self, now: float, q: np.ndarray, p: np.ndarray, d: np.ndarray, why: str, tel: dict) -> PlanStep:
+    def _fail_gate(self, now: float, q: np.ndarray, p: np.ndarray, d: np.ndarray, why: str, tel: dict,
+                   hub_contradicted: bool = False) -> PlanStep:
         """Count the failure and start the retreat: ``gate.retreat_mm`` back along the tool axis,
-        shortened where that would leave the joint range (by halves, down to none)."""
+        shortened where that would leave the joint range (by halves, down to none). Where the hub
+        size contradicted the rays, the retries use the rays' depth alone (``gate.rays_after_hub_contradiction``)."""
         self.gate_failures += 1
         self.reason = why
+        if hub_contradicted and self.pc.gate.rays_after_hub_contradiction:
+            self.estimates.distrust_hub()
         back, margin = self.pc.gate.retreat_mm, np.array([0.05, 0.05, 0.05, 1e-3, 1e-3])
         while back > 0.1:
             q_back = self.docked_q(p - d * back, -d)
@@ -758,7 +763,7 @@ class StagedPlanner:
     def _gate_needs_parallax(self) -> bool:
         """The gate compares the hub depth with the ray depth; with too little parallax the rays
         cannot confirm it, so align_xy probes for more (only when there are hub depths)."""
-        if self.gate is None:
+        if self.gate is None or self.estimates.hub_distrusted:
             return False
         ray = self.points.ray_only()
         return self.points.hub_only() is not None and ray is not None and ray.along_std_mm > self.pc.gate.max_ray_std_mm

@@ -175,6 +175,9 @@ planner:
     lead_mm: 1.0          # checked this far before the near zone, while moving; the tip waits there until it passes
     retreat_mm: 3.0       # a failed check: back along the tool axis (shortened inside the joint range) ...
     max_retries: 2        # ... and acquire afresh, this many times; then abort (commanded stop)
+    rays_after_hub_contradiction: true  # a hub size the rays contradicted: the retries take the rays' depth alone
+    #                       (the hub model is wrong for this trocar / look: noisy 20 trials with the hub 3 % small,
+    #                       seed 2024: 2 lumen pushes when a weaker re-acquired ray depth let the hub pass; see BENCHMARKS (l))
 
 success:                  # simulation: tip crosses the entry plane within the lumen radius ...
   axis_tol_rad: 0.0873    # ... with the tool axis within 5 deg of the trocar axis

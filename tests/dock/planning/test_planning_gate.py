@@ -103,3 +103,31 @@ def test_the_fit_check_without_a_fitted_window_is_a_config_error():
         config_from_dict({"planner": {"gate": {"min_fit_axes": 2}}}, DockConfig, source="dock.yaml")
     ok = config_from_dict({"planner": {"axis_fit_min": 2, "gate": {"min_fit_axes": 2}}}, DockConfig, source="dock.yaml")
     assert ok.planner.gate.min_fit_axes == 2
+
+
+def _yaml_config(**gate) -> DockConfig:
+    from colibri_dock.config import load_dock_config
+
+    cfg = load_dock_config()
+    for key, value in gate.items():
+        setattr(cfg.planner.gate, key, value)
+    return cfg
+
+
+def _run(cfg: DockConfig, fault: str, indices: list[int]):
+    return [run_simulation(cfg, trials=1, seed=2024, perception="noisy", faults=fault, first_index=i)[0]
+            for i in indices]
+
+
+def test_a_hub_a_few_percent_small_caught_once_is_not_trusted_again():
+    """The hub 3 % small (the TEP ~1.2 mm deep; the shifted look read it so): the gate catches it,
+    but after the retreat a weaker ray depth lets the same hub pass and it goes in off the lumen
+    (seed 2024's trials 4 and 12: lumen pushes). Distrusted after the contradiction, the retries
+    take the rays' depth alone and dock, nothing touched."""
+    before = _run(_yaml_config(rays_after_hub_contradiction=False), "hub_scale:0.97", [4, 12])
+    assert any(r.violations for r in before), [(r.outcome, r.reason) for r in before]
+    for r in _run(_yaml_config(), "hub_scale:0.97", [4, 12]):
+        assert r.success and not r.violations and not r.contact["checks"], (r.index, r.outcome, r.reason)
+        failed = [e for e in r.gate["events"] if not e["ok"]]
+        assert failed and failed[0].get("hub_contradicted"), r.gate["events"]
+        assert r.gate["events"][-1]["ok"] and r.gate["events"][-1].get("hub_distrusted"), r.gate["events"][-1]
