@@ -51,8 +51,9 @@ perception:
     hub_scale: 0.989      # x both measured hub sizes (hub fit, model fit): their mean bias in the render-in-the-loop
     #                       trials (+1.1 %, benchmarks/dock_refit_noisy.py; static sharp renders: -0.7 %); recalibrate on the rig
     tracking: true        # after a detection: the detector runs on an ROI around the last filtered TEP ...
-    tracking_roi_px: 96   # ... of this side (full-resolution pixels; 128 = the shipped detector's fine crop: 96 is 1.1-1.4x
-    #                       the whole perception's rate at the same TEP error, BENCHMARKS.md "Rate") ...
+    tracking_roi_px: 128  # ... of this side (full-resolution pixels; the shipped detector's fine crop. 96 px is 1.1-1.4x
+    #                       the rate (BENCHMARKS.md "The rate") but lost 7 of 40 training-look render trials that 128
+    #                       docks, and docked 1 it does not: BENCHMARKS.md (l)-(m)) ...
     tracking_full_every: 30   # ... with a whole-frame pass at least every N frames (and whenever the ROI loses it)
     flip_check: false     # pose net: also the flipped crop (confidence from the disagreement; 2x the cost)
     pose_precision: auto  # auto: models/pose_int8.onnx where the export has it (colibri-train quantize; ~2x faster), fp: pose.onnx
