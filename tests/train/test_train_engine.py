@@ -170,7 +170,8 @@ from train_fixtures import toy_task
 from colibri_train.engine import TrainOptions, train
 r = train(toy_task(n_train=12), TrainOptions(out=Path({out!r}), epochs=2, batch=2, lr=1e-2, val_every=100,
           ckpt_every=100, log_every=1, progress=False))
-print("RANK-DONE", r["step"])
+sys.stdout.write(f"RANK-DONE {{r['step']}}\\n")  # one write per rank: two ranks' prints interleaved word by word
+sys.stdout.flush()
 """
 
 
