@@ -21,8 +21,10 @@ the robot itself, so the same planner runs in the simulation and on the rig.
 The file is one class, :class:`StagedPlanner`, in sections marked by ``# ----`` rules, in the order a
 cycle uses them: state; what the planner knows (views, points, hand-eye); motion (servo, acceleration
 and speed caps); the steps' shapes (``_running`` / ``_stopped`` / ``_finished`` / ``_aborted``); the
-cycle (``step`` -> ``_dispatch``); the stages (one ``_step_<stage>`` handler each); the pre-insertion
-gate and the retreat; reachability; the insertion; helpers.
+cycle (``step`` -> ``_dispatch``); the stages (one ``_step_<stage>`` handler each); the retreat;
+reachability; the insertion; helpers. The gate's state and decisions (its verdicts, the depth
+confirmation, the focus holds, the retreat's target and the retries) are
+:class:`~colibri_dock.planning.gate_flow.GateFlow`'s.
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ from colibri_core.transforms import make_T
 from colibri_dock.config import DockConfig
 from colibri_dock.perception.base import Estimate
 from colibri_dock.planning.fusion import PointEstimate
-from colibri_dock.planning.gate import CONFIRMED, CONTRADICTED, WAITING, InsertionGate
+from colibri_dock.planning.gate import InsertionGate
+from colibri_dock.planning.gate_flow import GateFailure, GateFlow
 from colibri_dock.planning.intake import TIP_STAGES, BaseFrameEstimates
 from colibri_dock.planning.limits import PlannerLimits, docked_q, range_clip, range_scale, unreachable_reason
 from colibri_dock.planning.types import MOTION_STAGES, Command, PlanStep, Stage, adaptive_gain, rotate_towards
@@ -139,15 +142,22 @@ class StagedPlanner:
         self.pauses = 0
         self.stage_times: dict[str, float] = {}
         self.t_start: float | None = None
-        self.gate = InsertionGate(self.pc.gate, self.fits_trocar) if self.pc.gate.enabled else None
-        self.gate_events: list[dict] = []   # every gate verdict (t, ok, reason, what it measured)
-        self.gate_failures = 0
-        self._gate_passed = False
-        self._depth_ok = self.gate is None   # the gate's depth cross-check holds (updated every cycle)
-        self._hub_pending = False   # ... it waits for a hub size the depth of field hid so far
-        self._fit_pending = False   # ... or for the trocar-model fit's axes (planner.fit_focus_s)
-        self._fit_focused_since: float | None = None   # when that wait reached the focused distance
-        self._retreat_target: np.ndarray | None = None
+        gate = InsertionGate(self.pc.gate, self.fits_trocar) if self.pc.gate.enabled else None
+        self.gate_flow = GateFlow(self.pc, gate, self.kin, self.limits, self.sharp_far_mm)
+
+    @property
+    def gate(self) -> InsertionGate | None:
+        """The pre-insertion gate (None: ``planner.gate.enabled`` off)."""
+        return self.gate_flow.gate
+
+    @property
+    def gate_events(self) -> list[dict]:
+        """Every gate verdict (t, ok, reason, what it measured): the sim's per-trial ``gate``."""
+        return self.gate_flow.events
+
+    @property
+    def gate_failures(self) -> int:
+        return self.gate_flow.failures
 
     # ------------------------------------------------------------------ what the planner knows
     # (BaseFrameEstimates: the estimates in the base frame, the hand-eye and its tip correction)
@@ -278,8 +288,9 @@ class StagedPlanner:
         w_hat = w / np.linalg.norm(w)
         x = float((tep_est.point - p) @ w_hat)
         margin = pc.depth_margin_sigma * tep_est.along_std_mm
-        if not self._depth_ok:  # the hub depth not yet confirmed by the rays: as if it erred by its worst
-            margin += self._unconfirmed_hub_mm(q, tep_est.point, x - margin - pc.overlap_standoff_mm)
+        if not self.gate_flow.depth_ok:  # the hub depth not yet confirmed by the rays: as if it erred by its worst
+            rays_room = x - margin - pc.overlap_standoff_mm
+            margin += self.gate_flow.unconfirmed_hub_mm(self.estimates, q, tep_est.point, rays_room)
         room = x - margin - pc.overlap_standoff_mm
         axis_err = tel.get("axis_err_rad", np.pi)
         scale = 1.0
@@ -293,24 +304,9 @@ class StagedPlanner:
         return self._velocity_to(offset) + w_hat * v_along
 
     def _seen_since_aligned(self) -> bool:
-        """The gate's tip check compares the latest ``gate.tip_frames`` TEP detections with the tip:
-        they must have been captured since the tip came onto the ray (a detection from while it
-        moved there, the frame's latency ago, puts the TEP beside the tip)."""
-        t0 = self._aligned_since
-        fresh = sum(1 for t, _, _ in self.estimates.recent if t0 is not None and t >= t0)
-        return fresh >= self.pc.gate.tip_frames
-
-    def _unconfirmed_hub_mm(self, q: np.ndarray, tep: np.ndarray, rays_room_mm: float) -> float:
-        """The extra stand-off while the rays have not confirmed the hub depth: the hub's worst error
-        (``gate.hub_error_rel`` of the camera's distance). While a hub the depth of field blurred is
-        waited for (no hub depth to err yet), no more than keeps the camera out beyond
-        ``sharp_far_mm``, where the lens images it sharp enough to measure, ``rays_room_mm`` (the
-        room the rays' own margin leaves) permitting; else the hold may never see it focus."""
-        distance = float(np.linalg.norm(tep - self.T_base_cam(q)[:3, 3]))
-        worst = self.pc.gate.hub_error_rel * distance
-        if not self._focus_pending or self.sharp_far_mm is None:
-            return worst
-        return min(worst, max(0.0, rays_room_mm - (distance - self.sharp_far_mm)))
+        """Enough TEP detections captured since the approach became aligned for the gate's tip check
+        (:meth:`GateFlow.fresh_detections`)."""
+        return self.gate_flow.fresh_detections(self._aligned_since, self.estimates)
 
     def _velocity(self, qdot: np.ndarray) -> Command:
         self._qdot_prev = qdot
@@ -350,7 +346,8 @@ class StagedPlanner:
         (which needs no new frame) instead of pausing."""
         pc = self.pc
         return (self.stage in (Stage.ALIGN_XY, Stage.APPROACH) and pc.blind_finish_mm > 0
-                and self._remaining_mm < pc.blind_finish_mm and self._on_ray and self._depth_ok and not self.paused)
+                and self._remaining_mm < pc.blind_finish_mm and self._on_ray and self.gate_flow.depth_ok
+                and not self.paused)
 
     def _moving_step(self, qdot: np.ndarray, tel: dict) -> PlanStep:
         """The velocity command of an aligning / approaching cycle; blind, it claims no perception time
@@ -483,7 +480,7 @@ class StagedPlanner:
         """The stage's handler."""
         match self.stage:
             case Stage.RETREAT:
-                return self._step_retreat(cy.q, cy.now, cy.tel)
+                return self._step_retreat(cy)
             case Stage.ACQUIRE:
                 return self._step_acquire(cy)
             case Stage.ALIGN_AXIS | Stage.ALIGN_XY | Stage.APPROACH:
@@ -519,8 +516,8 @@ class StagedPlanner:
         of the estimate first, then the stage's own handler."""
         if self.stage in (Stage.ALIGN_AXIS, Stage.ALIGN_XY) and self._check_reach(cy.tep_est, cy.axis):
             return self._finished(cy.tel)
-        if (failed := self._watch_estimate(cy.now, cy.q, cy.p, cy.d, cy.tel)) is not None:
-            return failed
+        if (failure := self.gate_flow.watch(cy.now, self.stage, cy.q, self.estimates, cy.tel)) is not None:
+            return self._fail_gate(cy, failure)
         handler = {Stage.ALIGN_AXIS: self._step_align_axis, Stage.ALIGN_XY: self._step_align_xy,
                    Stage.APPROACH: self._step_approach}[self.stage]
         return handler(cy)
@@ -550,16 +547,16 @@ class StagedPlanner:
         on_ray_offset = self._xy_offset(q, tep_est.point)
         lateral_ray = float(np.linalg.norm(on_ray_offset))
         # waiting for a focused hub: beside the ray, so that the instrument does not hide it
-        offset = on_ray_offset + self._hub_standoff(q, tep_est.point, on_ray_offset)
+        offset = on_ray_offset + self.gate_flow.hub_standoff(self.estimates, q, tep_est.point, on_ray_offset)
         lateral = float(np.linalg.norm(offset))
         tel["lateral_mm"] = lateral_ray
         # triangulated depth only (ray mode, or no hub measurements, e.g. learned perception
         # with measure_hub off): wait for enough parallax; not while a hub the depth of field
         # blurred is waited for (closing in, beside the ray, focuses it)
-        ray_only = self.estimates.depth_mode == "ray" or (self.hub_depths == 0 and not self._hub_pending)
+        ray_only = self.estimates.depth_mode == "ray" or (self.hub_depths == 0 and not self.gate_flow.hub_pending)
         need_std = self.cfg.depth.max_along_std_mm if ray_only else self.cfg.depth.max_along_std_fused_mm
         depth_parallax = need_std > 0 and tep_est.along_std_mm > need_std
-        need_parallax = depth_parallax or self._gate_needs_parallax()
+        need_parallax = depth_parallax or self.gate_flow.needs_parallax(self.estimates)
         if self._probe is not None and self._probe_for_gate and not need_parallax:
             self._probe = None  # the gate's probe ends as soon as the rays can confirm the hub depth
         if need_parallax and pc.probe_mm > 0 and lateral < 3 * pc.xy_tol_mm and self._probe is None:
@@ -584,7 +581,7 @@ class StagedPlanner:
         self._remaining_mm = tel.get("remaining_mm", np.inf)
         self._on_ray = lateral_ray < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad
         # a hub the depth of field blurred: aligned, the overlap approach closes in until it focuses
-        ok = self._on_ray and not need_parallax and not self._focus_pending
+        ok = self._on_ray and not need_parallax and not self.gate_flow.focus_pending
         if self._converged(ok):
             if self._check_reach(tep_est, cy.axis, force=True):
                 return self._finished(tel)
@@ -617,13 +614,13 @@ class StagedPlanner:
         # the gate: checked once aligned within gate.lead_mm of the near zone; until it passes the
         # tip goes no closer than the near zone's edge
         standoff = margin + pc.near_mm
-        pending = self.gate is not None and not self._gate_passed
-        gate_now = (not self._depth_ok or self._blind
+        pending = self.gate_flow.pending
+        gate_now = (not self.gate_flow.depth_ok or self._blind
                     or (self._aligned >= pc.settle_cycles and self._seen_since_aligned()
                         and x - standoff < pc.gate.lead_mm))
         if pending and gate_now:
-            if (failed := self._run_gate(cy.now, q, p, cy.d, tel)) is not None:
-                return failed
+            if (failure := self.gate_flow.check(cy.now, self.estimates, tel)) is not None:
+                return self._fail_gate(cy, failure)
             pending = False
         x_goal = x - standoff if pending else x
         v_along = self._speed(x_goal, v_cap) if x_goal > 0 else -self._speed(-x_goal, pc.v_near_mm_s)
@@ -684,109 +681,32 @@ class StagedPlanner:
             return self._finished(tel)
         return self._running(Command("hold"), tel)
 
-    # ------------------------------------------------------------------ pre-insertion gate
-    def _run_gate(self, now: float, q: np.ndarray, p: np.ndarray, d: np.ndarray, tel: dict) -> PlanStep | None:
-        """The gate, once per approach when the tip is near the TEP and aligned: None when it
-        passes (or is off), else the first step of the retreat along the tool axis."""
-        if self.gate is None:
-            self._gate_passed = True
-            return None
-        verdict = self.gate.check(self.estimates)
-        self.gate_events.append({"t": float(now), "ok": verdict.ok, "reason": verdict.reason, **verdict.values})
-        tel["gate"] = "passed" if verdict.ok else "failed"
-        if verdict.ok:
-            self._gate_passed = True
-            return None
-        return self._fail_gate(now, q, p, d, verdict.reason, tel,
-                               hub_contradicted=verdict.values.get("hub_contradicted", False))
+    # ------------------------------------------------------------------ the retreat
+    def _fail_gate(self, cy: _Cycle, failure: GateFailure) -> PlanStep:
+        """A failed gate: its reason becomes the planner's, the retreat's target is set
+        (:meth:`GateFlow.fail`) and the retreat's first step is this cycle's."""
+        self.reason = failure.reason
+        self.gate_flow.fail(cy.p, cy.d, failure, self.estimates)
+        self._enter(Stage.RETREAT, cy.now)
+        return self._step_retreat(cy)
 
-    def _watch_estimate(self, now: float, q: np.ndarray, p: np.ndarray, d: np.ndarray, tel: dict) -> PlanStep | None:
-        """Every cycle while aligning / approaching: the gate's axis and depth checks. Sets
-        ``_depth_ok`` (the rays confirm the hub depth); a failure fails the gate at once (the
-        retreat's first step)."""
-        if self.gate is None or self.stage not in MOTION_STAGES:
-            return None
-        values: dict = {}
-        state, why = self.gate.watch(self.estimates, values)
-        self._depth_ok = state == CONFIRMED
-        self._hub_pending = (state == WAITING and values.get("hub_depths", 0) < self.pc.gate.min_hub
-                             and self.estimates.hub_defocused > 0)
-        self._fit_pending = self._wants_fit_axes(now, q)
-        tel["depth_check"] = state
-        if state != CONTRADICTED:
-            return None
-        self.gate_events.append({"t": float(now), "ok": False, "reason": why, "stage": self.stage.value, **values})
-        return self._fail_gate(now, q, p, d, why, tel, hub_contradicted=values.get("hub_contradicted", False))
-
-    @property
-    def _focus_pending(self) -> bool:
-        """The gate waits for what only a focused view gives: a hub size the depth of field hid
-        (``_hub_pending``) or the trocar-model fit's axes (``_fit_pending``); align-xy holds beside
-        the ray, closing in to ``sharp_far_mm``."""
-        return self._hub_pending or self._fit_pending
-
-    def _wants_fit_axes(self, now: float, q: np.ndarray) -> bool:
-        """``planner.fit_focus_s``: align-xy's hold while the gate's fit check lacks the fit's axes,
-        until ``fit_focus_s`` after the camera came within ``sharp_far_mm`` of the TEP (then the
-        gate decides as before)."""
-        need = self.pc.gate.min_fit_axes
-        if (self.pc.fit_focus_s <= 0 or self.gate is None or not self.fits_trocar or need <= 0
-                or self.sharp_far_mm is None or self.stage != Stage.ALIGN_XY or self.tep_base is None):
-            return False
-        if self.estimates.fitted_axes() >= need and self.estimates.axis_from_fit:
-            return False
-        if float(np.linalg.norm(self.tep_base - self.T_base_cam(q)[:3, 3])) > self.sharp_far_mm + 0.1:
-            return self._fit_focused_since is None or now - self._fit_focused_since < self.pc.fit_focus_s
-        if self._fit_focused_since is None:
-            self._fit_focused_since = now
-        return now - self._fit_focused_since < self.pc.fit_focus_s
-
-    def _fail_gate(self, now: float, q: np.ndarray, p: np.ndarray, d: np.ndarray, why: str, tel: dict,
-                   hub_contradicted: bool = False) -> PlanStep:
-        """Count the failure and start the retreat: ``gate.retreat_mm`` back along the tool axis,
-        shortened where that would leave the joint range (by halves, down to none). Where the hub
-        size contradicted the rays, the retries use the rays' depth alone (``gate.rays_after_hub_contradiction``)."""
-        self.gate_failures += 1
-        self.reason = why
-        if hub_contradicted and self.pc.gate.rays_after_hub_contradiction:
-            self.estimates.distrust_hub()
-        back, margin = self.pc.gate.retreat_mm, np.array([0.05, 0.05, 0.05, 1e-3, 1e-3])
-        while back > 0.1:
-            q_back = self.docked_q(p - d * back, -d)
-            if np.all((q_back >= self.q_lo + margin) & (q_back <= self.q_hi - margin)):
-                break
-            back *= 0.5
-        self._retreat_target = p - d * (back if back > 0.1 else 0.0)
-        self._enter(Stage.RETREAT, now)
-        return self._step_retreat(q, now, tel)
-
-    def _gate_needs_parallax(self) -> bool:
-        """The gate compares the hub depth with the ray depth; with too little parallax the rays
-        cannot confirm it, so align_xy probes for more (only when there are hub depths)."""
-        if self.gate is None or self.estimates.hub_distrusted:
-            return False
-        ray = self.points.ray_only()
-        return self.points.hub_only() is not None and ray is not None and ray.along_std_mm > self.pc.gate.max_ray_std_mm
-
-    def _step_retreat(self, q: np.ndarray, now: float, tel: dict) -> PlanStep:
-        """Back along the tool axis (no rotation) to ``_retreat_target``; there, acquire the trocar
-        afresh, or, after ``max_retries`` re-acquisitions, abort."""
-        p = self.kin.forward(q)[:3, 3]
-        e = self._retreat_target - p
+    def _step_retreat(self, cy: _Cycle) -> PlanStep:
+        """Back along the tool axis (no rotation) to the gate flow's ``retreat_target``; there, acquire
+        the trocar afresh, or, after ``max_retries`` re-acquisitions, abort."""
+        q, tel = cy.q, cy.tel
+        e = self.gate_flow.retreat_target - self.kin.forward(q)[:3, 3]
         tel["retreat_remaining_mm"] = float(np.linalg.norm(e))
         if not self._converged(float(np.linalg.norm(e)) < 0.05):
             cmd = self._velocity(self._servo(q, self._velocity_to(e), None, 0.0))
             cmd.perception_time = None  # backing off does not depend on perception (like the insertion)
             return self._running(cmd, tel, "retreating: " + self.reason)
-        if self.gate_failures > self.pc.gate.max_retries:
+        if self.gate_flow.out_of_retries:
             return self._aborted(f"pre-insertion gate failed {self.gate_failures} times, last: {self.reason}", tel)
         self.estimates.forget_trocar()
         self._good_streak = 0
-        self._fit_focused_since = None
-        self._gate_passed = False
-        self._depth_ok = self.gate is None
+        self.gate_flow.rearm()
         self._aligned = self._unreachable = 0
-        self._enter(Stage.ACQUIRE, now)
+        self._enter(Stage.ACQUIRE, cy.now)
         return self._stopped("acquiring again", tel)
 
     # ------------------------------------------------------------------ reachability
@@ -871,19 +791,6 @@ class StagedPlanner:
         w = p - c
         s = float((tep - p) @ d) / float(w @ d)
         return tep - s * w - p
-
-    def _hub_standoff(self, q: np.ndarray, tep: np.ndarray, on_ray_offset: np.ndarray) -> np.ndarray:
-        """While the gate waits for a focused view (``_focus_pending``): ``hub_standoff_mm`` beside the
-        camera->TEP ray, across the plane of the tool axis and that ray (the shaft's image runs in
-        it, so it stays off the hub), on the side the tip is already on; else zero."""
-        if not self._focus_pending or self.pc.hub_standoff_mm <= 0:
-            return np.zeros(3)
-        T = self.kin.forward(q)
-        d, c = T[:3, 2], self.T_base_cam(q)[:3, 3]
-        side = np.cross(d, tep - c)
-        side /= np.linalg.norm(side) + 1e-12
-        sign = -1.0 if float(on_ray_offset @ side) > 0 else 1.0   # the ray on the +side: the tip stays on the -side
-        return sign * self.pc.hub_standoff_mm * side
 
     def _xy_ok(self, q: np.ndarray, tep_est) -> bool:
         return float(np.linalg.norm(self._xy_offset(q, tep_est.point))) < self.pc.xy_tol_mm
