@@ -201,6 +201,10 @@ class GateConfig(StrictModel):
     max_retries: int = Field(2, ge=0)                 # failed gates re-acquired before the clean abort
     rays_after_hub_contradiction: bool = True         # a hub size the rays contradicted: the retries take the
     #                                                   rays' depth alone (ray mode; the hub's presence still checked)
+    target_switch: bool = True                        # the TEP estimate restarted while aligning / approaching (the
+    #                                                   rays jumped to another target): fail at once (retreat), and
+    #                                                   abort after the retreat where the re-acquired TEP is ...
+    max_target_shift_mm: float = Field(2.0, gt=0)     # ... farther than this from the one before the switch
 
 
 class PlannerConfig(StrictModel):
@@ -239,6 +243,10 @@ class PlannerConfig(StrictModel):
     hub_standoff_mm: float = Field(1.5, ge=0)         # while the gate waits for a focused hub size, align-xy keeps
     #                                                   the tip this far beside the camera->TEP ray, across the
     #                                                   shaft's image, so the instrument does not hide the hub; 0: off
+    turn_standoff: bool = False                       # true: align-xy keeps the tip hub_standoff_mm beside the ray
+    #                                                   (the same way) while the axis error is above axis_tol_rad: on
+    #                                                   the ray the tip hides the TEP, and the blind finish needs the
+    #                                                   axis aligned (a window switching to the fit's axes turns it)
     hub_focus_blur_px: float = Field(3.5, ge=0)       # ... and the tip closes in (the rays' own margin kept) until
     #                                                   the camera is where the lens (the camera file's optics) images
     #                                                   the TEP with a blur disc this small; 0 / no optics: off

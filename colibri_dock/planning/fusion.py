@@ -68,7 +68,8 @@ class TepPointEstimator:
     std and the estimate's own in the direction of the miss, so an estimate whose depth is not yet
     known gates only across its ray) is rejected as an outlier and counted in ``rejected``;
     ``max_reject_run`` consecutive
-    rejections restart the estimate (it was poisoned by an early outlier, or the trocar moved).
+    rejections restart the estimate (it was poisoned by an early outlier, or the trocar moved;
+    counted in ``restarts``).
 
     ``mode``: ``fused`` (both), ``ray`` (the rays alone; the hub depths kept for the checks) or
     ``hub`` (monocular: the depth along the newest ray is the window's hub depth, the rays give only
@@ -113,6 +114,7 @@ class TepPointEstimator:
         self.gate_min_mm = gate_min_mm
         self.max_reject_run = max_reject_run
         self.depth_window_s = float(depth_window_s) if depth_window_s and depth_window_s > window_s else None
+        self.restarts = 0   # estimates restarted by a run of rejections (kept across the restarts)
         self.prior_distance_mm = float(prior_distance_mm)   # nominal camera-to-TEP distance (weak prior)
         self.min_distance_mm = float(min_distance_mm)       # floor of the distance in the ray weights
         self.reset()
@@ -164,6 +166,7 @@ class TepPointEstimator:
         rejected = self.rejected
         self.reset()
         self.rejected = rejected
+        self.restarts += 1
         return False
 
     def add(self, t: float, origin: np.ndarray, direction: np.ndarray, distance: float | None = None) -> bool:

@@ -4,11 +4,12 @@ and the retreat after a failure.
 :class:`GateFlow` keeps what the gate knows across one docking: every verdict (``events``), the
 failures (``failures``), whether it passed in this approach (``passed``), whether the rays confirm
 the hub depth (``depth_ok``), whether it waits for what only a focused view gives (a hub size the
-depth of field hid, the trocar-model fit's axes: ``focus_pending``) and where a retreat goes
-(``retreat_target``). The checks themselves are :class:`~colibri_dock.planning.gate.InsertionGate`'s;
-the motion stays :class:`~colibri_dock.planning.planner.StagedPlanner`'s, whose stage handlers call
-these methods: ``watch`` every aligning / approaching cycle, ``check`` once per approach, ``fail``
-to start the retreat, ``out_of_retries`` / ``rearm`` where it ends.
+depth of field hid, the trocar-model fit's axes: ``focus_pending``), where a retreat goes
+(``retreat_target``) and the TEP a target switch left (``first_target``). The checks themselves
+are :class:`~colibri_dock.planning.gate.InsertionGate`'s (and the target switch, here); the motion
+stays :class:`~colibri_dock.planning.planner.StagedPlanner`'s, whose stage handlers call these
+methods: ``watch`` every aligning / approaching cycle, ``check`` once per approach, ``fail`` to
+start the retreat, ``out_of_retries`` / ``rearm`` where it ends.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 
 from colibri_core.kinematics import Kinematics
 from colibri_dock.config import PlannerConfig
+from colibri_dock.planning.fusion import PointEstimate
 from colibri_dock.planning.gate import CONFIRMED, CONTRADICTED, WAITING, InsertionGate
 from colibri_dock.planning.intake import BaseFrameEstimates
 from colibri_dock.planning.limits import PlannerLimits, docked_q
@@ -30,10 +32,12 @@ _RETREAT_MARGIN = np.array([0.05, 0.05, 0.05, 1e-3, 1e-3])   # the retreat's pos
 
 
 class GateFailure(NamedTuple):
-    """A failed gate: why (one line), and whether the hub size contradicted the rays."""
+    """A failed gate: why (one line), whether the hub size contradicted the rays, and whether the
+    retreat ends the docking (no re-acquisition: ``final``)."""
 
     reason: str
     hub_contradicted: bool = False
+    final: bool = False
 
 
 class GateFlow:
@@ -43,6 +47,8 @@ class GateFlow:
     ``sharp_far_mm``: how near the camera must come for the lens to image the TEP sharp enough for a
     hub size (None: no optics known, no focus hold).
     """
+
+    MIN_RAYS = 10   # rays under an established TEP estimate (the target switch)
 
     def __init__(self, config: PlannerConfig, gate: InsertionGate | None, kinematics: Kinematics,
                  limits: PlannerLimits, sharp_far_mm: float | None) -> None:
@@ -59,6 +65,8 @@ class GateFlow:
         self.fit_pending = False       # ... or for the trocar-model fit's axes (planner.fit_focus_s)
         self.fit_focused_since: float | None = None   # when that wait reached the focused distance
         self.retreat_target: np.ndarray | None = None
+        self.first_target: np.ndarray | None = None   # the TEP before the first target switch (kept across retreats)
+        self._final = False            # a failure that ends the docking after its retreat
 
     # ------------------------------------------------------------------ the verdicts
     @property
@@ -88,6 +96,9 @@ class GateFlow:
         if self.gate is None or stage not in MOTION_STAGES:
             return None
         values: dict = {}
+        if (switch := self._target_switch(estimates, values)) is not None:
+            self.events.append({"t": float(now), "ok": False, "reason": switch.reason, "stage": stage.value, **values})
+            return switch
         state, why = self.gate.watch(estimates, values)
         self.depth_ok = state == CONFIRMED
         self.hub_pending = (state == WAITING and values.get("hub_depths", 0) < self.pc.gate.min_hub
@@ -98,6 +109,48 @@ class GateFlow:
             return None
         self.events.append({"t": float(now), "ok": False, "reason": why, "stage": stage.value, **values})
         return GateFailure(why, values.get("hub_contradicted", False))
+
+    def _target_switch(self, estimates: BaseFrameEstimates, values: dict) -> GateFailure | None:
+        """``gate.target_switch``: the estimate of an established TEP (:meth:`_known`) restarted while
+        aligning / approaching on a detection away from it (``BaseFrameEstimates.switched_from``: the
+        perception jumped to another target, e.g. a look-alike found while the tip hid the TEP):
+        fail at once, so the planner never steers to the new target near the eye. Re-acquired after
+        that retreat, a TEP farther than ``max_target_shift_mm`` across the newest ray from the one
+        before the switch was seen in two places: the retreat ends the docking. (A restart of an
+        estimate not yet established is the estimator correcting itself: no failure.)"""
+        c = self.pc.gate
+        before, estimates.switched_from = estimates.switched_from, None   # read once
+        if not c.target_switch:
+            return None
+        if before is not None and self._known(before):
+            self.first_target = before.point.copy() if self.first_target is None else self.first_target
+            shift = self._shift_mm(estimates, before.point)
+            values.update(target_switch=True, target_shift_mm=shift)
+            return GateFailure("the TEP estimate restarted while the tool moved: the perception jumped to another "
+                               f"target ({shift or 0.0:.1f} mm across the ray from the one it followed)")
+        shift = None if self.first_target is None else self._shift_mm(estimates, self.first_target)
+        if shift is None or shift <= c.max_target_shift_mm:
+            return None
+        values.update(target_shift_mm=shift)
+        return GateFailure(f"the re-acquired TEP is {shift:.1f} mm from the one before the perception switched "
+                           f"targets (limit {c.max_target_shift_mm:g} mm): the trocar was seen in two places",
+                           final=True)
+
+    def _known(self, est: PointEstimate | None) -> bool:
+        """An established TEP position (one a restart moved away from, the re-acquisition is held to):
+        the rays confirmed its depth (``depth_ok`` as of the last cycle), it is known along its ray to
+        a third of ``max_target_shift_mm``, and rests on ``MIN_RAYS`` rays."""
+        return (est is not None and est.valid and self.depth_ok and est.n >= self.MIN_RAYS
+                and est.along_std_mm <= self.pc.gate.max_target_shift_mm / 3.0)
+
+    @staticmethod
+    def _shift_mm(estimates: BaseFrameEstimates, point: np.ndarray) -> float | None:
+        """How far ``point`` is from the TEP estimate across the newest ray (what one view fixes)."""
+        est, u = estimates.points.estimate, estimates.points.newest_ray
+        if est is None or not est.valid or u is None:
+            return None
+        w = np.asarray(point, float) - est.point
+        return float(np.linalg.norm(w - float(w @ u) * u))
 
     def fresh_detections(self, aligned_since: float | None, estimates: BaseFrameEstimates) -> bool:
         """The gate's tip check compares the latest ``gate.tip_frames`` TEP detections with the tip:
@@ -154,11 +207,12 @@ class GateFlow:
         return min(worst, max(0.0, rays_room_mm - (distance - self.sharp_far_mm)))
 
     def hub_standoff(self, estimates: BaseFrameEstimates, q: np.ndarray, tep: np.ndarray,
-                     on_ray_offset: np.ndarray) -> np.ndarray:
-        """While the gate waits for a focused view (``focus_pending``): ``hub_standoff_mm`` beside the
+                     on_ray_offset: np.ndarray, turning: bool = False) -> np.ndarray:
+        """While the gate waits for a focused view (``focus_pending``), or the tool still turns onto
+        the axis (``turning``, the planner's ``turn_standoff``): ``hub_standoff_mm`` beside the
         camera->TEP ray, across the plane of the tool axis and that ray (the shaft's image runs in
         it, so it stays off the hub), on the side the tip is already on; else zero."""
-        if not self.focus_pending or self.pc.hub_standoff_mm <= 0:
+        if not (self.focus_pending or turning) or self.pc.hub_standoff_mm <= 0:
             return np.zeros(3)
         d, c = self.kin.forward(q)[:3, 2], estimates.T_base_cam(q)[:3, 3]
         side = np.cross(d, tep - c)
@@ -173,6 +227,7 @@ class GateFlow:
         none). Where the hub size contradicted the rays, the retries use the rays' depth alone
         (``gate.rays_after_hub_contradiction``)."""
         self.failures += 1
+        self._final = self._final or failure.final
         if failure.hub_contradicted and self.pc.gate.rays_after_hub_contradiction:
             estimates.distrust_hub()
         lo, hi = self.limits.q_lo + _RETREAT_MARGIN, self.limits.q_hi - _RETREAT_MARGIN
@@ -186,8 +241,9 @@ class GateFlow:
 
     @property
     def out_of_retries(self) -> bool:
-        """More failures than ``gate.max_retries`` re-acquisitions allow: the retreat ends in an abort."""
-        return self.failures > self.pc.gate.max_retries
+        """More failures than ``gate.max_retries`` re-acquisitions allow, or a final one (the trocar
+        seen in two places): the retreat ends in an abort."""
+        return self._final or self.failures > self.pc.gate.max_retries
 
     def rearm(self) -> None:
         """After a retreat, for the next acquisition: the gate pending again, the depth unconfirmed."""

@@ -22,9 +22,9 @@ from colibri_core.transforms import invert_T
 from colibri_dock.config import DockConfig
 from colibri_dock.perception.base import Estimate
 from colibri_dock.perception.geometry import hub_depth
-from colibri_dock.planning.fusion import TepPointEstimator
+from colibri_dock.planning.fusion import PointEstimate, TepPointEstimator
 from colibri_dock.planning.tip_correction import TipCorrector
-from colibri_dock.planning.types import Stage
+from colibri_dock.planning.types import MOTION_STAGES, Stage
 
 TIP_STAGES = (Stage.ACQUIRE, Stage.ALIGN_AXIS, Stage.ALIGN_XY)  # the tip may correct the hand-eye only here
 AXIS_GATE_RAD = float(np.deg2rad(12.0))  # an axis this far from the window mean is an outlier
@@ -102,6 +102,8 @@ class BaseFrameEstimates:
         self.rejected_frames = 0     # estimates the depth estimator refused (recounted on a correction)
         self.hub_depths = 0          # monocular depths in use (0: triangulated only; recounted on a correction)
         self.hub_defocused = 0       # good frames whose hub fit refused a defocused hub (no evidence either way)
+        self.switched_from: PointEstimate | None = None   # the TEP before its estimate restarted while aligning
+        #                                                   or approaching (rays away from it; the gate's flow reads it)
         self.recent: deque[tuple[float, np.ndarray, np.ndarray | None]] = deque(maxlen=64)  # (t, tep_px, tip_px)
         self.views = AxisViews()                 # every axis seen since the acquire, with its ray (the gate)
         self.views_fitted = AxisViews()          # ... the trocar-model fit's alone
@@ -195,11 +197,28 @@ class BaseFrameEstimates:
             self.hub_defocused += 1
         self.recent.append((est.timestamp, np.asarray(est.tep_px, float),
                             None if est.tip_px is None else np.asarray(est.tip_px, float)))
+        before, restarts = self.points.estimate, self.points.restarts
         ok = self._place(est.timestamp, q_f, est)
+        if self.points.restarts > restarts and stage in MOTION_STAGES and self._jumped(before, q_f, est.tep_px):
+            self.switched_from = self.switched_from or before
         self._placed.append([est.timestamp, q_f, est, ok])
         if not ok:
             self.rejected_frames += 1
         return ok and self.axis_base is not None
+
+    def _jumped(self, before: PointEstimate | None, q_f: np.ndarray, tep_px) -> bool:
+        """The detection that restarted the estimate lies beyond ``gate.max_target_shift_mm`` (at the
+        TEP's depth) from where the estimate before projects in its frame: the perception saw another
+        target. (A restart on the depth alone, e.g. a biased hub size the rays refute, keeps the
+        detection where the estimate projects.)"""
+        if before is None or not before.valid:
+            return False
+        T_cam_base = invert_T(self.T_base_cam(q_f))
+        p_cam = T_cam_base[:3, :3] @ before.point + T_cam_base[:3, 3]
+        if p_cam[2] <= 0:
+            return True
+        shift_px = float(np.linalg.norm(self.camera.project(p_cam[None])[0] - np.asarray(tep_px, float)))
+        return shift_px * p_cam[2] / self.camera.fx > self.cfg.planner.gate.max_target_shift_mm
 
     def _place(self, t: float, q_f: np.ndarray, est: Estimate, gate_axis: np.ndarray | None = None) -> bool:
         """Put a good estimate's TEP ray (and hub depth) and axis into the base frame with the joints
@@ -298,6 +317,7 @@ class BaseFrameEstimates:
         self.seen_fitted.clear()
         self.hub_depths = 0
         self.hub_defocused = 0
+        self.switched_from = None
 
     def distrust_hub(self) -> None:
         """The hub size contradicted the triangulated depth (the gate's depth check): a hub model

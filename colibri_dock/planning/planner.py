@@ -546,8 +546,10 @@ class StagedPlanner:
         pc, q, p, d, tep_est, tel = self.pc, cy.q, cy.p, cy.d, cy.tep_est, cy.tel
         on_ray_offset = self._xy_offset(q, tep_est.point)
         lateral_ray = float(np.linalg.norm(on_ray_offset))
-        # waiting for a focused hub: beside the ray, so that the instrument does not hide it
-        offset = on_ray_offset + self.gate_flow.hub_standoff(self.estimates, q, tep_est.point, on_ray_offset)
+        # waiting for a focused hub, or still turning onto the axis: beside the ray, so that the
+        # instrument does not hide the hub (the TEP is hidden on the ray; blind only when aligned)
+        turning = pc.turn_standoff and tel["axis_err_rad"] >= pc.axis_tol_rad
+        offset = on_ray_offset + self.gate_flow.hub_standoff(self.estimates, q, tep_est.point, on_ray_offset, turning)
         lateral = float(np.linalg.norm(offset))
         tel["lateral_mm"] = lateral_ray
         # triangulated depth only (ray mode, or no hub measurements, e.g. learned perception

@@ -128,6 +128,8 @@ planner:
   combine_alignment: false  # true: align axis and XY in one stage
   probe_mm: 4.0           # ray mode: sideways probe for parallax
   hub_standoff_mm: 1.5    # while the gate waits for a focused hub: align-xy keeps the tip this far beside the ray
+  turn_standoff: false    # the same standoff while the axis error is above axis_tol_rad in align-xy (the tip on the ray
+  #                         hides the TEP before the tool has turned onto a late axis; BENCHMARKS (n))
   hub_focus_blur_px: 3.5  # ... and closes in (the rays' margin kept) to where the lens blurs the TEP this little
   fit_focus_s: 2.0        # the same hold while the gate's fit check lacks the fit's axes (the fit needs < ~7 px of
   #                         blur), up to this long at the focused distance; 0: off
@@ -179,6 +181,12 @@ planner:
     rays_after_hub_contradiction: true  # a hub size the rays contradicted: the retries take the rays' depth alone
     #                       (the hub model is wrong for this trocar / look: noisy 20 trials with the hub 3 % small,
     #                       seed 2024: 2 lumen pushes when a weaker re-acquired ray depth let the hub pass; see BENCHMARKS (l))
+    target_switch: true   # an established TEP estimate restarted on detections beyond max_target_shift_mm from it while
+    #                       aligning / approaching (the perception jumped to another target): fail at once (retreat);
+    #                       re-acquired that far from it (across the ray): seen in two places, abort after the retreat
+    #                       (noisy, a look-alike with its hub appearing 3 mm beside from 3.0 s: 18 -> 2 eye contacts in 20;
+    #                       a render trial's jump to a background blob touched the hub; BENCHMARKS (n))
+    max_target_shift_mm: 2.0
 
 success:                  # simulation: tip crosses the entry plane within the lumen radius ...
   axis_tol_rad: 0.0873    # ... with the tool axis within 5 deg of the trocar axis

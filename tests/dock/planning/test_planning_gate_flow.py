@@ -34,7 +34,8 @@ class StubGate:
 
 
 def _estimates():
-    est = SimpleNamespace(hub_defocused=0, tep_base=None, distrusted=False)
+    est = SimpleNamespace(hub_defocused=0, tep_base=None, distrusted=False, switched_from=None,
+                          points=SimpleNamespace(estimate=None, newest_ray=None))
     est.distrust_hub = lambda: setattr(est, "distrusted", True)
     return est
 

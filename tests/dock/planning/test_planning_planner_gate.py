@@ -257,3 +257,71 @@ def test_the_gate_waits_for_tep_detections_captured_since_the_tip_came_onto_the_
     assert p._seen_since_aligned()
     p._aligned_since = None                  # never aligned: no fresh frames
     assert not p._seen_since_aligned()
+
+
+def _fit_axes_from(loop, t_s: float, bias_deg: float = 9.0) -> None:
+    """The loop's oracle as a perception whose trocar-model fit gives the exact axis only on frames
+    captured from ``t_s`` on (before: the axis network's, ``bias_deg`` off about the trocar's x axis)."""
+    process = loop.oracle.process
+    c, s = np.cos(np.radians(bias_deg)), np.sin(np.radians(bias_deg))
+    R_bias = np.eye(3)
+    R_bias[1:, 1:] = [[c, -s], [s, c]]
+
+    def fitted(*args, **kwargs):
+        est = process(*args, **kwargs)
+        T_ct = kwargs["truth"].T_cam_trocar
+        if est is not None and est.found:
+            late = est.timestamp >= t_s
+            est.axis_cam = T_ct[:3, 2] if late else T_ct[:3, :3] @ R_bias[:, 2]
+            est.extra = {**(est.extra or {}), "axis_source": "fit" if late else "net"}
+        return est
+
+    loop.oracle.process = fitted
+
+
+@pytest.mark.parametrize("turn_standoff", [True, False])
+def test_align_xy_keeps_the_tip_beside_the_ray_while_the_tool_still_turns_onto_a_new_axis(turn_standoff):
+    """The fit's axes arrive late in align-xy (the window's axis jumps 9 deg): the tip, reaching the
+    ray while the tool still turns, hides the TEP with the axis unaligned (no blind finish), so the
+    planner waits on a loss it caused (renders: 'trocar lost in align_xy'). With
+    ``planner.turn_standoff`` the tip stays beside the ray until the axis is aligned, then docks on
+    the fitted axis."""
+    cfg = DockConfig()
+    cfg.planner.axis_fit_min = 2
+    cfg.planner.turn_standoff = turn_standoff
+    loop = Loop(cfg)
+    loop.planner = StagedPlanner(cfg, KIN, CAM, T_TOOL_CAM, GEO.trocar, fits_trocar=True)
+    _fit_axes_from(loop, 1.3)
+    _hidden_by_the_tip(loop)
+    loop.run_until(Stage.DONE, max_s=40.0)
+    p = loop.planner
+    if turn_standoff:
+        assert p.stage == Stage.DONE, p.reason
+        assert np.degrees(angle_between_axes(-KIN.forward(loop.q)[:3, 2], loop.T_bt[:3, 2])) < 1.0
+    else:
+        assert p.stage == Stage.ABORTED and "lost" in p.reason, p.reason
+
+
+@pytest.mark.parametrize("target_switch", [True, False])
+def test_a_look_alike_appearing_mid_approach_is_never_docked_on(target_switch):
+    """From 2.0 s (the approach) the perception reports a look-alike 3 mm beside the trocar, with
+    the hub and the rays one would show (a phantom: nothing in one view tells it from a trocar).
+    The rays jump away from the estimate the planner followed: with ``gate.target_switch`` it
+    retreats at once, re-acquires the look-alike 2.7 mm (across the ray) from the TEP it followed,
+    and ends the docking with a commanded stop after backing off; without, the estimate restarts
+    on the look-alike and the tool is inserted there, beside the trocar."""
+    cfg = DockConfig()
+    cfg.planner.gate.target_switch = target_switch
+    loop = Loop(cfg)
+    loop.oracle.inject(WrongPerception(tep_bias_mm=3.0, direction_rad=0.7, phantom=True, start_s=2.0))
+    loop.run_until(Stage.DONE, max_s=60.0)
+    p = loop.planner
+    tip_to_tep = float(np.linalg.norm(KIN.forward(loop.q)[:3, 3] - loop.T_bt[:3, 3]))
+    if target_switch:
+        assert p.stage == Stage.ABORTED and Stage.INSERT not in loop.transitions
+        assert "seen in two places" in p.reason, p.reason
+        assert any("jumped to another target" in e["reason"] for e in p.gate_events)
+        assert tip_to_tep > 5.0                     # backed off along the tool axis
+        assert [loop.step().command.kind for _ in range(3)][0] in ("stop", "hold")
+    else:
+        assert p.stage == Stage.DONE and tip_to_tep > 2.5   # inserted beside the trocar
