@@ -86,7 +86,13 @@ class GateFlow:
         if verdict.ok:
             self.passed = True
             return None
-        return GateFailure(verdict.reason, verdict.values.get("hub_contradicted", False))
+        v = verdict.values
+        if (self.pc.gate.target_switch and self.first_target is None and self._known(estimates.points.estimate)
+                and v.get("tip_tep_offset_px", 0.0) > v.get("tip_tep_limit_px", np.inf)):
+            # the tip is on the ray of an established TEP and the detections are elsewhere: they jumped
+            # before the estimate restarted; the re-acquisition is held to the TEP it followed
+            self.first_target = estimates.points.estimate.point.copy()
+        return GateFailure(verdict.reason, v.get("hub_contradicted", False))
 
     def watch(self, now: float, stage: Stage, q: np.ndarray, estimates: BaseFrameEstimates,
               tel: dict) -> GateFailure | None:

@@ -184,7 +184,7 @@ planner:
     target_switch: true   # an established TEP estimate restarted on detections beyond max_target_shift_mm from it while
     #                       aligning / approaching (the perception jumped to another target): fail at once (retreat);
     #                       re-acquired that far from it (across the ray): seen in two places, abort after the retreat
-    #                       (noisy, a look-alike with its hub appearing 3 mm beside from 3.0 s: 18 -> 2 eye contacts in 20;
+    #                       (noisy, a look-alike with its hub appearing 3 mm beside, phantom:3@3.0: 18 -> 1 eye contacts in 20;
     #                       a render trial's jump to a background blob touched the hub; BENCHMARKS (n))
     max_target_shift_mm: 2.0
 

@@ -302,25 +302,28 @@ def test_align_xy_keeps_the_tip_beside_the_ray_while_the_tool_still_turns_onto_a
         assert p.stage == Stage.ABORTED and "lost" in p.reason, p.reason
 
 
+@pytest.mark.parametrize("start_s, first_failure",
+                         [(2.0, "jumped to another target"), (2.55, "instrument tip is seen")])
 @pytest.mark.parametrize("target_switch", [True, False])
-def test_a_look_alike_appearing_mid_approach_is_never_docked_on(target_switch):
-    """From 2.0 s (the approach) the perception reports a look-alike 3 mm beside the trocar, with
-    the hub and the rays one would show (a phantom: nothing in one view tells it from a trocar).
-    The rays jump away from the estimate the planner followed: with ``gate.target_switch`` it
-    retreats at once, re-acquires the look-alike 2.7 mm (across the ray) from the TEP it followed,
-    and ends the docking with a commanded stop after backing off; without, the estimate restarts
-    on the look-alike and the tool is inserted there, beside the trocar."""
+def test_a_look_alike_appearing_mid_approach_is_never_docked_on(target_switch, start_s, first_failure):
+    """From ``start_s`` (the approach) the perception reports a look-alike 3 mm beside the trocar,
+    with the hub and the rays one would show (a phantom: nothing in one view tells it from a
+    trocar). The rays jump away from the estimate the planner followed (from 2.0 s: the estimate
+    restarts; from 2.55 s: the gate's tip check sees the detections away from the tip first): with
+    ``gate.target_switch`` it retreats, re-acquires the look-alike 2.7 mm (across the ray) from the
+    TEP it followed, and ends the docking with a commanded stop after backing off; without, the
+    tool is inserted on the look-alike, beside the trocar."""
     cfg = DockConfig()
     cfg.planner.gate.target_switch = target_switch
     loop = Loop(cfg)
-    loop.oracle.inject(WrongPerception(tep_bias_mm=3.0, direction_rad=0.7, phantom=True, start_s=2.0))
+    loop.oracle.inject(WrongPerception(tep_bias_mm=3.0, direction_rad=0.7, phantom=True, start_s=start_s))
     loop.run_until(Stage.DONE, max_s=60.0)
     p = loop.planner
     tip_to_tep = float(np.linalg.norm(KIN.forward(loop.q)[:3, 3] - loop.T_bt[:3, 3]))
     if target_switch:
         assert p.stage == Stage.ABORTED and Stage.INSERT not in loop.transitions
         assert "seen in two places" in p.reason, p.reason
-        assert any("jumped to another target" in e["reason"] for e in p.gate_events)
+        assert first_failure in p.gate_events[0]["reason"], p.gate_events[0]
         assert tip_to_tep > 5.0                     # backed off along the tool axis
         assert [loop.step().command.kind for _ in range(3)][0] in ("stop", "hold")
     else:
