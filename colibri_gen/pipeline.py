@@ -17,8 +17,8 @@ from pathlib import Path
 from colibri_core.dataset import DatasetWriter, FrameLabel
 from colibri_gen import __version__
 from colibri_gen.config import GenConfig, identity_config
-from colibri_gen.renderer import remove_scratch, remove_stale_scratch
 from colibri_gen.sampling import GenContext
+from colibri_gen.scratch import remove_scratch, remove_stale_scratch
 from colibri_gen.worker import PREFETCH
 
 IDENTITY_KEYS = ("generator", "config", "seed", "camera", "backgrounds")

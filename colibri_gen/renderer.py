@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from colibri_core.transforms import T_cv_from_blender_cam, invert_T
 from colibri_gen.config import GenConfig, load_gen_config
 from colibri_gen.post import DistortionWarp, apply_post_effects, composite
 from colibri_gen.sampling import FrameParams, GenContext, tep_in_frame
+from colibri_gen.scratch import make_scratch
 
 NO_HIT_DEPTH = 1e9  # Cycles writes ~1e10 where a ray hits nothing (EEVEE / Workbench: the clip end)
 CLIP_START_MM, CLIP_END_MM = 0.5, 5000.0
@@ -164,8 +164,7 @@ class SceneRenderer:
 
             backgrounds = BackgroundPool(self.cfg.background.folder)
         self.backgrounds = backgrounds
-        base = tmp_dir or scratch_base(self.cfg)
-        self._tmp = tempfile.mkdtemp(prefix=f"colibri_gen_{os.getpid()}_", dir=base)
+        self._tmp = make_scratch(self.cfg, tmp_dir)
         self._exr = os.path.join(self._tmp, "passes.exr")
         self._build()
 
@@ -556,40 +555,6 @@ class SceneRenderer:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def scratch_base(cfg: GenConfig) -> str | None:
-    """Where renderers put their per-process scratch folder (pass EXR)."""
-    return cfg.render.tmp_dir or ("/dev/shm" if os.path.isdir("/dev/shm") else None)
-
-
-def remove_scratch(pid: int, cfg: GenConfig) -> None:
-    """Remove the scratch folder of a (dead) renderer process ``pid``."""
-    import glob
-    import shutil
-
-    base = scratch_base(cfg) or tempfile.gettempdir()
-    for d in glob.glob(os.path.join(base, f"colibri_gen_{int(pid)}_*")):
-        shutil.rmtree(d, ignore_errors=True)
-
-
-def remove_stale_scratch(cfg: GenConfig) -> None:
-    """Remove scratch folders left by renderer processes that no longer exist (killed workers)."""
-    import glob
-    import shutil
-
-    base = scratch_base(cfg) or tempfile.gettempdir()
-    for d in glob.glob(os.path.join(base, "colibri_gen_*_*")):
-        try:
-            pid = int(os.path.basename(d).split("_")[2])
-        except (IndexError, ValueError):
-            continue
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            shutil.rmtree(d, ignore_errors=True)
-        except PermissionError:
-            continue
 
 
 def _appearance(params) -> dict:

@@ -18,7 +18,7 @@ from colibri_core.camera import CameraModel
 from colibri_core.kinematics import Kinematics
 from colibri_core.rotations import angle_between_axes, robust_axis_mean
 from colibri_core.schemas import TrocarGeometry
-from colibri_core.transforms import invert_T
+from colibri_core.transforms import apply_T, invert_T
 from colibri_dock.config import DockConfig
 from colibri_dock.perception.base import Estimate
 from colibri_dock.perception.geometry import hub_depth
@@ -152,8 +152,7 @@ class BaseFrameEstimates:
         est = self.points.estimate
         if est is None or not self._q_hist:
             return None
-        T_cam_base = invert_T(self.T_base_cam(self._q_hist[-1][1]))
-        return self.camera.project((T_cam_base[:3, :3] @ est.point + T_cam_base[:3, 3])[None])[0]
+        return self.camera.project_T(invert_T(self.T_base_cam(self._q_hist[-1][1])), est.point)[0]
 
     # ------------------------------------------------------------------ estimates
     @property
@@ -214,11 +213,11 @@ class BaseFrameEstimates:
         if before is None or not before.valid:
             return False
         T_cam_base = invert_T(self.T_base_cam(q_f))
-        p_cam = T_cam_base[:3, :3] @ before.point + T_cam_base[:3, 3]
-        if p_cam[2] <= 0:
+        depth = float(apply_T(T_cam_base, before.point)[2])
+        if depth <= 0:   # the estimate behind the camera: no view of it agrees with this detection
             return True
-        shift_px = float(np.linalg.norm(self.camera.project(p_cam[None])[0] - np.asarray(tep_px, float)))
-        return shift_px * p_cam[2] / self.camera.fx > self.cfg.planner.gate.max_target_shift_mm
+        shift_px = float(np.linalg.norm(self.camera.project_T(T_cam_base, before.point)[0] - np.asarray(tep_px, float)))
+        return shift_px * depth / self.camera.fx > self.cfg.planner.gate.max_target_shift_mm
 
     def _place(self, t: float, q_f: np.ndarray, est: Estimate, gate_axis: np.ndarray | None = None) -> bool:
         """Put a good estimate's TEP ray (and hub depth) and axis into the base frame with the joints
