@@ -1,14 +1,16 @@
 #!/usr/bin/env bash
 # Retrain the models shipped in models/ from scratch on a 2-core CPU machine (no GPU, no
-# pretrained weights): render the training set, train the TEP detector and the axis regressor
-# side by side (one thread each), export both (fp16 weights, fp32 compute) into $MODELS, add the
-# int8 axis regressor the runtime runs (colibri-train quantize).
+# pretrained weights), in two stages: (1) render the sharp training set, train the TEP detector and
+# the axis regressor side by side (one thread each) from random init, export both (fp16 weights, fp32
+# compute) into $RUNS/models_sharp; (2) scripts/finetune_dof.sh: fine-tune both on renders through the
+# rig camera's optics (depth of field, as the docking loop sees the trocar), export them into $MODELS
+# and add the int8 axis regressor the runtime runs (colibri-train quantize).
 #
-#   scripts/train_shipped.sh            # ~2 h 45 min on the 2-core development machine (quiet)
+#   scripts/train_shipped.sh            # stage 1 ~2 h 45 min (2026-12-16), stage 2 ~65 min (2026-12-25)
 #   DATA=/big/disk MODELS=out/models scripts/train_shipped.sh
 #
-# Resumable: run it again after an interruption (Ctrl-C, a reboot): the render continues with
-# --resume, each training continues from its last.pt, the export and the quantization are redone.
+# Resumable: run it again after an interruption (Ctrl-C, a reboot): the renders continue with
+# --resume, each training continues from its last.pt, the exports and the quantization are redone.
 # Needs `make install` (or the venv's bin on PATH). What it ran and measured: models/MODEL_CARD.md, BENCHMARKS.md.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,11 +32,11 @@ step() { printf '\n==> [%5ds] %s\n' "$(( $(date +%s) - t0 ))" "$*"; }
 resume_flag() { if [[ -f "$1/last.pt" ]]; then echo --resume; fi; }
 mkdir -p "$RUNS"
 
-step "1/3 render $FRAMES training frames, 1280x720, Cycles 2 spp (seed 101) -> $TRAIN"
+step "1/4 render $FRAMES training frames, 1280x720, Cycles 2 spp (seed 101) -> $TRAIN"
 colibri-gen render --out "$TRAIN" --count "$FRAMES" --seed 101 --width 1280 --height 720 --samples 2 \
     --workers 2 --resume --quiet
 
-step "2/3 train the TEP detector and the axis regressor side by side (one CPU thread each)"
+step "2/4 train the TEP detector and the axis regressor side by side (one CPU thread each)"
 # shellcheck disable=SC2046
 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 colibri-train tep --config configs/train/shipped/tep.yaml \
     --data "$TRAIN" --out "$RUNS/tep" $(resume_flag "$RUNS/tep") --steps "$TEP_STEPS" \
@@ -56,14 +58,12 @@ if [[ $rc -ne 0 ]]; then
     exit "$rc"
 fi
 
-step "3/4 export both (coarse-to-fine, fp16 weights) -> $MODELS"
-colibri-train export --tep "$RUNS/tep/best.pt" --pose "$RUNS/pose/best.pt" --out "$MODELS" \
+step "3/4 export both (coarse-to-fine, fp16 weights) -> $RUNS/models_sharp (stage 2 starts from them)"
+colibri-train export --tep "$RUNS/tep/best.pt" --pose "$RUNS/pose/best.pt" --out "$RUNS/models_sharp" \
     --coarse-to-fine --crop 128x128 --coarse-fallback --min-peak 0.45 --weights-dtype fp16 --check-data "$TRAIN" \
     --card-extra configs/train/shipped/card.md
 
-step "4/4 the int8 axis regressor the runtime runs (calibrated on 48 other renders, seed 909) -> $MODELS"
-colibri-gen render --out "$DATA/calib720" --count 48 --seed 909 --width 1280 --height 720 --samples 2 \
-    --workers 2 --resume --quiet
-colibri-train quantize "$MODELS" --data "$DATA/calib720" --check-data "$TRAIN" --max-total-mb 120
+step "4/4 stage 2: fine-tune both through the camera's optics -> $MODELS (scripts/finetune_dof.sh)"
+DATA="$DATA" RUNS="$RUNS/dof" INIT="$RUNS/models_sharp" MODELS="$MODELS" scripts/finetune_dof.sh
 
 step "done in $(( $(date +%s) - t0 )) s: $MODELS (colibri-dock, colibri-train eval use it without a path)"
