@@ -2,11 +2,11 @@
 # Retrain the models shipped in models/ from scratch on a 2-core CPU machine (no GPU, no
 # pretrained weights), in two stages: (1) render the sharp training set, train the TEP detector and
 # the axis regressor side by side (one thread each) from random init, export both (fp16 weights, fp32
-# compute) into $RUNS/models_sharp; (2) scripts/finetune_dof.sh: fine-tune both on renders through the
-# rig camera's optics (depth of field, as the docking loop sees the trocar), export them into $MODELS
-# and add the int8 axis regressor the runtime runs (colibri-train quantize).
+# compute) into $RUNS/models_sharp; (2) scripts/finetune_dof.sh: fine-tune the TEP detector on renders
+# through the rig camera's optics (depth of field, as the docking loop sees the trocar), write $MODELS
+# (stage 1's axis regressor kept) and add the int8 axis regressor the runtime runs (colibri-train quantize).
 #
-#   scripts/train_shipped.sh            # stage 1 ~2 h 45 min (2026-12-16), stage 2 ~65 min (2026-12-25)
+#   scripts/train_shipped.sh            # stage 1 ~2 h 45 min (2026-12-16), stage 2 ~1 h (2026-12-25)
 #   DATA=/big/disk MODELS=out/models scripts/train_shipped.sh
 #
 # Resumable: run it again after an interruption (Ctrl-C, a reboot): the renders continue with
@@ -63,7 +63,7 @@ colibri-train export --tep "$RUNS/tep/best.pt" --pose "$RUNS/pose/best.pt" --out
     --coarse-to-fine --crop 128x128 --coarse-fallback --min-peak 0.45 --weights-dtype fp16 --check-data "$TRAIN" \
     --card-extra configs/train/shipped/card.md
 
-step "4/4 stage 2: fine-tune both through the camera's optics -> $MODELS (scripts/finetune_dof.sh)"
+step "4/4 stage 2: fine-tune the TEP detector through the camera's optics -> $MODELS (scripts/finetune_dof.sh)"
 DATA="$DATA" RUNS="$RUNS/dof" INIT="$RUNS/models_sharp" MODELS="$MODELS" scripts/finetune_dof.sh
 
 step "done in $(( $(date +%s) - t0 )) s: $MODELS (colibri-dock, colibri-train eval use it without a path)"
