@@ -32,7 +32,10 @@ GEN=configs/gen/dof_finetune.yaml
 for cmd in colibri-gen colibri-train; do
     command -v "$cmd" >/dev/null || { echo "finetune_dof: '$cmd' not on PATH (source .venv/bin/activate)" >&2; exit 2; }
 done
-PY="$(dirname "$(command -v colibri-train)")/python"
+if [[ -d "$MODELS" && ! -f "$MODELS/models.json" && -n "$(ls -A "$MODELS")" ]]; then
+    echo "finetune_dof: MODELS=$MODELS is a folder but not an export (no models.json); refusing to replace it (nothing done)" >&2
+    exit 2
+fi
 t0=$(date +%s)
 step() { printf '\n==> [%5ds] %s\n' "$(( $(date +%s) - t0 ))" "$*"; }
 resume_or_init() { if [[ -f "$1/last.pt" ]]; then echo --resume; else echo --init "$INIT"; fi; }
@@ -69,9 +72,8 @@ fi
 
 step "3/4 $MODELS: a copy of $INIT, the fine-tuned model(s) exported into it (coarse-to-fine, fp16 weights)"
 # $MODELS is made from $INIT when it is not already a folder holding $INIT's axis regressor (a rerun keeps
-# it, its int8 file included; INIT=MODELS exports in place)
-pose_sha() { "$PY" -c 'import json, sys; print(json.load(open(sys.argv[1]))["files"]["pose.onnx"]["sha256"])' \
-    "$1/models.json" 2>/dev/null || true; }
+# it, its int8 file included; INIT=MODELS exports in place). A folder that is not an export was refused above.
+pose_sha() { colibri-train verify-models "$1" 2>/dev/null | awk '$2 ~ /\/pose\.onnx$/ {print $3}' || true; }
 if [[ ! -f "$MODELS/models.json" || "$(pose_sha "$MODELS")" != "$(pose_sha "$INIT")" ]]; then
     rm -rf "$MODELS.copy" && cp -r "$INIT" "$MODELS.copy" && rm -rf "$MODELS" && mv "$MODELS.copy" "$MODELS"
 fi

@@ -64,6 +64,8 @@ colibri-train export --tep "$RUNS/tep/best.pt" --pose "$RUNS/pose/best.pt" --out
     --card-extra configs/train/shipped/card.md
 
 step "4/4 stage 2: fine-tune the TEP detector through the camera's optics -> $MODELS (scripts/finetune_dof.sh)"
-DATA="$DATA" RUNS="$RUNS/dof" INIT="$RUNS/models_sharp" MODELS="$MODELS" scripts/finetune_dof.sh
+# (stage 1's FRAMES / TEP_STEPS / POSE_STEPS / BUDGET_S are not stage 2's: run finetune_dof.sh alone to set those)
+env -u FRAMES -u TEP_STEPS -u POSE_STEPS -u BUDGET_S \
+    DATA="$DATA" RUNS="$RUNS/dof" INIT="$RUNS/models_sharp" MODELS="$MODELS" scripts/finetune_dof.sh
 
 step "done in $(( $(date +%s) - t0 )) s: $MODELS (colibri-dock, colibri-train eval use it without a path)"

@@ -37,9 +37,9 @@ def _stage1_export(dst: Path) -> dict:
     return meta
 
 
-def _run(tmp: Path) -> subprocess.CompletedProcess:
+def _run(tmp: Path, models: Path | None = None) -> subprocess.CompletedProcess:
     env = dict(os.environ, PATH=f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}", DATA=str(tmp / "data"),
-               RUNS=str(tmp / "runs"), INIT=str(tmp / "stage1"), MODELS=str(tmp / "models"), FRAMES="6",
+               RUNS=str(tmp / "runs"), INIT=str(tmp / "stage1"), MODELS=str(models or tmp / "models"), FRAMES="6",
                CALIB_FRAMES="8", TEP_STEPS="2", BUDGET_S="900", OMP_NUM_THREADS="1")
     return subprocess.run(["bash", str(ROOT / "scripts" / "finetune_dof.sh")], capture_output=True, text=True,
                           env=env, timeout=1200)
@@ -68,3 +68,14 @@ def test_finetune_dof_script_exports_the_detector_keeps_the_regressor_and_resume
     assert "made from this pose.onnx already (kept)" in again.stdout
     # exit 0 again: the training was resumed (a run folder without --resume is refused), at its last step
     assert json.loads((models / "models.json").read_text())["tep"]["step"] == 2
+
+
+def test_finetune_dof_script_refuses_to_replace_a_folder_that_is_not_an_export(tmp_path):
+    not_models = tmp_path / "mine"
+    not_models.mkdir()
+    (not_models / "notes.txt").write_text("keep me")
+    res = _run(tmp_path, models=not_models)
+    assert res.returncode == 2
+    assert "not an export" in res.stderr and str(not_models) in res.stderr
+    assert (not_models / "notes.txt").read_text() == "keep me"
+    assert not (tmp_path / "data").exists() and not (tmp_path / "runs").exists()   # nothing done
