@@ -192,6 +192,11 @@ class GateConfig(StrictModel):
     min_hub: int = Field(5, ge=1)                     # hub depths needed in the window ...
     hub_within_frames: int = Field(30, ge=1)          # ... within this many good frames, else fail at once
     max_tip_offset_mm: float = Field(0.2, gt=0)       # seen tip vs detected TEP pixel (as mm at the tip)
+    max_net_axis_spread_rad: float = Field(0.0, ge=0)  # the axis checks' limit for the network's axes where the fit
+    #                                                   check requires the fit's (min_fit_axes > 0), when larger
+    fit_turn_views: int = Field(10, ge=1, le=10)      # the turn-with-the-view check of the fit's axes compares groups
+    #                                                   of this many views or more (10: as the network's; fewer catch
+    #                                                   a fit wrong from the first views before it has 20)
     min_fit_axes: int = Field(0, ge=0)                # > 0, where the perception fits the trocar model: the axis
     #                                                   in use must be the mean of this many of the fit's axes
     #                                                   (planner.axis_fit_min > 0), not the network's alone; 0: off

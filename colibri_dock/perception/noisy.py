@@ -111,6 +111,10 @@ class NoisyPerception(Perception):
         if rng.random() < c.axis_outlier_prob:
             axis = perturb_axis(axis, c.axis_outlier_rad, rng)
         fit_axis, source = self._fitted_axis(est.axis_cam)
+        wrong = self.oracle.wrong
+        if fit_axis is not None and wrong is not None:
+            fit_axis = wrong.fit_axis(fit_axis, self.camera.unproject(np.asarray(est.tep_px, float)[None])[0],
+                                      est.timestamp)
         axis = axis if fit_axis is None else fit_axis
         hub = None
         if est.hub_major_px is not None:

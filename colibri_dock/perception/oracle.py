@@ -27,14 +27,32 @@ class WrongPerception:
       seen obliquely allows; the pose net's classic confusion).
     * ``hub_scale``: the hub's apparent size times this (a depth bias: ``1.1`` reads the trocar
       ~10 % nearer than it is).
+    * ``fit_tilt_deg``: the trocar-model fit's axis (frames whose ``axis_source`` is "fit") turned
+      this far towards the line of sight whenever the camera views the trocar within
+      ``FIT_TILT_VIEW_DEG`` of its axis: a fit converged to a wrong, less tilted pose from the views
+      near the axis and right from the others (render trial 2029/6: 18 deg off from 21 deg, exact
+      from 29 deg), confident and consistent while the view stays.
     """
+
+    FIT_TILT_VIEW_DEG = 25.0
 
     tep_bias_mm: float = 0.0
     direction_rad: float = 0.0
     phantom: bool = False
     axis_flip: bool = False
     hub_scale: float = 1.0
+    fit_tilt_deg: float = 0.0
     start_s: float = 0.0
+
+    def fit_axis(self, axis_cam: np.ndarray, ray_cam: np.ndarray, t: float) -> np.ndarray:
+        """A fitted axis as the ``fit_tilt_deg`` fault reports it, seen along ``ray_cam`` (camera->TEP)."""
+        to_cam = -np.asarray(ray_cam, float) / np.linalg.norm(ray_cam)
+        view = float(np.arccos(np.clip(axis_cam @ to_cam, -1.0, 1.0)))
+        if self.fit_tilt_deg <= 0 or t < self.start_s or view >= np.radians(self.FIT_TILT_VIEW_DEG) or view < 1e-6:
+            return axis_cam
+        turn = min(np.radians(self.fit_tilt_deg), view)     # towards the line of sight, not past it
+        ortho = to_cam - (to_cam @ axis_cam) * axis_cam
+        return np.cos(turn) * axis_cam + np.sin(turn) * ortho / np.linalg.norm(ortho)
 
     def apply(self, est: Estimate, truth: FrameTruth, camera: CameraModel, trocar: TrocarGeometry,
               margin_px: float) -> Estimate:
@@ -59,7 +77,7 @@ class WrongPerception:
             hub = hub * self.hub_scale
         return Estimate(found=True, timestamp=est.timestamp, tep_px=tep_px, axis_cam=axis, confidence=est.confidence,
                         hub_major_px=hub, frame_index=est.frame_index, tip_px=est.tip_px,
-                        extra={"injected": True})
+                        extra={**est.extra, "injected": True})
 
 
 class OraclePerception(Perception):

@@ -81,7 +81,7 @@ class InsertionGate:
         seen, mean = est.checked_axes(), est.axis_base
         if mean is None or len(seen) < self.MIN_AXES:
             return None
-        limit = self.cfg.max_axis_spread_rad
+        limit = self._axis_limit(est)
         spread = float(np.median(np.arccos(np.clip(seen @ mean, -1.0, 1.0))))
         view_change, axis_change = est.checked_views().spread()
         values.update(axis_spread_rad=spread, view_change_rad=view_change, axis_change_rad=axis_change)
@@ -92,6 +92,17 @@ class InsertionGate:
             return (f"the trocar axis turns with the view: {np.degrees(axis_change):.1f} deg between views "
                     f"{np.degrees(view_change):.1f} deg apart (limit {np.degrees(limit):.1f} deg; a flipped axis?)")
         return None
+
+    def _axis_limit(self, est: BaseFrameEstimates) -> float:
+        """``max_axis_spread_rad``; for the network's axes where the fit check requires the fit's
+        (they never go into the insertion), ``max_net_axis_spread_rad`` when larger: their error per
+        view moved their means 6.0-6.9 deg apart in 13 of 40 render trials and retreated them before the
+        fit read a frame, while a flipped axis turns by twice the view change (off by default: at 10 deg
+        no render trial gained and one approached on a network axis 14 deg off, docs/docking.md)."""
+        c = self.cfg
+        if est.axis_from_fit or not (self.fits_trocar and c.min_fit_axes > 0):
+            return c.max_axis_spread_rad
+        return max(c.max_axis_spread_rad, c.max_net_axis_spread_rad)
 
     def fit(self, est: BaseFrameEstimates, values: dict) -> str | None:
         """The axis in use rests on ``min_fit_axes`` of the trocar-model fit's axes (checked only

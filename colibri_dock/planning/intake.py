@@ -33,45 +33,56 @@ AXIS_GATE_RAD = float(np.deg2rad(12.0))  # an axis this far from the window mean
 class AxisViews:
     """Every trocar axis seen since the acquire with the camera->TEP ray it was seen along (base
     frame). A true axis is the same from every view; a flipped one (mirrored about the viewing ray)
-    turns with the view: :meth:`spread` compares the first views with the ones farthest from them
-    (cheap per cycle: the first group's means are computed once, the far group's when it changes)."""
+    or a fit converged to a wrong pose from some views turns with the view: :meth:`spread` compares
+    the first views with the ones farthest from them, in groups of ``K`` views, or of half the views
+    while there are fewer than ``2 K`` (down to ``k_min``: the fit's axes, ~1 deg apart where right,
+    need fewer than the network's, which err by several degrees per view). Cheap per cycle: the
+    groups are recomputed only when a view was added."""
 
     K = 10          # views per group
     MAX = 3000      # entries kept
 
-    def __init__(self) -> None:
+    def __init__(self, k_min: int = K) -> None:
+        self.k_min = max(1, min(int(k_min), self.K))
         self.rays: list[np.ndarray] = []
         self.axes: list[np.ndarray] = []
-        self._first: tuple[np.ndarray, np.ndarray] | None = None   # (mean ray, robust mean axis)
-        self._angles: list[float] = []                             # each later view's angle from the first
-        self._far: tuple | None = None                             # (indices, view change, axis change)
+        self._first: tuple[int, np.ndarray, np.ndarray] | None = None   # (k, mean ray, robust mean axis)
+        self._spread: tuple[int, float, float] = (0, 0.0, 0.0)          # (views, view change, axis change)
 
     def add(self, ray: np.ndarray, axis: np.ndarray) -> None:
         if len(self.rays) >= self.MAX:
             return
         self.rays.append(np.asarray(ray, float) / np.linalg.norm(ray))
         self.axes.append(np.asarray(axis, float))
-        if self._first is None and len(self.rays) == self.K:
-            m = np.mean(self.rays, axis=0)
-            self._first = (m / np.linalg.norm(m), robust_axis_mean(np.stack(self.axes))[0])
-        elif self._first is not None:
-            self._angles.append(float(np.arccos(np.clip(self.rays[-1] @ self._first[0], -1.0, 1.0))))
 
     def clear(self) -> None:
-        self.__init__()
+        self.__init__(self.k_min)
+
+    def _first_group(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._first is None or self._first[0] != k:
+            m = np.mean(self.rays[:k], axis=0)
+            axes = np.stack(self.axes[:k])
+            mean = robust_axis_mean(axes)[0] if k >= 3 else axes.mean(axis=0) / np.linalg.norm(axes.mean(axis=0))
+            self._first = (k, m / np.linalg.norm(m), mean)
+        return self._first[1], self._first[2]
 
     def spread(self) -> tuple[float, float]:
-        """``(view change, axis change)`` rad: the median angle of the ``K`` views farthest from the
-        first ``K`` views' mean ray, and the angle between the two groups' mean axes (0, 0 while
-        there are fewer than ``2 K`` views)."""
-        if len(self._angles) < self.K:
+        """``(view change, axis change)`` rad: the median angle of the ``k`` views farthest from the
+        first ``k`` views' mean ray, and the angle between the two groups' mean axes, ``k`` =
+        min(``K``, half the views); (0, 0) while ``k`` < ``k_min``."""
+        n = len(self.rays)
+        k = min(self.K, n // 2)
+        if k < self.k_min:
             return 0.0, 0.0
-        far = tuple(np.sort(np.argpartition(self._angles, -self.K)[-self.K:]))
-        if self._far is None or self._far[0] != far:
-            m = np.median(np.stack([self.axes[self.K + i] for i in far]), axis=0)  # robust and cheap
-            change = float(np.arccos(np.clip(m @ self._first[1] / np.linalg.norm(m), -1.0, 1.0)))
-            self._far = (far, float(np.median([self._angles[i] for i in far])), change)
-        return self._far[1], self._far[2]
+        if self._spread[0] != n:
+            ray0, axis0 = self._first_group(k)
+            later = np.arange(k, n)
+            angles = np.arccos(np.clip(np.stack([self.rays[i] for i in later]) @ ray0, -1.0, 1.0))
+            far = np.argpartition(angles, -k)[-k:]
+            m = np.median(np.stack([self.axes[later[i]] for i in far]), axis=0)  # robust and cheap
+            change = float(np.arccos(np.clip(m @ axis0 / np.linalg.norm(m), -1.0, 1.0)))
+            self._spread = (n, float(np.median(angles[far])), change)
+        return self._spread[1], self._spread[2]
 
 
 class BaseFrameEstimates:
@@ -106,7 +117,7 @@ class BaseFrameEstimates:
         #                                                   or approaching (rays away from it; the gate's flow reads it)
         self.recent: deque[tuple[float, np.ndarray, np.ndarray | None]] = deque(maxlen=64)  # (t, tep_px, tip_px)
         self.views = AxisViews()                 # every axis seen since the acquire, with its ray (the gate)
-        self.views_fitted = AxisViews()          # ... the trocar-model fit's alone
+        self.views_fitted = AxisViews(config.planner.gate.fit_turn_views)   # ... the trocar-model fit's alone
         self.seen_axes: deque[np.ndarray] = deque(maxlen=max(1, config.planner.axis_window))  # outliers included
         self.seen_fitted: deque[np.ndarray] = deque(maxlen=max(1, config.planner.axis_window))  # ... of the fit
         self.axis_from_fit = False   # the window's mean is of its fitted axes alone (planner.axis_fit_min)

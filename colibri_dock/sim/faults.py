@@ -19,7 +19,9 @@ default 1.0):
   :class:`~colibri_dock.perception.oracle.WrongPerception`): ``tep_bias:MM`` (the TEP reported MM
   beside the true one in the entry plane, in a direction drawn per trial; no hub found there),
   ``phantom:MM`` (the same, with the hub a trocar there would show), ``axis_flip`` (the axis
-  mirrored about the camera ray), ``hub_scale:F`` (the hub's apparent size x F: a depth bias).
+  mirrored about the camera ray), ``hub_scale:F`` (the hub's apparent size x F: a depth bias),
+  ``fit_tilt:DEG`` (the trocar-model fit's axis DEG towards the line of sight from the views near
+  the axis: a fit wrong from some views; needs ``perception.noisy.fit_axis_prob`` > 0).
 """
 
 from __future__ import annotations
@@ -31,8 +33,8 @@ import numpy as np
 from colibri_dock.planning import Command
 
 KNOWN = ("overspeed", "jump", "stale", "deep", "noncompliant_ttl", "stall", "robot_fault", "link_loss", "limit",
-         "tep_bias", "phantom", "axis_flip", "hub_scale")
-WRONG_PERCEPTION = ("tep_bias", "phantom", "axis_flip", "hub_scale")
+         "tep_bias", "phantom", "axis_flip", "hub_scale", "fit_tilt")
+WRONG_PERCEPTION = ("tep_bias", "phantom", "axis_flip", "hub_scale", "fit_tilt")
 
 
 class FaultSpecError(ValueError):
@@ -64,11 +66,12 @@ class DockFaults:
                 raise FaultSpecError(f"fault {raw!r}: unknown (known: {', '.join(KNOWN)})")
             if name in ("stall", "limit") and arg not in ("x", "y", "z", "a", "b"):
                 raise FaultSpecError(f"fault {raw!r}: needs an axis, e.g. {name}:z")
-            if name in ("deep", "tep_bias", "phantom", "hub_scale"):
+            if name in ("deep", "tep_bias", "phantom", "hub_scale", "fit_tilt"):
                 try:
                     float(arg)
                 except (TypeError, ValueError):
-                    example = {"deep": "deep:12", "hub_scale": "hub_scale:1.1"}.get(name, f"{name}:3")
+                    example = {"deep": "deep:12", "hub_scale": "hub_scale:1.1", "fit_tilt": "fit_tilt:15"}.get(
+                        name, f"{name}:3")
                     raise FaultSpecError(f"fault {raw!r}: needs a number, e.g. {example}") from None
             items.append((name, arg, at))
         return cls(items)
@@ -126,6 +129,8 @@ class DockFaults:
                 w.tep_bias_mm, w.phantom = float(arg), name == "phantom"
             elif name == "axis_flip":
                 w.axis_flip = True
+            elif name == "fit_tilt":
+                w.fit_tilt_deg = float(arg)
             else:
                 w.hub_scale = float(arg)
         return w

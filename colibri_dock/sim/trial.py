@@ -259,8 +259,8 @@ class TrialRunner:
 
         if self.perception_kind in ("render", "learned"):
             if self.faults.wrong_perception(spec.seed, spec.index) is not None:
-                raise ValueError("wrong-perception faults (tep_bias, phantom, axis_flip, hub_scale) need the oracle "
-                                 "or noisy perception")
+                raise ValueError("wrong-perception faults (tep_bias, phantom, axis_flip, hub_scale, fit_tilt) need "
+                                 "the oracle or noisy perception")
             if self._learned is None:
                 # every trial's calibrated hand-eye is the same nominal one (the truth differs)
                 self._learned = make_perception("learned", self.camera, self.geometry.trocar, self.cfg.perception,

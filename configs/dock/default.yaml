@@ -175,6 +175,11 @@ planner:
     min_fit_axes: 2       # where the perception fits the trocar model: the axis in use is the mean of >= 2 of the
     #                       fit's axes (axis_fit_min), not the network's alone (8-10 deg off on randomized looks the
     #                       fit could not read: 2 bad insertions in 20 trials; the neutral look's 80 logs: unchanged)
+    fit_turn_views: 4     # the fit's axes turning with the view are compared in groups of >= 4 views (the network's
+    #                       need 10): a fit wrong from the first views, right from the later ones, inserted 17.8 deg
+    #                       off (render 2029/6, shifted look: lumen push 0.50 mm; now docked, 4.1 deg); 172 logged
+    #                       render trials re-planned: both bad insertions caught, 2 of ~100 docked changed (one run
+    #                       closed loop: 2030/12 retreats, then loses the trocar); BENCHMARKS (p)
     lead_mm: 1.0          # checked this far before the near zone, while moving; the tip waits there until it passes
     retreat_mm: 3.0       # a failed check: back along the tool axis (shortened inside the joint range) ...
     max_retries: 2        # ... and acquire afresh, this many times; then abort (commanded stop)

@@ -39,3 +39,21 @@ def test_fit_axes_come_on_their_share_of_frames_with_their_own_error():
     assert np.allclose([e.tep_px for e in mixed], [e.tep_px for e in plain])
     net = [i for i, s in enumerate(sources) if s == "net"]
     assert np.allclose([mixed[i].axis_cam for i in net], [plain[i].axis_cam for i in net])
+
+
+def test_the_fit_tilt_fault_turns_the_fitted_axis_towards_the_line_of_sight_near_the_axis_only():
+    from colibri_dock.perception.oracle import WrongPerception
+
+    w = WrongPerception(fit_tilt_deg=15.0)
+    axis = np.array([0.0, 0.0, 1.0])
+
+    def ray_at(view_deg):   # camera->TEP, the camera view_deg from the axis
+        v = np.radians(view_deg)
+        return -np.array([np.sin(v), 0.0, np.cos(v)])
+
+    for view_deg, expect_deg, expect_view_deg in ((21.0, 15.0, 6.0), (10.0, 10.0, 0.0), (30.0, 0.0, 30.0)):
+        got = w.fit_axis(axis, ray_at(view_deg), t=1.0)
+        assert np.isclose(np.linalg.norm(got), 1.0)
+        assert np.isclose(np.degrees(np.arccos(got @ axis)), expect_deg, atol=1e-6)        # not past the line of sight
+        assert np.isclose(np.degrees(np.arccos(np.clip(got @ -ray_at(view_deg), -1, 1))), expect_view_deg, atol=1e-6)
+    assert np.array_equal(WrongPerception(fit_tilt_deg=15.0, start_s=2.0).fit_axis(axis, ray_at(21.0), t=1.0), axis)

@@ -51,6 +51,9 @@ def test_wrong_perception_faults_parse_and_need_a_simulated_truth():
     assert (w.tep_bias_mm, w.axis_flip, w.hub_scale, w.start_s) == (3.0, True, 1.2, 0.0)
     assert w.direction_rad == f.wrong_perception(seed=1, index=2).direction_rad   # drawn from (seed, index)
     assert DockFaults.parse("overspeed").wrong_perception(1, 2) is None
+    assert DockFaults.parse("fit_tilt:15").wrong_perception(1, 2).fit_tilt_deg == 15.0
+    with pytest.raises(FaultSpecError, match="fit_tilt:15"):
+        DockFaults.parse("fit_tilt")
     with pytest.raises(FaultSpecError, match="needs a number"):
         DockFaults.parse("tep_bias")
     with pytest.raises(ValueError, match="oracle or noisy"):
@@ -131,3 +134,37 @@ def test_a_hub_a_few_percent_small_caught_once_is_not_trusted_again():
         failed = [e for e in r.gate["events"] if not e["ok"]]
         assert failed and failed[0].get("hub_contradicted"), r.gate["events"]
         assert r.gate["events"][-1]["ok"] and r.gate["events"][-1].get("hub_distrusted"), r.gate["events"][-1]
+
+
+def _fit_tilt_config(fit_turn_views: int) -> DockConfig:
+    """The yaml's planner with the trocar-model fit on 30 % of the frames, exact where it is right."""
+    cfg = _yaml_config(fit_turn_views=fit_turn_views)
+    n = cfg.perception.noisy
+    n.fit_axis_prob, n.fit_axis_sigma_rad, n.fit_axis_bias_sigma_rad = 0.3, 0.005, 0.0
+    return cfg
+
+
+def test_a_fit_wrong_from_the_views_near_the_axis_is_never_inserted_on():
+    """``fit_tilt:15``: the fit's axis 15 deg towards the line of sight from the first views (near
+    the axis), right from the views the alignment turns the camera to (render trial 2029/6). The
+    fit's axes compared in groups of 10 views, as the network's, the gate never compares them and the
+    tool goes in ~14 deg off; in groups of 4 (the yaml) the turn is seen: clean aborts, nothing touched.
+    Without the fault the same planner docks them."""
+    unchecked = run_simulation(_fit_tilt_config(10), trials=6, seed=2024, perception="noisy", faults="fit_tilt:15")
+    assert any(r.stage == "done" and r.axis_err_rad > np.radians(10.0) for r in unchecked), \
+        [(r.outcome, r.axis_err_rad) for r in unchecked]
+    for r in run_simulation(_fit_tilt_config(4), trials=6, seed=2024, perception="noisy", faults="fit_tilt:15"):
+        assert r.stage == "aborted" and r.stopped and not r.contact["checks"], (r.index, r.outcome, r.reason)
+        assert "pre-insertion gate failed" in r.reason, r.reason
+    clean = run_simulation(_fit_tilt_config(4), trials=6, seed=2024, perception="noisy")
+    assert all(r.success for r in clean), [(r.outcome, r.reason) for r in clean]
+
+
+def test_a_flipped_axis_is_refused_with_the_networks_wider_limit():
+    """``axis_flip`` (the network's and the fit's axes mirrored about the viewing ray) with the yaml's
+    gate, the fit on 30 % of the frames and the network's axes held to 10 deg only: it turns with the
+    view by twice the view's change, so it is still a clean abort with nothing touched."""
+    cfg = _fit_tilt_config(4)
+    cfg.planner.gate.max_net_axis_spread_rad = np.radians(10.0)
+    for r in run_simulation(cfg, trials=4, seed=2024, perception="noisy", faults="axis_flip"):
+        assert r.stage == "aborted" and r.stopped and not r.contact["checks"], (r.index, r.outcome, r.reason)

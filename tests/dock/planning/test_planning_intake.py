@@ -78,3 +78,23 @@ def test_the_first_fitted_axes_do_not_lock_the_window_against_the_later_ones():
     assert est.axis_from_fit and est.fitted_axes() == 8
     assert np.degrees(angle_between_axes(est.axis_base, truth_base)) < 0.5
     assert len(est.axes()) == 12                        # the network outlier's axis dropped, its TEP kept
+
+
+@pytest.mark.parametrize("k_min, n_views, expect_turn", [(10, 12, False), (4, 12, True), (4, 7, False), (4, 30, True)])
+def test_the_turn_with_the_view_is_judged_on_fewer_views_where_the_group_minimum_allows(k_min, n_views, expect_turn):
+    """Half the views from one side see the axis 17 deg off (a fit wrong from there), the others the
+    truth: with groups of at least ``k_min`` views the two sides are compared as soon as both hold
+    that many (10 for the network's axes: 20 views; 4 for the fit's: 8)."""
+    from colibri_dock.planning.intake import AxisViews
+
+    truth = np.array([0.0, 0.0, 1.0])
+    views = AxisViews(k_min)
+    for i in range(n_views):
+        first_side = i < n_views // 2
+        ray = _tilted(-truth, 0.0 if first_side else 15.0)
+        views.add(ray, _tilted(truth, 17.0) if first_side else truth)
+    view_change, axis_change = views.spread()
+    assert (axis_change > np.radians(16.0)) == expect_turn
+    assert (view_change > np.radians(14.0)) == expect_turn
+    views.clear()
+    assert views.spread() == (0.0, 0.0) and views.k_min == k_min
