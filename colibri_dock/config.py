@@ -240,6 +240,8 @@ class PlannerConfig(StrictModel):
     v_insert_mm_s: float = Field(2.0, gt=0)
     resume_frames: int = Field(4, ge=1)               # good frames to resume after a loss
     abort_lost_s: float = Field(3.0, gt=0)            # lost this long -> abort
+    lost_retreat_s: float = Field(0.0, ge=0)          # > 0: lost this long in align-xy / the approach (not blind) ->
+    #                                                   the gate flow's retreat and a fresh acquisition (a retry)
     timeouts: StageTimeouts = StageTimeouts()
     tip: TipCorrectionConfig = TipCorrectionConfig()
     gate: GateConfig = GateConfig()

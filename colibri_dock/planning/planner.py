@@ -396,7 +396,7 @@ class StagedPlanner:
         if self.stage in (Stage.DONE, Stage.ABORTED):
             return self._finished(tel)
         if (lost := self._lost_or_paused(now, tel)) is not None:
-            return lost
+            return self._retreat_lost(now, q, tel) if self._lost_retreat_due(now) else lost
         if not self.paused:
             self._stage_time += self._dt_real
         if (late := self._timed_out(tel)) is not None:
@@ -441,6 +441,22 @@ class StagedPlanner:
         if now - lost_from > pc.abort_lost_s:
             return self._aborted(f"trocar lost for more than {pc.abort_lost_s:.1f} s in {self.stage.value}", tel)
         return self._stopped("trocar lost", tel, paused=True)
+
+    def _lost_retreat_due(self, now: float) -> bool:
+        """Lost ``lost_retreat_s`` while aligning the tip onto the ray or approaching (not blind):
+        holding still keeps whatever hides the TEP where it is (render trials: the instrument tip,
+        short of the ray or with the tool still turning, covered it and the loss lasted to the abort)."""
+        s = self.pc.lost_retreat_s
+        return (s > 0 and self.paused and self.stage in (Stage.ALIGN_XY, Stage.APPROACH)
+                and self._lost_since is not None and now - self._lost_since >= s)
+
+    def _retreat_lost(self, now: float, q: np.ndarray, tel: dict) -> PlanStep:
+        """The gate flow's retreat and fresh acquisition (a retry) for a loss: backing off along the
+        tool axis moves the TEP's image away from the tip's."""
+        stage, lost_s = self.stage.value, now - self._lost_since
+        self.paused, self._lost_since = False, None
+        return self._fail_gate(self._cycle(now, q, tel),
+                               GateFailure(f"trocar lost for {lost_s:.1f} s in {stage} (hidden by the instrument?)"))
 
     def _timed_out(self, tel: dict) -> PlanStep | None:
         """The abort when the stage has run longer than its ``planner.timeouts`` entry, else None."""

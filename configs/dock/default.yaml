@@ -125,6 +125,9 @@ planner:
   v_insert_mm_s: 2.0
   resume_frames: 4        # good frames to resume after the trocar was lost
   abort_lost_s: 3.0       # lost longer -> abort (commanded stop)
+  lost_retreat_s: 1.5     # lost this long in align-xy / the approach (not blind): retreat and acquire afresh (a gate
+  #                         retry) instead of holding (the tip short of the ray hid the TEP until the abort in 4 of 40
+  #                         render trials; noisy 200 per trial identical; 0.5 s changed 4 there); BENCHMARKS (p)
   combine_alignment: false  # true: align axis and XY in one stage
   probe_mm: 4.0           # ray mode: sideways probe for parallax
   hub_standoff_mm: 1.5    # while the gate waits for a focused hub: align-xy keeps the tip this far beside the ray

@@ -302,6 +302,29 @@ def test_align_xy_keeps_the_tip_beside_the_ray_while_the_tool_still_turns_onto_a
         assert p.stage == Stage.ABORTED and "lost" in p.reason, p.reason
 
 
+@pytest.mark.parametrize("lost_retreat_s", [0.5, 0.0])
+def test_a_loss_the_tip_caused_short_of_the_ray_retreats_and_acquires_afresh(lost_retreat_s):
+    """The same loss (the tip hides the TEP while the tool still turns onto the fit's late axis):
+    held still it lasts to the abort; with ``planner.lost_retreat_s`` the planner backs off along
+    the tool axis after that long (the TEP's image leaves the tip's), acquires afresh (a gate retry),
+    aligns on the fit's axis and docks."""
+    cfg = DockConfig()
+    cfg.planner.axis_fit_min = 2
+    cfg.planner.lost_retreat_s = lost_retreat_s
+    loop = Loop(cfg)
+    loop.planner = StagedPlanner(cfg, KIN, CAM, T_TOOL_CAM, GEO.trocar, fits_trocar=True)
+    _fit_axes_from(loop, 1.3)
+    _hidden_by_the_tip(loop)
+    loop.run_until(Stage.DONE, max_s=40.0)
+    p = loop.planner
+    if lost_retreat_s:
+        assert p.stage == Stage.DONE and p.gate_failures == 1, p.reason
+        assert Stage.RETREAT in loop.transitions and loop.transitions.count(Stage.ACQUIRE) == 2
+        assert np.degrees(angle_between_axes(-KIN.forward(loop.q)[:3, 2], loop.T_bt[:3, 2])) < 1.0
+    else:
+        assert p.stage == Stage.ABORTED and "lost" in p.reason and Stage.RETREAT not in loop.transitions, p.reason
+
+
 @pytest.mark.parametrize("start_s, first_failure",
                          [(2.0, "jumped to another target"), (2.55, "instrument tip is seen")])
 @pytest.mark.parametrize("target_switch", [True, False])
