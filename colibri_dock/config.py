@@ -264,6 +264,8 @@ class PlannerConfig(StrictModel):
     gain_rot: float = Field(8.0, gt=0)                # 1/s on the axis angle
     gain_lateral: float = Field(6.0, gt=0)            # 1/s on the tip-to-ray offset while approaching
     depth_margin_sigma: float = Field(2.0, ge=0)      # approach stops this many depth stds short
+    depth_margin_sources: bool = False                # ... or as far as the rays or the hub put the TEP nearer
+    #                                                   than the fused estimate, when that is more
     overlap_approach: bool = True                     # move along the ray already while aligning
     overlap_standoff_mm: float = Field(1.0, ge=0)     # ... but not closer than this (+ depth margin)
     overlap_axis_rad: float = Field(0.0, ge=0)        # > 0: along-ray speed x (1 - axis err / this); 0: off

@@ -121,6 +121,10 @@ planner:
   near_mm: 0.3            # within near_mm (+ depth margin) of the TEP: at most v_near_mm_s
   v_near_mm_s: 2.0
   depth_margin_sigma: 2.0
+  depth_margin_sources: true  # ... or as far short as the rays (once certain) or the hub put the TEP nearer than the
+  #                         fused estimate: a hub biased by a wrong axis pulled it 0.9 mm deep at a 0.25 mm std and the
+  #                         tip crossed the entry plane before the gate (render 2031/4); noisy 200 per outcome identical
+  #                         (+0.6 % time to dock), render +1 / -1 of 17 changed trials; BENCHMARKS (p)
   insertion_depth_mm: 2.0 # pure tool-Z move past the TEP
   v_insert_mm_s: 2.0
   resume_frames: 4        # good frames to resume after the trocar was lost

@@ -338,3 +338,32 @@ def test_biased_hub_depth_the_bias_floor_and_the_overshoot_keep_the_entry_on_tar
 
 
 # ---------------------------------------------------------------------- the pre-insertion gate
+
+
+@pytest.mark.parametrize("sources, ray_std, depth_mode, expect_mm", [
+    (False, 0.4, "fused", 0.5),    # 2 x the fused std
+    (True, 0.4, "fused", 0.9),     # the rays put the TEP 0.9 mm nearer than the fused estimate
+    (True, 1.5, "fused", 0.5),     # ... rays too uncertain to count; the hub is deeper: the std's margin
+    (True, 0.4, "ray", 0.9),       # the hub distrusted (ray mode): the rays alone
+])
+def test_the_depth_margin_covers_a_depth_source_that_puts_the_tep_nearer(sources, ray_std, depth_mode, expect_mm):
+    """Render 2031/4: a hub size biased by a wrong axis pulled the fused TEP 0.9 mm deep at a 0.25 mm
+    std while the rays were right; 2 stds short of it the tip crossed the entry plane before the gate.
+    With ``planner.depth_margin_sources`` the tip keeps as far short as the rays (once certain) or the
+    hub (unless distrusted) put the TEP nearer."""
+    from types import SimpleNamespace
+
+    from colibri_core.schemas import load_trocar_config
+    from colibri_dock.planning import StagedPlanner
+
+    cfg = DockConfig()
+    cfg.planner.depth_margin_sources = sources
+    planner = StagedPlanner(cfg, KIN, CAM, T_TOOL_CAM, load_trocar_config().trocar)
+    ray_dir = np.array([0.0, 0.0, 1.0])
+    fused = np.array([1.0, 2.0, 50.0])
+    planner.estimates.points = SimpleNamespace(
+        newest_ray=ray_dir,
+        ray_only=lambda: SimpleNamespace(point=fused - 0.9 * ray_dir, along_std_mm=ray_std),
+        hub_only=lambda: (fused + 0.5 * ray_dir, 0.4, 12))
+    planner.estimates.depth_mode = depth_mode
+    assert np.isclose(planner._depth_margin(SimpleNamespace(point=fused, along_std_mm=0.25)), expect_mm)
