@@ -279,6 +279,21 @@ def _fit_axes_from(loop, t_s: float, bias_deg: float = 9.0) -> None:
     loop.oracle.process = fitted
 
 
+def _late_fit_axes_hidden_by_the_tip(**planner_settings) -> Loop:
+    """The fit's axes from 1.3 s on, the TEP hidden while the tip's image covers it, the planner
+    with ``planner_settings``, run to the end (at most 40 s)."""
+    cfg = DockConfig()
+    cfg.planner.axis_fit_min = 2
+    for key, value in planner_settings.items():
+        setattr(cfg.planner, key, value)
+    loop = Loop(cfg)
+    loop.planner = StagedPlanner(cfg, KIN, CAM, T_TOOL_CAM, GEO.trocar, fits_trocar=True)
+    _fit_axes_from(loop, 1.3)
+    _hidden_by_the_tip(loop)
+    loop.run_until(Stage.DONE, max_s=40.0)
+    return loop
+
+
 @pytest.mark.parametrize("turn_standoff", [True, False])
 def test_align_xy_keeps_the_tip_beside_the_ray_while_the_tool_still_turns_onto_a_new_axis(turn_standoff):
     """The fit's axes arrive late in align-xy (the window's axis jumps 9 deg): the tip, reaching the
@@ -286,14 +301,7 @@ def test_align_xy_keeps_the_tip_beside_the_ray_while_the_tool_still_turns_onto_a
     planner waits on a loss it caused (renders: 'trocar lost in align_xy'). With
     ``planner.turn_standoff`` the tip stays beside the ray until the axis is aligned, then docks on
     the fitted axis."""
-    cfg = DockConfig()
-    cfg.planner.axis_fit_min = 2
-    cfg.planner.turn_standoff = turn_standoff
-    loop = Loop(cfg)
-    loop.planner = StagedPlanner(cfg, KIN, CAM, T_TOOL_CAM, GEO.trocar, fits_trocar=True)
-    _fit_axes_from(loop, 1.3)
-    _hidden_by_the_tip(loop)
-    loop.run_until(Stage.DONE, max_s=40.0)
+    loop = _late_fit_axes_hidden_by_the_tip(turn_standoff=turn_standoff)
     p = loop.planner
     if turn_standoff:
         assert p.stage == Stage.DONE, p.reason
@@ -308,14 +316,7 @@ def test_a_loss_the_tip_caused_short_of_the_ray_retreats_and_acquires_afresh(los
     held still it lasts to the abort; with ``planner.lost_retreat_s`` the planner backs off along
     the tool axis after that long (the TEP's image leaves the tip's), acquires afresh (a gate retry),
     aligns on the fit's axis and docks."""
-    cfg = DockConfig()
-    cfg.planner.axis_fit_min = 2
-    cfg.planner.lost_retreat_s = lost_retreat_s
-    loop = Loop(cfg)
-    loop.planner = StagedPlanner(cfg, KIN, CAM, T_TOOL_CAM, GEO.trocar, fits_trocar=True)
-    _fit_axes_from(loop, 1.3)
-    _hidden_by_the_tip(loop)
-    loop.run_until(Stage.DONE, max_s=40.0)
+    loop = _late_fit_axes_hidden_by_the_tip(lost_retreat_s=lost_retreat_s)
     p = loop.planner
     if lost_retreat_s:
         assert p.stage == Stage.DONE and p.gate_failures == 1, p.reason
