@@ -329,6 +329,27 @@ class BaseFrameEstimates:
         self.hub_defocused = 0
         self.switched_from = None
 
+    def depth_margin(self, tep_est: PointEstimate) -> float:
+        """How far short of the TEP estimate the tip keeps (while the gate is pending, and where the
+        speed drops): ``planner.depth_margin_sigma`` of its depth std, or, with
+        ``planner.depth_margin_sources``, as far as a depth source in use puts the TEP nearer than the
+        fused estimate when that is more (the rays once certain to ``gate.max_ray_std_mm``, the hub
+        sizes unless distrusted): a biased hub size pulls the fused estimate deep while its std shrinks
+        (render 2031/4: 0.9 mm deep at a 0.25 mm std, the rays 0.05 mm right; the tip crossed the entry
+        plane before the gate)."""
+        pc, pts = self.cfg.planner, self.points
+        margin = pc.depth_margin_sigma * tep_est.along_std_mm
+        if not pc.depth_margin_sources or pts.newest_ray is None:
+            return margin
+        nearer = []
+        ray = pts.ray_only()
+        if ray is not None and ray.along_std_mm <= pc.gate.max_ray_std_mm:
+            nearer.append(float((tep_est.point - ray.point) @ pts.newest_ray))
+        hub = pts.hub_only()
+        if hub is not None and self.depth_mode != "ray":
+            nearer.append(float((tep_est.point - hub[0]) @ pts.newest_ray))
+        return max([margin, *nearer])
+
     def distrust_hub(self) -> None:
         """The hub size contradicted the triangulated depth (the gate's depth check): a hub model
         wrong for this trocar or look stays wrong, so from the next acquisition on the depth is the

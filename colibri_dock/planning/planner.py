@@ -287,7 +287,7 @@ class StagedPlanner:
         w = p - self.T_base_cam(q)[:3, 3]
         w_hat = w / np.linalg.norm(w)
         x = float((tep_est.point - p) @ w_hat)
-        margin = self._depth_margin(tep_est)
+        margin = self.estimates.depth_margin(tep_est)
         if not self.gate_flow.depth_ok:  # the hub depth not yet confirmed by the rays: as if it erred by its worst
             rays_room = x - margin - pc.overlap_standoff_mm
             margin += self.gate_flow.unconfirmed_hub_mm(self.estimates, q, tep_est.point, rays_room)
@@ -302,26 +302,6 @@ class StagedPlanner:
         v_along = scale * self._speed(room, v_cap) if room > 0 else 0.0
         tel.update(remaining_mm=x, lateral_mm=lateral)
         return self._velocity_to(offset) + w_hat * v_along
-
-    def _depth_margin(self, tep_est) -> float:
-        """How far short of the TEP estimate the tip keeps (while the gate is pending, and where the
-        speed drops): ``depth_margin_sigma`` of its depth std, or, with ``depth_margin_sources``, as
-        far as a depth source in use puts the TEP nearer than the fused estimate when that is more
-        (the rays once certain to ``gate.max_ray_std_mm``, the hub sizes unless distrusted): a biased
-        hub size pulls the fused estimate deep while its std shrinks (render 2031/4: 0.9 mm deep at
-        a 0.25 mm std, the rays 0.05 mm right; the tip crossed the entry plane before the gate)."""
-        margin = self.pc.depth_margin_sigma * tep_est.along_std_mm
-        pts = self.estimates.points
-        if not self.pc.depth_margin_sources or pts.newest_ray is None:
-            return margin
-        nearer = []
-        ray = pts.ray_only()
-        if ray is not None and ray.along_std_mm <= self.pc.gate.max_ray_std_mm:
-            nearer.append(float((tep_est.point - ray.point) @ pts.newest_ray))
-        hub = pts.hub_only()
-        if hub is not None and self.estimates.depth_mode != "ray":
-            nearer.append(float((tep_est.point - hub[0]) @ pts.newest_ray))
-        return max([margin, *nearer])
 
     def _seen_since_aligned(self) -> bool:
         """Enough TEP detections captured since the approach became aligned for the gate's tip check
@@ -637,7 +617,7 @@ class StagedPlanner:
         x = float((tep - p) @ w_hat)  # remaining distance along the camera->tip ray
         offset = self._xy_offset(q, tep)
         lateral = float(np.linalg.norm(offset))
-        margin = self._depth_margin(tep_est)
+        margin = self.estimates.depth_margin(tep_est)
         self._remaining_mm = x
         self._on_ray = lateral < pc.xy_tol_mm and tel["axis_err_rad"] < pc.axis_tol_rad
         tel.update(remaining_mm=x, lateral_mm=lateral)

@@ -366,4 +366,4 @@ def test_the_depth_margin_covers_a_depth_source_that_puts_the_tep_nearer(sources
         ray_only=lambda: SimpleNamespace(point=fused - 0.9 * ray_dir, along_std_mm=ray_std),
         hub_only=lambda: (fused + 0.5 * ray_dir, 0.4, 12))
     planner.estimates.depth_mode = depth_mode
-    assert np.isclose(planner._depth_margin(SimpleNamespace(point=fused, along_std_mm=0.25)), expect_mm)
+    assert np.isclose(planner.estimates.depth_margin(SimpleNamespace(point=fused, along_std_mm=0.25)), expect_mm)
