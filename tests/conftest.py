@@ -3,8 +3,11 @@ modules beside this file (``train_fixtures``, ``export_fixtures``, ``pose_fixtur
 ``fuzz_properties``) importable from every test folder (the tree mirrors the packages)."""
 
 import os
+import shutil
 import sys
 from pathlib import Path
+
+import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -18,3 +21,19 @@ def pytest_configure(config):
     except ImportError:
         return
     torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def module_tmp(tmp_path_factory):
+    """``module_tmp(name)``: a new folder for one test module's shared fixtures, removed when that
+    module's tests are done. Their checkpoints and exports are ~100 MB each: kept to the end of the
+    session (``tmp_path_factory.mktemp``'s way) the suite held ~9 GB and filled CI's disk."""
+    made: list[Path] = []
+
+    def make(name: str) -> Path:
+        made.append(tmp_path_factory.mktemp(name))
+        return made[-1]
+
+    yield make
+    for path in made:
+        shutil.rmtree(path, ignore_errors=True)

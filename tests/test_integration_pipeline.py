@@ -62,8 +62,8 @@ def _config_with_hard_cases(path: Path) -> Path:
 
 
 @pytest.fixture(scope="module")
-def chain(tmp_path_factory) -> dict:
-    root = tmp_path_factory.mktemp("chain")
+def chain(module_tmp) -> dict:
+    root = module_tmp("chain")
     ds, runs, models = root / "ds", root / "runs", root / "models"
     _gen("render", "--out", ds, "--config", _config_with_hard_cases(root / "gen.yaml"), "--count", COUNT,
          "--seed", SEED, "--width", W, "--height", H, "--samples", 1, "--workers", 1, "--quiet")

@@ -19,8 +19,8 @@ from colibri_dock.sim.trial import run_simulation
 
 
 @pytest.fixture(scope="module")
-def logs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("replan")
+def logs(module_tmp):
+    root = module_tmp("replan")
     docked = run_simulation(DockConfig(), 1, 2024, perception="noisy", log_dir=root / "docked")[0]
     over = run_simulation(DockConfig(), 1, 77, perception="noisy", faults="overspeed@1.5", log_dir=root / "over")[0]
     assert docked.outcome == "docked" and over.outcome == "violation"

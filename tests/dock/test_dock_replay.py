@@ -14,8 +14,8 @@ from colibri_dock.sim.trial import run_simulation
 
 
 @pytest.fixture(scope="module")
-def sim_log(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("logs")
+def sim_log(module_tmp) -> Path:
+    d = module_tmp("logs")
     res = run_simulation(DockConfig(), 1, 2, perception="noisy", log_dir=d)[0]
     assert res.success
     return d / "trial_0000.jsonl"

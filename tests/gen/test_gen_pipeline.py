@@ -46,8 +46,8 @@ def digest(root: Path) -> str:
 
 
 @pytest.fixture(scope="module")
-def ref(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("gen") / "ref"
+def ref(module_tmp) -> Path:
+    out = module_tmp("gen") / "ref"
     run_cli("render", "--out", out, "--count", 6, "--workers", 1, *TINY)
     return out
 

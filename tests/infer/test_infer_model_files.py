@@ -27,8 +27,8 @@ torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def shipped(tmp_path_factory):
-    root = tmp_path_factory.mktemp("models_dir")
+def shipped(module_tmp):
+    root = module_tmp("models_dir")
     c = make_tiny_checkpoints(root)
     r = train_cli("export", "--tep", c["tep_ckpt"], "--pose", c["pose_ckpt"], "--out", root / "models",
                   "--weights-dtype", "fp16", "--check-data", c["tep_data"])

@@ -30,9 +30,9 @@ Measured again without re-exporting.
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
+def exported(module_tmp):
     """One tiny export (both models) with a JSON card extra, as tests/train/test_train_export.py's."""
-    root = tmp_path_factory.mktemp("card")
+    root = module_tmp("card")
     c = make_tiny_checkpoints(root)
     card = write_card_extra(root)
     r = train_cli("export", "--tep", c["tep_ckpt"], "--pose", c["pose_ckpt"], "--out", root / "m", "--card-extra", card)

@@ -22,8 +22,8 @@ torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("export")
+def tiny(module_tmp):
+    root = module_tmp("export")
     c = make_tiny_checkpoints(root)
     card = write_card_extra(root)
     for name, extra in (("m32", []), ("m16", ["--weights-dtype", "fp16", "--check-data", c["tep_data"]])):

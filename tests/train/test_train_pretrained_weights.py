@@ -10,8 +10,8 @@ from colibri_train.tep.model import build_tep_model, load_encoder_weights
 
 
 @pytest.fixture(scope="module")
-def resnet34_file(tmp_path_factory):
-    path = tmp_path_factory.mktemp("w") / "resnet34.pth"
+def resnet34_file(module_tmp):
+    path = module_tmp("w") / "resnet34.pth"
     net = torchvision.models.resnet34(weights=None)
     torch.save({"state_dict": net.state_dict()}, path)  # wrapped, as many training scripts save
     return path, net.state_dict()

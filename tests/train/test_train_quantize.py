@@ -21,8 +21,8 @@ torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("quantize")
+def tiny(module_tmp):
+    root = module_tmp("quantize")
     c = make_tiny_checkpoints(root)
     r = train_cli("export", "--tep", c["tep_ckpt"], "--pose", c["pose_ckpt"], "--out", root / "ref")
     assert r.exit_code == 0, r.output

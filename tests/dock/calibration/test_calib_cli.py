@@ -34,8 +34,8 @@ def assert_one_line_error(result, *words: str) -> str:
 
 
 @pytest.fixture(scope="module")
-def synth_set(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("cli") / "set"
+def synth_set(module_tmp):
+    folder = module_tmp("cli") / "set"
     r = invoke("synth", "--out", folder, "--board", BOARD, "--width", 640, "--height", 360, "--poses-count", 25,
                "--perturb-mm", 0.8, "--perturb-deg", 1.0, "--seed", 4)
     assert r.exit_code == 0, r.output

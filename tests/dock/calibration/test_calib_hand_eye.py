@@ -39,8 +39,8 @@ def truth_T_tool_cam() -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def clean_set(tmp_path_factory, camera, truth_T_tool_cam):
-    folder = tmp_path_factory.mktemp("hand_eye_clean")
+def clean_set(module_tmp, camera, truth_T_tool_cam):
+    folder = module_tmp("hand_eye_clean")
     s = make_synthetic_set(folder, camera, truth_T_tool_cam, SPEC, n_poses=20, tilt_max_rad=0.45, seed=1)
     views, not_found = load_views(folder, folder / "poses.jsonl", camera, SPEC)
     return s, views, not_found

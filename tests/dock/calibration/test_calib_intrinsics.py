@@ -22,8 +22,8 @@ def truth_camera() -> CameraModel:
 
 
 @pytest.fixture(scope="module")
-def calib_set(tmp_path_factory, truth_camera):
-    folder = tmp_path_factory.mktemp("intrinsics")
+def calib_set(module_tmp, truth_camera):
+    folder = module_tmp("intrinsics")
     T_tool_cam = load_transform_yaml(default_config_path("hand_eye.yaml"))
     make_synthetic_set(folder, truth_camera, T_tool_cam, SPEC, n_poses=30, tilt_max_rad=0.45, seed=3)
     return folder

@@ -85,7 +85,7 @@ def test_windows_are_the_whole_render_and_the_rest_is_the_quarter_frame(world, f
 
 
 @pytest.fixture(scope="module")
-def tiny_models(tmp_path_factory):
+def tiny_models(module_tmp):
     """Untrained TEP (coarse-to-fine, 32 px fine window) + pose nets exported for 320x180 frames."""
     torch = pytest.importorskip("torch")
     from colibri_train.checkpoint import save_checkpoint
@@ -95,7 +95,7 @@ def tiny_models(tmp_path_factory):
     from colibri_train.tep.model import build_tep_model
 
     torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("fovea_models")
+    root = module_tmp("fovea_models")
     torch.manual_seed(0)
     tep_cfg = {"model": {"encoder": "resnet18", "decoder_channels": [16, 16, 16, 16, 16]}, "image_size": [W, H]}
     save_checkpoint(root / "tep.pt", task_name="tep", model=build_tep_model(tep_cfg), step=0, epoch=0,

@@ -24,15 +24,15 @@ TINY = {"crop": {"size_px": 48, "input_size": 32, "reference_width": None},
 
 
 @pytest.fixture(scope="module")
-def pose_data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pose")
+def pose_data(module_tmp):
+    root = module_tmp("pose")
     return make_pose_dataset(root / "ds", 8, seed=3)
 
 
 @pytest.fixture(scope="module")
-def trained_run(pose_data, tmp_path_factory):
+def trained_run(pose_data, module_tmp):
     """Overfit 8 tiny crops through the shared engine (train and val on the same frames)."""
-    out = tmp_path_factory.mktemp("run") / "run"
+    out = module_tmp("run") / "run"
     cfg = load_pose_config(overrides={"data": {"train": [str(pose_data)], "val": [str(pose_data)]}, **TINY})
     task = PoseTask(cfg)
     torch.manual_seed(0)

@@ -25,9 +25,9 @@ def _cli(*args):
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory):
+def trained(module_tmp):
     """6 tiny frames (96x64, sub-pixel TEPs), overfit for 40 steps with the paper's loss and sigma."""
-    root = tmp_path_factory.mktemp("tep")
+    root = module_tmp("tep")
     ds = make_tep_dataset(root / "ds", n=6, size=(96, 64), seed=1)
     run = root / "run"
     r = _cli("tep", "--data", ds, "--val", ds, "--out", run, "--steps", 40, "--batch", 6, "--lr", 3e-3,
