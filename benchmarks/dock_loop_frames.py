@@ -93,6 +93,7 @@ def _frame_row(per, camera, optics, img: np.ndarray, m: dict, i: int) -> dict:
     """One cold frame through the perception vs its truth."""
     from colibri_core.rotations import angle_between_axes
     from colibri_dock.cameras.base import Frame
+    from colibri_dock.perception.geometry import hub_depth
 
     T, T_tool = np.asarray(m["T_cam_trocar"]), np.asarray(m["T_cam_tool"])
     tep_cam, axis_cam = T[:3, 3], T[:3, 2]
@@ -111,10 +112,14 @@ def _frame_row(per, camera, optics, img: np.ndarray, m: dict, i: int) -> dict:
 
     ex = est.extra or {}
     fit = ex.get("fit") or {}
+    # the reported hub size as the planner's depth (along the TEP ray) minus the true distance; the true
+    # axis converts it, so this is the size's own error
+    hub_err = None if est.hub_major_px is None else float(
+        hub_depth(camera, est.tep_px, axis_cam, est.hub_major_px, per.trocar.hub_diameter_mm) - np.linalg.norm(tep_cam))
     row.update(tep_err_px=float(np.linalg.norm(np.asarray(est.tep_px) - tep_px)), source=ex.get("axis_source"),
                net_deg=deg(ex.get("net_axis_cam")), reported_deg=deg(est.axis_cam),
                fit_reason=fit.get("reason", "no fit run") if fit else "no fit run",
-               hub_refused=ex.get("hub_refused") or "")
+               hub_refused=ex.get("hub_refused") or "", hub_depth_err_mm=hub_err)
     return row
 
 
@@ -155,6 +160,10 @@ def summarize(rows: list[dict]) -> dict:
         out["by_blur"].append({"blur_px": [lo, hi], "found": len(b), "fit_accepted": len(fit),
                                "fit_median_deg": float(np.median(fit)) if fit else None,
                                "net_median_deg": float(np.median(net)) if net else None})
+    hub = np.array([r["hub_depth_err_mm"] for r in found if r.get("hub_depth_err_mm") is not None])
+    out["hub"] = {"measured": len(hub), "median_abs_err_mm": float(np.median(np.abs(hub))) if len(hub) else None,
+                  "median_err_mm": float(np.median(hub)) if len(hub) else None,
+                  "over_1mm": int(np.sum(np.abs(hub) > 1.0))}
     out["fit_reasons"] = collections.Counter(r["fit_reason"].split(" (")[0] or "accepted" for r in found).most_common()
     out["hub_refused"] = collections.Counter(r["hub_refused"].split(" (")[0] or "-" for r in found).most_common()
     return out
@@ -171,6 +180,10 @@ def _print(summary: dict) -> None:
         f = "-" if b["fit_median_deg"] is None else f"{b['fit_median_deg']:.2f}"
         n = "-" if b["net_median_deg"] is None else f"{b['net_median_deg']:.2f}"
         print(f"| {b['blur_px'][0]:g}-{b['blur_px'][1]:g} | {b['found']} | {b['fit_accepted']} | {f} | {n} |")
+    h = s["hub"]
+    if h["measured"]:
+        print(f"hub sizes {h['measured']}: their depth {h['median_err_mm']:+.2f} mm (median), |error| median "
+              f"{h['median_abs_err_mm']:.2f} mm, {h['over_1mm']} over 1 mm")
     print("fit verdicts:", s["fit_reasons"])
     print("hub fit refusals:", s["hub_refused"])
 

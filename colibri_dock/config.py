@@ -93,6 +93,9 @@ class LearnedPerceptionConfig(StrictModel):
     #                                                  0.985 before, from 640x360 sharp renders; the YAML: 0.989, the
     #                                                  render-in-the-loop trials); recalibrate on the rig. Both sizes
     #                                                  get it: the hub fit's and the trocar-model fit's
+    hub_axis_search_deg: float = Field(0.0, ge=0, le=40)  # the hub fit scores the axes within this of the
+    #                                                  network's (where the instrument tip is off the hub) and the
+    #                                                  hub size and the model fit's seed take the best (0: off)
     tracking: bool = True                            # after a detection: detector on an ROI around the last TEP
     tracking_roi_px: int = Field(256, ge=32)         # ROI side (full-resolution pixels)
     tracking_full_every: int = Field(30, ge=1)       # a whole-frame pass at least every N frames
@@ -200,6 +203,9 @@ class GateConfig(StrictModel):
     min_fit_axes: int = Field(0, ge=0)                # > 0, where the perception fits the trocar model: the axis
     #                                                   in use must be the mean of this many of the fit's axes
     #                                                   (planner.axis_fit_min > 0), not the network's alone; 0: off
+    max_few_fit_dev_rad: float = Field(0.0, ge=0)    # > 0: with fewer fitted axes in use than the axis check's
+    #                                                   median needs (InsertionGate.MIN_AXES), each within this of
+    #                                                   their mean; 0: off
     tip_frames: int = Field(3, ge=1)                  # latest TEP detections (median) compared with the tip
     lead_mm: float = Field(1.0, ge=0)                 # checked this far before the near zone (while moving)
     retreat_mm: float = Field(3.0, gt=0)              # back along the tool axis after a failed gate

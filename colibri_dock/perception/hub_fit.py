@@ -85,6 +85,8 @@ class _HubFit:
     tep_px: np.ndarray | None = None   # refined TEP pixel (camera pixels)
     blur_px: float = float("nan")      # blur disc at the fit (px of the image): the larger of the one
     #                                    measured across the lumen rim and the optics' at the fitted depth
+    axis_cam: np.ndarray | None = None  # the axis the fit used (the given one, or the axis search's)
+    searched: bool = False              # ... the axis search's (it fitted the image better than the given one)
 
 
 @dataclass(frozen=True)
@@ -157,9 +159,9 @@ def _hub_scores(img: _EdgeImage, cam: CameraModel, rays: np.ndarray, rhos: np.nd
                 edges: _HubEdges, radial: np.ndarray, delta_px: float | np.ndarray = 1.0):
     """``(score, lumen, top, mu)`` (each (N,)) of the hub model with its TEP at ``rays[i] * rhos[i]``.
 
-    ``radial``: (n, 3) unit vectors around the axis (``hub_rim_points`` of a unit circle). Each
-    model edge is probed ``delta_px`` (a number, or one per candidate) inside and outside along its
-    projected normal:
+    ``radial``: (n, 3) unit vectors around the axis (``hub_rim_points`` of a unit circle), or (N, n, 3)
+    with ``axis`` (N, 3): one axis per candidate. Each model edge is probed ``delta_px`` (a number, or
+    one per candidate) inside and outside along its projected normal:
 
     * lumen rim: outside minus inside (the lumen is dark), signed;
     * top face: its intensity ``mu`` is the median on a ring between the lumen and the rim; at its
@@ -167,13 +169,15 @@ def _hub_scores(img: _EdgeImage, cam: CameraModel, rays: np.ndarray, rhos: np.nd
       outside must differ from ``mu`` and the inside must not: ``|I_out - mu| - |I_in - mu|``
       (any lighting polarity; metal speckle outside helps, a grey level inside hurts).
     The score is ``sqrt(lumen * top)``: both must fit at once."""
-    N, n = len(rhos), radial.shape[0]
+    N, n = len(rhos), radial.shape[-2]
     tep = rays * rhos[:, None]                                         # (N, 3)
-    e = radial[None]                                                   # (1, n, 3)
+    e = radial if radial.ndim == 3 else radial[None]                   # (N or 1, n, 3)
+    rim = edges.rim_z * (axis[:, None] if np.ndim(axis) == 2 else axis)   # the wall's top along the axis
     ring = 0.5 * (edges.lumen_r + edges.top_r)
+    e = np.broadcast_to(e, (N, n, 3))
     p = np.concatenate([tep[:, None] + edges.lumen_r * e,               # dark lumen rim
                         tep[:, None] + edges.top_r * e,                 # top face's outer edge
-                        tep[:, None] + edges.hub_r * e + edges.rim_z * axis,  # the rim below the chamfer
+                        tep[:, None] + edges.hub_r * e + rim,           # the rim below the chamfer
                         tep[:, None] + ring * e], axis=1)               # inside the top face
     q = p[:, :3 * n] + 0.02 * np.concatenate([e, e, e], axis=1)
     uv = cam.project(np.concatenate([p.reshape(-1, 3), q.reshape(-1, 3)]))
@@ -192,6 +196,46 @@ def _hub_scores(img: _EdgeImage, cam: CameraModel, rays: np.ndarray, rhos: np.nd
     lumen, top = np.nan_to_num(lumen), np.nan_to_num(top)
     score = np.sqrt(np.maximum(lumen, 0.0) * np.maximum(top, 0.0))
     return score, lumen, top, np.nan_to_num(mu[:, 0])
+
+
+def _sharp_distances(rhos: np.ndarray, ray: np.ndarray, cam: CameraModel, optics, max_blur_px: float,
+                     rho_seed: float) -> np.ndarray:
+    """The candidate distances the axis search scores: where the optics image the TEP with at most
+    ``max_blur_px`` of blur (a blurred hub does not pin its axis down), without optics within a factor
+    1.4 of the seed axis's best distance."""
+    if optics is not None:
+        keep = np.asarray(optics.blur_px(cam, ray[2] * rhos)) <= max_blur_px
+    else:
+        keep = np.abs(np.log(rhos / rho_seed)) <= np.log(1.4)
+    return rhos[keep]
+
+
+def _search_axis(img: _EdgeImage, cam: CameraModel, ray: np.ndarray, axis: np.ndarray, edges: _HubEdges,
+                 rhos: np.ndarray, max_deg: float, step_deg: float) -> tuple[float, np.ndarray] | None:
+    """``(score, axis)``: the best hub score over the axes of a cone of ``max_deg`` around ``axis``
+    (rings ``step_deg`` apart, then a cone of one step around the best at half the step) and the
+    distances ``rhos``; None when there are none or no axis shows the top face."""
+    from colibri_core.rotations import rotation_from_axis
+    from colibri_dock.perception.trocar_fit import _cone_rotations
+
+    if len(rhos) == 0:
+        return None
+    best: tuple[float, np.ndarray] | None = None
+    centre, half, step = axis, max_deg, step_deg
+    for _ in range(2):
+        axes = (rotation_from_axis(centre)[None] @ _cone_rotations(half, step))[:, :, 2]
+        axes = axes[axes @ -ray > 0.05]                                  # the top face towards the camera
+        if len(axes) == 0:
+            return best
+        dirs = np.stack([hub_rim_points(np.zeros(3), a, 2.0, n=24) for a in axes])   # (K, 24, 3)
+        k, j = np.meshgrid(np.arange(len(axes)), np.arange(len(rhos)), indexing="ij")
+        k, j = k.ravel(), j.ravel()
+        sc = _hub_scores(img, cam, np.repeat(ray[None], len(k), 0), rhos[j], axes[k], edges, dirs[k])[0]
+        i = int(np.argmax(sc))
+        if best is None or sc[i] > best[0]:
+            best = (float(sc[i]), axes[k[i]])
+        centre, half, step = best[1], step, 0.5 * step
+    return best
 
 
 # the lumen rim's 20-80 % rise (px) is sqrt(w0^2 + (k b)^2) for a blur disc of diameter b; w0^2 =
@@ -268,9 +312,18 @@ def hub_edge_blur_px(rgb, camera: CameraModel, tep_cam, axis_cam, hub_diameter_m
 def fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
              distance_range_mm=(15.0, 120.0), steps: int = 60, trocar=None, min_major_px: float = 12.0,
              max_runner_up: float = 0.8, tep_search_px: float = 2.0, min_lumen_contrast: float = 0.3,
-             min_edge_contrast: float = 0.1, optics=None, max_blur_px: float = DEFAULT_MAX_BLUR_PX) -> _HubFit:
+             min_edge_contrast: float = 0.1, optics=None, max_blur_px: float = DEFAULT_MAX_BLUR_PX,
+             axis_search_deg: float = 0.0, axis_search_step_deg: float = 8.0,
+             axis_search_blur_px: float = 4.5) -> _HubFit:
     """The fit behind :func:`hub_major_from_image`, with its diagnostics (``reason``: why it was
-    refused, e.g. ``defocused ...``)."""
+    refused, e.g. ``defocused ...``).
+
+    ``axis_search_deg`` > 0: the given axis is only a seed: the coarse search also scores every axis
+    in a cone of that half-angle around it (:func:`_search_axis`, at the distances the optics image
+    with at most ``axis_search_blur_px`` of blur) and goes on with the one whose hub fits the image
+    best (``_HubFit.axis_cam``). The size and the distance depend on the axis: on the loop's renders
+    the axis network was 10-29 deg off beside the trocar, its hub 1.5-15 mm too deep or refused as
+    defocused, while the true axis found the distance (BENCHMARKS.md, "The hub fit searches the axis")."""
     rgb, cam = _image_and_camera(rgb, camera)
     axis = np.asarray(axis_cam, float)
     axis = axis / np.linalg.norm(axis)
@@ -298,6 +351,16 @@ def fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
     log_r = np.linspace(np.log(lo), np.log(hi), max(int(steps), 8))
     s = along(ray, np.exp(log_r), coarse_dirs)[0]
     ib = int(np.argmax(s))
+    searched = False
+    if axis_search_deg > 0:
+        near = _sharp_distances(np.exp(log_r), ray, cam, optics, axis_search_blur_px, float(np.exp(log_r[ib])))
+        found = _search_axis(img, cam, ray, axis, edges, near, axis_search_deg, axis_search_step_deg)
+        if found is not None and found[0] > s[ib]:
+            axis, searched = found[1], True
+            coarse_dirs = hub_rim_points(np.zeros(3), axis, 2.0, n=48)
+            fine_dirs = hub_rim_points(np.zeros(3), axis, 2.0, n=96)
+            s = along(ray, np.exp(log_r), coarse_dirs)[0]
+            ib = int(np.argmax(s))
     rho = float(np.exp(log_r[ib]))
     # runner-up: the best other local maximum at a distance more than 20 % away
     peaks = [i for i in range(len(s)) if (i == 0 or s[i] >= s[i - 1]) and (i == len(s) - 1 or s[i] >= s[i + 1])]
@@ -307,7 +370,7 @@ def fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
     probe_px = 1.0   # how far the edges are probed (px): half the blur disc at the coarse peak
     if blur_px > max_blur_px:
         return _HubFit(None, 0.0, f"defocused (blur disc {blur_px:.1f} px > {max_blur_px:g} at {rho:.1f} mm)",
-                       rho, float(s[ib]), runner_up)
+                       rho, float(s[ib]), runner_up, axis_cam=axis, searched=searched)
     if blur_px > 2.0:
         # from here on, probe half the blur disc at the coarse peak's depth (one probe distance for
         # every candidate keeps their scores comparable; the runner-up scaled alike)
@@ -335,7 +398,7 @@ def fit_hub(rgb, camera: CameraModel, tep_px, axis_cam, hub_diameter_mm: float,
     best, lumen, top, mu = float(sf[j]), float(lf[j]), float(tf[j]), max(float(mf[j]), 1.0)
     major_img = hub_major_px(cam, ray * rho, axis, hub_diameter_mm)
     fit = _HubFit(major_img * camera.width / cam.width, 0.0, "", rho, best, runner_up, lumen / mu, top / mu,
-                  camera.project((ray * rho)[None])[0])
+                  camera.project((ray * rho)[None])[0], axis_cam=axis, searched=searched)
     uv = cam.project(hub_rim_points(ray * rho, axis, 2.0 * edges.collar_r, n=24))
     blur_edge = _blur_from_edge_width(_lumen_edge_width(img, cam, ray * rho, axis, edges), img.sigma)
     blur_fit = 0.0 if optics is None else float(optics.blur_px(cam, ray[2] * rho))

@@ -170,6 +170,7 @@ class LearnedPerception(Perception):
         scale = np.array([raw.shape[1] / rgb.shape[1], raw.shape[0] / rgb.shape[0]])
         cam_raw = self._camera_for(raw)
         self._hub_refused = ""
+        self._frame_hub = None   # this frame's hub fit, once run (the model fit's seed, then the size)
         meas = self._measure(raw, rgb, cam_raw, rescale_px(det.tep_px, scale))
         tep = self._tep_filter.update(meas["tep_px"])
         # a fit held within the filter's window outranks the network: its frames keep the window's fits
@@ -256,10 +257,12 @@ class LearnedPerception(Perception):
         if lock is not None:
             dist = float(np.linalg.norm(lock.tep_cam_mm))
         else:
-            major, _, self._hub_refused = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar, self.optics)
-            if major is None:
+            hub = self._frame_hub = self._fit_hub(raw, cam_raw, tep_raw, axis)
+            self._hub_refused = hub.reason
+            if hub.major_px is None:
                 return None
-            dist = hub_depth(cam_raw, tep_raw, axis, major, self.trocar.hub_diameter_mm)
+            axis = np.asarray(hub.axis_cam, float)   # the given one, or the axis search's where it fitted better
+            dist = hub_depth(cam_raw, tep_raw, axis, hub.major_px, self.trocar.hub_diameter_mm)
         fit = fit_trocar(raw, cam_raw, tep_raw, axis, dist, trocar=self.trocar, cfg=self.cfg.fit,
                          refine_only=net is None)
         self.timings["fit_s"] = time.perf_counter() - t0
@@ -287,14 +290,40 @@ class LearnedPerception(Perception):
         if not c.measure_hub or (self._hub_count - 1) % c.hub_every:
             return None
         t0 = time.perf_counter()
-        major, _score, self._hub_refused = _hub_major(raw, cam_raw, tep_raw, axis, self.trocar, self.optics)
+        # the model fit's seed already fitted the hub on this frame with the same TEP and axis: the same result
+        hub = self._frame_hub if self._frame_hub is not None else self._fit_hub(raw, cam_raw, tep_raw, axis)
+        self._hub_refused = hub.reason
         self.timings["hub_s"] = time.perf_counter() - t0
-        return None if major is None else major * c.hub_scale
+        return None if hub.major_px is None else hub.major_px * c.hub_scale
+
+    def _fit_hub(self, raw, cam_raw: CameraModel, tep_raw: np.ndarray, axis: np.ndarray):
+        """The hub-size fit (:func:`colibri_dock.perception.hub_fit.fit_hub`), searching the axis
+        around ``axis`` (``hub_axis_search_deg``) unless the instrument's tip is over the hub."""
+        search = self.cfg.hub_axis_search_deg
+        if search > 0 and self._tip_over_hub(cam_raw, tep_raw):
+            search = 0.0
+        return _hub_fit(raw, cam_raw, tep_raw, axis, self.trocar, self.optics, axis_search_deg=search)
+
+    def _tip_over_hub(self, cam_raw: CameraModel, tep_raw: np.ndarray) -> bool:
+        """The calibrated tip pixel within the hub's radius of the TEP, as large as the hub looks at the
+        tip's own depth (the TEP lies beyond the tip): the tip hides part of the edges the hub fit scores."""
+        from colibri_core.transforms import invert_T
+        from colibri_dock.perception.geometry import calibrated_tip_px
+
+        T = getattr(self.tip_detector, "T_tool_cam", None)   # the calibrated hand-eye (none: no tip known)
+        if T is None:
+            return False
+        tip_depth = float(invert_T(T)[2, 3])
+        tip = rescale_px(calibrated_tip_px(self.camera, T),
+                         (cam_raw.width / self.camera.width, cam_raw.height / self.camera.height))
+        hub_px = cam_raw.fx * 0.5 * self.trocar.hub_diameter_mm / max(tip_depth, 1.0)
+        return float(np.linalg.norm(np.asarray(tep_raw, float) - tip)) < hub_px
 
 
-def _hub_major(rgb, cam, tep, axis, trocar, optics=None) -> tuple[float | None, float, str]:
-    """``(major px or None, quality, why refused or "")`` of the hub-size fit."""
+def _hub_fit(rgb, cam, tep, axis, trocar, optics=None, axis_search_deg: float = 0.0):
+    """The hub-size fit's result (``major_px`` None where refused, ``reason`` why, ``distance_mm``
+    where it found the hub, ``axis_cam`` the axis it used)."""
     from colibri_dock.perception.hub_fit import fit_hub
 
-    fit = fit_hub(rgb, cam, tep, axis, trocar.hub_diameter_mm, trocar=trocar, optics=optics)
-    return fit.major_px, fit.quality, fit.reason
+    return fit_hub(rgb, cam, tep, axis, trocar.hub_diameter_mm, trocar=trocar, optics=optics,
+                   axis_search_deg=axis_search_deg)

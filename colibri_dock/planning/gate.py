@@ -10,7 +10,8 @@ estimate must pass five checks, each its own function:
 * **fit**: where the perception fits the trocar model, the axis in use is the fit's
   (``min_fit_axes`` of its axes in the window), not the axis network's alone, whose error per view
   is consistent across views (the axis check cannot see it) and reached 8-10 deg on the
-  generator's randomized looks, where the fit read none of the frames;
+  generator's randomized looks, where the fit read none of the frames; while the fitted axes are
+  fewer than the axis check needs, each agrees with their mean (``max_few_fit_dev_rad``);
 * **depth**: the monocular hub-size depth agrees with the triangulated ray depth within their
   joint uncertainty, and a hub was measured at all (a detection off the trocar shows no hub); once
   the hub size contradicted the rays, the retries take the rays' depth alone
@@ -115,6 +116,21 @@ class InsertionGate:
         if n < need or not est.axis_from_fit:
             return (f"the trocar axis rests on the axis network alone ({n} of the {need} axes of the trocar-model "
                     "fit needed): not confirmed by the trocar's outline")
+        return self._few_fits_agree(est, values)
+
+    def _few_fits_agree(self, est: BaseFrameEstimates, values: dict) -> str | None:
+        """Fewer fitted axes in use than the axis check's median needs (``MIN_AXES``): each within
+        ``max_few_fit_dev_rad`` of their mean. A fit wrong the same way from a few neighbouring views
+        outvotes a right one in the robust mean and would pass a median (render 2031/10: 4 fits 13-15
+        deg off from ~21 deg views, 1 right; inserted 14 deg off)."""
+        limit, seen = self.cfg.max_few_fit_dev_rad, est.checked_axes()
+        if limit <= 0 or len(seen) >= self.MIN_AXES:
+            return None
+        worst = float(np.max(np.arccos(np.clip(seen @ est.axis_base, -1.0, 1.0))))
+        values["few_fit_dev_rad"] = worst
+        if worst > limit:
+            return (f"the trocar-model fit's {len(seen)} axes disagree: one is {np.degrees(worst):.1f} deg from their "
+                    f"mean (limit {np.degrees(limit):.1f} deg with fewer than {self.MIN_AXES})")
         return None
 
     def watch(self, est: BaseFrameEstimates, values: dict) -> tuple[str, str]:

@@ -50,6 +50,10 @@ perception:
     hub_every: 2          # ... on every N-th frame with a TEP (a fit costs ~20-35 ms at 1280x720; 1: every frame)
     hub_scale: 0.989      # x both measured hub sizes (hub fit, model fit): their mean bias in the render-in-the-loop
     #                       trials (+1.1 %, benchmarks/dock_refit_noisy.py; static sharp renders: -0.7 %); recalibrate on the rig
+    hub_axis_search_deg: 24  # the hub fit scores the axes within this of the network's (not where the tip is over the
+    #                       hub) and the size and the model fit's seed take the best: the network 10-29 deg off beside
+    #                       the trocar had the hub 1.5-15 mm deep or "defocused"; training-look renders 28/40 (was
+    #                       27/40) with the gate's max_few_fit_dev_rad, whose case it made (BENCHMARKS.md (q)-(r))
     tracking: true        # after a detection: the detector runs on an ROI around the last filtered TEP ...
     tracking_roi_px: 128  # ... of this side (full-resolution pixels; the shipped detector's fine crop. 96 px is 1.1-1.4x
     #                       the rate (BENCHMARKS.md "The rate") but lost 7 of 40 training-look render trials that 128
@@ -187,6 +191,10 @@ planner:
     #                       off (render 2029/6, shifted look: lumen push 0.50 mm; now docked, 4.1 deg); 172 logged
     #                       render trials re-planned: both bad insertions caught, 2 of ~100 docked changed (one run
     #                       closed loop: 2030/12 retreats, then loses the trocar); BENCHMARKS (p)
+    max_few_fit_dev_rad: 0.10472  # fewer fitted axes than the axis check's median needs (10): each within 6 deg of
+    #                       their mean (render 2031/10 with the hub's axis search: 4 fits 13-15 deg off from ~21 deg
+    #                       views outvoted the right one, inserted 14 deg off; now retreats, docks at 2.0 deg; costs
+    #                       2031/14 and /16, a single fit 19-27 deg off the right majority; noisy 200 unchanged)
     lead_mm: 1.0          # checked this far before the near zone, while moving; the tip waits there until it passes
     retreat_mm: 3.0       # a failed check: back along the tool axis (shortened inside the joint range) ...
     max_retries: 2        # ... and acquire afresh, this many times; then abort (commanded stop)

@@ -10,12 +10,12 @@ pytestmark = pytest.mark.blender
 
 
 @pytest.fixture(scope="module")
-def trial_logs(tmp_path_factory):
+def trial_logs(module_tmp):
     from typer.testing import CliRunner
 
     from colibri_dock.cli import app
 
-    root = tmp_path_factory.mktemp("loop")
+    root = module_tmp("loop")
     cfg = root / "dock.yaml"
     cfg.write_text("sim: {time_limit_s: 0.2, render: {latency_s: 0.0}}\n"
                    "perception: {learned: {min_confidence: 0.0, measure_hub: false}}\n")
@@ -37,6 +37,7 @@ def test_frames_at_the_logged_poses_and_their_cold_evaluation(trial_logs, tmp_pa
     assert res["overrides"] == {"perception": {"learned": {"coarse_peaks": 2}}}
     assert s["frames"] == 2 and s["found"] + s["missed_tip_over_tep"] + s["missed_otherwise"] == 2
     assert sum(b["found"] for b in s["by_blur"]) == s["found"]
+    assert s["hub"]["measured"] == sum(r.get("hub_depth_err_mm") is not None for r in res["rows"]) == 0  # hub off
     for row in res["rows"]:
         assert row["depth_mm"] > 10 and row["blur_px"] >= 0 and ("tep_err_px" in row) == row["found"]
 

@@ -184,3 +184,37 @@ def test_the_blur_is_measured_from_the_lumen_rim():
     # at 4 px the same optics measure it
     fit = fit_hub(_defocused(sharp, 4.0), CAM, CAM.project(tep[None])[0], axis, 2.0, optics=focused_here)
     assert fit.major_px == pytest.approx(hub_major_px(CAM, tep, axis, 2.0), rel=0.03)
+
+
+def _tilted(axis: np.ndarray, deg: float, about) -> np.ndarray:
+    """``axis`` turned by ``deg`` about the normal of the plane it spans with ``about``."""
+    k = np.cross(axis, about)
+    k = k / np.linalg.norm(k)
+    t = np.radians(deg)
+    return np.cos(t) * axis + np.sin(t) * np.cross(k, axis)
+
+
+@pytest.mark.parametrize("seed_deg", [15.0, 20.0])
+def test_the_axis_search_finds_the_hub_a_wrong_seed_axis_mis_sized(seed_deg):
+    """The hub's size depends on the axis it is fitted with: seeded 15-20 deg off (the axis network
+    beside the trocar on the loop's renders) the size is 2-3 % off; with ``axis_search_deg`` the fit
+    scores the axes of a cone around the seed and finds the hub's own, the size within 1 %. A seed
+    that is right stays (nothing fits better)."""
+    from colibri_core.camera import read_camera_optics
+    from colibri_core.rotations import angle_between_axes
+    from colibri_dock.perception.hub_fit import fit_hub
+
+    optics = read_camera_optics(default_config_path("camera.yaml"))
+    tep = np.array([1.5, 2.5, 41.5])
+    axis = _tilted(-tep / np.linalg.norm(tep), 21.0, [1.0, 0.0, 0.0])   # 21 deg from the line of sight
+    rgb = _defocused(_draw_hub(CAM, tep, axis), float(optics.blur_px(CAM, tep[2])))
+    tep_px, truth = CAM.project(tep[None])[0], hub_major_px(CAM, tep, axis, 2.0)
+    seed = _tilted(axis, seed_deg, [1.0, 0.0, 0.0])
+    plain = fit_hub(rgb, CAM, tep_px, seed, 2.0, optics=optics)
+    assert abs(plain.major_px / truth - 1) > 0.015 and not plain.searched
+    found = fit_hub(rgb, CAM, tep_px, seed, 2.0, optics=optics, axis_search_deg=24.0)
+    assert found.searched and found.major_px == pytest.approx(truth, rel=0.01)
+    assert np.degrees(angle_between_axes(found.axis_cam, axis)) < 4.0
+    assert found.distance_mm == pytest.approx(np.linalg.norm(tep), rel=0.01)
+    right = fit_hub(rgb, CAM, tep_px, axis, 2.0, optics=optics, axis_search_deg=24.0)
+    assert not right.searched and right.major_px == fit_hub(rgb, CAM, tep_px, axis, 2.0, optics=optics).major_px

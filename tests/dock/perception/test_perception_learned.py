@@ -23,7 +23,7 @@ torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def models_dir(tmp_path_factory) -> Path:
+def models_dir(module_tmp) -> Path:
     """Untrained TEP (resnet18, thin decoder) + pose (32 px crops) checkpoints, exported to ONNX."""
     from colibri_train.checkpoint import save_checkpoint
     from colibri_train.export import export_tep, write_models_json
@@ -31,7 +31,7 @@ def models_dir(tmp_path_factory) -> Path:
     from colibri_train.pose.model import AxisNet
     from colibri_train.tep.model import build_tep_model
 
-    root = tmp_path_factory.mktemp("models")
+    root = module_tmp("models")
     torch.manual_seed(0)
     tep_cfg = {"model": {"encoder": "resnet18", "decoder_channels": [16, 16, 16, 16, 16]}, "image_size": [96, 54]}
     save_checkpoint(root / "tep.pt", task_name="tep", model=build_tep_model(tep_cfg), step=0, epoch=0,
@@ -306,17 +306,18 @@ def test_tracking_uses_the_roi_then_falls_back_to_the_whole_frame(models_dir):
 def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
     import colibri_dock.perception.learned as learned_mod
     from colibri_dock.config import LearnedPerceptionConfig
+    from colibri_dock.perception.hub_fit import _HubFit
     from colibri_dock.perception.learned import LearnedPerception
     from colibri_infer.axis_regressor import AxisRegressor
     from colibri_infer.tep_detector import TepDetector
 
     calls = []
 
-    def fake_fit(rgb, cam, tep, axis, trocar, optics=None):
+    def fake_fit(rgb, cam, tep, axis, trocar, optics=None, axis_search_deg=0.0):
         calls.append(rgb.shape)
-        return 40.0, 0.9, ""   # major axis in the pixels of the (320-wide) frame, quality, no refusal
+        return _HubFit(40.0, 0.9, "")   # major axis in the pixels of the (320-wide) frame, quality, no refusal
 
-    monkeypatch.setattr(learned_mod, "_hub_major", fake_fit)
+    monkeypatch.setattr(learned_mod, "_hub_fit", fake_fit)
     camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
     det = TepDetector(_BlobNet(), expected_size=(320, 180), coarse_to_fine=False)
     reg = AxisRegressor.from_export(models_dir, backend="onnx", flip_check=False)
@@ -332,8 +333,8 @@ def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
     # and the camera in its pixels, and the result is scaled from there
     calls.clear()
     seen = []
-    monkeypatch.setattr(learned_mod, "_hub_major", lambda rgb, cam, tep, axis, trocar, optics=None: (
-        seen.append((rgb.shape, cam.width, np.asarray(tep).copy())) or (80.0, 0.9, "")))
+    monkeypatch.setattr(learned_mod, "_hub_fit", lambda rgb, cam, tep, axis, trocar, optics=None, axis_search_deg=0.0: (
+        seen.append((rgb.shape, cam.width, np.asarray(tep).copy())) or _HubFit(80.0, 0.9, "")))
     p.reset()
     big = np.full((360, 640, 3), 40, np.uint8)
     big[178:184, 298:304] = (255, 40, 40)   # the 320x180 spot at (150, 90) at twice the size
@@ -342,6 +343,52 @@ def test_hub_fit_runs_on_every_nth_frame_and_is_scaled(models_dir, monkeypatch):
     assert shape == (360, 640, 3) and cam_w == 640
     np.testing.assert_allclose(tep_raw, [300.5, 180.5], atol=1.5)
     assert e.hub_major_px == pytest.approx(80.0 * 0.985 * camera.width / 640)
+
+
+def test_the_hub_axis_search_runs_off_the_tip_and_seeds_the_model_fit(models_dir, monkeypatch):
+    """``hub_axis_search_deg``: the hub fit searches the axis around the network's unless the
+    calibrated tip lies over the hub (it hides the edges the search scores); the model fit is seeded
+    with the axis it found, and the size of the same frame is that one hub fit (not a second)."""
+    from types import SimpleNamespace
+
+    import colibri_dock.perception.learned as learned_mod
+    import colibri_dock.perception.trocar_fit as trocar_fit_mod
+    from colibri_core.transforms import invert_T
+    from colibri_dock.config import LearnedPerceptionConfig
+    from colibri_dock.perception.hub_fit import _HubFit
+    from colibri_dock.perception.learned import LearnedPerception
+    from colibri_dock.perception.trocar_fit import TrocarFitResult
+    from colibri_infer.axis_regressor import AxisRegressor
+    from colibri_infer.tep_detector import TepDetector
+
+    found = np.array([0.1, 0.3, -0.95]) / np.linalg.norm([0.1, 0.3, -0.95])
+    searches, seeds = [], []
+    monkeypatch.setattr(learned_mod, "_hub_fit", lambda rgb, cam, tep, axis, trocar, optics=None, axis_search_deg=0.0: (
+        searches.append(axis_search_deg)
+        or _HubFit(40.0, 0.9, "", distance_mm=45.0, axis_cam=found, searched=axis_search_deg > 0)))
+    monkeypatch.setattr(trocar_fit_mod, "fit_trocar", lambda rgb, cam, tep, axis, dist, **kw: (
+        seeds.append(np.asarray(axis, float)) or TrocarFitResult(False, "weak edge support")))
+    camera = CameraModel.from_yaml(default_config_path("camera.yaml"))
+    det = TepDetector(_BlobNet(), expected_size=(320, 180), coarse_to_fine=False)
+    reg = AxisRegressor.from_export(models_dir, backend="onnx", flip_check=False)
+    cfg = LearnedPerceptionConfig(filter_frames=1, min_confidence=0.3, measure_hub=True, tracking=False,
+                                  hub_every=1, hub_axis_search_deg=24.0, measure_tip=False)
+    p = LearnedPerception(camera, load_trocar_config().trocar, det, reg, cfg)
+
+    def tip_at(px) -> SimpleNamespace:   # a tip detector whose calibrated hand-eye puts the tip at ``px``
+        T_cam_tool = np.eye(4)
+        T_cam_tool[:3, 3] = camera.unproject(np.asarray(px, float)[None])[0] * 38.0
+        return SimpleNamespace(T_tool_cam=invert_T(T_cam_tool), detect=lambda rgb: None)
+
+    tep_full = np.array([(150 + 0.5) * 4 - 0.5, (90 + 0.5) * 4 - 0.5])   # the spot's pixel at 1280x720
+    for tip_px, want in ((tep_full + [300.0, 0.0], 24.0), (tep_full + [20.0, -10.0], 0.0), (None, 24.0)):
+        p.tip_detector = None if tip_px is None else tip_at(tip_px)
+        searches.clear(), seeds.clear()
+        p.reset()
+        e = p.process(frame=Frame(_spot_frame(150, 90), 0.0, 0), now=0.0)
+        assert e.found and searches == [want]                     # one hub fit on the frame: seed and size
+        np.testing.assert_allclose(seeds[0], found)               # the model fit starts from the hub's axis
+        assert e.hub_major_px == pytest.approx(40.0 * camera.width / 320)
 
 
 @pytest.mark.parametrize("blur_px, expected", [(2.0, 50.0 * 0.99), (9.0, None)])
