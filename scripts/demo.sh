@@ -69,8 +69,8 @@ echo "(each estimate reaches the planner 0.1 s after its frame, the tracking rat
 echo " depth of field, motion blur, eye motion and the instrument are in the frames. 80 such trials docked"
 echo " 80/80 with no safety violation (two seeds, 25 min per 40 on 2 cores; with this config's newer settings seed 2026"
 echo " again 40/40; with the 2026-12-25 detector 12/12). That is one neutral look: on the generator's randomized"
-echo " looks (sim.render.look) the shipped perception docks far less often (27 of 40 on the training look, 8 of 20"
-echo " on the shifted look; the rest aborted with no violation): BENCHMARKS.md, Docking from rendered frames, (m)-(p))"
+echo " looks (sim.render.look) the shipped perception docks far less often (28 of 40 on the training look, 8 of 20"
+echo " on the shifted look; the rest stopped with no violation): BENCHMARKS.md, Docking from rendered frames, (m)-(r))"
 t_shipped=$(( $(date +%s) - t_start ))
 echo "(part A took ${t_shipped} s)"
 if [[ "$CHAIN" == 0 ]]; then exit 0; fi
