@@ -124,7 +124,7 @@ class InsertionGate:
         outvotes a right one in the robust mean and would pass a median (render 2031/10: 4 fits 13-15
         deg off from ~21 deg views, 1 right; inserted 14 deg off)."""
         limit, seen = self.cfg.max_few_fit_dev_rad, est.checked_axes()
-        if limit <= 0 or len(seen) >= self.MIN_AXES:
+        if limit <= 0 or not len(seen) or len(seen) >= self.MIN_AXES:
             return None
         worst = float(np.max(np.arccos(np.clip(seen @ est.axis_base, -1.0, 1.0))))
         values["few_fit_dev_rad"] = worst

@@ -53,7 +53,8 @@ perception:
     hub_axis_search_deg: 24  # the hub fit scores the axes within this of the network's (not where the tip is over the
     #                       hub) and the size and the model fit's seed take the best: the network 10-29 deg off beside
     #                       the trocar had the hub 1.5-15 mm deep or "defocused"; training-look renders 28/40 (was
-    #                       27/40) with the gate's max_few_fit_dev_rad, whose case it made (BENCHMARKS.md (q)-(r))
+    #                       27/40) with the gate's max_few_fit_dev_rad, whose case it made (BENCHMARKS.md (q)-(r));
+    #                       it costs rate: 13.5-14.7 vs 17.9-22.4 Hz at 1280x720 (0: off)
     tracking: true        # after a detection: the detector runs on an ROI around the last filtered TEP ...
     tracking_roi_px: 128  # ... of this side (full-resolution pixels; the shipped detector's fine crop. 96 px is 1.1-1.4x
     #                       the rate (BENCHMARKS.md "The rate") but lost 7 of 40 training-look render trials that 128
