@@ -94,8 +94,9 @@ class LearnedPerceptionConfig(StrictModel):
     #                                                  render-in-the-loop trials); recalibrate on the rig. Both sizes
     #                                                  get it: the hub fit's and the trocar-model fit's
     hub_axis_search_deg: float = Field(0.0, ge=0, le=40)  # the hub fit scores the axes within this of the
-    #                                                  network's (where the instrument tip is off the hub) and the
-    #                                                  hub size and the model fit's seed take the best (0: off)
+    #                                                  network's, + one refine step (where the instrument tip is off
+    #                                                  the hub); the hub size and the model fit's seed take the best
+    #                                                  (0: off)
     tracking: bool = True                            # after a detection: detector on an ROI around the last TEP
     tracking_roi_px: int = Field(256, ge=32)         # ROI side (full-resolution pixels)
     tracking_full_every: int = Field(30, ge=1)       # a whole-frame pass at least every N frames

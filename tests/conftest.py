@@ -24,16 +24,19 @@ def pytest_configure(config):
 
 
 @pytest.fixture(scope="module")
-def module_tmp(tmp_path_factory):
+def module_tmp(tmp_path_factory, request):
     """``module_tmp(name)``: a new folder for one test module's shared fixtures, removed when that
-    module's tests are done. Their checkpoints and exports are ~100 MB each: kept to the end of the
-    session (``tmp_path_factory.mktemp``'s way) the suite held ~9 GB and filled CI's disk."""
+    module's tests are done (kept where one of them failed, as ``tmp_path``'s). Their checkpoints and
+    exports are ~100 MB each: kept to the end of the session (``tmp_path_factory.mktemp``'s way) the
+    suite held ~9 GB and filled CI's disk."""
     made: list[Path] = []
+    failed_before = request.session.testsfailed
 
     def make(name: str) -> Path:
         made.append(tmp_path_factory.mktemp(name))
         return made[-1]
 
     yield make
-    for path in made:
-        shutil.rmtree(path, ignore_errors=True)
+    if request.session.testsfailed == failed_before:
+        for path in made:
+            shutil.rmtree(path, ignore_errors=True)

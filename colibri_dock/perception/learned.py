@@ -113,6 +113,7 @@ class LearnedPerception(Perception):
         self._fit_count = 0
         self._fit_age = 1 << 30   # frames since the last accepted fit
         self._hub_refused = ""    # why the hub-size fit refused on this frame ("" when it did not run or measured)
+        self._frame_hub = None    # this frame's hub fit, once run (the model fit's seed, then the size)
 
     def want_tip(self, wanted: bool) -> None:
         self._tip_wanted = bool(wanted)
@@ -170,7 +171,7 @@ class LearnedPerception(Perception):
         scale = np.array([raw.shape[1] / rgb.shape[1], raw.shape[0] / rgb.shape[0]])
         cam_raw = self._camera_for(raw)
         self._hub_refused = ""
-        self._frame_hub = None   # this frame's hub fit, once run (the model fit's seed, then the size)
+        self._frame_hub = None
         meas = self._measure(raw, rgb, cam_raw, rescale_px(det.tep_px, scale))
         tep = self._tep_filter.update(meas["tep_px"])
         # a fit held within the filter's window outranks the network: its frames keep the window's fits
@@ -261,7 +262,8 @@ class LearnedPerception(Perception):
             self._hub_refused = hub.reason
             if hub.major_px is None:
                 return None
-            axis = np.asarray(hub.axis_cam, float)   # the given one, or the axis search's where it fitted better
+            if hub.axis_cam is not None:   # the given axis, or the axis search's where it fitted better
+                axis = np.asarray(hub.axis_cam, float)
             dist = hub_depth(cam_raw, tep_raw, axis, hub.major_px, self.trocar.hub_diameter_mm)
         fit = fit_trocar(raw, cam_raw, tep_raw, axis, dist, trocar=self.trocar, cfg=self.cfg.fit,
                          refine_only=net is None)

@@ -50,8 +50,8 @@ perception:
     hub_every: 2          # ... on every N-th frame with a TEP (a fit costs ~20-35 ms at 1280x720; 1: every frame)
     hub_scale: 0.989      # x both measured hub sizes (hub fit, model fit): their mean bias in the render-in-the-loop
     #                       trials (+1.1 %, benchmarks/dock_refit_noisy.py; static sharp renders: -0.7 %); recalibrate on the rig
-    hub_axis_search_deg: 24  # the hub fit scores the axes within this of the network's (not where the tip is over the
-    #                       hub) and the size and the model fit's seed take the best: the network 10-29 deg off beside
+    hub_axis_search_deg: 24  # the hub fit scores the axes within this of the network's, + an 8 deg refine (not where
+    #                       the tip is over the hub); the size and the model fit's seed take the best: the network 10-29 deg off beside
     #                       the trocar had the hub 1.5-15 mm deep or "defocused"; training-look renders 28/40 (was
     #                       27/40) with the gate's max_few_fit_dev_rad, whose case it made (BENCHMARKS.md (q)-(r));
     #                       it costs rate: 13.5-14.7 vs 17.9-22.4 Hz at 1280x720 (0: off)
