@@ -216,14 +216,14 @@ def _search_axis(img: _EdgeImage, cam: CameraModel, ray: np.ndarray, axis: np.nd
     (rings ``step_deg`` apart, then a cone of one step around the best at half the step) and the
     distances ``rhos``; None when there are none or no axis shows the top face."""
     from colibri_core.rotations import rotation_from_axis
-    from colibri_dock.perception.trocar_fit import _cone_rotations
+    from colibri_dock.perception.trocar_fit import cone_rotations
 
     if len(rhos) == 0:
         return None
     best: tuple[float, np.ndarray] | None = None
     centre, half, step = axis, max_deg, step_deg
     for _ in range(2):
-        axes = (rotation_from_axis(centre)[None] @ _cone_rotations(half, step))[:, :, 2]
+        axes = (rotation_from_axis(centre)[None] @ cone_rotations(half, step))[:, :, 2]
         axes = axes[axes @ -ray > 0.05]                                  # the top face towards the camera
         if len(axes) == 0:
             return best

@@ -359,7 +359,7 @@ def _apply(pose: _Pose, delta: np.ndarray) -> _Pose:
     return _Pose(U @ Vt, pose.t + delta[:3])
 
 
-def _cone_rotations(max_deg: float, step_deg: float) -> np.ndarray:
+def cone_rotations(max_deg: float, step_deg: float) -> np.ndarray:
     """Local rotations (K, 3, 3) tilting +Z by rings of angles up to ``max_deg`` (about
     ``step_deg`` apart, the identity first): ``R_seed @ Q`` spans a cone around the seed's axis."""
     th, psi = [0.0], [0.0]
@@ -392,7 +392,7 @@ def _grid_axis(img: _FitImage, cam: CameraModel, pts: _Points, pose: _Pose, cfg:
     """The axis (TEP kept) whose projected edges lie on the strongest image edges: a search over
     a cone around the current axis, scored on a blurred edge-strength image (the visible points
     of the current pose stand for the cone's)."""
-    Rs = pose.R[None] @ _cone_rotations(cfg.grid_deg, cfg.grid_step_deg)
+    Rs = pose.R[None] @ cone_rotations(cfg.grid_deg, cfg.grid_step_deg)
     p_tr, n_tr, grp, _ = pts.visible(pose.R, pose.t)
     keep = np.isin(grp, cfg.grid_groups)
     i = int(np.argmax(_grid_scores(img, cam, p_tr[keep], n_tr[keep], Rs, pose.t)))
@@ -403,7 +403,7 @@ def _wide_axes(img: _FitImage, cam: CameraModel, pts: _Points, pose: _Pose, cfg:
     """Seeds independent of the network's axis: the ``wide_peaks`` best separated axes of a search
     over every axis within ``wide_deg`` of the line of sight (top and collar circles scored)."""
     view = -pose.t / np.linalg.norm(pose.t)
-    Rs = rotation_from_axis(view)[None] @ _cone_rotations(cfg.wide_deg, cfg.wide_step_deg)
+    Rs = rotation_from_axis(view)[None] @ cone_rotations(cfg.wide_deg, cfg.wide_step_deg)
     keep = np.isin(pts.g, (TOP, COLLAR))
     score = _grid_scores(img, cam, pts.p[keep], pts.n[keep], Rs, pose.t)
     axes = Rs[:, :, 2]
